@@ -1,0 +1,23 @@
+# Two entry points for a fresh machine: `make main` and `make test` (.ci/run calls `make test`).
+PY ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+DATA ?= data/small
+
+.PHONY: install main test wheels
+install: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e ".[test]"
+	touch $@
+
+main: install
+	$(BIN)/python -m experiments.main --data_dir=$(DATA)
+
+test: install
+	$(BIN)/python -m pytest -q tests
+
+wheels:
+	bash scripts/fetch_wheels.sh

@@ -1,0 +1,1 @@
+"""Evaluation: VLN-CE navigation metrics (JAX) and their plain-numpy reference."""
