@@ -108,16 +108,16 @@ def quat_xyzw_to_yaw(q) -> float:
     return math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
 
 
-def check_action(action: Any, where: str = "action") -> None:
-    """Raises ValueError unless `action` (concrete) is one of the four."""
-    a = np.asarray(action)
-    if a.size and (not np.issubdtype(a.dtype, np.integer) or a.min() < 0 or a.max() >= NUM_ACTIONS):
-        bad = a.ravel()[np.argmax((a.ravel() < 0) | (a.ravel() >= NUM_ACTIONS))] if np.issubdtype(
-            a.dtype, np.integer) else a.ravel()[0]
-        raise ValueError(
-            f"{where}: action {bad!r} is not one of 0..3 "
-            f"({', '.join(f'{i}={n}' for i, n in enumerate(ACTION_NAMES))})"
-        )
+def check_action(action: Any, where: str = "step") -> None:
+    """Raises ValueError unless every (concrete) action is one of the four."""
+    a = np.asarray(action).ravel()
+    if not np.issubdtype(a.dtype, np.integer):
+        bad = [v for v in a if float(v) != int(v) or not 0 <= int(v) < NUM_ACTIONS]
+    else:
+        bad = [v for v in a if not 0 <= int(v) < NUM_ACTIONS]
+    if bad:
+        names = ", ".join(f"{i}={n}" for i, n in enumerate(ACTION_NAMES))
+        raise ValueError(f"{where}: action {bad[0].item()!r} is not one of 0..3 ({names})")
 
 
 class NavEnv:

@@ -1,0 +1,1 @@
+"""Experiment entry points (absl scripts); run as `python -m experiments.<name>`."""

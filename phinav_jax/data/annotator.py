@@ -1,0 +1,275 @@
+"""The stand-in human annotator: R2R-style (about 30 words) and RxR-style (about 110 words) text.
+
+Annotator personas put the facts of a `PathDescription` into imperative English with synonyms,
+varied clause order, omissions and a few imperfections at the documented rates below. It reads
+only path facts, never a model, and is kept apart from every speaker.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import Counter
+
+import numpy as np
+
+from phinav_jax.data import phrases as ph
+from phinav_jax.data.path_facts import PathDescription
+from phinav_jax.data.phrases import LR_SLIP_RATE, ORDINAL_SLIP_RATE  # noqa: F401 (documented)
+
+# IMPERFECTIONS, per chance to make them (counted in `Annotation.notes`). phrases.py applies
+# LR_SLIP_RATE (per turn direction: "left" said for "right") and ORDINAL_SLIP_RATE (per door
+# count: "the second door" off by one).
+TURN_SKIP_RATE = 0.03  # per turning segment: the whole segment left out
+# Loose object words ("chair" for "armchair"), omitted colours, skipped straight segments and
+# landmarks left out are per persona (Persona.loose_rate, colour_rate, skip_rate, drop_landmark).
+# Distances are estimates: the true length times exp(N(0, 0.15)), rounded.
+
+# LENGTH: each instruction draws a word budget (mean, sd, min, max) scaled by the persona, then
+# leaves out its least important details until it fits.
+TARGET_WORDS = {"r2r": (33.0, 9.0, 14, 62), "rxr": (122.0, 26.0, 60, 230)}
+STYLES = ("r2r", "rxr")
+
+
+@dataclasses.dataclass(frozen=True)
+class Persona:
+    """How one kind of annotator writes."""
+
+    name: str
+    budget: float  # scales the word budget
+    landmarks: float  # how long landmark details survive trimming (1 = neutral)
+    distances: float  # how long distances survive trimming
+    colour_rate: float  # chance to say an object's colour
+    loose_rate: float  # chance to use a looser object word where there is one
+    skip_rate: float  # chance to leave out a segment that begins with no turn
+    drop_landmark: float  # chance to leave out each landmark whatever the length
+    casual: float  # chance of casual verbs and turns ("hang a left")
+    filler: float  # chance of openers and sequencers ("Okay, so", "Then")
+    narrative: float  # chance that a sentence is put as "you will ..."
+    digits: float  # chance to write numbers as digits
+    unit: str  # meters | steps | feet | mixed
+    join: float  # chance to join two clauses into one sentence
+
+
+PERSONAS: dict[str, Persona] = {
+    p.name: p
+    for p in (
+        Persona("terse", 0.72, 0.8, 0.5, 0.45, 0.15, 0.35, 0.3, 0.05, 0.0, 0.0, 0.3, "meters", 0.7),
+        Persona("directional", 1.0, 0.6, 1.7, 0.5, 0.1, 0.1, 0.3, 0.1, 0.15, 0.0, 0.4, "mixed", 0.5),
+        Persona("landmark", 1.05, 1.7, 0.4, 0.85, 0.1, 0.15, 0.05, 0.1, 0.15, 0.05, 0.2, "meters",
+                0.6),
+        Persona("chatty", 1.25, 1.1, 0.8, 0.6, 0.25, 0.15, 0.15, 0.6, 0.7, 0.25, 0.1, "steps", 0.75),
+        Persona("precise", 1.12, 1.2, 1.4, 0.95, 0.03, 0.03, 0.03, 0.0, 0.1, 0.05, 0.6, "meters",
+                0.45),
+        Persona("narrative", 1.1, 1.1, 0.9, 0.7, 0.15, 0.1, 0.1, 0.2, 0.3, 0.8, 0.2, "mixed", 0.6),
+    )
+}
+ANNOTATOR_STYLES: tuple[str, ...] = tuple(PERSONAS)
+
+
+@dataclasses.dataclass(frozen=True)
+class Annotation:
+    """One instruction and what went into it."""
+
+    text: str
+    persona: str
+    style: str  # r2r | rxr
+    notes: dict[str, int]  # counts: turns, lr_slip, ordinals, ordinal_slip, loose_name, ...
+
+
+def word_count(text: str) -> int:
+    """Words as R2R counts them: whitespace-separated."""
+    return len(text.split())
+
+
+def annotate(
+    desc: PathDescription,
+    rng: np.random.Generator,
+    style: str = "r2r",
+    num: int = 3,
+    styles: tuple[str, ...] | list[str] | None = None,
+) -> list[str]:
+    """Writes `num` instructions for one path, each by a different annotator persona.
+
+    Args:
+      desc: the facts of the path (`describe_path`).
+      rng: the only source of randomness; the same state gives the same text.
+      style: "r2r" (about 30 words) or "rxr" (fine-grained, about 110 words).
+      num: how many instructions.
+      styles: persona names to draw from (default: all of ANNOTATOR_STYLES); personas repeat
+        only when num exceeds their number.
+
+    Returns:
+      `num` distinct instructions where possible.
+    """
+    return [a.text for a in annotate_detailed(desc, rng, style, num, styles)]
+
+
+def annotate_detailed(
+    desc: PathDescription,
+    rng: np.random.Generator,
+    style: str = "r2r",
+    num: int = 3,
+    styles: tuple[str, ...] | list[str] | None = None,
+) -> list[Annotation]:
+    """Like `annotate`, with the persona and the counts of imperfections of each instruction."""
+    if style not in STYLES:
+        raise ValueError(f"style must be one of {STYLES}, got {style!r}")
+    names = tuple(ANNOTATOR_STYLES if styles is None else styles)
+    unknown = [n for n in names if n not in PERSONAS]
+    if not names or unknown:
+        raise ValueError(f"unknown or no personas {unknown}; choose from {ANNOTATOR_STYLES}")
+    order: list[str] = []
+    while len(order) < num:
+        order += [names[int(k)] for k in rng.permutation(len(names))]
+    out: list[Annotation] = []
+    for name in order[:num]:
+        for _ in range(6):
+            ann = _write(desc, PERSONAS[name], style, int(rng.integers(2**62)))
+            if all(ann.text != o.text for o in out):
+                break
+        out.append(ann)
+    return out
+
+
+# PLANNING: which details to say, then trimming to the word budget.
+
+
+def _details(desc: PathDescription, p: Persona, style: str, r: np.random.Generator):
+    """(priority, key) of every optional detail; the lowest priorities go first."""
+    rxr = style == "rxr"
+    items: list[tuple[float, tuple]] = []
+
+    def add(key: tuple, base: float) -> None:
+        items.append((base + float(r.normal(0.0, 0.35)), key))
+
+    add(("start_room",), 4.0 if rxr else 2.4)
+    for k, _ in enumerate(desc.start_landmarks):
+        add(("start_lm", k), (1.3 - 0.25 * k) * p.landmarks + (1.2 if rxr else 0.0))
+    for i, seg in enumerate(desc.segments):
+        if seg.turn == "none":
+            add(("seg", i), 1.5 if seg.room_entered is None else 2.2)
+        add(("room", i), 3.2)
+        for k, _ in enumerate(seg.landmarks):
+            add(("lm", i, k), (2.2 - 0.4 * k) * p.landmarks + (0.8 if rxr else 0.0))
+        if seg.anchor is not None:
+            add(("anchor", i), 1.8 * p.landmarks)
+        if seg.length >= 0.8:
+            add(("dist", i), 1.4 * p.distances + (1.5 if rxr else 0.0))
+        if seg.door_ordinal is not None:
+            add(("ord", i), 2.0)
+    add(("stop_lm",), 5.0)
+    add(("stop_room",), 3.6 if desc.stop.landmark is None else 2.6)
+    for k, _ in enumerate(desc.stop.landmarks):
+        add(("stop_extra", k), (0.9 - 0.2 * k) * p.landmarks + (1.2 if rxr else 0.0))
+    add(("fill",), 1.2 * p.filler + (1.5 if rxr else 0.0))
+    return items
+
+
+def _write(desc: PathDescription, p: Persona, style: str, seed: int) -> Annotation:
+    r = np.random.default_rng([seed, 1])
+    mean, sd, lo, hi = TARGET_WORDS[style]
+    n_seg = len(desc.segments)
+    scale = p.budget * (1.0 + (0.1 if style == "r2r" else 0.08) * (n_seg - 3))
+    target = float(np.clip(r.normal(mean, sd) * scale, lo, hi))
+    items = _details(desc, p, style, r)
+    # Random omissions, whatever the length.
+    keep = []
+    for prio, key in items:
+        if key[0] in ("lm", "start_lm") and r.random() < p.drop_landmark:
+            continue
+        if key[0] == "seg" and r.random() < p.skip_rate:
+            continue
+        keep.append((prio, key))
+    fixed = {("seg", i) for i, s in enumerate(desc.segments) if s.turn != "none"}
+    fixed = {k for k in fixed if not (n_seg > 1 and r.random() < TURN_SKIP_RATE)}
+    skipped = sum(1 for i in range(n_seg) if ("seg", i) not in fixed | {k for _, k in keep})
+    keep.sort(key=lambda x: x[0])
+    keys = [k for _, k in keep]
+
+    def realise(m: int) -> tuple[str, Counter]:
+        return _realise(desc, p, style, fixed | set(keys[m:]), seed)
+
+    text, notes = realise(0)
+    if word_count(text) > target:
+        a, b = 0, len(keys)  # find the fewest drops that fit
+        while a < b:
+            m = (a + b) // 2
+            if word_count(realise(m)[0]) <= target:
+                b = m
+            else:
+                a = m + 1
+        text, notes = realise(a)
+    notes["skipped_segments"] = skipped
+    return Annotation(text, p.name, style, dict(sorted(notes.items())))
+
+
+# REALISATION
+
+
+def _realise(desc: PathDescription, p: Persona, style: str, enabled: set, seed: int):
+    ctx = ph.Writer(desc, p, style, enabled, seed)
+    (ph.r2r_clauses if style == "r2r" else ph.rxr_clauses)(ctx)
+    return _assemble(ctx), ctx.notes
+
+
+def _assemble(ctx: ph.Writer) -> str:
+    """Joins the clauses into capitalised sentences ending in periods."""
+    p, r = ctx.p, ctx.rng(3)
+    sentences: list[str] = []
+    cur: list[str] = []  # the current sentence's pieces
+    mains = 0
+    lead: str | None = None
+    fill = ctx.on("fill")
+    rxr = ctx.style == "rxr"
+
+    def flush() -> None:
+        nonlocal cur, mains
+        if cur:
+            sentences.append("".join(cur))
+        cur, mains = [], 0
+
+    def begin(text: str) -> str:
+        first = not sentences
+        if r.random() < p.narrative:
+            text = ph.pick(r, ("you will ", "you'll ", "you're going to ")) + text
+        if fill and r.random() < p.filler * (0.5 if rxr else 0.35):
+            if first:
+                opener = ph.pick(r, ph.OPENERS_CHATTY if p.casual > 0.3 else ("First,", "To start,"))
+                text = opener + " " + text
+            else:
+                text = ph.pick(r, ("then", "next,", "after that,", "now")) + " " + text
+        return text
+
+    for kind, text in ctx.clauses:
+        if kind == "sent":
+            flush()
+            if lead:
+                lead = None
+            sentences.append(text)
+        elif kind == "lead":
+            flush()
+            lead = text
+        elif kind == "tail":
+            if cur:
+                cur.append(text)
+        else:
+            n_words = sum(len(c.split()) for c in cur)
+            if lead is not None:
+                flush()
+                cur, mains = [lead + " " + text], 1
+                lead = None
+            elif cur and mains < (3 if rxr else 2) and n_words < (16 if rxr else 13) and (
+                    r.random() < p.join):
+                joiner = ph.pick(r, (" and ", ", then ", " and then ", ", and "), bias=2.0)
+                cur.append(joiner + text)
+                mains += 1
+            else:
+                flush()
+                cur, mains = [begin(text)], 1
+    flush()
+    out = []
+    for s in sentences:
+        s = s.strip()
+        s = s[0].upper() + s[1:]
+        out.append(s if s[-1] in ".!?" else s + ".")
+    return " ".join(out)

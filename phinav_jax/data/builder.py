@@ -1,0 +1,247 @@
+"""Builds a dataset: houses, sampled paths, expert ground truth, annotator instructions, files.
+
+Everything is written into a hidden partial folder beside the target and renamed into place at
+the end, so an interrupted build leaves nothing half-written. Same seed, same bytes.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from phinav_jax.data import annotator, path_facts
+from phinav_jax.data.presets import Preset
+from phinav_jax.data.r2r_format import SPLITS, atomic_write_bytes, dumps_json, write_json_gz
+from phinav_jax.data.vocab import Vocab, tokenize
+from phinav_jax.scenes.generator import generate_house
+from phinav_jax.scenes.house import House, dumps_metadata
+from phinav_jax.scenes.mjcf import CameraConfig, GeomBudget, to_mjcf
+from phinav_jax.scenes.occupancy import largest_component
+from phinav_jax.sim import batch, geodesic
+from phinav_jax.sim.env import FORWARD, EnvConfig, NavEnv, quat_xyzw_to_yaw, yaw_to_quat_xyzw
+from phinav_jax.sim.expert import expert_rollout
+
+FORMAT_VERSION = 1
+MAX_INSTRUCTION_TOKENS = 200  # VLN-CE pads instruction_tokens to 200
+
+
+def scene_file(name: str) -> str:
+    """The `scene_id` of a house: its MJCF path relative to the dataset folder."""
+    return f"scenes/{name}.xml"
+
+
+def write_scene(root: Path, house: House, budget: GeomBudget, camera: CameraConfig) -> None:
+    base = root / house.scene_id[: -len(".xml")]
+    atomic_write_bytes(f"{base}.xml", to_mjcf(house, budget, camera).encode())
+    atomic_write_bytes(f"{base}.json", dumps_metadata(house).encode())
+    import io
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, occupied=house.grid.occupied, navigable=house.grid.navigable,
+                        room_index=house.grid.room_index)
+    atomic_write_bytes(f"{base}.npz", buf.getvalue())
+
+
+def _sample_paths(house: House, n: int, preset: Preset, rng: np.random.Generator):
+    """n (start_xy, goal_xy, yaw) with geodesic length in the preset's range."""
+    grid = house.grid
+    comp = largest_component(grid.navigable)
+    cells = np.argwhere(comp)
+    graph = geodesic.GridGraph(grid.navigable, grid.resolution)
+    lo, hi = preset.path_length
+    out = []
+    tries = 0
+    while len(out) < n:
+        tries += 1
+        if tries > 50 * n + 100:
+            raise RuntimeError(f"{house.scene_id}: cannot sample paths of {lo}-{hi} m")
+        s = cells[rng.integers(len(cells))]
+        field = graph.fields(s[None])[0]
+        target = float(np.clip(rng.normal(preset.path_mean, preset.path_std), lo, hi))
+        cand = np.argwhere(comp & (np.abs(field - target) < 0.5))
+        if len(cand) == 0:
+            cand = np.argwhere(comp & (field >= lo) & (field <= hi))
+            if len(cand) == 0:
+                continue
+        g = cand[rng.integers(len(cand))]
+        # The yaw the env uses is the one the file stores (a rounded quaternion), exactly.
+        quat = [round(v, 6) for v in yaw_to_quat_xyzw(float(rng.uniform(-math.pi, math.pi)))]
+        out.append((grid.cell_to_world(s), grid.cell_to_world(g), quat))
+    return out
+
+
+def _corners(positions: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Sparse reference path: the start, each place where the agent turned, and the end."""
+    keep = [0]
+    for t in range(1, len(actions)):
+        if actions[t] != FORWARD and actions[t - 1] == FORWARD:
+            keep.append(t)
+    keep.append(len(positions) - 1)
+    pts = positions[sorted(set(keep))]
+    return pts
+
+
+def build_dataset(
+    preset: Preset,
+    out_dir: str | os.PathLike,
+    style: str = "r2r",
+    seed: int = 0,
+    overwrite: bool = False,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Writes the dataset of `preset` into `out_dir` and returns its statistics."""
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not overwrite:
+        raise FileExistsError(f"{out_dir} exists; pass overwrite=True (--overwrite) to replace it")
+    if style not in ("r2r", "rxr"):
+        raise ValueError(f"unknown instruction style {style!r}; expected 'r2r' or 'rxr'")
+    tmp = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        stats = _build_into(tmp, preset, style, seed, log)
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        os.replace(tmp, out_dir)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return stats
+
+
+def _build_into(root: Path, preset: Preset, style: str, seed: int, log) -> dict:
+    ss = np.random.SeedSequence([seed, 0x5EED])
+    scene_seq, path_seq, text_seq = ss.spawn(3)
+    scene_seeds = scene_seq.generate_state(preset.train_scenes + preset.unseen_scenes)
+    houses = {"train": [], "unseen": []}
+    for k, s in enumerate(scene_seeds):
+        group = "train" if k < preset.train_scenes else "unseen"
+        idx = k if group == "train" else k - preset.train_scenes
+        houses[group].append(generate_house(scene_file(f"{group}_{idx:03d}"), int(s), preset.house))
+    all_houses = houses["train"] + houses["unseen"]
+    budget = GeomBudget.fitting(all_houses)
+    grid_shape = tuple(int(v) for v in np.max([h.grid.navigable.shape for h in all_houses], axis=0))
+    camera = CameraConfig()
+    for h in all_houses:
+        write_scene(root, h, budget, camera)
+    log(f"scenes: {len(houses['train'])} train, {len(houses['unseen'])} unseen; budget {budget}")
+
+    env = NavEnv(budget, EnvConfig(render=False, grid_resolution=preset.house.grid_resolution),
+                 agent_radius=preset.house.agent_radius)
+    path_rngs = {s: np.random.default_rng(q) for s, q in zip(SPLITS, path_seq.spawn(len(SPLITS)))}
+    text_rng = np.random.default_rng(text_seq)
+    split_records: dict[str, list] = {}
+    for split in SPLITS:
+        group = houses["unseen" if split == "val_unseen" else "train"]
+        n_paths = math.ceil(preset.episodes[split] / preset.instructions_per_path)
+        per_scene = [n_paths // len(group) + (i < n_paths % len(group)) for i in range(len(group))]
+        records = []
+        for house, n in zip(group, per_scene):
+            records += _expert_paths(env, house, n, preset, path_rngs[split], grid_shape)
+        split_records[split] = records
+        log(f"{split}: {len(records)} paths")
+
+    # INSTRUCTIONS: three per path from the annotator, in the path's own order.
+    texts: dict[str, list[list[str]]] = {}
+    for split in SPLITS:
+        texts[split] = [
+            annotator.annotate(r["facts"], text_rng, style=style, num=preset.instructions_per_path)
+            for r in split_records[split]
+        ]
+    vocab = Vocab.build([t for ts in texts["train"] for t in ts])
+
+    stats = {"preset": preset.name, "style": style, "seed": seed, "format_version": FORMAT_VERSION,
+             "budget": budget.__dict__, "grid_shape": list(grid_shape),
+             "grid_resolution": preset.house.grid_resolution,
+             "agent_radius": preset.house.agent_radius,
+             "camera": camera.__dict__, "splits": {}}
+    for split in SPLITS:
+        episodes, gt = [], {}
+        eid = 0
+        for tid, (rec, ins) in enumerate(zip(split_records[split], texts[split]), start=1):
+            for text in ins:
+                if eid >= preset.episodes[split]:
+                    break
+                eid += 1
+                episodes.append(_episode_json(eid, tid, rec, text, vocab))
+                gt[str(eid)] = rec["gt"]
+        write_json_gz(root / f"{split}.json.gz",
+                      {"episodes": episodes, "instruction_vocab": vocab.to_json()})
+        write_json_gz(root / f"{split}_gt.json.gz", gt)
+        lengths = np.array([e["info"]["geodesic_distance"] for e in episodes])
+        words = np.array([len(tokenize(e["instruction"]["instruction_text"])) for e in episodes])
+        stats["splits"][split] = {
+            "episodes": len(episodes),
+            "paths": len({e["trajectory_id"] for e in episodes}),
+            "scenes": len({e["scene_id"] for e in episodes}),
+            "path_length_mean": round(float(lengths.mean()), 3),
+            "path_length_std": round(float(lengths.std()), 3),
+            "path_length_min": round(float(lengths.min()), 3),
+            "path_length_max": round(float(lengths.max()), 3),
+            "instruction_words_mean": round(float(words.mean()), 2),
+            "instruction_words_std": round(float(words.std()), 2),
+        }
+    stats["vocab_size"] = len(vocab)
+    atomic_write_bytes(root / "dataset.json", dumps_json(stats))
+    return stats
+
+
+def _expert_paths(env: NavEnv, house: House, n: int, preset: Preset, rng, grid_shape):
+    """Samples n paths in `house` and records the expert's ground truth; failures are resampled."""
+    scene = batch.scene_from_house(house, env.budget, grid_shape)
+    out = []
+    while len(out) < n:
+        need = n - len(out)
+        paths = _sample_paths(house, need, preset, rng)
+        fields = batch.goal_fields(house, np.array([p[1] for p in paths]), grid_shape)
+        eps = batch.stack([batch.make_episode(scene, s, quat_xyzw_to_yaw(q), g, f)
+                           for (s, g, q), f in zip(paths, fields)])
+        roll = expert_rollout(env, eps)
+        for i, (s, g, quat) in enumerate(paths):
+            n_pos = int(roll["path_len"][i])
+            final_geo = float(roll["geodesic_to_goal"][i, n_pos - 1])
+            if not roll["stop_called"][i] or final_geo > env.config.expert_stop_distance + 0.05:
+                continue  # the expert could not finish this one: draw another path
+            positions = roll["positions"][i, :n_pos]
+            actions = roll["actions"][i, : n_pos - 1]
+            yaws = roll["yaws"][i, :n_pos]
+            start_geo = float(roll["geodesic_to_goal"][i, 0])
+            facts = path_facts.describe_path(house, positions, yaws, actions.tolist())
+            out.append({
+                "scene_id": house.scene_id,
+                "start": [round(float(s[0]), 4), round(float(s[1]), 4), 0.0],
+                "rotation": quat,
+                "goal": [round(float(g[0]), 4), round(float(g[1]), 4), 0.0],
+                "geodesic": round(start_geo, 4),
+                "reference": np.round(_corners(positions, actions), 4).tolist(),
+                "facts": facts,
+                "gt": {
+                    "actions": [int(a) for a in actions],
+                    "forward_steps": int(np.sum(actions == FORWARD)),
+                    "locations": np.round(positions, 4).tolist(),
+                },
+            })
+    return out
+
+
+def _episode_json(eid: int, tid: int, rec: dict, text: str, vocab: Vocab) -> dict:
+    return {
+        "episode_id": eid,
+        "trajectory_id": tid,
+        "scene_id": rec["scene_id"],
+        "start_position": rec["start"],
+        "start_rotation": rec["rotation"],
+        "goals": [{"position": rec["goal"], "radius": 3.0}],
+        "instruction": {
+            "instruction_text": text,
+            "instruction_tokens": vocab.encode(text, MAX_INSTRUCTION_TOKENS),
+        },
+        "reference_path": rec["reference"],
+        "info": {"geodesic_distance": rec["geodesic"]},
+    }

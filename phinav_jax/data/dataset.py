@@ -1,0 +1,173 @@
+"""Loading a built dataset split into env-ready arrays, with every episode checked against its house.
+
+`load_split` reads `{split}.json.gz`, `{split}_gt.json.gz` and the scenes they name, computes each
+goal's geodesic field, and rejects starts inside obstacles and unreachable goals with an error
+that names the file, the episode and the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from phinav_jax.data.r2r_format import DatasetError, read_episodes, read_gt
+from phinav_jax.data.vocab import Vocab
+from phinav_jax.scenes.house import House, house_from_metadata
+from phinav_jax.scenes.mjcf import CameraConfig, GeomBudget
+from phinav_jax.sim import batch, geodesic
+from phinav_jax.sim.env import Episode, Scene, quat_xyzw_to_yaw
+
+
+@dataclasses.dataclass(frozen=True)
+class Manifest:
+    preset: str
+    style: str
+    seed: int
+    budget: GeomBudget
+    grid_shape: tuple[int, int]
+    grid_resolution: float
+    agent_radius: float
+    camera: CameraConfig
+    stats: dict
+
+
+def read_manifest(data_dir: str | Path) -> Manifest:
+    path = Path(data_dir) / "dataset.json"
+    if not path.exists():
+        raise DatasetError(f"{path}: not found; is {data_dir} a dataset built by "
+                           "`python -m experiments.build_dataset`?")
+    try:
+        m = json.loads(path.read_text())
+        return Manifest(
+            preset=m["preset"], style=m["style"], seed=int(m["seed"]),
+            budget=GeomBudget(**m["budget"]), grid_shape=tuple(m["grid_shape"]),
+            grid_resolution=float(m["grid_resolution"]), agent_radius=float(m["agent_radius"]),
+            camera=CameraConfig(**m["camera"]), stats=m,
+        )
+    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        raise DatasetError(f"{path}: malformed manifest ({type(e).__name__}: {e})") from e
+
+
+def load_house(data_dir: str | Path, scene_id: str, where: str = "") -> House:
+    """The house metadata and grids of `scene_id` (a path relative to the dataset folder)."""
+    xml = Path(data_dir) / scene_id
+    base = xml.with_suffix("")
+    for f in (xml, base.with_suffix(".json"), base.with_suffix(".npz")):
+        if not f.exists():
+            raise DatasetError(f"{where}field 'scene_id': unknown scene {scene_id!r} ({f} not found)")
+    with np.load(base.with_suffix(".npz")) as arrays:
+        return house_from_metadata(json.loads(base.with_suffix(".json").read_text()), dict(arrays))
+
+
+@dataclasses.dataclass
+class SplitData:
+    """One split as arrays (N episodes, S scenes); `episode_batch` builds env inputs."""
+
+    data_dir: Path
+    split: str
+    manifest: Manifest
+    episodes: list[dict]
+    gt: dict[str, dict]
+    vocab: Vocab
+    houses: list[House]  # [S]
+    scenes: Scene  # leaves [S, ...]
+    scene_index: np.ndarray  # [N] i32
+    start_position: np.ndarray  # [N, 3] f32
+    start_yaw: np.ndarray  # [N] f32
+    goal_position: np.ndarray  # [N, 3] f32
+    fields: np.ndarray  # [U, Hg, Wg] f32 geodesic field of each distinct goal
+    field_index: np.ndarray  # [N] i32 row of `fields` for each episode
+    instruction_tokens: np.ndarray  # [N, L] i32
+    reference: np.ndarray  # [N, R, 3] f32 dense gt locations, padded with the last
+    reference_len: np.ndarray  # [N] i32
+    geodesic_distance: np.ndarray  # [N] f32, start to goal
+
+    def __len__(self) -> int:
+        return len(self.episodes)
+
+    def episode_batch(self, idx: np.ndarray) -> Episode:
+        """Env input for episodes `idx` [B] (numpy leaves, leading axis B)."""
+        idx = np.asarray(idx)
+        scene = Scene(**{f.name: getattr(self.scenes, f.name)[self.scene_index[idx]]
+                         for f in dataclasses.fields(Scene)})
+        return Episode(scene=scene, start_position=self.start_position[idx],
+                       start_yaw=self.start_yaw[idx], goal_position=self.goal_position[idx],
+                       geodesic=self.fields[self.field_index[idx]])
+
+
+def load_split(data_dir: str | Path, split: str) -> SplitData:
+    data_dir = Path(data_dir)
+    manifest = read_manifest(data_dir)
+    episodes, vocab_json = read_episodes(data_dir, split)
+    try:
+        vocab = Vocab.from_json(vocab_json)
+    except ValueError as e:
+        raise DatasetError(f"{data_dir / (split + '.json.gz')}: field 'instruction_vocab': {e}") from e
+    gt = read_gt(data_dir, split)
+    path = data_dir / f"{split}.json.gz"
+    scene_ids = sorted({ep["scene_id"] for ep in episodes})
+    houses, scene_of = [], {}
+    for sid in scene_ids:
+        first = next(ep for ep in episodes if ep["scene_id"] == sid)
+        houses.append(load_house(data_dir, sid, f"{path}: episode {first['episode_id']}: "))
+        scene_of[sid] = len(houses) - 1
+    gs = manifest.grid_shape
+    scenes = batch.stack([batch.scene_from_house(h, manifest.budget, gs) for h in houses])
+    n = len(episodes)
+    scene_index = np.array([scene_of[ep["scene_id"]] for ep in episodes], np.int32)
+    start = np.array([ep["start_position"] for ep in episodes], np.float32).reshape(n, 3)
+    yaw = np.array([quat_xyzw_to_yaw(ep["start_rotation"]) for ep in episodes], np.float32)
+    goal = np.array([ep["goals"][0]["position"] for ep in episodes], np.float32).reshape(n, 3)
+    fields_parts, field_index, n_fields = [], np.zeros(n, np.int32), 0
+    for s, house in enumerate(houses):
+        members = np.nonzero(scene_index == s)[0]
+        if members.size == 0:
+            continue
+        grid = house.grid
+        for i in members:  # starts and goals must be where the agent can stand
+            for field, xy in (("start_position", start[i, :2]), ("goals[0].position", goal[i, :2])):
+                r, c = grid.world_to_cell(xy)
+                h_, w_ = grid.navigable.shape
+                if not (0 <= r < h_ and 0 <= c < w_ and grid.navigable[r, c]):
+                    raise DatasetError(
+                        f"{path}: episode {episodes[i]['episode_id']}: field {field!r} "
+                        f"{np.round(xy, 3).tolist()} is inside a wall or obstacle of "
+                        f"{house.scene_id} (or outside the house)"
+                    )
+        uniq, inv = np.unique(goal[members, :2], axis=0, return_inverse=True)
+        part = batch.goal_fields(house, uniq, gs)
+        fields_parts.append(part)
+        field_index[members] = n_fields + inv.ravel()
+        n_fields += len(uniq)
+        for i, u in zip(members, inv.ravel()):
+            r, c = grid.world_to_cell(start[i, :2])
+            if part[u, r, c] >= geodesic.UNREACHABLE:
+                raise DatasetError(
+                    f"{path}: episode {episodes[i]['episode_id']}: field 'goals[0].position': "
+                    f"goal {goal[i, :2].round(3).tolist()} is unreachable from the start"
+                )
+    tokens = [ep["instruction"]["instruction_tokens"] for ep in episodes]
+    max_len = max([len(t) for t in tokens] + [1])
+    instruction_tokens = np.zeros((n, max_len), np.int32)
+    for i, t in enumerate(tokens):
+        instruction_tokens[i, : len(t)] = t
+    refs = []
+    for ep in episodes:
+        g = gt.get(str(ep["episode_id"]))
+        if g is None:
+            raise DatasetError(f"{data_dir / (split + '_gt.json.gz')}: episode {ep['episode_id']}: "
+                               "missing from the ground truth")
+        refs.append(np.asarray(g["locations"], np.float32).reshape(-1, 3))
+    r_max = max(len(r) for r in refs)
+    reference = np.stack([np.concatenate([r, np.repeat(r[-1:], r_max - len(r), 0)]) for r in refs])
+    return SplitData(
+        data_dir=data_dir, split=split, manifest=manifest, episodes=episodes, gt=gt, vocab=vocab,
+        houses=houses, scenes=scenes, scene_index=scene_index, start_position=start,
+        start_yaw=yaw, goal_position=goal, fields=np.concatenate(fields_parts),
+        field_index=field_index, instruction_tokens=instruction_tokens,
+        reference=reference, reference_len=np.array([len(r) for r in refs], np.int32),
+        geodesic_distance=np.array([ep["info"]["geodesic_distance"] for ep in episodes], np.float32),
+    )

@@ -1,0 +1,103 @@
+"""Batched evaluation rollouts of a policy over a whole split, and VLN-CE metrics over the result.
+
+A policy is a pure function `policy(state, key) -> action` (per episode; vmapped here). The
+rollout is one jitted `lax.scan` over `max_steps`, vmapped over a batch of episodes; batches are
+padded so the program compiles once per batch size.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from phinav_jax.data.dataset import SplitData
+from phinav_jax.evaluation import metrics
+from phinav_jax.sim.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, NavEnv, State
+
+Policy = Callable[[State, jax.Array], jax.Array]
+
+
+def expert_policy(env: NavEnv) -> Policy:
+    return lambda state, key: env.expert_action(state)
+
+
+def random_policy(probs) -> Policy:
+    """Samples each action from fixed probabilities (VLN-CE's random baseline uses the train
+    split's action distribution)."""
+    logits = jnp.log(jnp.asarray(probs, jnp.float32))
+    return lambda state, key: jax.random.categorical(key, logits).astype(jnp.int32)
+
+
+def forward_only_policy(num_forward: int) -> Policy:
+    """FORWARD `num_forward` times, then STOP (VLN-CE's hand-crafted baseline)."""
+    return lambda state, key: jnp.where(state.step < num_forward, FORWARD, STOP).astype(jnp.int32)
+
+
+def train_action_stats(split: SplitData) -> tuple[np.ndarray, int]:
+    """The action distribution and the mean number of FORWARD steps of a split's ground truth."""
+    counts = np.zeros(4)
+    fwd = []
+    for g in split.gt.values():
+        counts += np.bincount(np.asarray(g["actions"], np.int64), minlength=4)[:4]
+        fwd.append(g["forward_steps"])
+    return counts / counts.sum(), int(round(float(np.mean(fwd))))
+
+
+def _make_runner(env: NavEnv, policy: Policy):
+    def run_one(key, ep):
+        state = env.reset(key, ep)
+
+        def body(st, k):
+            return env.step(st, policy(st, k)), None
+
+        keys = jax.random.split(key, env.config.max_steps)
+        final, _ = jax.lax.scan(body, state, keys)
+        return dict(path=final.path, path_len=final.path_len, stop_called=final.stop_called,
+                    geodesic_to_goal=final.geodesic_to_goal, collisions=final.collisions)
+
+    return jax.jit(jax.vmap(run_one))
+
+
+def run_split(env: NavEnv, split: SplitData, policy: Policy, batch_size: int = 64,
+              seed: int = 0, runner=None) -> dict[str, np.ndarray]:
+    """Runs `policy` from every start of `split`; returns per-episode numpy arrays."""
+    runner = runner or _make_runner(env, policy)
+    n = len(split)
+    outs = []
+    for s in range(0, n, batch_size):
+        idx = np.arange(s, min(s + batch_size, n))
+        pad = np.concatenate([idx, np.repeat(idx[:1], batch_size - len(idx))])
+        keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), s), batch_size)
+        res = runner(keys, split.episode_batch(pad))
+        outs.append({k: np.asarray(v)[: len(idx)] for k, v in res.items()})
+    return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+
+
+def split_metrics(split: SplitData, run: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """VLN-CE metrics of a `run_split` result, per episode."""
+    m = metrics.episode_metrics(
+        positions=jnp.asarray(run["path"]),
+        path_len=jnp.asarray(run["path_len"]),
+        geodesic_to_goal=jnp.asarray(run["geodesic_to_goal"]),
+        start_geodesic=jnp.asarray(run["geodesic_to_goal"][:, 0]),
+        stop_called=jnp.asarray(run["stop_called"]),
+        reference=jnp.asarray(split.reference),
+        reference_len=jnp.asarray(split.reference_len),
+    )
+    return {k: np.asarray(v) for k, v in m.items()}
+
+
+def evaluate(env: NavEnv, split: SplitData, policy: Policy, batch_size: int = 64, seed: int = 0,
+             runner=None) -> tuple[dict[str, float], dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(aggregate metrics, per-episode metrics, raw rollout) of `policy` on `split`."""
+    run = run_split(env, split, policy, batch_size, seed, runner)
+    per = split_metrics(split, run)
+    return metrics.aggregate(per), per, run
+
+
+__all__ = ["FORWARD", "STOP", "TURN_LEFT", "TURN_RIGHT", "evaluate", "expert_policy",
+           "forward_only_policy", "random_policy", "run_split", "split_metrics",
+           "train_action_stats"]

@@ -1,0 +1,58 @@
+"""Shared fixtures: one tiny house, its env and the compiled reset/step, built once per session."""
+
+from __future__ import annotations
+
+import dataclasses
+import jax
+import numpy as np
+import pytest
+
+from phinav_jax.scenes.generator import HouseConfig, generate_house
+from phinav_jax.scenes.mjcf import CameraConfig, GeomBudget
+from phinav_jax.scenes.occupancy import largest_component
+from phinav_jax.sim import batch
+from phinav_jax.sim.env import EnvConfig, NavEnv
+
+TINY_HOUSE = HouseConfig(rows=(1, 1), cols=(2, 2), room_size=(3.6, 4.0), objects_per_room=(2, 3))
+TINY_CAMERA = CameraConfig(width=16, height=16)
+
+
+@dataclasses.dataclass
+class World:
+    house: object
+    budget: GeomBudget
+    grid_shape: tuple[int, int]
+    scene: object
+    env: NavEnv
+    reset: object  # jit(env.reset)
+    step: object  # jit(env.step)
+    expert: object  # jit(env.expert_action)
+    free_cells: np.ndarray  # [K, 2] navigable cells of the main component
+
+    def episode(self, start_xy, yaw, goal_xy):
+        field = batch.goal_fields(self.house, np.asarray(goal_xy, np.float64)[None], self.grid_shape)
+        return batch.make_episode(self.scene, start_xy, yaw, goal_xy, field[0])
+
+    def random_pose(self, rng):
+        s, g = self.free_cells[rng.integers(len(self.free_cells), size=2)]
+        grid = self.house.grid
+        return grid.cell_to_world(s), float(rng.uniform(-np.pi, np.pi)), grid.cell_to_world(g)
+
+
+def make_world(config: EnvConfig, seed: int = 7) -> World:
+    house = generate_house("scenes/tiny_000.xml", seed, TINY_HOUSE)
+    budget = GeomBudget.fitting([house])
+    shape = house.grid.navigable.shape
+    env = NavEnv(budget, config, agent_radius=house.agent_radius)
+    return World(
+        house=house, budget=budget, grid_shape=shape,
+        scene=batch.scene_from_house(house, budget, shape), env=env,
+        reset=jax.jit(env.reset), step=jax.jit(env.step), expert=jax.jit(env.expert_action),
+        free_cells=np.argwhere(largest_component(house.grid.navigable)),
+    )
+
+
+@pytest.fixture(scope="session")
+def world() -> World:
+    """Monocular 16x16 RGB-D-semantic env on a 1x2-room house."""
+    return make_world(EnvConfig(camera=TINY_CAMERA))

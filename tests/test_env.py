@@ -1,0 +1,195 @@
+"""The MJX env: jitted reset/step, compile-once, walls in every direction, sliding, actions."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from phinav_jax.scenes.mjcf import to_mjcf
+from phinav_jax.sim.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, check_action
+
+
+def _finite(tree):
+    for leaf in jax.tree.leaves(tree):
+        if jnp.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            continue
+        a = np.asarray(leaf)
+        if np.issubdtype(a.dtype, np.floating):
+            assert np.all(np.isfinite(a)), "non-finite value in state"
+
+
+def test_reset_step_shapes_and_finite(world):
+    rng = np.random.default_rng(0)
+    s, yaw, g = world.random_pose(rng)
+    st = world.reset(jax.random.key(0), world.episode(s, yaw, g))
+    cam = world.env.config.camera
+    assert st.obs["rgb"].shape == (cam.height, cam.width, 3) and st.obs["rgb"].dtype == jnp.uint8
+    assert st.obs["depth"].shape == (cam.height, cam.width)
+    assert st.obs["semantic"].shape == (cam.height, cam.width)
+    np.testing.assert_allclose(st.path[0, :2], s, atol=1e-5)
+    for a in (FORWARD, TURN_LEFT, FORWARD, TURN_RIGHT, FORWARD):
+        st = world.step(st, jnp.int32(a))
+    _finite(st)
+    assert int(st.step) == 5 and int(st.path_len) == 6 and not bool(st.done)
+    assert float(st.obs["depth"].max()) <= world.env.config.max_depth
+    st = world.step(st, jnp.int32(STOP))
+    assert bool(st.done) and bool(st.stop_called)
+    frozen = world.step(st, jnp.int32(FORWARD))  # a finished episode does not move
+    np.testing.assert_array_equal(frozen.data.qpos, st.data.qpos)
+    assert int(frozen.path_len) == int(st.path_len)
+
+
+def test_turns_are_15_degrees_and_forward_is_25cm(world):
+    # A start in the open, facing +x, with room ahead.
+    grid = world.house.grid
+    dist = world.house.grid.navigable
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        s, _, g = world.random_pose(rng)
+        ahead = s + np.array([0.6, 0.0])
+        if world.env._free(world.scene, jnp.asarray(ahead)) and dist[tuple(grid.world_to_cell(s))]:
+            break
+    st = world.reset(jax.random.key(0), world.episode(s, 0.0, g))
+    st2 = world.step(st, jnp.int32(TURN_LEFT))
+    assert math.isclose(float(st2.data.qpos[2]), math.radians(15), abs_tol=1e-5)
+    st3 = world.step(st2, jnp.int32(TURN_RIGHT))
+    assert abs(float(st3.data.qpos[2])) < 1e-5
+    st4 = world.step(st3, jnp.int32(FORWARD))
+    np.testing.assert_allclose(np.asarray(st4.data.qpos[:2]) - s, [0.25, 0.0], atol=1e-5)
+
+
+def test_compiles_once(world):
+    traces = []
+
+    def counted(state, action):
+        traces.append(1)
+        return world.env.step(state, action)
+
+    step = jax.jit(counted)
+    rng = np.random.default_rng(2)
+    s, yaw, g = world.random_pose(rng)
+    st = world.reset(jax.random.key(0), world.episode(s, yaw, g))
+    for a in (1, 2, 3, 1, 1):
+        st = step(st, jnp.int32(a))
+    s, yaw, g = world.random_pose(rng)  # a new episode reuses the program too
+    st = world.reset(jax.random.key(1), world.episode(s, yaw, g))
+    step(st, jnp.int32(1))
+    assert len(traces) == 1
+
+
+def _agent_penetration(house, budget, positions) -> float:
+    """Deepest penetration (m) of the agent sphere into any scene geom, by MuJoCo's own collision."""
+    m = mujoco.MjModel.from_xml_string(to_mjcf(house, budget))
+    d = mujoco.MjData(m)
+    agent = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "agent")
+    worst = 0.0
+    for x, y in positions:
+        d.qpos[:] = [x, y, 0.0]
+        mujoco.mj_forward(m, d)
+        for c in d.contact[: d.ncon]:
+            if agent in (c.geom1, c.geom2) and m.geom_rgba[c.geom1 if c.geom2 == agent else c.geom2][3] > 0:
+                other = c.geom1 if c.geom2 == agent else c.geom2
+                if m.geom_bodyid[other] == 0 and c.dist < 0:
+                    # The sphere rests on the floor and rolls over rugs (2 cm) by design.
+                    if m.geom_pos[other][2] + m.geom_size[other][2] < 0.05:
+                        continue
+                    worst = max(worst, -float(c.dist))
+    return worst
+
+
+@pytest.mark.parametrize("heading_deg", [0, 45, 90, 135, 180, 225, 270, 315, 30])
+def test_never_passes_through_walls(world, heading_deg):
+    """Push FORWARD 40 times from several starts in each direction: never off the navigable set,
+    never into a wall (checked by MuJoCo's C collision on the exported MJCF)."""
+    rng = np.random.default_rng(heading_deg)
+    positions = []
+    yaw = math.radians(heading_deg)
+    for _ in range(3):
+        s, _, g = world.random_pose(rng)
+        st = world.reset(jax.random.key(0), world.episode(s, yaw, g))
+        for _ in range(40):
+            st = world.step(st, jnp.int32(FORWARD))
+            xy = np.asarray(st.data.qpos[:2])
+            assert bool(world.env._free(world.scene, jnp.asarray(xy))), xy
+            positions.append(xy)
+        assert int(st.collisions) > 0  # 10 m in one direction always meets a wall in this house
+    assert _agent_penetration(world.house, world.budget, positions) == 0.0
+
+
+def test_slides_along_walls(world):
+    """Facing a wall at 30 degrees off its normal, FORWARD glides along it instead of stopping."""
+    house = world.house
+    room = house.rooms[0]
+    x0, y0, x1, y1 = room.extent
+    # Start near the room's south wall, heading 30 degrees below the -x... i.e. into the wall
+    # at a shallow angle: yaw = -60 deg has components (0.5, -0.87).
+    rng = np.random.default_rng(3)
+    grid = house.grid
+    cx = (x0 + x1) / 2 - 1.0
+    start = None
+    for y in np.arange(y0 + 0.25, y0 + 1.5, 0.05):
+        r, c = grid.world_to_cell(np.array([cx, y]))
+        if grid.navigable[r, c]:
+            start = np.array([cx, y])
+            break
+    assert start is not None
+    _, _, g = world.random_pose(rng)
+    st = world.reset(jax.random.key(0), world.episode(start, math.radians(-60), g))
+    xs, ys = [], []
+    for _ in range(12):
+        st = world.step(st, jnp.int32(FORWARD))
+        xs.append(float(st.data.qpos[0]))
+        ys.append(float(st.data.qpos[1]))
+    assert int(st.collisions) > 0
+    # Against the wall y stops falling, and x keeps growing by the wall-parallel part.
+    assert xs[-1] - xs[-5] > 0.3
+    assert abs(ys[-1] - ys[-5]) < 0.06
+
+
+def test_bad_action_is_an_error(world):
+    with pytest.raises(ValueError, match="action 4 is not one of 0..3"):
+        check_action(4)
+    with pytest.raises(ValueError, match="not one of 0..3"):
+        check_action(np.array([1, 2, -1]))
+    rng = np.random.default_rng(4)
+    s, yaw, g = world.random_pose(rng)
+    st = world.reset(jax.random.key(0), world.episode(s, yaw, g))
+    with pytest.raises(ValueError, match="action 7"):
+        world.env.step(st, 7)
+    # Under jit the action cannot raise: it is ignored and counted.
+    st2 = world.step(st, jnp.int32(7))
+    assert int(st2.invalid_actions) == 1
+    np.testing.assert_array_equal(st2.data.qpos, st.data.qpos)
+
+
+def test_vmap_over_different_houses():
+    """One program steps a batch of episodes in two different houses."""
+    from tests.conftest import TINY_CAMERA, TINY_HOUSE
+    from phinav_jax.scenes.generator import generate_house
+    from phinav_jax.scenes.mjcf import GeomBudget
+    from phinav_jax.sim import batch
+    from phinav_jax.sim.env import EnvConfig, NavEnv
+
+    houses = [generate_house(f"scenes/h{i}.xml", 100 + i, TINY_HOUSE) for i in range(2)]
+    budget = GeomBudget.fitting(houses)
+    shape = tuple(np.max([h.grid.navigable.shape for h in houses], 0))
+    env = NavEnv(budget, EnvConfig(camera=TINY_CAMERA, semantic=False))
+    eps = []
+    for h in houses:
+        cells = np.argwhere(h.grid.navigable)
+        s, g = h.grid.cell_to_world(cells[0]), h.grid.cell_to_world(cells[-1])
+        f = batch.goal_fields(h, g[None], shape)[0]
+        eps.append(batch.make_episode(batch.scene_from_house(h, budget, shape), s, 0.5, g, f))
+    ep = batch.stack(eps)
+    st = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(0), 2), ep)
+    st = jax.jit(jax.vmap(env.step))(st, jnp.array([FORWARD, TURN_LEFT]))
+    assert st.obs["rgb"].shape == (2, 16, 16, 3)
+    assert not np.array_equal(np.asarray(st.obs["rgb"][0]), np.asarray(st.obs["rgb"][1]))
+    single = jax.jit(env.reset)(jax.random.key(0), jax.tree.map(lambda x: x[1], ep))
+    single = jax.jit(env.step)(single, jnp.int32(TURN_LEFT))
+    np.testing.assert_array_equal(np.asarray(single.obs["rgb"]), np.asarray(st.obs["rgb"][1]))
