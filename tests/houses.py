@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -126,23 +127,56 @@ TWO_ROOM_START = ((1.5, 2.0), 0.0)
 TWO_ROOM_ACTIONS = [1] * 16 + [2] * 6 + [1] * 5 + [0]
 
 
+def two_door_house() -> House:
+    """A hallway (south) and a bedroom (north) joined by two doorways, at x = 1.0 and x = 3.0."""
+    return make_house(
+        [["hallway"], ["bedroom"]],
+        [((0, 0), (1, 0), 1.0), ((0, 0), (1, 0), 3.0)],
+        [("bed", "white", (2.0, 7.0), math.pi, (2.0, 1.5, 0.6)),
+         ("plant", "green", (3.6, 0.45), 0.0, (0.6, 0.6, 1.2))],
+    )
+
+
+# From (0.4, 3.5) facing +x: past the first doorway (on the left), a left turn through the second.
+TWO_DOOR_START = ((0.4, 3.5), 0.0)
+TWO_DOOR_ACTIONS = [1] * 10 + [2] * 6 + [1] * 6 + [0]
+
+
 def random_description(rng: np.random.Generator) -> PathDescription:
-    """A plausible synthetic description (no house): 1 to 6 segments, landmarks of the rooms."""
+    """A plausible synthetic description (no house): 1 to 6 segments through furnished rooms.
+
+    Each room gets its own objects (unique categories); a landmark may be seen again later from
+    another side, as on a real path.
+    """
     types = [r.name for r in cat.ROOM_TYPES]
     n_seg = int(rng.choice([1, 2, 3, 4, 5, 6], p=[0.08, 0.22, 0.3, 0.22, 0.12, 0.06]))
+    pools: dict[str, list[tuple[str, str, int]]] = {}
+
+    def pool(room: str) -> list[tuple[str, str, int]]:
+        if room not in pools:
+            rt = cat.ROOM_TYPE_BY_NAME[room]
+            names = list(rt.required) + [str(c) for c in rng.permutation(rt.optional)]
+            names = names[: int(rng.integers(2, 6))]
+            base = 100 * len(pools)
+            pools[room] = [(c, str(rng.choice(cat.CATEGORY_BY_NAME[c].colours)), base + k)
+                           for k, c in enumerate(names)]
+        return pools[room]
+
+    def lms(room: str, n: int, passed: bool | None = None) -> tuple[Landmark, ...]:
+        objs = pool(room)
+        out = []
+        for k in rng.permutation(len(objs))[: min(n, len(objs))]:
+            c, colour, idx = objs[int(k)]
+            out.append(Landmark(
+                c, colour, str(rng.choice(["ahead", "left", "right", "behind"])),
+                round(float(rng.uniform(0.2, 3.5)), 3), room,
+                bool(rng.random() < 0.5) if passed is None else passed,
+                round(float(rng.uniform(0.1, 1.5)), 4), idx))
+        return tuple(sorted(out, key=lambda x: -x.salience))
+
     room = str(rng.choice(types))
-    index = iter(range(1000))
-
-    def lm(room_type: str, passed: bool | None = None) -> Landmark:
-        rt = cat.ROOM_TYPE_BY_NAME[room_type]
-        c = cat.CATEGORY_BY_NAME[str(rng.choice(rt.required + rt.optional))]
-        return Landmark(c.name, str(rng.choice(c.colours)), str(rng.choice(["ahead", "left",
-                        "right", "behind"])), round(float(rng.uniform(0.2, 3.5)), 3), room_type,
-                        bool(rng.random() < 0.5) if passed is None else passed,
-                        round(float(rng.uniform(0.1, 1.5)), 4), next(index))
-
     start_room, rooms = room, [room]
-    start_lms = tuple(lm(room, False) for _ in range(int(rng.integers(0, 5))))
+    start_lms = lms(room, int(rng.integers(0, 5)), False)
     segs = []
     for i in range(n_seg):
         entered = None
@@ -158,18 +192,15 @@ def random_description(rng: np.random.Generator) -> PathDescription:
                "slight right": -45.0, "around": 180.0}[turn]
         door_side = None if entered is None else (turn if turn in ("left", "right") else "ahead")
         ordinal = int(rng.choice([1, 1, 2, 3])) if door_side in ("left", "right") else None
+        anchor = lms(room, 1, False) if rng.random() < 0.4 else ()
         segs.append(Segment(turn, deg, round(float(rng.uniform(0.5, 7.0)), 3), room, entered,
-                            False, tuple(lm(room) for _ in range(int(rng.integers(0, 5)))),
-                            lm(room, False) if rng.random() < 0.4 else None, door_side, ordinal,
-                            0, 0))
-    segs = [
-        Segment(**{**s.__dict__, "exits_room": j + 1 < len(segs) and
-                   segs[j + 1].room_entered is not None})
-        for j, s in enumerate(segs)
-    ]
-    stop_lm = lm(room, False) if rng.random() < 0.85 else None
-    stop = Stop(room, stop_lm, None if stop_lm is None else str(rng.choice(
-        ["next to", "in front of", "beside", "past"])), tuple(lm(room, False)
-                                                             for _ in range(int(rng.integers(0, 4)))))
+                            False, lms(room, int(rng.integers(0, 5))),
+                            anchor[0] if anchor else None, door_side, ordinal, 0, 0))
+    segs = [dataclasses.replace(s, exits_room=j + 1 < len(segs) and
+                                segs[j + 1].room_entered is not None)
+            for j, s in enumerate(segs)]
+    near = lms(room, 1, False) if rng.random() < 0.85 else ()
+    relation = str(rng.choice(["next to", "in front of", "beside", "past"])) if near else None
+    stop = Stop(room, near[0] if near else None, relation, lms(room, int(rng.integers(0, 4)), False))
     return PathDescription("synthetic", start_room, start_lms, tuple(segs), stop, tuple(rooms),
                            round(sum(s.length for s in segs), 3))

@@ -19,14 +19,14 @@ from phinav_jax.data.phrases import LR_SLIP_RATE, ORDINAL_SLIP_RATE  # noqa: F40
 # IMPERFECTIONS, per chance to make them (counted in `Annotation.notes`). phrases.py applies
 # LR_SLIP_RATE (per turn direction: "left" said for "right") and ORDINAL_SLIP_RATE (per door
 # count: "the second door" off by one).
-TURN_SKIP_RATE = 0.03  # per turning segment: the whole segment left out
+TURN_SKIP_RATE = 0.02  # per turning segment (not the last, entering no room): left out
 # Loose object words ("chair" for "armchair"), omitted colours, skipped straight segments and
 # landmarks left out are per persona (Persona.loose_rate, colour_rate, skip_rate, drop_landmark).
 # Distances are estimates: the true length times exp(N(0, 0.15)), rounded.
 
 # LENGTH: each instruction draws a word budget (mean, sd, min, max) scaled by the persona, then
 # leaves out its least important details until it fits.
-TARGET_WORDS = {"r2r": (33.0, 9.0, 14, 62), "rxr": (122.0, 26.0, 60, 230)}
+TARGET_WORDS = {"r2r": (30.0, 8.0, 14, 62), "rxr": (130.0, 28.0, 60, 240)}
 STYLES = ("r2r", "rxr")
 
 
@@ -53,14 +53,14 @@ class Persona:
 PERSONAS: dict[str, Persona] = {
     p.name: p
     for p in (
-        Persona("terse", 0.72, 0.8, 0.5, 0.45, 0.15, 0.35, 0.3, 0.05, 0.0, 0.0, 0.3, "meters", 0.7),
-        Persona("directional", 1.0, 0.6, 1.7, 0.5, 0.1, 0.1, 0.3, 0.1, 0.15, 0.0, 0.4, "mixed", 0.5),
-        Persona("landmark", 1.05, 1.7, 0.4, 0.85, 0.1, 0.15, 0.05, 0.1, 0.15, 0.05, 0.2, "meters",
+        Persona("terse", 0.72, 0.8, 0.5, 0.45, 0.15, 0.15, 0.3, 0.05, 0.0, 0.0, 0.3, "meters", 0.7),
+        Persona("directional", 1.0, 0.6, 1.7, 0.5, 0.1, 0.05, 0.3, 0.1, 0.15, 0.0, 0.4, "mixed", 0.5),
+        Persona("landmark", 1.05, 1.7, 0.4, 0.85, 0.1, 0.08, 0.05, 0.1, 0.15, 0.05, 0.2, "meters",
                 0.6),
-        Persona("chatty", 1.25, 1.1, 0.8, 0.6, 0.25, 0.15, 0.15, 0.6, 0.7, 0.25, 0.1, "steps", 0.75),
+        Persona("chatty", 1.25, 1.1, 0.8, 0.6, 0.25, 0.08, 0.15, 0.6, 0.7, 0.25, 0.1, "steps", 0.75),
         Persona("precise", 1.12, 1.2, 1.4, 0.95, 0.03, 0.03, 0.03, 0.0, 0.1, 0.05, 0.6, "meters",
                 0.45),
-        Persona("narrative", 1.1, 1.1, 0.9, 0.7, 0.15, 0.1, 0.1, 0.2, 0.3, 0.8, 0.2, "mixed", 0.6),
+        Persona("narrative", 1.1, 1.1, 0.9, 0.7, 0.15, 0.05, 0.1, 0.2, 0.3, 0.5, 0.2, "mixed", 0.6),
     )
 }
 ANNOTATOR_STYLES: tuple[str, ...] = tuple(PERSONAS)
@@ -135,32 +135,45 @@ def annotate_detailed(
 
 
 def _details(desc: PathDescription, p: Persona, style: str, r: np.random.Generator):
-    """(priority, key) of every optional detail; the lowest priorities go first."""
+    """(priority, key) of every optional detail; the lowest priorities are left out first.
+
+    Roughly what a human keeps when short of words: the stop's landmark, then the rooms, then
+    landmarks and the start room, then exits, door counts and distances, then plain "walk on"s.
+    """
     rxr = style == "rxr"
+    lm_w, dist_w = p.landmarks, p.distances
     items: list[tuple[float, tuple]] = []
 
     def add(key: tuple, base: float) -> None:
         items.append((base + float(r.normal(0.0, 0.35)), key))
 
-    add(("start_room",), 4.0 if rxr else 2.4)
+    add(("start_room",), 4.0 if rxr else 3.4)
     for k, _ in enumerate(desc.start_landmarks):
-        add(("start_lm", k), (1.3 - 0.25 * k) * p.landmarks + (1.2 if rxr else 0.0))
+        add(("start_lm", k), (1.3 - 0.25 * k) * lm_w + (1.2 if rxr else 0.0))
     for i, seg in enumerate(desc.segments):
-        if seg.turn == "none":
-            add(("seg", i), 1.5 if seg.room_entered is None else 2.2)
-        add(("room", i), 3.2)
+        last = i == len(desc.segments) - 1
+        if seg.turn == "none" and not last:  # an entry or the first leg; turns stay (see _write)
+            add(("seg", i), 4.8 if seg.room_entered or seg.exits_room else 2.0)
+        if seg.turn.startswith("slight"):  # "walk into the office" without its slight turn
+            add(("turn", i), 3.0 if rxr else 2.0)
+        add(("room", i), 4.4 if seg.room_entered else 2.5)
+        if seg.exits_room:
+            add(("exit", i), 3.5 if rxr else 2.6)
+            if rxr:
+                add(("door", i), 2.2)
+        add(("walk", i), 3.0 if rxr else 1.4)
         for k, _ in enumerate(seg.landmarks):
-            add(("lm", i, k), (2.2 - 0.4 * k) * p.landmarks + (0.8 if rxr else 0.0))
+            add(("lm", i, k), (2.4 - 0.4 * k) * lm_w + (0.8 if rxr else 0.0))
         if seg.anchor is not None:
-            add(("anchor", i), 1.8 * p.landmarks)
+            add(("anchor", i), 1.8 * lm_w)
         if seg.length >= 0.8:
-            add(("dist", i), 1.4 * p.distances + (1.5 if rxr else 0.0))
+            add(("dist", i), 1.4 * dist_w + (1.5 if rxr else 0.0))
         if seg.door_ordinal is not None:
-            add(("ord", i), 2.0)
-    add(("stop_lm",), 5.0)
-    add(("stop_room",), 3.6 if desc.stop.landmark is None else 2.6)
+            add(("ord", i), 2.4)
+    add(("stop_lm",), 6.0)
+    add(("stop_room",), 4.6 if desc.stop.landmark is None else 2.6)
     for k, _ in enumerate(desc.stop.landmarks):
-        add(("stop_extra", k), (0.9 - 0.2 * k) * p.landmarks + (1.2 if rxr else 0.0))
+        add(("stop_extra", k), (0.9 - 0.2 * k) * lm_w + (1.2 if rxr else 0.0))
     add(("fill",), 1.2 * p.filler + (1.5 if rxr else 0.0))
     return items
 
@@ -170,7 +183,8 @@ def _write(desc: PathDescription, p: Persona, style: str, seed: int) -> Annotati
     mean, sd, lo, hi = TARGET_WORDS[style]
     n_seg = len(desc.segments)
     scale = p.budget * (1.0 + (0.1 if style == "r2r" else 0.08) * (n_seg - 3))
-    target = float(np.clip(r.normal(mean, sd) * scale, lo, hi))
+    floor = 6 + 5 * n_seg if style == "r2r" else 20 + 20 * n_seg  # room for every turn
+    target = float(np.clip(r.normal(mean, sd) * scale, max(lo, min(floor, hi)), hi))
     items = _details(desc, p, style, r)
     # Random omissions, whatever the length.
     keep = []
@@ -180,15 +194,19 @@ def _write(desc: PathDescription, p: Persona, style: str, seed: int) -> Annotati
         if key[0] == "seg" and r.random() < p.skip_rate:
             continue
         keep.append((prio, key))
-    fixed = {("seg", i) for i, s in enumerate(desc.segments) if s.turn != "none"}
-    fixed = {k for k in fixed if not (n_seg > 1 and r.random() < TURN_SKIP_RATE)}
-    skipped = sum(1 for i in range(n_seg) if ("seg", i) not in fixed | {k for _, k in keep})
+    # Turning legs are kept, but for a rare skip of one that enters no room and is not the last.
+    fixed = {("seg", n_seg - 1)}
+    for i, s in enumerate(desc.segments[:-1]):
+        if s.turn != "none" and (s.room_entered is not None or r.random() >= TURN_SKIP_RATE):
+            fixed.add(("seg", i))
     keep.sort(key=lambda x: x[0])
     keys = [k for _, k in keep]
 
     def realise(m: int) -> tuple[str, Counter]:
         return _realise(desc, p, style, fixed | set(keys[m:]), seed)
 
+    # Always leave room for a few details beyond the bare turns and doorways.
+    target = max(target, word_count(realise(len(keys))[0]) + (8 if style == "r2r" else 20))
     text, notes = realise(0)
     if word_count(text) > target:
         a, b = 0, len(keys)  # find the fewest drops that fit
@@ -199,7 +217,6 @@ def _write(desc: PathDescription, p: Persona, style: str, seed: int) -> Annotati
             else:
                 a = m + 1
         text, notes = realise(a)
-    notes["skipped_segments"] = skipped
     return Annotation(text, p.name, style, dict(sorted(notes.items())))
 
 
@@ -209,6 +226,8 @@ def _write(desc: PathDescription, p: Persona, style: str, seed: int) -> Annotati
 def _realise(desc: PathDescription, p: Persona, style: str, enabled: set, seed: int):
     ctx = ph.Writer(desc, p, style, enabled, seed)
     (ph.r2r_clauses if style == "r2r" else ph.rxr_clauses)(ctx)
+    ctx.notes["skipped_segments"] = sum(
+        ("seg", i) not in enabled for i in range(len(desc.segments)))
     return _assemble(ctx), ctx.notes
 
 
@@ -228,15 +247,23 @@ def _assemble(ctx: ph.Writer) -> str:
             sentences.append("".join(cur))
         cur, mains = [], 0
 
+    def narrate(text: str) -> str:
+        if r.random() >= p.narrative:
+            return text
+        you = ph.pick(r, ("you will ", "you'll ", "you're going to "))
+        for seq in ("okay, now ", "now ", "then "):  # "now you'll turn left"
+            if text.startswith(seq):
+                return seq + you + text[len(seq):]
+        return you + text
+
     def begin(text: str) -> str:
         first = not sentences
-        if r.random() < p.narrative:
-            text = ph.pick(r, ("you will ", "you'll ", "you're going to ")) + text
+        text = narrate(text)
         if fill and r.random() < p.filler * (0.5 if rxr else 0.35):
             if first:
                 opener = ph.pick(r, ph.OPENERS_CHATTY if p.casual > 0.3 else ("First,", "To start,"))
                 text = opener + " " + text
-            else:
+            elif not rxr:  # RxR's own sequencers come with its clauses
                 text = ph.pick(r, ("then", "next,", "after that,", "now")) + " " + text
         return text
 
@@ -256,11 +283,14 @@ def _assemble(ctx: ph.Writer) -> str:
             n_words = sum(len(c.split()) for c in cur)
             if lead is not None:
                 flush()
-                cur, mains = [lead + " " + text], 1
+                cur, mains = [lead + " " + narrate(text)], 1
                 lead = None
             elif cur and mains < (3 if rxr else 2) and n_words < (16 if rxr else 13) and (
                     r.random() < p.join):
-                joiner = ph.pick(r, (" and ", ", then ", " and then ", ", and "), bias=2.0)
+                if text.startswith(("now ", "then ", "okay, now ")):  # "and now turn left"
+                    joiner, text = " and ", text.removeprefix("okay, ")
+                else:
+                    joiner = ph.pick(r, (" and ", ", then ", " and then ", ", and "), bias=2.0)
                 cur.append(joiner + text)
                 mains += 1
             else:

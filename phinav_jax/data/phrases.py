@@ -6,6 +6,9 @@ drawn less often. `LOOSE_NAMES` are deliberate imprecisions ("chair" for an armc
 
 from __future__ import annotations
 
+import dataclasses
+from collections import Counter
+
 import numpy as np
 
 # ROOMS: the first name is the common one.
@@ -152,3 +155,489 @@ def distance(metres: float, rng: np.random.Generator, unit: str, digits: float,
 def ordinal(k: int) -> str:
     """'first', 'second', ..."""
     return ORDINALS[k] if 0 < k < len(ORDINALS) else f"{k}th"
+
+
+# REALISATION: one instruction's clauses, then the R2R and RxR templates.
+
+LR_SLIP_RATE = 0.02  # per turn direction: "left" said for "right" or the other way round
+ORDINAL_SLIP_RATE = 0.15  # per door count: "the second door" off by one
+LR = ("left", "right")
+
+
+class Writer:
+    """One realisation: its clauses, the names it chose, what it already mentioned, its notes.
+
+    Clauses are (kind, text): "main" an imperative clause ("turn left"), "tail" a phrase that
+    follows the last main (" past the sofa"), "lead" a phrase that opens the next main's sentence
+    ("at the plant,"), "sent" a finished sentence. `enabled` holds the planned detail keys.
+    """
+
+    def __init__(self, desc, persona, style: str, enabled: set, seed: int):
+        self.desc, self.p, self.style, self.enabled, self.seed = desc, persona, style, enabled, seed
+        self.notes: Counter = Counter()
+        self.clauses: list[tuple[str, str]] = []
+        self.names: dict[int, str] = {}
+        self.room_names: dict[str, str] = {}
+        self.mentioned: set[int] = set()
+        self.last_exit = False  # the last main left a room ("walk out of the bedroom")
+        self.last_room: str | None = None  # the last room type named
+        self.role = ""  # of the last main clause
+        self.recent: dict[str, str] = {}
+        self.last_turn = ""  # the turn of the last turning main
+        stop = desc.stop.landmark if self.on("stop_lm") else None
+        self.stop_object = None if stop is None else stop.object_index
+
+    def fresh(self, r: np.random.Generator, key: str, options: tuple[str, ...]) -> str:
+        """Like `pick`, but not the option picked last time under `key` ("step into" twice)."""
+        last = self.recent.get(key)
+        choice = pick(r, tuple(o for o in options if o != last) or options)
+        self.recent[key] = choice
+        return choice
+
+    def rng(self, *key: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, *key])
+
+    def on(self, *key) -> bool:
+        return tuple(key) in self.enabled
+
+    def add(self, kind: str, text: str, role: str = "") -> None:
+        """Appends a clause; a main's role (turn, enter, exit, move, stop) picks its tails."""
+        self.clauses.append((kind, text))
+        if kind != "tail":
+            self.last_exit = False
+        if kind == "main":
+            self.role = role
+
+    def obj(self, lm, r: np.random.Generator) -> str:
+        """The noun phrase of a landmark (no article), kept for the whole instruction."""
+        if lm.object_index not in self.names:
+            loose = LOOSE_NAMES.get(lm.category)
+            if loose and r.random() < self.p.loose_rate:
+                name = pick(r, loose)
+                self.notes["loose_name"] += 1
+            else:
+                name = pick(r, OBJECT_NAMES[lm.category], bias=2.0)
+            if r.random() < self.p.colour_rate:
+                name = f"{lm.colour} {name}"
+            self.names[lm.object_index] = name
+        self.mentioned.add(lm.object_index)
+        self.notes["landmarks"] += 1
+        return self.names[lm.object_index]
+
+    def room(self, room_type: str, r: np.random.Generator) -> str:
+        if room_type not in self.room_names or r.random() < 0.15:
+            self.room_names[room_type] = pick(r, ROOM_NAMES[room_type], bias=2.5)
+        self.last_room = room_type
+        self.notes["rooms"] += 1
+        return self.room_names[room_type]
+
+    def direction(self, d: str, r: np.random.Generator) -> str:
+        self.notes["turns"] += 1
+        if r.random() < LR_SLIP_RATE:
+            self.notes["lr_slip"] += 1
+            return "right" if d == "left" else "left"
+        return d
+
+    def ordinal(self, k: int, r: np.random.Generator) -> int:
+        self.notes["ordinals"] += 1
+        if r.random() < ORDINAL_SLIP_RATE:
+            self.notes["ordinal_slip"] += 1
+            return k + 1 if k == 1 or r.random() < 0.5 else k - 1
+        return k
+
+    def verb(self, r: np.random.Generator) -> str:
+        if r.random() < self.p.casual:
+            return pick(r, CASUAL_VERBS)
+        return pick(r, MOVE_VERBS, bias=1.5)
+
+    def turn(self, turn: str, r: np.random.Generator) -> str:
+        casual = r.random() < self.p.casual
+        if turn == "around":
+            return pick(r, TURN_AROUND_CASUAL if casual else TURN_AROUND, bias=2.0)
+        d = self.direction(turn.split()[-1], r)
+        if turn.startswith("slight"):
+            forms = TURN_SLIGHT
+        else:
+            forms = TURN_CASUAL if casual else TURN_SHARP
+        return pick(r, forms, bias=1.5).format(d=d)
+
+    def distance(self, metres: float, r: np.random.Generator) -> str:
+        self.notes["distances"] += 1
+        return distance(metres, r, self.p.unit, self.p.digits, self.p.name == "precise")
+
+    def usable(self, lm) -> bool:
+        """Not mentioned yet, and not the stop's landmark (kept for the stop)."""
+        return lm is not None and lm.object_index not in self.mentioned and (
+            lm.object_index != self.stop_object)
+
+    def segment_landmarks(self, i: int, limit: int) -> list:
+        """The planned, unused landmarks of segment i: passed ones, beside ones, then ahead."""
+        seg = self.desc.segments[i]
+        lms = [lm for k, lm in enumerate(seg.landmarks) if self.on("lm", i, k) and
+               self.usable(lm) and (lm.passed or lm.side != "behind")][:limit]
+        return sorted(lms, key=lambda lm: 0 if lm.passed else (2 if lm.side == "ahead" else 1))
+
+
+def side_phrase(side: str, r: np.random.Generator) -> str:
+    """'on your left', 'behind you', 'in front of you', ..."""
+    if side == "behind":
+        return "behind you"
+    if side == "ahead":
+        return pick(r, ("in front of you", "ahead of you", "straight ahead"))
+    return pick(r, (f"on your {side}", f"to your {side}", f"on the {side}"), bias=1.0)
+
+
+def _anchor_prep(side: str, r: np.random.Generator) -> str:
+    if side == "behind":
+        return pick(r, ("after", "once you pass", "just past"))
+    if side == "ahead":
+        return pick(r, ("at", "when you reach", "when you get to"))
+    return pick(r, ("at", "by", "next to"))
+
+
+def _enter(w: Writer, name: str | None, verb: str, r: np.random.Generator) -> str:
+    if name is None:
+        return w.fresh(r, "enter", ("go through the doorway", f"{verb} through the door",
+                                    "enter the next room"))
+    return w.fresh(r, "enter", (f"{verb} into the {name}", f"enter the {name}",
+                                f"{verb} through the doorway into the {name}",
+                                f"step into the {name}"))
+
+
+def _exit(w: Writer, i: int, entered: bool, name: str | None, verb: str, r) -> str:
+    seg = w.desc.segments[i]
+    if name is not None:
+        return w.fresh(r, "exit", (f"exit the {name}", f"walk out of the {name}",
+                                   f"leave the {name}", f"{verb} out of the {name}"))
+    if entered:
+        if seg.room == "hallway":
+            return pick(r, (f"{verb} down the hallway", "continue down the hallway"))
+        return w.fresh(r, "exit", ("walk to the next doorway", "continue to the next door",
+                                   "head for the next doorway", f"{verb} across to the next door"))
+    return w.fresh(r, "exit", ("exit the room", "walk out of the room", "head out the door",
+                               "go out the door", "leave the room"))
+
+
+def r2r_clauses(w: Writer) -> None:
+    """R2R-style clauses: one or two per segment, landmarks as short phrases."""
+    desc, r = w.desc, w.rng(0)
+    starts = [lm for k, lm in enumerate(desc.start_landmarks) if w.on("start_lm", k)]
+    starts = [lm for lm in starts if w.usable(lm)]
+    if starts and r.random() < 0.7:
+        lm = starts[0]
+        n = w.obj(lm, r)
+        if lm.side == "ahead":
+            w.add("lead", pick(r, (f"facing the {n},", f"with the {n} in front of you,")))
+        elif lm.side == "behind":
+            w.add("lead", pick(r, (f"with the {n} behind you,", f"with your back to the {n},")))
+        else:
+            w.add("lead", f"with the {n} on your {lm.side},")
+    for i in range(len(desc.segments)):
+        if w.on("seg", i):
+            _r2r_segment(w, i)
+        else:
+            w.last_exit = False  # no "out of the hall into the kitchen" across a skipped leg
+    _r2r_stop(w)
+
+
+def _leg(w: Writer, i: int):
+    """Segment i with its slight turn dropped when the plan leaves it out."""
+    seg = w.desc.segments[i]
+    if seg.turn.startswith("slight") and not w.on("turn", i):
+        return dataclasses.replace(seg, turn="none")
+    return seg
+
+
+def _r2r_segment(w: Writer, i: int) -> None:
+    seg, r = _leg(w, i), w.rng(10, i)
+    entered = seg.room_entered is not None
+    verb = w.verb(r)
+
+    def name() -> str | None:
+        return w.room(seg.room, r) if w.on("room", i) else None
+
+    def turn() -> str:  # "turn left again" after a "turn left" just before
+        t = w.turn(seg.turn, r)
+        again = w.clauses and w.clauses[-1][0] == "main" and w.role == "turn"
+        w.last_turn, t = seg.turn, t + (" again" if again and w.last_turn == seg.turn else "")
+        return t
+
+    # DECISION POINT
+    if entered and seg.turn in LR and seg.door_ordinal and w.on("ord", i):
+        k = w.ordinal(seg.door_ordinal, r)
+        d = w.direction(seg.turn, r)
+        door = pick(r, ("door", "doorway", "opening"), bias=2.0)
+        o = "" if k == 1 and r.random() < 0.5 else ordinal(k) + " "
+        text = pick(r, (f"take the {o}{door} on your {d}", f"go through the {o}{door} on the {d}",
+                        f"turn {d} through the {o}{door}", f"take the {o}{door} to your {d}"))
+        room = name()
+        w.add("main", text + (f" into the {room}" if room and r.random() < 0.6 else ""), "enter")
+    elif entered and seg.turn != "none":
+        t, room = turn(), name()
+        if r.random() < 0.6:
+            into = f" into the {room}" if room else pick(
+                r, (" through the doorway", " through the door", " into the next room"))
+            w.add("main", t + into, "enter")
+        else:
+            w.add("main", t, "turn")
+            w.add("main", _enter(w, room, verb, r), "enter")
+    elif seg.turn != "none":
+        t = turn()
+        a = seg.anchor if w.on("anchor", i) and w.usable(seg.anchor) else None
+        if a is None:
+            w.add("main", t, "turn")
+        else:
+            prep, n = _anchor_prep(a.side, r), w.obj(a, r)
+            if r.random() < 0.5:
+                w.add("main", f"{t} {prep} the {n}", "turn")
+            else:
+                w.add("lead", f"{prep} the {n},")
+                w.add("main", t, "turn")
+    elif entered:
+        room = name()
+        if w.last_exit and room and r.random() < 0.6:
+            w.add("tail", f" and into the {room}" if w.clauses[-1][0] == "tail" and (
+                r.random() < 0.7) else f" into the {room}")
+        else:
+            w.add("main", _enter(w, room, verb, r), "enter")
+    has_main = any(k == "main" for k, _ in w.clauses)
+
+    # WALK: the leg itself, said when planned (or when nothing else has been said yet).
+    lms = w.segment_landmarks(i, 3)
+    dist = w.on("dist", i) and seg.length >= 0.8
+    moved = seg.turn != "none" or entered
+    walk = dist or (w.on("walk", i) and seg.length >= 1.0) or not (has_main or lms)
+    if seg.exits_room and w.on("exit", i):
+        if dist:
+            w.add("main", f"{verb} {pick(r, STRAIGHT)} {w.distance(seg.length, r)}", "move")
+        here = (w.room(seg.room, r) if w.on("start_room") else None) if i == 0 else (
+            None if entered else name())
+        w.add("main", _exit(w, i, entered, here, verb, r), "exit")
+        w.last_exit = moved = True
+    elif walk:
+        room = name() if seg.room == "hallway" or (not entered and r.random() < 0.4) else None
+        if seg.room == "hallway" and r.random() < 0.7:
+            h = room or "hallway"
+            core = f"{verb} {w.distance(seg.length, r)} down the {h}" if dist else pick(
+                r, (f"{verb} down the {h}", f"{verb} along the {h}", f"continue down the {h}",
+                    f"follow the {h}"))
+        elif dist:
+            d, s = w.distance(seg.length, r), pick(r, STRAIGHT)
+            core = pick(r, (f"{verb} {s} {d}", f"{verb} {s} for {d}", f"{verb} {d} {s}"))
+        elif room and seg.room != "hallway":
+            core = pick(r, (f"{verb} across the {room}", f"{verb} through the {room}"))
+        else:
+            more = ("continue straight", "keep going straight", "keep walking") if i else ()
+            core = pick(r, (f"{verb} {pick(r, STRAIGHT)}",) + more)
+        w.add("main", core, "move")
+        moved = True
+
+    # LANDMARKS: short phrases on the last clause (plain ones before comma ones), or clauses.
+    tails: list[str] = []
+
+    def flush_tails() -> None:
+        for x in sorted(tails, key=lambda x: x.startswith(",")):
+            w.add("tail", x)
+        tails.clear()
+
+    for lm in lms:
+        n, s = w.obj(lm, r), lm.side
+        role = w.role if moved else ""
+        if lm.passed and s in LR:
+            forms = [f" past the {n}", f", passing the {n} on your {s}",
+                     f", with the {n} on your {s}"] + ([f" past the {n} on your {s}"]
+                                                       if role == "move" else [])
+            main = pick(r, (f"pass the {n} on your {s}", f"{verb} past the {n}", f"go by the {n}"))
+        elif lm.passed:
+            forms, main = [f" past the {n}", f", passing the {n}"], f"{verb} past the {n}"
+        elif s == "ahead":
+            forms = [f" towards the {n}", f" toward the {n}"] + (
+                [f" until you reach the {n}", f" up to the {n}"] if role == "move" else
+                [f" to face the {n}"] if role == "turn" else [])
+            main = pick(r, (f"{verb} towards the {n}", f"head for the {n}"))
+        else:
+            forms = [f", with the {n} on your {s}", f", keeping the {n} on your {s}"]
+            main = f"keep the {n} on your {s}"
+        if role in ("move", "enter", "exit") or (role == "turn" and s == "ahead" and
+                                                  not lm.passed):
+            if len(tails) < 2:
+                tails.append(pick(r, forms))
+                continue
+        flush_tails()
+        w.add("main", main, "move")
+        moved = True
+    flush_tails()
+
+
+def _r2r_stop(w: Writer) -> None:
+    st, r = w.desc.stop, w.rng(2)
+    verb = pick(r, STOP_VERBS, bias=2.0)
+    lm = st.landmark if w.on("stop_lm") else None
+    said = w.last_room == st.room
+    room = w.room(st.room, r) if w.on("stop_room") and not (said and r.random() < 0.7) else None
+    if lm is not None:
+        n = w.obj(lm, r)
+        rel = "just past" if st.relation == "past" and r.random() < 0.6 else st.relation
+        forms = [f"{verb} {rel} the {n}"]
+        if st.relation in ("next to", "in front of"):
+            forms += [f"{verb} once you reach the {n}", f"{verb} when you get to the {n}"]
+        if room:
+            forms = [f + f" in the {room}" for f in forms] + [f"{verb} in the {room} {rel} the {n}"]
+        w.add("main", pick(r, forms, bias=1.0), "stop")
+    elif room:
+        w.add("main", pick(r, (f"{verb} in the {room}", f"{verb} inside the {room}",
+                               f"{verb} once you are in the {room}",
+                               f"{verb} when you get into the {room}")))
+    else:
+        w.add("main", pick(r, (f"{verb} there", verb, f"{verb} right there")))
+    if w.on("fill") and r.random() < w.p.filler * 0.5:
+        w.add("sent", pick(r, ENDINGS_CHATTY))
+
+
+def _cap(s: str) -> str:
+    return s[:1].upper() + s[1:]
+
+
+def rxr_clauses(w: Writer) -> None:
+    """RxR-style clauses: every segment, what is on each side, distances, the final position."""
+    desc, r = w.desc, w.rng(0)
+    starts = [lm for k, lm in enumerate(desc.start_landmarks) if w.on("start_lm", k)]
+    starts = [lm for lm in starts if w.usable(lm)]
+    facing = next((lm for lm in starts if lm.side == "ahead"), None)
+    if w.on("start_room"):
+        room = w.room(desc.start_room, r)
+        a = article(room)
+        s = pick(r, (f"You are starting in {a} {room}", f"You're standing in {a} {room}",
+                     f"You begin in the {room}", f"You start out in {a} {room}"))
+        if facing is not None:
+            n = w.obj(facing, r)
+            s += f", facing {article(n)} {n}"
+        w.add("sent", s + ".")
+    elif facing is not None:
+        n = w.obj(facing, r)
+        w.add("sent", pick(r, (f"You are facing {article(n)} {n}.", f"You start facing the {n}.")))
+    for lm in starts:
+        if w.usable(lm):
+            n = w.obj(lm, r)
+            a, sp = article(n), side_phrase(lm.side, r)
+            w.add("sent", w.fresh(r, "start", (f"There is {a} {n} {sp}.", f"You can see {a} {n} {sp}.",
+                                   f"{_cap(sp)} there's {a} {n}.")))
+    for i in range(len(desc.segments)):
+        if w.on("seg", i):
+            _rxr_segment(w, i)
+    _rxr_stop(w)
+
+
+def _rxr_segment(w: Writer, i: int) -> None:
+    seg, r = _leg(w, i), w.rng(10, i)
+    entered = seg.room_entered is not None
+    verb = w.verb(r)
+    now = pick(r, ("now ", "then ", "now ", "okay, now ")) if w.on("fill") and r.random() < 0.6 else ""
+    room = w.room(seg.room, r) if w.on("room", i) and (entered or seg.room == "hallway") else None
+
+    # DECISION POINT
+    if entered and seg.turn in LR and seg.door_ordinal and w.on("ord", i):
+        k, d = w.ordinal(seg.door_ordinal, r), w.direction(seg.turn, r)
+        w.add("main", f"{now}take the {ordinal(k)} doorway on your {d}")
+        now = ""
+    elif seg.turn != "none":
+        t = w.turn(seg.turn, r)
+        a = seg.anchor if w.on("anchor", i) and w.usable(seg.anchor) else None
+        if a is not None:
+            t += f" {_anchor_prep(a.side, r)} the {w.obj(a, r)}"
+        w.add("main", now + t, "turn")
+        now = ""
+    if entered:
+        if room is None:
+            w.add("main", now + pick(r, ("go through the doorway", f"{verb} through the door",
+                                         "walk through the doorway")))
+        elif r.random() < 0.5:
+            w.add("main", now + pick(r, ("go through the doorway", f"{verb} through the door")))
+            w.add("sent", pick(r, (f"You are now in the {room}.", f"This is the {room}.",
+                                   f"You'll be in the {room} now.",
+                                   f"You should be in {article(room)} {room}.")))
+        else:
+            w.add("main", now + pick(r, (f"enter the {room}", f"{verb} into the {room}",
+                                         f"step into the {room}")))
+        now = ""
+
+    # WALK
+    dist = w.on("dist", i) and seg.length >= 0.8
+    if dist or (w.on("walk", i) and seg.length >= 1.0):
+        s = pick(r, STRAIGHT)
+        if dist:
+            d = w.distance(seg.length, r)
+            forms = [f"{verb} {s} {d}", f"{verb} forward for {d}", f"keep walking for {d}",
+                     f"{verb} {d} {s}"]
+            if seg.room == "hallway":
+                forms.append(f"{verb} {d} down the {room or 'hallway'}")
+        else:
+            forms = [f"{verb} {s}", "keep going straight", f"continue {s}"]
+        w.add("main", now + pick(r, forms), "move")
+    lms = w.segment_landmarks(i, 4)
+    for j, lm in enumerate(lms):
+        n, s = w.obj(lm, r), lm.side
+        a = article(n)
+        if j == 0 and w.role == "move" and w.clauses[-1][0] == "main" and r.random() < 0.35:
+            if lm.passed or s != "ahead":
+                w.add("tail", f", passing {a} {n} on your {s}" if s in LR else f" past the {n}")
+            else:
+                w.add("tail", f" towards the {n}")
+        elif lm.passed and s in LR:
+            w.add("sent", w.fresh(r, "pass", (f"As you walk, you will pass {a} {n} on your {s}.",
+                                   f"You will pass {a} {n} on your {s}.",
+                                   f"Along the way there is {a} {n} on your {s}.",
+                                   f"On your {s} you'll see {a} {n}.",
+                                   f"There will be {a} {n} on your {s} as you walk.",
+                                   f"You'll walk past {a} {n}, which will be on your {s}.")))
+        elif lm.passed:
+            w.add("sent", w.fresh(r, "by", (f"You will walk past {a} {n}.", f"You'll go by {a} {n}.")))
+        elif s == "ahead":
+            w.add("sent", w.fresh(r, "ahead", (f"You'll see {a} {n} in front of you.",
+                                   f"Ahead of you there is {a} {n}.",
+                                   f"There's {a} {n} straight ahead.")))
+        else:
+            w.add("sent", w.fresh(r, "side", (f"{_cap(a)} {n} will be on your {s}.",
+                                   f"You'll have {a} {n} to your {s}.")))
+    if seg.exits_room and w.on("exit", i):
+        if w.on("door", i):
+            w.add("sent", pick(r, ("You will see a doorway in front of you.",
+                                   "There is a doorway ahead of you.",
+                                   "In front of you there's a door.",
+                                   "You should see an open doorway ahead.")))
+        here = None
+        if not entered:
+            here = w.room(seg.room, r) if (w.on("start_room") if i == 0 else w.on("room", i)) else None
+        w.add("main", pick(r, ("walk towards the doorway", f"{verb} to the door",
+                               "head for the doorway")
+                            + ((f"make your way out of the {here}", f"leave the {here}")
+                               if here else ())))
+        w.last_exit = True
+
+
+def _rxr_stop(w: Writer) -> None:
+    st, r = w.desc.stop, w.rng(2)
+    verb = pick(r, STOP_VERBS, bias=2.0)
+    lm = st.landmark if w.on("stop_lm") else None
+    if lm is not None:
+        n = w.obj(lm, r)
+        near = {"next to": "right ", "past": "just ", "in front of": "right ", "beside": "right "}
+        rel = (near[st.relation] if r.random() < 0.5 else "") + st.relation
+        w.add("main", pick(r, (f"{verb} {rel} the {n}", f"{verb} when you are {rel} the {n}")))
+        if lm.side in LR and st.relation != "in front of" and r.random() < 0.6:
+            w.add("tail", f", which should be on your {lm.side}")
+    else:
+        w.add("main", pick(r, (f"{verb} there", "come to a stop", f"{verb} right there")))
+    extras = [x for k, x in enumerate(st.landmarks) if w.on("stop_extra", k) and w.usable(x)]
+    for x in sorted(extras, key=lambda x: x.side == "behind")[:2]:
+        if w.usable(x):
+            n = w.obj(x, r)
+            sp = side_phrase(x.side, r)
+            w.add("sent", w.fresh(r, "extra", (f"The {n} should be {sp}.", f"You'll have {article(n)} {n} {sp}.",
+                                   f"There is {article(n)} {n} {sp}.")))
+    if w.on("stop_room"):
+        room = w.room(st.room, r)
+        w.add("sent", pick(r, (f"You should now be in the {room}.", f"You are now in the {room}.",
+                               f"This is the {room}.", f"You will end up in the {room}.")))
+    if w.on("fill"):
+        w.add("sent", pick(r, ENDINGS_RXR))

@@ -1,0 +1,365 @@
+"""Throughput of the batched env (env steps/s of jit(vmap(step)) inside a jitted `lax.scan`) and of
+the batched JAX ray caster against MuJoCo's C `mj_multiRay` on the same scenes, poses and rays.
+
+  python -m experiments.benchmark --what=env,render --device=cpu --preset=r2r --batch_sizes=1,4,16,64
+  python -m experiments.benchmark --what=env --device=gpu --batch_sizes=1,64,512,4096 --views=pano
+
+Results replace this device's section in docs/benchmarks.md and its key in docs/benchmarks.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import json
+import os
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+from absl import app, flags
+
+from phinav_jax.data.presets import PRESETS, get_preset
+from phinav_jax.data.r2r_format import atomic_write_bytes
+from phinav_jax.scenes.mjcf import CameraConfig
+from phinav_jax.sim import bench
+from phinav_jax.sim.env import EnvConfig, NavEnv
+
+STAGES = ("env", "render")
+ENV_COLUMNS = ("stage", "views", "caster", "batch", "resolution", "env-steps/s (median)", "min",
+               "compile s", "device", "commit")
+RENDER_COLUMNS = ("stage", "views", "caster", "batch", "resolution", "Mrays/s (median)", "min",
+                  "Mrays/s/core", "vs C", "vs C per core", "geom ids = C", "compile s", "device",
+                  "commit")
+MD_TITLE = ("# Benchmarks\n\nWritten by `python -m experiments.benchmark` (see its docstring); "
+            "a run replaces only the section of its own device and stage.\n")
+SECTION_MARK = "<!-- benchmark:"
+
+@dataclasses.dataclass(frozen=True)
+class BenchConfig:
+    what: tuple[str, ...] = ("env",)
+    device: str = "cpu"
+    preset: str = "r2r"
+    houses: int = 8
+    batch_sizes: tuple[int, ...] = (1, 8, 64)
+    max_batch: int = 1 << 16
+    repeats: int = 5
+    steps: int = 20
+    views: str = "mono"
+    caster: str = "fast"
+    camera: CameraConfig = CameraConfig()
+    seed: int = 0
+    out: str = "docs/benchmarks.md"
+    json: str = "docs/benchmarks.json"
+    command: str = ""
+
+    @property
+    def resolution(self) -> str:
+        return f"{self.camera.width}x{self.camera.height}"
+
+
+def select_device(device: str) -> None:
+    """Forces the CPU backend for `cpu`; for `gpu`, fails unless JAX's default backend is a GPU."""
+    if device == "cpu":
+        os.environ["JAX_PLATFORMS"] = "cpu"
+        jax.config.update("jax_platforms", "cpu")  # no effect once a backend is up: checked below
+    platform = jax.devices()[0].platform
+    want = "cpu" if device == "cpu" else "gpu"
+    if platform != want:
+        raise RuntimeError(f"--device={device} asked for a {want} backend but JAX runs on "
+                           f"{platform} ({jax.devices()}); install jax[cuda] or pick --device=cpu")
+
+
+def run_metadata(cfg: BenchConfig, pool: bench.EpisodePool) -> dict:
+    """What produced the numbers: device, versions, commit, date, command and workload."""
+    try:
+        root = Path(__file__).resolve().parent.parent
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, check=True,
+                                capture_output=True, text=True).stdout.strip() or "unknown"
+        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root, check=True,
+                               capture_output=True, text=True).stdout.strip()
+        commit += "+dirty" if dirty else ""
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    dev = jax.devices()[0]
+    host = "unknown"
+    if Path("/proc/cpuinfo").exists():
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                host = line.split(":", 1)[1].strip()
+                break
+    return {
+        "device": dev.device_kind, "platform": dev.platform, "num_devices": jax.device_count(),
+        "host_cpu": host, "cpu_count": os.cpu_count(), "jax_version": jax.__version__,
+        "commit": commit, "date": datetime.datetime.now(datetime.timezone.utc).isoformat(
+            timespec="seconds"), "command": cfg.command, "preset": cfg.preset,
+        "houses": len(pool.houses), "budget": dataclasses.asdict(pool.budget),
+        "geoms": pool.budget.total, "grid_shape": list(pool.grid_shape), "steps": cfg.steps,
+        "repeats": cfg.repeats, "resolution": cfg.resolution, "views": cfg.views,
+    }
+
+
+def _batches(cfg: BenchConfig) -> list[int]:
+    return [b for b in sorted(cfg.batch_sizes) if b <= cfg.max_batch]
+
+
+def _oom_row(base: dict, err: BaseException) -> dict:
+    print(f"  batch {base['batch']}: out of memory, stopping this stage ({type(err).__name__})")
+    return {**base, "status": "OOM", "error": str(err).splitlines()[0][:300]}
+
+
+# ENV STEPS/S
+
+
+def bench_env(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
+    """Env steps/s with rendering (the configured views and caster) and without, per batch."""
+    radius = pool.houses[0].agent_radius
+    variants = [("env", True), ("env (no render)", False)]
+    rows = []
+    for stage, render in variants:
+        env = NavEnv(pool.budget, EnvConfig(camera=cfg.camera, views=cfg.views, render=render,
+                                            caster=cfg.caster), agent_radius=radius)
+        reset = jax.jit(jax.vmap(env.reset))
+        rollout = bench.make_rollout(env)
+        for b in _batches(cfg):
+            base = {"stage": stage, "views": cfg.views if render else "-",
+                    "caster": cfg.caster if render else "-", "batch": b,
+                    "resolution": cfg.resolution if render else "-", "steps": cfg.steps}
+            try:
+                eps, _ = pool.episodes(b, cfg.seed)
+                states = reset(jax.random.split(jax.random.key(cfg.seed), b), jax.device_put(eps))
+                actions = jax.device_put(bench.action_pattern(cfg.steps, b))
+                fn, compile_s = bench.compile_timed(rollout, states, actions)
+                times = bench.time_runs(fn, (states, actions), cfg.repeats)
+            except Exception as err:  # XLA raises RESOURCE_EXHAUSTED as a runtime error
+                if not bench.is_out_of_memory(err):
+                    raise
+                rows.append(_oom_row(base, err))
+                break
+            r = bench.rates(b * cfg.steps, times)
+            rows.append({**base, "status": "ok", "steps_per_s_median": r["median"],
+                         "steps_per_s_min": r["min"], "compile_s": compile_s, "times_s": times})
+            print(f"  {stage:<16} batch {b:>5}: {r['median']:10.1f} env-steps/s "
+                  f"(min {r['min']:.1f}, compile {compile_s:.1f} s)", flush=True)
+    return rows
+
+
+# RENDER: JAX CASTERS VS MUJOCO'S C mj_multiRay
+
+
+def bench_render(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
+    """Rays/s of jit(vmap(env.cast)) (fast and mjx casters) and of `mj_multiRay`, per batch."""
+    radius = pool.houses[0].agent_radius
+    poser = NavEnv(pool.budget, EnvConfig(camera=cfg.camera, views=cfg.views, render=False),
+                   agent_radius=radius)
+    casts = {c: jax.vmap(NavEnv(pool.budget, EnvConfig(camera=cfg.camera, views=cfg.views,
+                                                       caster=c), agent_radius=radius).cast)
+             for c in ("fast", "mjx")}
+    reset = jax.jit(jax.vmap(poser.reset))
+    mujoco_c = bench.MujocoCaster(pool.houses, pool.budget, cfg.camera)
+    rows = []
+    for b in _batches(cfg):
+        base = {"stage": "render", "views": cfg.views, "batch": b, "resolution": cfg.resolution,
+                "rays_per_call": b * poser.config.num_views * cfg.camera.width * cfg.camera.height}
+        try:
+            batch_rows = _render_batch(cfg, pool, base, reset, casts, mujoco_c)
+        except Exception as err:  # XLA raises RESOURCE_EXHAUSTED as a runtime error
+            if not bench.is_out_of_memory(err):
+                raise
+            rows.append(_oom_row({**base, "caster": "jax"}, err))
+            break
+        rows += batch_rows
+        for row in batch_rows:
+            print(f"  render {row['caster']:<9} batch {b:>5}: "
+                  f"{row['rays_per_s_median'] / 1e6:8.2f} Mrays/s", flush=True)
+    return rows
+
+
+def _render_batch(cfg, pool, base, reset, casts, mujoco_c) -> list[dict]:
+    """One batch size's rows: each JAX caster, then MuJoCo's C caster on the same rays."""
+    b, rays = base["batch"], base["rays_per_call"]
+    eps, which = pool.episodes(b, cfg.seed)
+    states = reset(jax.random.split(jax.random.key(cfg.seed), b), jax.device_put(eps))
+    num_views = 1 if cfg.views == "mono" else 4
+    origins, dirs = mujoco_c.prepare(which, np.asarray(states.data.qpos), num_views)
+    ref_dist, ref_geom = mujoco_c.cast(which, origins, dirs)
+    times = bench.time_runs(lambda: mujoco_c.cast(which, origins, dirs), (), cfg.repeats)
+    c_rate = bench.rates(rays, times)
+    c_row = {**base, "caster": "mujoco C", "status": "ok", "threads": 1,
+             "rays_per_s_median": c_rate["median"], "rays_per_s_min": c_rate["min"],
+             "rays_per_s_per_core": c_rate["median"], "compile_s": None, "times_s": times}
+    jax_threads = os.cpu_count() if jax.devices()[0].platform == "cpu" else None
+    rows = []
+    for name, cast in casts.items():
+        args = (jax.device_put(eps.scene), states.data)
+        fn, compile_s = bench.compile_timed(cast, *args)
+        dist, geom = (np.asarray(x) for x in fn(*args))
+        times = bench.time_runs(fn, args, cfg.repeats)
+        r = bench.rates(rays, times)
+        per_core = r["median"] / jax_threads if jax_threads else None
+        same = (geom == ref_geom) & (ref_geom >= 0)
+        rows.append({
+            **base, "caster": f"jax {name}", "status": "ok", "threads": jax_threads,
+            "rays_per_s_median": r["median"], "rays_per_s_min": r["min"],
+            "rays_per_s_per_core": per_core, "vs_c": r["median"] / c_rate["median"],
+            "vs_c_per_core": per_core / c_rate["median"] if per_core else None,
+            "geom_agreement": float(np.mean(geom == ref_geom)),
+            "depth_max_abs_diff": float(np.abs(dist - ref_dist)[same].max(initial=0.0)),
+            "compile_s": compile_s, "times_s": times,
+        })
+    return rows + [c_row]
+
+
+# OUTPUT
+
+
+def _num(x, digits: int = 1) -> str:
+    if x is None:
+        return "-"
+    return f"{x:,.0f}" if abs(x) >= 1000 else f"{x:.{digits}f}"
+
+
+def format_table(what: str, rows: list[dict], meta: dict) -> str:
+    """The Markdown table of one stage's rows."""
+    columns = ENV_COLUMNS if what == "env" else RENDER_COLUMNS
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    for r in rows:
+        head = [r["stage"], r["views"], r["caster"], str(r["batch"]), r["resolution"]]
+        tail = [meta["device"], meta["commit"]]
+        if r["status"] != "ok":
+            mid = [r["status"]] + ["-"] * (len(columns) - len(head) - len(tail) - 1)
+        elif what == "env":
+            mid = [_num(r["steps_per_s_median"]), _num(r["steps_per_s_min"]),
+                   _num(r["compile_s"])]
+        else:
+            mega = lambda x: None if x is None else x / 1e6  # noqa: E731
+            mid = [_num(mega(r["rays_per_s_median"]), 2), _num(mega(r["rays_per_s_min"]), 2),
+                   _num(mega(r["rays_per_s_per_core"]), 2), _num(r.get("vs_c"), 2),
+                   _num(r.get("vs_c_per_core"), 2),
+                   _num(None if "geom_agreement" not in r else 100 * r["geom_agreement"], 2)
+                   + ("%" if "geom_agreement" in r else ""), _num(r["compile_s"])]
+        lines.append("| " + " | ".join(head + mid + tail) + " |")
+    return "\n".join(lines)
+
+
+def format_section(what: str, rows: list[dict], meta: dict) -> str:
+    """One device + stage section: marker, heading, provenance line, table and notes."""
+    key = f"{meta['device']}/{what}"
+    host = f"host {meta['host_cpu']}, {meta['cpu_count']} CPU cores"
+    if meta["platform"] != meta["device"]:
+        host = f"{meta['platform']}, {host}"
+    lines = [
+        f"{SECTION_MARK} {key} -->",
+        f"## {what} on {meta['device']} ({host}), {meta['date'][:10]}",
+        "",
+        f"`{meta['command']}`",
+        "",
+        f"jax {meta['jax_version']}, commit {meta['commit']}, preset {meta['preset']} "
+        f"({meta['houses']} houses cycled over the batch, {meta['geoms']} geom slots, grid "
+        f"{meta['grid_shape'][0]}x{meta['grid_shape'][1]}), timed runs per row: "
+        f"{meta['repeats']} after a warm-up run, compile time excluded from the rates.",
+        "",
+        format_table(what, rows, meta),
+        "",
+    ]
+    if what == "env":
+        lines.append(f"env-steps/s = batch x {meta['steps']} steps / seconds of one jitted "
+                     "`lax.scan` over jit(vmap(step)) (a fixed FORWARD-heavy action pattern); "
+                     "`min` is the slowest run.")
+    else:
+        lines.append("Rays/s of one jit(vmap(env.cast)) call over the batch, and of a Python "
+                     "loop making one `mj_multiRay` call per env and view (forward kinematics "
+                     "done beforehand, normals off). Per core: JAX's rate divided by "
+                     f"os.cpu_count() = {meta['cpu_count']} (its thread count on CPU), the C "
+                     "call on one thread. `geom ids = C`: pixels whose hit geom equals MuJoCo's.")
+    return "\n".join(lines) + "\n"
+
+
+def update_markdown(path: str | os.PathLike, key: str, section: str) -> None:
+    """Replaces the section marked `key` (or appends it), keeping every other section."""
+    path = Path(path)
+    text = path.read_text() if path.exists() else MD_TITLE
+    head, *parts = text.split(f"\n{SECTION_MARK} ")
+    sections = [f"{SECTION_MARK} {p}".rstrip("\n") + "\n" for p in parts]
+    marker = f"{SECTION_MARK} {key} -->"
+    found = False
+    for i, s in enumerate(sections):
+        if s.splitlines()[0] == marker:
+            sections[i], found = section, True
+    if not found:
+        sections.append(section)
+    out = head.rstrip("\n") + "\n\n" + "\n".join(sections)
+    atomic_write_bytes(path, out.encode())
+
+
+def update_json(path: str | os.PathLike, key: str, record: dict) -> None:
+    """Sets `record` under `key` in the JSON object at `path`, keeping the other keys."""
+    path = Path(path)
+    data = json.loads(path.read_text()) if path.exists() else {}
+    data[key] = record
+    atomic_write_bytes(path, (json.dumps(data, indent=1, sort_keys=True) + "\n").encode())
+
+
+def run(cfg: BenchConfig) -> dict[str, dict]:
+    """Runs the stages, updates the Markdown and JSON files and returns {key: {meta, rows}}."""
+    for w in cfg.what:
+        if w not in STAGES:
+            raise ValueError(f"unknown stage {w!r}; expected some of {STAGES}")
+    houses = bench.bench_houses(get_preset(cfg.preset).house, cfg.houses, cfg.seed)
+    pool = bench.EpisodePool.of(houses, cfg.seed)
+    meta = run_metadata(cfg, pool)
+    print(f"{meta['device']} ({meta['platform']}), jax {meta['jax_version']}, commit "
+          f"{meta['commit']}; {len(pool.houses)} {cfg.preset} houses, {pool.budget.total} geoms")
+    results = {}
+    for w in cfg.what:
+        print(f"{w}:")
+        rows = bench_env(cfg, pool) if w == "env" else bench_render(cfg, pool)
+        key = f"{meta['device']}/{w}"
+        results[key] = {"meta": meta, "rows": rows}
+        update_markdown(cfg.out, key, format_section(w, rows, meta))
+        update_json(cfg.json, key, results[key])
+        print(format_table(w, rows, meta))
+    print(f"wrote {cfg.out} and {cfg.json}")
+    return results
+
+
+def define_flags() -> None:
+    """The command-line flags, defined only when run as a script (so that importing this module
+    next to other experiments' scripts, as the tests do, defines no clashing flag names)."""
+    flags.DEFINE_list("what", ["env"], f"Stages to run, of {STAGES}.")
+    flags.DEFINE_enum("device", "cpu", ["cpu", "gpu"], "cpu forces JAX_PLATFORMS=cpu.")
+    flags.DEFINE_enum("preset", "r2r", sorted(PRESETS), "Preset whose HouseConfig is used.")
+    flags.DEFINE_integer("houses", 8, "Generated houses the batch cycles through.")
+    flags.DEFINE_list("batch_sizes", ["1", "8", "64"], "Batch sizes, ascending.")
+    flags.DEFINE_integer("max_batch", 1 << 16, "Largest batch size to try.")
+    flags.DEFINE_integer("repeats", 5, "Timed runs per row (after one warm-up run).")
+    flags.DEFINE_integer("steps", 20, "Env steps per timed `lax.scan` rollout.")
+    flags.DEFINE_enum("views", "mono", ["mono", "pano"], "Camera views per env.")
+    flags.DEFINE_enum("caster", "fast", ["fast", "mjx"], "Ray caster of the env stage.")
+    flags.DEFINE_integer("width", 64, "Camera width in pixels.")
+    flags.DEFINE_integer("height", 64, "Camera height in pixels.")
+    flags.DEFINE_integer("seed", 0, "Seed of houses and start poses.")
+    flags.DEFINE_string("out", "docs/benchmarks.md", "Markdown file to update.")
+    flags.DEFINE_string("json", "docs/benchmarks.json", "JSON file of raw numbers to update.")
+
+
+def main(argv):
+    del argv
+    f = flags.FLAGS
+    select_device(f.device)
+    cfg = BenchConfig(
+        what=tuple(f.what), device=f.device, preset=f.preset, houses=f.houses,
+        batch_sizes=tuple(int(b) for b in f.batch_sizes), max_batch=f.max_batch,
+        repeats=f.repeats, steps=f.steps, views=f.views, caster=f.caster,
+        camera=CameraConfig(width=f.width, height=f.height), seed=f.seed, out=f.out, json=f.json,
+        command=shlex.join(["python", "-m", "experiments.benchmark"] + sys.argv[1:]),
+    )
+    run(cfg)
+
+
+if __name__ == "__main__":
+    define_flags()
+    app.run(main)

@@ -1,0 +1,82 @@
+"""The benchmark script's main logic on the tiny preset: both stages write their Markdown table and
+JSON record, keep other devices' sections, and report positive rates (no wall-clock thresholds)."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import pytest
+
+from experiments import benchmark
+from phinav_jax.scenes.mjcf import CameraConfig
+from tests.conftest import TINY_CAMERA
+
+OTHER = "Fake GPU/env"
+
+
+def _table_rows(text: str, header: tuple[str, ...]) -> list[dict[str, str]]:
+    """The rows of the Markdown table whose header line is `header`, as column -> cell."""
+    lines = text.splitlines()
+    start = lines.index("| " + " | ".join(header) + " |")
+    rows = []
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        rows.append(dict(zip(header, (c.strip() for c in line.strip("|").split("|")))))
+    return rows
+
+
+def _positive(cell: str) -> bool:
+    return float(cell.replace(",", "").rstrip("%")) > 0
+
+
+@pytest.mark.slow
+def test_benchmark_writes_tables_and_json(tmp_path):
+    md, js = tmp_path / "docs" / "benchmarks.md", tmp_path / "docs" / "benchmarks.json"
+    benchmark.update_markdown(md, OTHER, f"{benchmark.SECTION_MARK} {OTHER} -->\n## keep me\n")
+    benchmark.update_json(js, OTHER, {"rows": []})
+    assert TINY_CAMERA == CameraConfig(width=16, height=16)
+    cfg = benchmark.BenchConfig(
+        what=("env", "render"), preset="tiny", houses=2, batch_sizes=(1, 2), repeats=1, steps=2,
+        camera=TINY_CAMERA, out=str(md), json=str(js), command="pytest",
+    )
+    results = benchmark.run(cfg)
+    device = jax.devices()[0].device_kind
+    text = md.read_text()
+    assert "## keep me" in text
+    for what in benchmark.STAGES:
+        assert f"{benchmark.SECTION_MARK} {device}/{what} -->" in text
+
+    env_rows = _table_rows(text, benchmark.ENV_COLUMNS)
+    assert [(r["stage"], r["batch"]) for r in env_rows] == [
+        ("env", "1"), ("env", "2"), ("env (no render)", "1"), ("env (no render)", "2")]
+    for r in env_rows:
+        assert all(_positive(r[c]) for c in ("env-steps/s (median)", "min", "compile s"))
+        assert r["device"] == device and r["commit"]
+    assert env_rows[0]["resolution"] == "16x16"
+    render_rows = _table_rows(text, benchmark.RENDER_COLUMNS)
+    assert [r["caster"] for r in render_rows] == ["jax fast", "jax mjx", "mujoco C"] * 2
+    for r in render_rows:
+        assert _positive(r["Mrays/s (median)"]) and _positive(r["Mrays/s/core"])
+
+    data = json.loads(js.read_text())
+    assert set(data) == {OTHER, f"{device}/env", f"{device}/render"}
+    assert data == {OTHER: {"rows": []}, **json.loads(json.dumps(results))}
+    meta = data[f"{device}/env"]["meta"]
+    assert {"device", "jax_version", "commit", "date", "command", "cpu_count"} <= set(meta)
+    assert meta["command"] == "pytest"
+    for r in data[f"{device}/env"]["rows"]:
+        assert r["status"] == "ok" and len(r["times_s"]) == 1
+        assert r["steps_per_s_median"] >= r["steps_per_s_min"] > 0 and r["compile_s"] > 0
+    for r in data[f"{device}/render"]["rows"]:
+        assert r["rays_per_call"] == r["batch"] * 16 * 16 and r["rays_per_s_median"] > 0
+        if r["caster"] != "mujoco C":
+            assert r["vs_c"] > 0 and r["geom_agreement"] >= 0.99  # same rays as mj_multiRay
+
+    # A second run of the same device replaces its section, leaving the others.
+    benchmark.update_markdown(md, f"{device}/env",
+                              f"{benchmark.SECTION_MARK} {device}/env -->\n## replaced\n")
+    text = md.read_text()
+    assert "## replaced" in text and "## keep me" in text
+    assert "| env (no render) |" not in text and "| render | mono | jax fast |" in text

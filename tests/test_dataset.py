@@ -1,0 +1,234 @@
+"""Dataset builder and loader: R2R-CE schema, determinism, expert ground truth, bad inputs."""
+
+from __future__ import annotations
+
+import gzip
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from phinav_jax.data.builder import build_dataset
+from phinav_jax.data.dataset import load_split, read_manifest
+from phinav_jax.data.presets import get_preset
+from phinav_jax.data.r2r_format import SPLITS, DatasetError, read_gt, write_json_gz
+from phinav_jax.evaluation import rollouts
+from phinav_jax.sim.env import EnvConfig, NavEnv
+
+
+def _digest(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("data") / "tiny"
+    build_dataset(get_preset("tiny"), out, seed=3, log=lambda s: None)
+    return out
+
+
+def test_schema(tiny):
+    preset = get_preset("tiny")
+    for split in SPLITS:
+        blob = json.loads(gzip.decompress((tiny / f"{split}.json.gz").read_bytes()))
+        assert set(blob) == {"episodes", "instruction_vocab"}
+        vocab = blob["instruction_vocab"]
+        for key in ("word_list", "word2idx_dict", "itos", "stoi", "num_vocab", "UNK_INDEX",
+                    "PAD_INDEX"):
+            assert key in vocab
+        eps = blob["episodes"]
+        assert len(eps) == preset.episodes[split]
+        gt = json.loads(gzip.decompress((tiny / f"{split}_gt.json.gz").read_bytes()))
+        for ep in eps:
+            assert set(ep) >= {"episode_id", "trajectory_id", "scene_id", "start_position",
+                               "start_rotation", "goals", "instruction", "reference_path", "info"}
+            assert (tiny / ep["scene_id"]).exists()
+            assert ep["goals"][0]["radius"] == 3.0
+            q = np.array(ep["start_rotation"])
+            assert q[0] == 0 and q[1] == 0 and abs(np.linalg.norm(q) - 1) < 1e-5
+            toks = ep["instruction"]["instruction_tokens"]
+            assert len(toks) == 200 and max(toks) < vocab["num_vocab"]
+            if split == "train":  # the vocabulary is built from train: no unknown words there
+                assert 1 not in toks and toks[0] > 1
+            assert len(ep["instruction"]["instruction_text"].split()) >= 5
+            g = gt[str(ep["episode_id"])]
+            assert g["actions"][-1] == 0 and all(a in (0, 1, 2, 3) for a in g["actions"])
+            assert len(g["locations"]) == len(g["actions"]) + 1
+            assert g["forward_steps"] == g["actions"].count(1)
+            np.testing.assert_allclose(g["locations"][0], ep["start_position"], atol=1e-4)
+            assert np.linalg.norm(np.subtract(g["locations"][-1], ep["goals"][0]["position"])) < 0.5
+            assert ep["reference_path"][0] == g["locations"][0]
+            assert ep["reference_path"][-1] == g["locations"][-1]
+        # Three instructions per path share a trajectory_id.
+        tids = [ep["trajectory_id"] for ep in eps]
+        assert max(np.bincount(tids)) == 3
+    train = {e["scene_id"] for e in json.loads(gzip.decompress(
+        (tiny / "train.json.gz").read_bytes()))["episodes"]}
+    unseen = {e["scene_id"] for e in json.loads(gzip.decompress(
+        (tiny / "val_unseen.json.gz").read_bytes()))["episodes"]}
+    assert train and unseen and not train & unseen
+    for sid in train | unseen:
+        mujoco.MjModel.from_xml_path(str(tiny / sid))  # standalone MJCF
+
+
+def test_same_seed_same_bytes(tiny, tmp_path):
+    again = tmp_path / "again"
+    build_dataset(get_preset("tiny"), again, seed=3, log=lambda s: None)
+    assert _digest(tiny) == _digest(again)
+    other = tmp_path / "other"
+    build_dataset(get_preset("tiny"), other, seed=4, log=lambda s: None)
+    assert _digest(other)["train.json.gz"] != _digest(tiny)["train.json.gz"]
+
+
+def test_gt_replays_in_the_env(tiny):
+    """The ground-truth actions, replayed in the env, retrace the gt locations to the goal."""
+    split = load_split(tiny, "val_unseen")
+    m = split.manifest
+    env = NavEnv(m.budget, EnvConfig(render=False, grid_resolution=m.grid_resolution),
+                 agent_radius=m.agent_radius)
+    import jax
+    import jax.numpy as jnp
+
+    reset, step = jax.jit(env.reset), jax.jit(env.step)
+    for i in range(len(split)):
+        ep = split.episode_batch(np.array([i]))
+        st = reset(jax.random.key(0), jax.tree.map(lambda x: x[0], ep))
+        g = split.gt[str(split.episodes[i]["episode_id"])]
+        for a in g["actions"]:
+            st = step(st, jnp.int32(a))
+        n = int(st.path_len)
+        np.testing.assert_allclose(np.asarray(st.path[:n]), g["locations"], atol=2e-3)
+        assert bool(st.stop_called)
+
+
+def test_expert_success_on_tiny(tiny):
+    split = load_split(tiny, "val_unseen")
+    m = split.manifest
+    env = NavEnv(m.budget, EnvConfig(render=False, grid_resolution=m.grid_resolution),
+                 agent_radius=m.agent_radius)
+    agg, per, run = rollouts.evaluate(env, split, rollouts.expert_policy(env), batch_size=8)
+    assert agg["sr"] == 1.0
+    ratio = per["tl"] / np.maximum(split.geodesic_distance, 1e-6)
+    assert ratio.mean() <= 1.15
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_missing_split_and_truncated_files(tiny, tmp_path):
+    d = _copy(tiny, tmp_path / "d")
+    (d / "val_seen.json.gz").unlink()
+    with pytest.raises(DatasetError, match=r"val_seen\.json\.gz.*missing"):
+        load_split(d, "val_seen")
+    raw = (d / "train.json.gz").read_bytes()
+    (d / "train.json.gz").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(DatasetError, match=r"train\.json\.gz: not a complete gzip file"):
+        load_split(d, "train")
+    (d / "train.json.gz").write_bytes(gzip.compress(b'{"episodes": [1, 2'))
+    with pytest.raises(DatasetError, match=r"train\.json\.gz: malformed JSON"):
+        load_split(d, "train")
+    with pytest.raises(DatasetError, match="unknown split"):
+        load_split(d, "test")
+    with pytest.raises(DatasetError, match="dataset.json"):
+        load_split(tmp_path / "nowhere", "train")
+
+
+def _edit_episode(d: Path, split: str, fn) -> int:
+    path = d / f"{split}.json.gz"
+    blob = json.loads(gzip.decompress(path.read_bytes()))
+    fn(blob["episodes"][1])
+    write_json_gz(path, blob)
+    return blob["episodes"][1]["episode_id"]
+
+
+def test_bad_episode_fields(tiny, tmp_path):
+    d = _copy(tiny, tmp_path / "d")
+    eid = _edit_episode(d, "val_unseen", lambda e: e.update(scene_id="scenes/nope.xml"))
+    with pytest.raises(DatasetError, match=rf"episode {eid}: field 'scene_id': unknown scene"):
+        load_split(d, "val_unseen")
+
+    d = _copy(tiny, tmp_path / "d2")
+    eid = _edit_episode(d, "val_unseen", lambda e: e.pop("goals"))
+    with pytest.raises(DatasetError, match=rf"val_unseen\.json\.gz: episode {eid}: missing field 'goals'"):
+        load_split(d, "val_unseen")
+
+    d = _copy(tiny, tmp_path / "d3")
+    eid = _edit_episode(d, "val_unseen", lambda e: e.update(start_position=[1.0, "x", 0.0]))
+    with pytest.raises(DatasetError, match=rf"episode {eid}: field 'start_position' must be 3"):
+        load_split(d, "val_unseen")
+
+
+def test_start_in_wall_and_unreachable_goal(tiny, tmp_path):
+    d = _copy(tiny, tmp_path / "d")
+    # A wall cell: the outer wall at the house's lower-left corner.
+    eid = _edit_episode(d, "val_unseen", lambda e: e.update(start_position=[0.05, 0.05, 0.0]))
+    with pytest.raises(DatasetError, match=rf"episode {eid}: field 'start_position'.*inside a wall"):
+        load_split(d, "val_unseen")
+
+    d = _copy(tiny, tmp_path / "d2")
+    split = load_split(tiny, "val_unseen")
+    house = split.houses[0]
+    # Make the goal an isolated navigable island: carve it out of the stored grid.
+    from phinav_jax.scenes.occupancy import largest_component
+
+    nav = house.grid.navigable
+    main = largest_component(nav)
+    island = np.argwhere(nav & ~main)
+    sid = house.scene_id[: -len(".xml")]
+    with np.load(d / f"{sid}.npz") as z:
+        arrays = dict(z)
+    if len(island) == 0:  # no natural island: make one far from everything
+        arrays["navigable"] = nav.copy()
+        r, c = np.argwhere(main)[0]
+        ring = np.zeros_like(nav)
+        ring[max(r - 3, 0): r + 4, max(c - 3, 0): c + 4] = True
+        arrays["navigable"][ring] = False
+        arrays["navigable"][r, c] = True
+        island = np.array([[r, c]])
+    np.savez_compressed(d / f"{sid}.npz", **arrays)
+    goal = house.grid.cell_to_world(island[0])
+    eid = _edit_episode(
+        d, "val_unseen",
+        lambda e: e["goals"][0].update(position=[float(goal[0]), float(goal[1]), 0.0]))
+    with pytest.raises(DatasetError, match=rf"episode {eid}: field 'goals\[0\].position'.*unreachable"):
+        load_split(d, "val_unseen")
+
+
+def test_bad_gt_action(tiny, tmp_path):
+    d = _copy(tiny, tmp_path / "d")
+    gt = read_gt(d, "train")
+    eid = next(iter(gt))
+    gt[eid]["actions"][0] = 7
+    write_json_gz(d / "train_gt.json.gz", gt)
+    with pytest.raises(DatasetError, match=rf"episode {eid}: field 'actions' holds 7"):
+        load_split(d, "train")
+
+
+def test_builder_leaves_nothing_half_written(tmp_path, monkeypatch):
+    from phinav_jax.data import builder
+
+    def boom(*a, **k):
+        raise RuntimeError("interrupted")
+
+    monkeypatch.setattr(builder.Vocab, "build", boom)
+    out = tmp_path / "ds"
+    with pytest.raises(RuntimeError, match="interrupted"):
+        build_dataset(get_preset("tiny"), out, log=lambda s: None)
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(FileExistsError):
+        (tmp_path / "exists").mkdir()
+        build_dataset(get_preset("tiny"), tmp_path / "exists", log=lambda s: None)
+
+
+def test_manifest(tiny):
+    m = read_manifest(tiny)
+    assert m.preset == "tiny" and m.seed == 3 and m.camera.hfov_deg == 90.0
+    assert m.stats["splits"]["train"]["episodes"] == get_preset("tiny").episodes["train"]
