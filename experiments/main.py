@@ -11,8 +11,7 @@ from pathlib import Path
 
 from absl import app, flags
 
-from experiments.build_dataset import format_stats
-from phinav_jax.data.builder import build_dataset
+from phinav_jax.data.builder import build_dataset, format_stats
 from phinav_jax.data.dataset import load_split
 from phinav_jax.data.presets import PRESETS, get_preset
 from phinav_jax.data.r2r_format import atomic_write_bytes, dumps_json

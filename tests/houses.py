@@ -1,4 +1,4 @@
-"""Hand-made houses, paths and synthetic path descriptions for the annotator and vocabulary tests."""
+"""Hand-made houses and paths, and synthetic path descriptions, for the annotator tests."""
 
 from __future__ import annotations
 
@@ -201,6 +201,7 @@ def random_description(rng: np.random.Generator) -> PathDescription:
             for j, s in enumerate(segs)]
     near = lms(room, 1, False) if rng.random() < 0.85 else ()
     relation = str(rng.choice(["next to", "in front of", "beside", "past"])) if near else None
-    stop = Stop(room, near[0] if near else None, relation, lms(room, int(rng.integers(0, 4)), False))
+    around = lms(room, int(rng.integers(0, 4)), False)
+    stop = Stop(room, near[0] if near else None, relation, around)
     return PathDescription("synthetic", start_room, start_lms, tuple(segs), stop, tuple(rooms),
                            round(sum(s.length for s in segs), 3))

@@ -232,3 +232,22 @@ def test_manifest(tiny):
     m = read_manifest(tiny)
     assert m.preset == "tiny" and m.seed == 3 and m.camera.hfov_deg == 90.0
     assert m.stats["splits"]["train"]["episodes"] == get_preset("tiny").episodes["train"]
+
+
+@pytest.mark.slow
+def test_expert_on_small_val_unseen(tmp_path_factory):
+    """The issue's bar: the expert from every val_unseen start of `small` reaches SR >= 99% with
+    mean TL / geodesic distance <= 1.15."""
+    out = tmp_path_factory.mktemp("small") / "small"
+    stats = build_dataset(get_preset("small"), out, seed=0, log=lambda s: None)
+    assert stats["splits"]["val_unseen"]["episodes"] == get_preset("small").episodes["val_unseen"]
+    lo, hi = get_preset("small").path_length
+    for s in stats["splits"].values():
+        assert lo <= s["path_length_min"] and s["path_length_max"] <= hi
+    split = load_split(out, "val_unseen")
+    m = split.manifest
+    env = NavEnv(m.budget, EnvConfig(render=False, grid_resolution=m.grid_resolution),
+                 agent_radius=m.agent_radius)
+    agg, per, _ = rollouts.evaluate(env, split, rollouts.expert_policy(env), batch_size=64)
+    assert agg["sr"] >= 0.99
+    assert float(np.mean(per["tl"] / split.geodesic_distance)) <= 1.15

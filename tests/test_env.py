@@ -193,3 +193,23 @@ def test_vmap_over_different_houses():
     single = jax.jit(env.reset)(jax.random.key(0), jax.tree.map(lambda x: x[1], ep))
     single = jax.jit(env.step)(single, jnp.int32(TURN_LEFT))
     np.testing.assert_array_equal(np.asarray(single.obs["rgb"]), np.asarray(st.obs["rgb"][1]))
+
+
+def test_expert_reaches_the_goal_and_progress_rises(world):
+    rng = np.random.default_rng(11)
+    for _ in range(3):
+        s, yaw, g = world.random_pose(rng)
+        st = world.reset(jax.random.key(0), world.episode(s, yaw, g))
+        assert float(world.env.progress(st)) == 0.0
+        progress = []
+        for _ in range(200):
+            st = world.step(st, world.expert(st))
+            progress.append(float(world.env.progress(st)))
+            if bool(st.done):
+                break
+        assert bool(st.stop_called)
+        assert float(world.env.geodesic_distance(st)) <= world.env.config.expert_stop_distance
+        assert progress[-1] > 0.9 or float(st.geodesic_to_goal[0]) < 0.3
+        # Geodesic distance never rises along the expert's path (turns keep it, steps lower it).
+        geo = np.asarray(st.geodesic_to_goal[: int(st.path_len)])
+        assert np.all(np.diff(geo) <= 1e-4)

@@ -84,8 +84,13 @@ def test_map_png_is_a_drawing(outputs):
 def test_video_frames(outputs, episode):
     t = len(episode[1]["locations"])
     if outputs["video"].suffix == ".gif":
-        with Image.open(outputs["video"]) as gif:
-            assert gif.n_frames == t and min(gif.size) >= 256
+        with Image.open(outputs["video"]) as gif:  # pillow merges repeated frames (the STOP)
+            assert min(gif.size) >= 256 and gif.n_frames <= t
+            total = 0
+            for k in range(gif.n_frames):
+                gif.seek(k)
+                total += gif.info["duration"]
+        assert abs(total - t * 1000 / 6) <= 10 * t  # gif delays are whole centiseconds
 
 
 def test_write_video_falls_back_to_gif(tmp_path):

@@ -33,7 +33,7 @@ def test_build_order_and_specials():
     assert v.itos[4:7] == ["the", "go", "left"]  # "the" 3 times, then A-Z among the 2s
     counts = [sum(tokenize(t).count(w) for t in TEXTS) for w in v.words]
     assert counts == sorted(counts, reverse=True)
-    ties = [w for w, c in zip(v.words, counts) if c == 1]
+    ties = [w for w, c in zip(v.words, counts, strict=True) if c == 1]
     assert ties == sorted(ties)
     assert Vocab.build(TEXTS[::-1]) == v  # order of the texts does not matter
     assert "sofa" not in Vocab.build(TEXTS, min_count=2)
@@ -44,15 +44,15 @@ def test_build_order_and_specials():
 def test_encode_decode_round_trip():
     v = Vocab.build(TEXTS)
     ids = v.encode(TEXTS[0])
-    assert len(ids) == 200 and ids[7:] == [v.PAD] * 193
+    assert len(ids) == 200 and ids[8:] == [v.PAD] * 192
     assert v.decode(ids) == " ".join(tokenize(TEXTS[0]))
-    assert v.encode("walk to the purple piano", 6) == [v.stoi["walk"], v.UNK, v.stoi["the"],
+    assert v.encode("walk by the purple piano", 6) == [v.stoi["walk"], v.UNK, v.stoi["the"],
                                                        v.UNK, v.UNK, v.PAD]
     ids, n_cut = v.encode(TEXTS[1], max_len=5, return_truncated=True)
     assert len(ids) == 5 and n_cut == len(tokenize(TEXTS[1])) - 5
     assert v.encode(TEXTS[0], 50, return_truncated=True)[1] == 0
     ids = v.encode(TEXTS[0], 12, bos_eos=True)
-    assert ids[0] == v.BOS and ids[8] == v.EOS and v.decode(ids) == " ".join(tokenize(TEXTS[0]))
+    assert ids[0] == v.BOS and ids[9] == v.EOS and v.decode(ids) == " ".join(tokenize(TEXTS[0]))
     with pytest.raises(ValueError):
         v.encode("x", 0)
 

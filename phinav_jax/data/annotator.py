@@ -13,12 +13,11 @@ from collections import Counter
 import numpy as np
 
 from phinav_jax.data import phrases as ph
-from phinav_jax.data.path_facts import PathDescription
-from phinav_jax.data.phrases import LR_SLIP_RATE, ORDINAL_SLIP_RATE  # noqa: F401 (documented)
+from phinav_jax.data.path_facts import Landmark, PathDescription
 
-# IMPERFECTIONS, per chance to make them (counted in `Annotation.notes`). phrases.py applies
-# LR_SLIP_RATE (per turn direction: "left" said for "right") and ORDINAL_SLIP_RATE (per door
-# count: "the second door" off by one).
+# IMPERFECTIONS, per chance to make them (counted in `Annotation.notes`).
+LR_SLIP_RATE = 0.02  # per turn direction: "left" said for "right" or the other way round
+ORDINAL_SLIP_RATE = 0.15  # per door count: "the second door" off by one
 TURN_SKIP_RATE = 0.02  # per turning segment (not the last, entering no room): left out
 # Loose object words ("chair" for "armchair"), omitted colours, skipped straight segments and
 # landmarks left out are per persona (Persona.loose_rate, colour_rate, skip_rate, drop_landmark).
@@ -54,10 +53,12 @@ PERSONAS: dict[str, Persona] = {
     p.name: p
     for p in (
         Persona("terse", 0.72, 0.8, 0.5, 0.45, 0.15, 0.15, 0.3, 0.05, 0.0, 0.0, 0.3, "meters", 0.7),
-        Persona("directional", 1.0, 0.6, 1.7, 0.5, 0.1, 0.05, 0.3, 0.1, 0.15, 0.0, 0.4, "mixed", 0.5),
+        Persona("directional", 1.0, 0.6, 1.7, 0.5, 0.1, 0.05, 0.3, 0.1, 0.15, 0.0, 0.4, "mixed",
+                0.5),
         Persona("landmark", 1.05, 1.7, 0.4, 0.85, 0.1, 0.08, 0.05, 0.1, 0.15, 0.05, 0.2, "meters",
                 0.6),
-        Persona("chatty", 1.25, 1.1, 0.8, 0.6, 0.25, 0.08, 0.15, 0.6, 0.7, 0.25, 0.1, "steps", 0.75),
+        Persona("chatty", 1.25, 1.1, 0.8, 0.6, 0.25, 0.08, 0.15, 0.6, 0.7, 0.25, 0.1, "steps",
+                0.75),
         Persona("precise", 1.12, 1.2, 1.4, 0.95, 0.03, 0.03, 0.03, 0.0, 0.1, 0.05, 0.6, "meters",
                 0.45),
         Persona("narrative", 1.1, 1.1, 0.9, 0.7, 0.15, 0.05, 0.1, 0.2, 0.3, 0.5, 0.2, "mixed", 0.6),
@@ -223,15 +224,130 @@ def _write(desc: PathDescription, p: Persona, style: str, seed: int) -> Annotati
 # REALISATION
 
 
+class Writer:
+    """One realisation: its clauses, the names it chose, what it already mentioned, its notes.
+
+    Clauses are (kind, text): "main" an imperative clause ("turn left"), "tail" a phrase that
+    follows the last main (" past the sofa"), "lead" a phrase that opens the next main's sentence
+    ("at the plant,"), "sent" a finished sentence. `enabled` holds the planned detail keys.
+    """
+
+    def __init__(self, desc: PathDescription, persona: Persona, style: str, enabled: set,
+                 seed: int):
+        self.desc, self.p, self.style, self.enabled, self.seed = desc, persona, style, enabled, seed
+        self.notes: Counter = Counter()
+        self.clauses: list[tuple[str, str]] = []
+        self.names: dict[int, str] = {}
+        self.room_names: dict[str, str] = {}
+        self.mentioned: set[int] = set()
+        self.last_exit = False  # the last main left a room ("walk out of the bedroom")
+        self.last_room: str | None = None  # the last room type named
+        self.role = ""  # of the last main clause
+        self.recent: dict[str, str] = {}
+        self.last_turn = ""  # the turn of the last turning main
+        stop = desc.stop.landmark if self.on("stop_lm") else None
+        self.stop_object = None if stop is None else stop.object_index
+
+    def fresh(self, r: np.random.Generator, key: str, options: tuple[str, ...]) -> str:
+        """Like `pick`, but not the option picked last time under `key` ("step into" twice)."""
+        last = self.recent.get(key)
+        choice = ph.pick(r, tuple(o for o in options if o != last) or options)
+        self.recent[key] = choice
+        return choice
+
+    def rng(self, *key: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, *key])
+
+    def on(self, *key) -> bool:
+        return tuple(key) in self.enabled
+
+    def add(self, kind: str, text: str, role: str = "") -> None:
+        """Appends a clause; a main's role (turn, enter, exit, move, stop) picks its tails."""
+        self.clauses.append((kind, text))
+        if kind != "tail":
+            self.last_exit = False
+        if kind == "main":
+            self.role = role
+
+    def obj(self, lm: Landmark, r: np.random.Generator) -> str:
+        """The noun phrase of a landmark (no article), kept for the whole instruction."""
+        if lm.object_index not in self.names:
+            loose = ph.LOOSE_NAMES.get(lm.category)
+            if loose and r.random() < self.p.loose_rate:
+                name = ph.pick(r, loose)
+                self.notes["loose_name"] += 1
+            else:
+                name = ph.pick(r, ph.OBJECT_NAMES[lm.category], bias=2.0)
+            if r.random() < self.p.colour_rate:
+                name = f"{lm.colour} {name}"
+            self.names[lm.object_index] = name
+        self.mentioned.add(lm.object_index)
+        self.notes["landmarks"] += 1
+        return self.names[lm.object_index]
+
+    def room(self, room_type: str, r: np.random.Generator) -> str:
+        if room_type not in self.room_names or r.random() < 0.15:
+            self.room_names[room_type] = ph.pick(r, ph.ROOM_NAMES[room_type], bias=2.5)
+        self.last_room = room_type
+        self.notes["rooms"] += 1
+        return self.room_names[room_type]
+
+    def direction(self, d: str, r: np.random.Generator) -> str:
+        self.notes["turns"] += 1
+        if r.random() < LR_SLIP_RATE:
+            self.notes["lr_slip"] += 1
+            return "right" if d == "left" else "left"
+        return d
+
+    def ordinal(self, k: int, r: np.random.Generator) -> int:
+        self.notes["ordinals"] += 1
+        if r.random() < ORDINAL_SLIP_RATE:
+            self.notes["ordinal_slip"] += 1
+            return k + 1 if k == 1 or r.random() < 0.5 else k - 1
+        return k
+
+    def verb(self, r: np.random.Generator) -> str:
+        if r.random() < self.p.casual:
+            return ph.pick(r, ph.CASUAL_VERBS)
+        return ph.pick(r, ph.MOVE_VERBS, bias=1.5)
+
+    def turn(self, turn: str, r: np.random.Generator) -> str:
+        casual = r.random() < self.p.casual
+        if turn == "around":
+            return ph.pick(r, ph.TURN_AROUND_CASUAL if casual else ph.TURN_AROUND, bias=2.0)
+        d = self.direction(turn.split()[-1], r)
+        if turn.startswith("slight"):
+            forms = ph.TURN_SLIGHT
+        else:
+            forms = ph.TURN_CASUAL if casual else ph.TURN_SHARP
+        return ph.pick(r, forms, bias=1.5).format(d=d)
+
+    def distance(self, metres: float, r: np.random.Generator) -> str:
+        self.notes["distances"] += 1
+        return ph.distance(metres, r, self.p.unit, self.p.digits, self.p.name == "precise")
+
+    def usable(self, lm: Landmark | None) -> bool:
+        """Not mentioned yet, and not the stop's landmark (kept for the stop)."""
+        return lm is not None and lm.object_index not in self.mentioned and (
+            lm.object_index != self.stop_object)
+
+    def segment_landmarks(self, i: int, limit: int) -> list[Landmark]:
+        """The planned, unused landmarks of segment i: passed ones, beside ones, then ahead."""
+        seg = self.desc.segments[i]
+        lms = [lm for k, lm in enumerate(seg.landmarks) if self.on("lm", i, k) and
+               self.usable(lm) and (lm.passed or lm.side != "behind")][:limit]
+        return sorted(lms, key=lambda lm: 0 if lm.passed else (2 if lm.side == "ahead" else 1))
+
+
 def _realise(desc: PathDescription, p: Persona, style: str, enabled: set, seed: int):
-    ctx = ph.Writer(desc, p, style, enabled, seed)
+    ctx = Writer(desc, p, style, enabled, seed)
     (ph.r2r_clauses if style == "r2r" else ph.rxr_clauses)(ctx)
     ctx.notes["skipped_segments"] = sum(
         ("seg", i) not in enabled for i in range(len(desc.segments)))
     return _assemble(ctx), ctx.notes
 
 
-def _assemble(ctx: ph.Writer) -> str:
+def _assemble(ctx: Writer) -> str:
     """Joins the clauses into capitalised sentences ending in periods."""
     p, r = ctx.p, ctx.rng(3)
     sentences: list[str] = []
@@ -261,7 +377,8 @@ def _assemble(ctx: ph.Writer) -> str:
         text = narrate(text)
         if fill and r.random() < p.filler * (0.5 if rxr else 0.35):
             if first:
-                opener = ph.pick(r, ph.OPENERS_CHATTY if p.casual > 0.3 else ("First,", "To start,"))
+                openers = ph.OPENERS_CHATTY if p.casual > 0.3 else ("First,", "To start,")
+                opener = ph.pick(r, openers)
                 text = opener + " " + text
             elif not rxr:  # RxR's own sequencers come with its clauses
                 text = ph.pick(r, ("then", "next,", "after that,", "now")) + " " + text

@@ -63,9 +63,10 @@ def _sample_paths(house: House, n: int, preset: Preset, rng: np.random.Generator
         s = cells[rng.integers(len(cells))]
         field = graph.fields(s[None])[0]
         target = float(np.clip(rng.normal(preset.path_mean, preset.path_std), lo, hi))
-        cand = np.argwhere(comp & (np.abs(field - target) < 0.5))
+        in_range = comp & (field >= lo) & (field <= hi)
+        cand = np.argwhere(in_range & (np.abs(field - target) < 0.5))
         if len(cand) == 0:
-            cand = np.argwhere(comp & (field >= lo) & (field <= hi))
+            cand = np.argwhere(in_range)
             if len(cand) == 0:
                 continue
         g = cand[rng.integers(len(cand))]
@@ -190,6 +191,22 @@ def _build_into(root: Path, preset: Preset, style: str, seed: int, log) -> dict:
     stats["vocab_size"] = len(vocab)
     atomic_write_bytes(root / "dataset.json", dumps_json(stats))
     return stats
+
+
+def format_stats(stats: dict) -> str:
+    """The statistics table the builder prints."""
+    lines = [f"dataset preset={stats['preset']} style={stats['style']} seed={stats['seed']} "
+             f"vocab={stats['vocab_size']} words"]
+    lines.append(f"{'split':<11} {'episodes':>8} {'paths':>6} {'scenes':>6} "
+                 f"{'path m (mean±std, min-max)':>28} {'words (mean±std)':>17}")
+    for split, s in stats["splits"].items():
+        lines.append(
+            f"{split:<11} {s['episodes']:>8} {s['paths']:>6} {s['scenes']:>6} "
+            f"{s['path_length_mean']:>9.2f} ± {s['path_length_std']:<5.2f} "
+            f"{s['path_length_min']:>5.2f}-{s['path_length_max']:<6.2f} "
+            f"{s['instruction_words_mean']:>8.1f} ± {s['instruction_words_std']:<5.1f}"
+        )
+    return "\n".join(lines)
 
 
 def _expert_paths(env: NavEnv, house: House, n: int, preset: Preset, rng, grid_shape):

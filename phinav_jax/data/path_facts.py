@@ -182,12 +182,12 @@ class _Sight:
         return np.hypot(du, dv)
 
     def line_of_sight(self, p: np.ndarray, o: np.ndarray) -> np.ndarray:
-        """[P, 2] agent points, [P] object ids -> [P] bool: no occupied cell but the object's own."""
+        """[P, 2] agent points, [P] object ids -> [P] bool: nothing occupied but the object."""
         grid = self.house.grid
         res = grid.resolution
         if len(p) == 0:
             return np.zeros(0, dtype=bool)
-        k = int(math.ceil(VIEW_RANGE / (0.5 * res))) + 2
+        k = math.ceil(VIEW_RANGE / (0.5 * res)) + 2
         f = np.linspace(0.0, 1.0, k)  # [K]
         target = self.centre[o]  # [P, 2]
         pts = p[:, None, :] + (target - p)[:, None, :] * f[None, :, None]  # [P, K, 2]
@@ -235,8 +235,12 @@ class _Sight:
         }
 
 
-def _turn_events(turning: np.ndarray, dh: np.ndarray, s: np.ndarray) -> list[tuple[int, int, float]]:
-    """Runs of same-sign turn steps (allowing short walks between them): (start, end, degrees)."""
+def _turn_events(turning: np.ndarray, dh: np.ndarray, s: np.ndarray) -> list[tuple]:
+    """Runs of same-sign turn steps, short walks allowed between them: (start, end, degrees).
+
+    Args:
+      turning: [T-1] bool, step t is a turn; dh: [T-1] its heading change; s: [T] metres walked.
+    """
     events = []
     n = len(turning)
     t = 0
@@ -256,10 +260,10 @@ def _turn_events(turning: np.ndarray, dh: np.ndarray, s: np.ndarray) -> list[tup
             v = u
             while v < n and not turning[v] and s[v] - s[last + 1] <= TURN_MERGE_GAP:
                 v += 1
-            if v < n and turning[v] and np.sign(dh[v]) == sign:
-                if s[v] - s[last + 1] <= TURN_MERGE_GAP:
-                    u = v
-                    continue
+            same = v < n and turning[v] and np.sign(dh[v]) == sign
+            if same and s[v] - s[last + 1] <= TURN_MERGE_GAP:
+                u = v
+                continue
             break
         events.append((start, last + 1, math.degrees(total)))
         t = last + 1
@@ -399,7 +403,8 @@ def describe_path(
     for o in sorted(around, key=lambda o: view["edge"][last, o]):
         rel = _relation(view, int(o), last)
         if rel is not None:
-            stop_lm, relation = _landmark(house, sight, view, int(o), last, passed=rel == "past"), rel
+            stop_lm = _landmark(house, sight, view, int(o), last, passed=rel == "past")
+            relation = rel
             break
     stop = Stop(
         room=room_type[int(room_now[last])],

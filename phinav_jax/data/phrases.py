@@ -1,15 +1,18 @@
-"""Word tables of the stand-in annotator: synonyms of rooms, objects, verbs and turns, and numbers.
+"""The stand-in annotator's words: synonyms, numbers, and the R2R and RxR clause templates.
 
-All wording is the project's own. The first word of each table is the plain one; the others are
-drawn less often. `LOOSE_NAMES` are deliberate imprecisions ("chair" for an armchair).
+All wording is the project's own. The first word of each table is the plain one, drawn most often;
+`LOOSE_NAMES` are deliberate imprecisions ("chair" for an armchair).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections import Counter
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from phinav_jax.data.annotator import Writer
 
 # ROOMS: the first name is the common one.
 ROOM_NAMES: dict[str, tuple[str, ...]] = {
@@ -157,125 +160,9 @@ def ordinal(k: int) -> str:
     return ORDINALS[k] if 0 < k < len(ORDINALS) else f"{k}th"
 
 
-# REALISATION: one instruction's clauses, then the R2R and RxR templates.
+# TEMPLATES: the clauses of one instruction, written through the annotator's `Writer`.
 
-LR_SLIP_RATE = 0.02  # per turn direction: "left" said for "right" or the other way round
-ORDINAL_SLIP_RATE = 0.15  # per door count: "the second door" off by one
 LR = ("left", "right")
-
-
-class Writer:
-    """One realisation: its clauses, the names it chose, what it already mentioned, its notes.
-
-    Clauses are (kind, text): "main" an imperative clause ("turn left"), "tail" a phrase that
-    follows the last main (" past the sofa"), "lead" a phrase that opens the next main's sentence
-    ("at the plant,"), "sent" a finished sentence. `enabled` holds the planned detail keys.
-    """
-
-    def __init__(self, desc, persona, style: str, enabled: set, seed: int):
-        self.desc, self.p, self.style, self.enabled, self.seed = desc, persona, style, enabled, seed
-        self.notes: Counter = Counter()
-        self.clauses: list[tuple[str, str]] = []
-        self.names: dict[int, str] = {}
-        self.room_names: dict[str, str] = {}
-        self.mentioned: set[int] = set()
-        self.last_exit = False  # the last main left a room ("walk out of the bedroom")
-        self.last_room: str | None = None  # the last room type named
-        self.role = ""  # of the last main clause
-        self.recent: dict[str, str] = {}
-        self.last_turn = ""  # the turn of the last turning main
-        stop = desc.stop.landmark if self.on("stop_lm") else None
-        self.stop_object = None if stop is None else stop.object_index
-
-    def fresh(self, r: np.random.Generator, key: str, options: tuple[str, ...]) -> str:
-        """Like `pick`, but not the option picked last time under `key` ("step into" twice)."""
-        last = self.recent.get(key)
-        choice = pick(r, tuple(o for o in options if o != last) or options)
-        self.recent[key] = choice
-        return choice
-
-    def rng(self, *key: int) -> np.random.Generator:
-        return np.random.default_rng([self.seed, *key])
-
-    def on(self, *key) -> bool:
-        return tuple(key) in self.enabled
-
-    def add(self, kind: str, text: str, role: str = "") -> None:
-        """Appends a clause; a main's role (turn, enter, exit, move, stop) picks its tails."""
-        self.clauses.append((kind, text))
-        if kind != "tail":
-            self.last_exit = False
-        if kind == "main":
-            self.role = role
-
-    def obj(self, lm, r: np.random.Generator) -> str:
-        """The noun phrase of a landmark (no article), kept for the whole instruction."""
-        if lm.object_index not in self.names:
-            loose = LOOSE_NAMES.get(lm.category)
-            if loose and r.random() < self.p.loose_rate:
-                name = pick(r, loose)
-                self.notes["loose_name"] += 1
-            else:
-                name = pick(r, OBJECT_NAMES[lm.category], bias=2.0)
-            if r.random() < self.p.colour_rate:
-                name = f"{lm.colour} {name}"
-            self.names[lm.object_index] = name
-        self.mentioned.add(lm.object_index)
-        self.notes["landmarks"] += 1
-        return self.names[lm.object_index]
-
-    def room(self, room_type: str, r: np.random.Generator) -> str:
-        if room_type not in self.room_names or r.random() < 0.15:
-            self.room_names[room_type] = pick(r, ROOM_NAMES[room_type], bias=2.5)
-        self.last_room = room_type
-        self.notes["rooms"] += 1
-        return self.room_names[room_type]
-
-    def direction(self, d: str, r: np.random.Generator) -> str:
-        self.notes["turns"] += 1
-        if r.random() < LR_SLIP_RATE:
-            self.notes["lr_slip"] += 1
-            return "right" if d == "left" else "left"
-        return d
-
-    def ordinal(self, k: int, r: np.random.Generator) -> int:
-        self.notes["ordinals"] += 1
-        if r.random() < ORDINAL_SLIP_RATE:
-            self.notes["ordinal_slip"] += 1
-            return k + 1 if k == 1 or r.random() < 0.5 else k - 1
-        return k
-
-    def verb(self, r: np.random.Generator) -> str:
-        if r.random() < self.p.casual:
-            return pick(r, CASUAL_VERBS)
-        return pick(r, MOVE_VERBS, bias=1.5)
-
-    def turn(self, turn: str, r: np.random.Generator) -> str:
-        casual = r.random() < self.p.casual
-        if turn == "around":
-            return pick(r, TURN_AROUND_CASUAL if casual else TURN_AROUND, bias=2.0)
-        d = self.direction(turn.split()[-1], r)
-        if turn.startswith("slight"):
-            forms = TURN_SLIGHT
-        else:
-            forms = TURN_CASUAL if casual else TURN_SHARP
-        return pick(r, forms, bias=1.5).format(d=d)
-
-    def distance(self, metres: float, r: np.random.Generator) -> str:
-        self.notes["distances"] += 1
-        return distance(metres, r, self.p.unit, self.p.digits, self.p.name == "precise")
-
-    def usable(self, lm) -> bool:
-        """Not mentioned yet, and not the stop's landmark (kept for the stop)."""
-        return lm is not None and lm.object_index not in self.mentioned and (
-            lm.object_index != self.stop_object)
-
-    def segment_landmarks(self, i: int, limit: int) -> list:
-        """The planned, unused landmarks of segment i: passed ones, beside ones, then ahead."""
-        seg = self.desc.segments[i]
-        lms = [lm for k, lm in enumerate(seg.landmarks) if self.on("lm", i, k) and
-               self.usable(lm) and (lm.passed or lm.side != "behind")][:limit]
-        return sorted(lms, key=lambda lm: 0 if lm.passed else (2 if lm.side == "ahead" else 1))
 
 
 def side_phrase(side: str, r: np.random.Generator) -> str:
@@ -412,7 +299,7 @@ def _r2r_segment(w: Writer, i: int) -> None:
             w.add("main", f"{verb} {pick(r, STRAIGHT)} {w.distance(seg.length, r)}", "move")
         here = (w.room(seg.room, r) if w.on("start_room") else None) if i == 0 else (
             None if entered else name())
-        w.add("main", _exit(w, i, entered, here, verb, r), "exit")
+        w.add("main", _exit(w, i, entered, here, w.verb(r) if dist else verb, r), "exit")
         w.last_exit = moved = True
     elif walk:
         room = name() if seg.room == "hallway" or (not entered and r.random() < 0.4) else None
@@ -458,11 +345,11 @@ def _r2r_segment(w: Writer, i: int) -> None:
         else:
             forms = [f", with the {n} on your {s}", f", keeping the {n} on your {s}"]
             main = f"keep the {n} on your {s}"
-        if role in ("move", "enter", "exit") or (role == "turn" and s == "ahead" and
-                                                  not lm.passed):
-            if len(tails) < 2:
-                tails.append(pick(r, forms))
-                continue
+        ahead = s == "ahead" and not lm.passed
+        attach = role in ("move", "enter", "exit") or (role == "turn" and ahead)
+        if attach and len(tails) < 2:
+            tails.append(pick(r, forms))
+            continue
         flush_tails()
         w.add("main", main, "move")
         moved = True
@@ -480,14 +367,14 @@ def _r2r_stop(w: Writer) -> None:
         rel = "just past" if st.relation == "past" and r.random() < 0.6 else st.relation
         forms = [f"{verb} {rel} the {n}"]
         if st.relation in ("next to", "in front of"):
-            forms += [f"{verb} once you reach the {n}", f"{verb} when you get to the {n}"]
+            forms += [f"stop once you reach the {n}", f"stop when you get to the {n}"]
         if room:
             forms = [f + f" in the {room}" for f in forms] + [f"{verb} in the {room} {rel} the {n}"]
         w.add("main", pick(r, forms, bias=1.0), "stop")
     elif room:
         w.add("main", pick(r, (f"{verb} in the {room}", f"{verb} inside the {room}",
-                               f"{verb} once you are in the {room}",
-                               f"{verb} when you get into the {room}")))
+                               f"stop once you are in the {room}",
+                               f"stop when you get into the {room}")))
     else:
         w.add("main", pick(r, (f"{verb} there", verb, f"{verb} right there")))
     if w.on("fill") and r.random() < w.p.filler * 0.5:
@@ -520,8 +407,9 @@ def rxr_clauses(w: Writer) -> None:
         if w.usable(lm):
             n = w.obj(lm, r)
             a, sp = article(n), side_phrase(lm.side, r)
-            w.add("sent", w.fresh(r, "start", (f"There is {a} {n} {sp}.", f"You can see {a} {n} {sp}.",
-                                   f"{_cap(sp)} there's {a} {n}.")))
+            w.add("sent", w.fresh(r, "start", (f"There is {a} {n} {sp}.",
+                                               f"You can see {a} {n} {sp}.",
+                                               f"{_cap(sp)} there's {a} {n}.")))
     for i in range(len(desc.segments)):
         if w.on("seg", i):
             _rxr_segment(w, i)
@@ -532,7 +420,9 @@ def _rxr_segment(w: Writer, i: int) -> None:
     seg, r = _leg(w, i), w.rng(10, i)
     entered = seg.room_entered is not None
     verb = w.verb(r)
-    now = pick(r, ("now ", "then ", "now ", "okay, now ")) if w.on("fill") and r.random() < 0.6 else ""
+    now = ""
+    if w.on("fill") and r.random() < 0.6:
+        now = pick(r, ("now ", "then ", "now ", "okay, now "))
     room = w.room(seg.room, r) if w.on("room", i) and (entered or seg.room == "hallway") else None
 
     # DECISION POINT
@@ -584,21 +474,23 @@ def _rxr_segment(w: Writer, i: int) -> None:
             else:
                 w.add("tail", f" towards the {n}")
         elif lm.passed and s in LR:
-            w.add("sent", w.fresh(r, "pass", (f"As you walk, you will pass {a} {n} on your {s}.",
-                                   f"You will pass {a} {n} on your {s}.",
-                                   f"Along the way there is {a} {n} on your {s}.",
-                                   f"On your {s} you'll see {a} {n}.",
-                                   f"There will be {a} {n} on your {s} as you walk.",
-                                   f"You'll walk past {a} {n}, which will be on your {s}.")))
+            w.add("sent", w.fresh(r, "pass", (
+                f"As you walk, you will pass {a} {n} on your {s}.",
+                f"You will pass {a} {n} on your {s}.",
+                f"Along the way there is {a} {n} on your {s}.",
+                f"On your {s} you'll see {a} {n}.",
+                f"There will be {a} {n} on your {s} as you walk.",
+                f"You'll walk past {a} {n}, which will be on your {s}.")))
         elif lm.passed:
-            w.add("sent", w.fresh(r, "by", (f"You will walk past {a} {n}.", f"You'll go by {a} {n}.")))
+            w.add("sent", w.fresh(r, "by", (f"You will walk past {a} {n}.",
+                                            f"You'll go by {a} {n}.")))
         elif s == "ahead":
             w.add("sent", w.fresh(r, "ahead", (f"You'll see {a} {n} in front of you.",
-                                   f"Ahead of you there is {a} {n}.",
-                                   f"There's {a} {n} straight ahead.")))
+                                               f"Ahead of you there is {a} {n}.",
+                                               f"There's {a} {n} straight ahead.")))
         else:
             w.add("sent", w.fresh(r, "side", (f"{_cap(a)} {n} will be on your {s}.",
-                                   f"You'll have {a} {n} to your {s}.")))
+                                              f"You'll have {a} {n} to your {s}.")))
     if seg.exits_room and w.on("exit", i):
         if w.on("door", i):
             w.add("sent", pick(r, ("You will see a doorway in front of you.",
@@ -607,7 +499,8 @@ def _rxr_segment(w: Writer, i: int) -> None:
                                    "You should see an open doorway ahead.")))
         here = None
         if not entered:
-            here = w.room(seg.room, r) if (w.on("start_room") if i == 0 else w.on("room", i)) else None
+            named = w.on("start_room") if i == 0 else w.on("room", i)
+            here = w.room(seg.room, r) if named else None
         w.add("main", pick(r, ("walk towards the doorway", f"{verb} to the door",
                                "head for the doorway")
                             + ((f"make your way out of the {here}", f"leave the {here}")
@@ -623,7 +516,7 @@ def _rxr_stop(w: Writer) -> None:
         n = w.obj(lm, r)
         near = {"next to": "right ", "past": "just ", "in front of": "right ", "beside": "right "}
         rel = (near[st.relation] if r.random() < 0.5 else "") + st.relation
-        w.add("main", pick(r, (f"{verb} {rel} the {n}", f"{verb} when you are {rel} the {n}")))
+        w.add("main", pick(r, (f"{verb} {rel} the {n}", f"stop when you are {rel} the {n}")))
         if lm.side in LR and st.relation != "in front of" and r.random() < 0.6:
             w.add("tail", f", which should be on your {lm.side}")
     else:
@@ -633,8 +526,10 @@ def _rxr_stop(w: Writer) -> None:
         if w.usable(x):
             n = w.obj(x, r)
             sp = side_phrase(x.side, r)
-            w.add("sent", w.fresh(r, "extra", (f"The {n} should be {sp}.", f"You'll have {article(n)} {n} {sp}.",
-                                   f"There is {article(n)} {n} {sp}.")))
+            a = article(n)
+            w.add("sent", w.fresh(r, "extra", (f"The {n} should be {sp}.",
+                                               f"You'll have {a} {n} {sp}.",
+                                               f"There is {a} {n} {sp}.")))
     if w.on("stop_room"):
         room = w.room(st.room, r)
         w.add("sent", pick(r, (f"You should now be in the {room}.", f"You are now in the {room}.",

@@ -54,6 +54,24 @@ def _footprint(x: float, y: float, length: float, depth: float, yaw: float) -> n
     return half @ np.array([[c, s], [-s, c]]) + [x, y]
 
 
+def _label_spot(extent, n_chars: int, objects, metres_per_px: float) -> tuple[float, float]:
+    """Where in a room its name overlaps no landmark: the first free spot of a fixed list."""
+    x0, y0, x1, y1 = extent
+    half_w = 0.5 * n_chars * 7.5 * metres_per_px  # ~7.5 px a bold character at 9 pt, 100 dpi
+    half_h = 9.0 * metres_per_px
+    boxes = []
+    for obj in objects:
+        c = _footprint(obj.position[0], obj.position[1], obj.size[0], obj.size[1], obj.yaw)
+        boxes.append((*c.min(0), *c.max(0)))
+    for fx, fy in ((0.5, 0.5), (0.5, 0.62), (0.5, 0.38), (0.5, 0.74), (0.5, 0.26), (0.35, 0.5),
+                   (0.65, 0.5), (0.5, 0.86), (0.5, 0.14)):
+        cx, cy = x0 + fx * (x1 - x0), y0 + fy * (y1 - y0)
+        if not any(cx - half_w < bx1 and bx0 < cx + half_w and cy - half_h < by1
+                   and by0 < cy + half_h for bx0, by0, bx1, by1 in boxes):
+            return cx, cy
+    return (x0 + x1) / 2, (y0 + y1) / 2
+
+
 def _xy(points) -> np.ndarray | None:
     """[..., 2 or 3] -> [..., 2] float64 (x, y), or None."""
     if points is None:
@@ -122,7 +140,9 @@ def top_down_map(
         floor = _lighten(cat.COLOURS[room.floor_colour], 0.6)
         ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor=floor, edgecolor="none",
                                zorder=0))
-        ax.text((x0 + x1) / 2, (y0 + y1) / 2, room.type, ha="center", va="center", fontsize=9,
+        metres_per_px = ax_w / (axes_w_in * _DPI)
+        lx, ly = _label_spot(room.extent, len(room.type), house.objects, metres_per_px)
+        ax.text(lx, ly, room.type, ha="center", va="center", fontsize=9,
                 fontweight="bold", color=(0.2, 0.2, 0.2), zorder=5, path_effects=_OUTLINE)
 
     # NON-NAVIGABLE MARGIN (faint): where the agent's centre may not go
@@ -209,8 +229,8 @@ def render_env(split: SplitData, width: int | None = None, height: int | None = 
 
 @functools.lru_cache(maxsize=8)
 def _compiled(env: NavEnv):
-    """The env's jitted reset, step and expert (compiled once per env)."""
-    return jax.jit(env.reset), jax.jit(env.step), jax.jit(env.expert_action)
+    """The env's jitted reset, step and expert policy (compiled once per env)."""
+    return jax.jit(env.reset), jax.jit(env.step), jax.jit(expert_policy(env))
 
 
 def episode_frames(env: NavEnv, split: SplitData, index: int, policy: str = "expert",
@@ -247,7 +267,7 @@ def episode_frames(env: NavEnv, split: SplitData, index: int, policy: str = "exp
         replay = [int(a) for a in split.gt[eid]["actions"]]
         choose = lambda st, k, t: replay[t] if t < len(replay) else None  # noqa: E731
     elif policy == "expert":
-        choose = lambda st, k, t: expert(st)  # noqa: E731
+        choose = lambda st, k, t: expert(st, k)  # noqa: E731
     else:
         probs, n_fwd = train_action_stats(split)
         fn = random_policy(probs) if policy == "random" else forward_only_policy(n_fwd)

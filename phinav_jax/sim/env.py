@@ -225,6 +225,16 @@ class NavEnv:
         act = jnp.where(best == 0, FORWARD, jnp.where(best <= n // 2, TURN_LEFT, TURN_RIGHT))
         return jnp.where(stop, STOP, act).astype(jnp.int32)
 
+    def geodesic_distance(self, state: State) -> jax.Array:
+        """Geodesic distance (m) from the agent's current position to the goal."""
+        return state.geodesic_to_goal[state.path_len - 1]
+
+    def progress(self, state: State) -> jax.Array:
+        """Fraction of the start's geodesic distance covered, in [0, 1] (the progress monitor's
+        target: 1 - d_now / d_start)."""
+        d0 = jnp.maximum(state.geodesic_to_goal[0], 1e-6)
+        return jnp.clip(1.0 - self.geodesic_distance(state) / d0, 0.0, 1.0)
+
     def slide(self, scene: Scene, xy: jax.Array, delta: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Moves by `delta` [2] in sub-steps over the navigable grid, sliding along walls.
 
