@@ -41,7 +41,7 @@ PRESETS: dict[str, Preset] = {
     "r2r": Preset(
         name="r2r", train_scenes=61, unseen_scenes=11,
         episodes={"train": 10819, "val_seen": 778, "val_unseen": 1839},
-        path_length=(5.0, 20.0), path_mean=9.9, path_std=3.2,
+        path_length=(5.0, 20.0), path_mean=10.2, path_std=3.2,
         house=HouseConfig(rows=(2, 3), cols=(3, 4)),
     ),
 }
