@@ -231,6 +231,8 @@ def test_builder_leaves_nothing_half_written(tmp_path, monkeypatch):
 def test_manifest(tiny):
     m = read_manifest(tiny)
     assert m.preset == "tiny" and m.seed == 3 and m.camera.hfov_deg == 90.0
+    assert m.camera.camera_height == 1.25
+    assert m.stats["intrinsics"]["fx"] == pytest.approx(32.0)  # 64 px over a 90 degree HFOV
     assert m.stats["splits"]["train"]["episodes"] == get_preset("tiny").episodes["train"]
 
 
@@ -251,3 +253,10 @@ def test_expert_on_small_val_unseen(tmp_path_factory):
     agg, per, _ = rollouts.evaluate(env, split, rollouts.expert_policy(env), batch_size=64)
     assert agg["sr"] >= 0.99
     assert float(np.mean(per["tl"] / split.geodesic_distance)) <= 1.15
+
+
+def test_rxr_style_is_fine_grained(tmp_path):
+    stats = build_dataset(get_preset("tiny"), tmp_path / "rxr", style="rxr", seed=3,
+                          log=lambda s: None)
+    assert stats["style"] == "rxr"
+    assert stats["splits"]["train"]["instruction_words_mean"] > 70  # tiny paths are short

@@ -161,7 +161,10 @@ def _build_into(root: Path, preset: Preset, style: str, seed: int, log) -> dict:
              "budget": budget.__dict__, "grid_shape": list(grid_shape),
              "grid_resolution": preset.house.grid_resolution,
              "agent_radius": preset.house.agent_radius,
-             "camera": camera.__dict__, "splits": {}}
+             "camera": camera.__dict__,
+             "intrinsics": {"fx": camera.focal_px, "fy": camera.focal_px, "cx": camera.width / 2,
+                            "cy": camera.height / 2, "vfov_deg": camera.vfov_deg},
+             "splits": {}}
     for split in SPLITS:
         episodes, gt = [], {}
         eid = 0
