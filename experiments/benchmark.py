@@ -1,7 +1,7 @@
 """Throughput of the batched env (env steps/s of jit(vmap(step)) inside a jitted `lax.scan`) and of
 the batched JAX ray caster against MuJoCo's C `mj_multiRay` on the same scenes, poses and rays.
 
-  python -m experiments.benchmark --what=env,render --device=cpu --preset=r2r --batch_sizes=1,4,16,64
+  python -m experiments.benchmark --what=env,render --device=cpu --batch_sizes=1,4,16,64
   python -m experiments.benchmark --what=env --device=gpu --batch_sizes=1,64,512,4096 --views=pano
 
 Results replace this device's section in docs/benchmarks.md and its key in docs/benchmarks.json.
@@ -173,7 +173,7 @@ def bench_render(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
             break
         rows += batch_rows
         for row in batch_rows:
-            print(f"  render {row['caster']:<9} batch {b:>5}: "
+            print(f"  render {row['caster']:<16} batch {b:>5}: "
                   f"{row['rays_per_s_median'] / 1e6:8.2f} Mrays/s", flush=True)
     return rows
 
@@ -193,23 +193,28 @@ def _render_batch(cfg, pool, base, reset, casts, mujoco_c) -> list[dict]:
              "rays_per_s_per_core": c_rate["median"], "compile_s": None, "times_s": times}
     jax_threads = os.cpu_count() if jax.devices()[0].platform == "cpu" else None
     rows = []
+    args = (jax.device_put(eps.scene), states.data)
     for name, cast in casts.items():
-        args = (jax.device_put(eps.scene), states.data)
         fn, compile_s = bench.compile_timed(cast, *args)
         dist, geom = (np.asarray(x) for x in fn(*args))
-        times = bench.time_runs(fn, args, cfg.repeats)
-        r = bench.rates(rays, times)
-        per_core = r["median"] / jax_threads if jax_threads else None
         same = (geom == ref_geom) & (ref_geom >= 0)
-        rows.append({
-            **base, "caster": f"jax {name}", "status": "ok", "threads": jax_threads,
-            "rays_per_s_median": r["median"], "rays_per_s_min": r["min"],
-            "rays_per_s_per_core": per_core, "vs_c": r["median"] / c_rate["median"],
-            "vs_c_per_core": per_core / c_rate["median"] if per_core else None,
-            "geom_agreement": float(np.mean(geom == ref_geom)),
-            "depth_max_abs_diff": float(np.abs(dist - ref_dist)[same].max(initial=0.0)),
-            "compile_s": compile_s, "times_s": times,
-        })
+        check = {"geom_agreement": float(np.mean(geom == ref_geom)),
+                 "depth_max_abs_diff": float(np.abs(dist - ref_dist)[same].max(initial=0.0))}
+        scan_fn, scan_compile_s = bench.compile_timed(bench.make_cast_scan(cast, cfg.steps), *args)
+        variants = ((f"jax {name}", fn, 1, compile_s, check),
+                    (f"jax {name} (scan)", scan_fn, cfg.steps, scan_compile_s, {}))
+        for label, f, casts_per_run, c_s, extra in variants:
+            times = bench.time_runs(f, args, cfg.repeats)
+            r = bench.rates(rays * casts_per_run, times)
+            per_core = r["median"] / jax_threads if jax_threads else None
+            rows.append({
+                **base, "caster": label, "status": "ok", "threads": jax_threads,
+                "casts_per_run": casts_per_run, "rays_per_s_median": r["median"],
+                "rays_per_s_min": r["min"], "rays_per_s_per_core": per_core,
+                "vs_c": r["median"] / c_rate["median"],
+                "vs_c_per_core": per_core / c_rate["median"] if per_core else None,
+                **extra, "compile_s": c_s, "times_s": times,
+            })
     return rows + [c_row]
 
 
@@ -245,22 +250,30 @@ def format_table(what: str, rows: list[dict], meta: dict) -> str:
     return "\n".join(lines)
 
 
-def format_section(what: str, rows: list[dict], meta: dict) -> str:
+def section_key(device: str, what: str, views: str = "mono", caster: str = "fast") -> str:
+    """Sections and JSON keys: device/stage, plus the env's views and caster when not the default."""
+    variant = "" if what != "env" or (views, caster) == ("mono", "fast") else f"/{views}-{caster}"
+    return f"{device}/{what}{variant}"
+
+
+def format_section(what: str, rows: list[dict], meta: dict, key: str | None = None) -> str:
     """One device + stage section: marker, heading, provenance line, table and notes."""
-    key = f"{meta['device']}/{what}"
+    key = key or f"{meta['device']}/{what}"
     host = f"host {meta['host_cpu']}, {meta['cpu_count']} CPU cores"
     if meta["platform"] != meta["device"]:
         host = f"{meta['platform']}, {host}"
     lines = [
         f"{SECTION_MARK} {key} -->",
-        f"## {what} on {meta['device']} ({host}), {meta['date'][:10]}",
+        f"## {key.split('/', 1)[1]} on {meta['device']} ({host}), {meta['date'][:10]}",
         "",
         f"`{meta['command']}`",
         "",
         f"jax {meta['jax_version']}, commit {meta['commit']}, preset {meta['preset']} "
         f"({meta['houses']} houses cycled over the batch, {meta['geoms']} geom slots, grid "
         f"{meta['grid_shape'][0]}x{meta['grid_shape'][1]}), timed runs per row: "
-        f"{meta['repeats']} after a warm-up run, compile time excluded from the rates.",
+        f"{meta['repeats']} after a warm-up run, compile time excluded from the rates; other "
+        f"processes kept {_num(meta['other_cores'], 2)} of the {meta['cpu_count']} cores busy "
+        "on average during this stage (/proc/stat).",
         "",
         format_table(what, rows, meta),
         "",
@@ -270,9 +283,11 @@ def format_section(what: str, rows: list[dict], meta: dict) -> str:
                      "`lax.scan` over jit(vmap(step)) (a fixed FORWARD-heavy action pattern); "
                      "`min` is the slowest run.")
     else:
-        lines.append("Rays/s of one jit(vmap(env.cast)) call over the batch, and of a Python "
-                     "loop making one `mj_multiRay` call per env and view (forward kinematics "
-                     "done beforehand, normals off). Per core: JAX's rate divided by "
+        lines.append("Rays/s of one jit(vmap(env.cast)) call over the batch; `(scan)`: "
+                     f"{meta['steps']} such casts in one jitted `lax.scan` (as in a rollout; the "
+                     "cameras nudged 1 um per cast so the cast cannot be hoisted); `mujoco C`: a "
+                     "Python loop making one `mj_multiRay` call per env and view (forward "
+                     "kinematics done beforehand, normals off). Per core: JAX's rate divided by "
                      f"os.cpu_count() = {meta['cpu_count']} (its thread count on CPU), the C "
                      "call on one thread. `geom ids = C`: pixels whose hit geom equals MuJoCo's.")
     return "\n".join(lines) + "\n"
@@ -316,12 +331,14 @@ def run(cfg: BenchConfig) -> dict[str, dict]:
     results = {}
     for w in cfg.what:
         print(f"{w}:")
+        other = bench.OtherLoad()
         rows = bench_env(cfg, pool) if w == "env" else bench_render(cfg, pool)
-        key = f"{meta['device']}/{w}"
-        results[key] = {"meta": meta, "rows": rows}
-        update_markdown(cfg.out, key, format_section(w, rows, meta))
+        key = section_key(meta["device"], w, cfg.views, cfg.caster)
+        stage_meta = {**meta, "other_cores": other.cores()}
+        results[key] = {"meta": stage_meta, "rows": rows}
+        update_markdown(cfg.out, key, format_section(w, rows, stage_meta, key))
         update_json(cfg.json, key, results[key])
-        print(format_table(w, rows, meta))
+        print(format_table(w, rows, stage_meta))
     print(f"wrote {cfg.out} and {cfg.json}")
     return results
 

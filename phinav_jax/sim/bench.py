@@ -5,11 +5,14 @@ of the batched env, compile/run timing, and MuJoCo's C `mj_multiRay` on the env'
 from __future__ import annotations
 
 import dataclasses
+import os
 import statistics
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -87,6 +90,24 @@ def make_rollout(env: NavEnv) -> Callable:
     return rollout
 
 
+def make_cast_scan(cast: Callable, steps: int) -> Callable:
+    """`run(scene, data) -> checksum`: `steps` calls of a batched `cast` in one `lax.scan`.
+
+    Each call moves the cameras by a further micrometre, so XLA cannot hoist the loop-invariant
+    cast out of the loop; the sum of distances and geom ids keeps both outputs alive.
+    """
+
+    def run(scene, data):
+        def body(total, k):
+            dist, geom = cast(scene, data.replace(cam_xpos=data.cam_xpos + 1e-6 * k))
+            return total + dist.sum() + geom.sum().astype(jnp.float32), None
+
+        shifts = jnp.arange(steps, dtype=jnp.float32)
+        return jax.lax.scan(body, jnp.float32(0), shifts)[0]
+
+    return run
+
+
 def compile_timed(fn: Callable, *args) -> tuple[Callable, float]:
     """Ahead-of-time jit compile of `fn` for `args`; returns the executable and seconds taken."""
     t0 = time.perf_counter()
@@ -115,6 +136,35 @@ def rates(work: float, times: Sequence[float]) -> dict[str, float]:
 def is_out_of_memory(err: BaseException) -> bool:
     """Whether an exception is XLA's RESOURCE_EXHAUSTED (or a host MemoryError)."""
     return isinstance(err, MemoryError) or "RESOURCE_EXHAUSTED" in str(err)
+
+
+class OtherLoad:
+    """How many cores other processes kept busy since construction (Linux `/proc/stat`).
+
+    Host busy CPU time (steal included) minus this process's own user + system time, over the
+    wall time: a check that a timing on a shared machine had the cores to itself.
+    """
+
+    def __init__(self):
+        self._start = self._read()
+
+    @staticmethod
+    def _read() -> tuple[float, float, float] | None:
+        stat = Path("/proc/stat")
+        if not stat.exists():
+            return None
+        ticks = [int(x) for x in stat.read_text().splitlines()[0].split()[1:9]]
+        busy = (sum(ticks) - ticks[3] - ticks[4]) / os.sysconf("SC_CLK_TCK")  # less idle, iowait
+        own = os.times()
+        return time.perf_counter(), busy, own.user + own.system
+
+    def cores(self) -> float | None:
+        """Average cores used by other processes (and the hypervisor's steal) so far."""
+        end = self._read()
+        if self._start is None or end is None:
+            return None
+        wall, busy, own = (e - s for e, s in zip(end, self._start))
+        return max(busy - own, 0.0) / max(wall, 1e-9)
 
 
 class MujocoCaster:
