@@ -8,5 +8,5 @@ pip download -q --no-deps --only-binary=:all: --python-version 3.12 \
   --platform manylinux2014_x86_64 --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
   -d .whl \
   mujoco==4.0.1 mujoco-core==4.0.1 mujoco-studio==4.0.1 mujoco-studio-wasm==4.0.1 \
-  mujoco-mjx==3.17.0 glfw pyopengl websockets trimesh ml-collections
+  mujoco-mjx==3.17.0 glfw pyopengl websockets trimesh ml-collections tensorboardX
 ls -la .whl

@@ -101,3 +101,38 @@ def evaluate(env: NavEnv, split: SplitData, policy: Policy, batch_size: int = 64
 __all__ = ["FORWARD", "STOP", "TURN_LEFT", "TURN_RIGHT", "evaluate", "expert_policy",
            "forward_only_policy", "random_policy", "run_split", "split_metrics",
            "train_action_stats"]
+
+
+def evaluate_policy(env: NavEnv, split: SplitData, eval_fn, params, batch_size: int = 32,
+                    seed: int = 0):
+    """Greedy evaluation of a learned policy (`training.rollout.make_greedy_eval`) on a split:
+    (aggregate metrics, per-episode metrics, raw rollout)."""
+    n = len(split)
+    outs = []
+    for s in range(0, n, batch_size):
+        idx = np.arange(s, min(s + batch_size, n))
+        pad = np.concatenate([idx, np.repeat(idx[:1], batch_size - len(idx))])
+        final = eval_fn(params, split.episode_batch(pad), split.instruction_tokens[pad],
+                        jax.random.fold_in(jax.random.key(seed), s))
+        res = dict(path=final.path, path_len=final.path_len, stop_called=final.stop_called,
+                   geodesic_to_goal=final.geodesic_to_goal, collisions=final.collisions)
+        outs.append({k: np.asarray(v)[: len(idx)] for k, v in res.items()})
+    run = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    per = split_metrics(split, run)
+    return metrics.aggregate(per), per, run
+
+
+def episode_records(split: SplitData, run: dict, per: dict) -> list[dict]:
+    """Per-episode records for `eval_<split>.json`."""
+    out = []
+    for i, ep in enumerate(split.episodes):
+        n = int(run["path_len"][i])
+        out.append({
+            "episode_id": ep["episode_id"],
+            "positions": np.round(run["path"][i, :n], 4).tolist(),
+            "stop_called": bool(run["stop_called"][i]),
+            "final_geodesic_distance": float(run["geodesic_to_goal"][i, n - 1]),
+            "start_geodesic_distance": float(run["geodesic_to_goal"][i, 0]),
+            **{k: float(v[i]) for k, v in per.items()},
+        })
+    return out

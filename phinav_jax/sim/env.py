@@ -260,6 +260,11 @@ class NavEnv:
     def render(self, scene: Scene, data: mjx.Data) -> dict[str, jax.Array]:
         return self._observe(scene, data, force=True)
 
+    def render_pose(self, scene: Scene, pose: jax.Array) -> dict[str, jax.Array]:
+        """Observation at `pose` [3] = (x, y, yaw): what `step` shows there (buffer re-rendering)."""
+        data = mjx.make_data(self.model).replace(qpos=pose.astype(jnp.float32))
+        return self._observe(scene, self._forward(scene, data), force=True)
+
     def cast(self, scene: Scene, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
         """Raw cast of every camera view: dist [V, H*W] (-1 for none) and geom slot [V, H*W]."""
         m = self._scene_model(scene)

@@ -1,0 +1,1 @@
+"""ml_collections configs, one per named setting; each `get_config()` docstring shows its launch."""

@@ -1,0 +1,47 @@
+"""The shared base of the training configs: VLN-CE's CMA and DAgger defaults, sized by preset.
+
+`get_config("small")` (the default) is sized for the `small` dataset on a CPU; `"tiny"` for tests;
+`"r2r"` uses VLN-CE's own numbers (10 iterations of 5,000 episodes, 4 epochs, batch 5).
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+SIZES = {
+    # data_dir, width, iterations, update_size, epochs, batch, rollout_steps, policy size
+    "tiny": ("data/tiny", 16, 2, 8, 1, 4, 60, "tiny"),
+    "small": ("data/small", 32, 4, 96, 2, 8, 120, "small"),
+    "r2r": ("data/r2r", 64, 10, 5000, 4, 5, 500, "full"),
+}
+POLICY = {
+    "tiny": dict(embed_dim=16, instruction_hidden=16, rgb_channels=(8, 16, 16),
+                 depth_channels=(4, 8, 8), rgb_dim=32, depth_dim=16, action_embed_dim=8,
+                 hidden_size=32),
+    "small": dict(embed_dim=32, instruction_hidden=64, rgb_channels=(16, 32, 32),
+                  depth_channels=(8, 16, 16), rgb_dim=64, depth_dim=32, action_embed_dim=16,
+                  hidden_size=128),
+    "full": dict(embed_dim=50, instruction_hidden=128, rgb_channels=(32, 64, 64),
+                 depth_channels=(16, 32, 32), rgb_dim=256, depth_dim=128, action_embed_dim=32,
+                 hidden_size=512),
+}
+
+
+def base_config(size: str = "small") -> ml_collections.ConfigDict:
+    if size not in SIZES:
+        raise ValueError(f"unknown config size {size!r}; expected one of {sorted(SIZES)}")
+    data_dir, width, iterations, update_size, epochs, batch, steps, policy = SIZES[size]
+    c = ml_collections.ConfigDict()
+    c.size = size
+    c.data_dir = data_dir
+    c.seed = 0
+    c.env = ml_collections.ConfigDict(dict(width=width, height=width, views="mono",
+                                           caster="fast"))
+    c.policy = ml_collections.ConfigDict(dict(POLICY[policy], use_progress_monitor=False))
+    c.trainer = ml_collections.ConfigDict(dict(
+        algorithm="dagger", lr=2.5e-4, batch_size=batch, rollout_steps=steps, collect_batch=32,
+        iterations=iterations, epochs=epochs, p=0.75, update_size=update_size,
+        updates=200, decay_every=50, ratio_base=0.75, sample_policy=True,
+        inflection_coef=3.2, progress_weight=0.0, render_chunk=16, log_every=10))
+    c.eval = ml_collections.ConfigDict(dict(splits=("val_seen", "val_unseen"), batch_size=32))
+    return c

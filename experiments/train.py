@@ -1,0 +1,47 @@
+"""Trains a policy, then evaluates it on val_seen and val_unseen.
+
+  python -m experiments.train --config=experiments/configs/cma_dagger.py --workdir=runs/cma_d
+  python -m experiments.train --workdir=runs/cma_d          # resume with the saved config
+  python -m experiments.train --config=experiments/configs/cma_dagger.py:tiny --workdir=W \
+      --config.trainer.iterations=1
+
+Checkpoints (orbax) and config.json go into the workdir; metrics per iteration into
+metrics.jsonl and TensorBoard (tb/); evaluation into eval_<split>.json.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import ml_collections
+from absl import app, flags
+from ml_collections import config_flags
+
+from phinav_jax.data.r2r_format import DatasetError
+from phinav_jax.training.checkpoint import ConfigMismatch, load_config
+from phinav_jax.training.run import train_and_evaluate
+from phinav_jax.training.trainer import NaNLoss
+
+_CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (see experiments/configs).",
+                                          lock_config=True)
+_WORKDIR = flags.DEFINE_string("workdir", None, "Run folder: checkpoints, logs, evaluations.")
+flags.mark_flag_as_required("workdir")
+
+
+def main(argv):
+    del argv
+    config = _CONFIG.value
+    if config is None:
+        saved = load_config(_WORKDIR.value)
+        if saved is None:
+            raise app.UsageError(f"--config is needed: {_WORKDIR.value}/config.json not found")
+        config = ml_collections.ConfigDict(saved)
+    try:
+        train_and_evaluate(config.to_dict(), _WORKDIR.value)
+    except (DatasetError, ConfigMismatch, NaNLoss) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,1 @@
+"""Navigation policies as pure functions of (params, config, obs, instruction, carry)."""

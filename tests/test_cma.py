@@ -1,0 +1,268 @@
+"""The CMA policy on a tiny config and 16x16 images: shapes, masking, gradients, compiling, learning."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from phinav_jax.policy import cma
+
+CONFIG = cma.CMAConfig.tiny(vocab_size=50)
+SIZE = 16
+L = 12
+
+
+def random_obs(key: jax.Array, batch: tuple[int, ...] = ()) -> dict[str, jax.Array]:
+    k1, k2 = jax.random.split(key)
+    rgb = jax.random.randint(k1, (*batch, SIZE, SIZE, 3), 0, 256).astype(jnp.uint8)
+    depth = jax.random.uniform(k2, (*batch, SIZE, SIZE), maxval=10.0)
+    return {"rgb": rgb, "depth": depth}
+
+
+def random_tokens(rng: np.random.Generator, length: int, max_len: int = L) -> jax.Array:
+    ids = np.zeros(max_len, np.int32)
+    ids[:length] = rng.integers(1, CONFIG.vocab_size, size=length)
+    return jnp.asarray(ids)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return cma.init(CONFIG, jax.random.key(0), obs_shape=(SIZE, SIZE))
+
+
+@pytest.fixture(scope="module")
+def step_fn():
+    return jax.jit(cma.step, static_argnums=1)
+
+
+@pytest.fixture(scope="module")
+def encode_fn():
+    return jax.jit(cma.encode_instruction, static_argnums=1)
+
+
+def run(params, step_fn, encode_fn, obs, tokens, carry=None):
+    carry = cma.initial_carry(CONFIG) if carry is None else carry
+    return step_fn(params, CONFIG, obs, encode_fn(params, CONFIG, tokens), carry)
+
+
+def test_shapes_and_finite(params, step_fn, encode_fn):
+    tokens = random_tokens(np.random.default_rng(0), 7)
+    instruction = encode_fn(params, CONFIG, tokens)
+    assert instruction.features.shape == (L, CONFIG.instruction_dim)
+    np.testing.assert_array_equal(instruction.mask, np.arange(L) < 7)
+    logits, carry, aux = step_fn(
+        params, CONFIG, random_obs(jax.random.key(1)), instruction, cma.initial_carry(CONFIG)
+    )
+    assert logits.shape == (cma.NUM_ACTIONS,)
+    assert carry.h1.shape == carry.h2.shape == (CONFIG.hidden_size,)
+    assert carry.prev_action.shape == () and int(carry.prev_action) == cma.START_ACTION
+    assert aux["progress"].shape == ()
+    for x in (logits, carry.h1, carry.h2, aux["progress"]):
+        assert np.all(np.isfinite(x))
+    assert not np.allclose(carry.h1, 0) and not np.allclose(carry.h2, 0)
+
+
+def test_other_image_sizes_and_the_default_config():
+    """Shapes only (`jax.eval_shape`): compiling the default config's init takes seconds."""
+    config = cma.CMAConfig()
+    p = jax.eval_shape(lambda k: cma.init(config, k, obs_shape=(32, 24)), jax.random.key(0))
+    obs = {"rgb": jnp.zeros((32, 24, 3), jnp.uint8), "depth": jnp.ones((32, 24))}
+    logits, carry = jax.eval_shape(
+        lambda p: cma.apply(p, config, obs, jnp.array([4, 9, 2, 0, 0]), cma.initial_carry(config)),
+        p,
+    )
+    assert logits.shape == (4,) and carry.h1.shape == carry.h2.shape == (512,)
+    assert p["depth_linear"]["kernel"].shape == (4 * 3 * 32, 128)  # 32x24 -> 4x3 cells
+    assert 1_000_000 < cma.num_params(p) < 10_000_000
+
+
+def test_padding_does_not_change_the_result(params, step_fn, encode_fn):
+    rng = np.random.default_rng(2)
+    obs = random_obs(jax.random.key(2))
+    short = random_tokens(rng, 6, max_len=6)
+    padded = jnp.concatenate([short, jnp.zeros(14, jnp.int32)])
+    a = encode_fn(params, CONFIG, short)
+    b = encode_fn(params, CONFIG, padded)
+    np.testing.assert_allclose(a.features, b.features[:6], atol=1e-6)
+    np.testing.assert_array_equal(b.features[6:], 0.0)
+    carry_a = carry_b = cma.initial_carry(CONFIG)
+    for t in range(3):  # several steps, so GRU states built on the text are compared too
+        la, carry_a, aux_a = step_fn(params, CONFIG, obs, a, carry_a)
+        lb, carry_b, aux_b = step_fn(params, CONFIG, obs, b, carry_b)
+        np.testing.assert_allclose(la, lb, atol=1e-5)
+        np.testing.assert_allclose(aux_a["progress"], aux_b["progress"], atol=1e-5)
+        carry_a = carry_a.replace(prev_action=jnp.int32(t))
+        carry_b = carry_b.replace(prev_action=jnp.int32(t))
+
+
+def test_the_backward_lstm_sees_the_whole_instruction(params, encode_fn):
+    """Changing the last real token changes the features of the first one (backward LSTM)."""
+    tokens = random_tokens(np.random.default_rng(3), 5)
+    other = tokens.at[4].set(tokens[4] % (CONFIG.vocab_size - 1) + 1)
+    a, b = encode_fn(params, CONFIG, tokens), encode_fn(params, CONFIG, other)
+    h = CONFIG.instruction_hidden
+    np.testing.assert_allclose(a.features[0, :h], b.features[0, :h], atol=1e-7)  # forward
+    assert np.abs(a.features[0, h:] - b.features[0, h:]).max() > 1e-6  # backward
+
+
+def test_instruction_and_image_matter(params, step_fn, encode_fn):
+    rng = np.random.default_rng(4)
+    obs = random_obs(jax.random.key(4))
+    tokens = random_tokens(rng, 8)
+    base, _, _ = run(params, step_fn, encode_fn, obs, tokens)
+    other_text, _, _ = run(params, step_fn, encode_fn, obs, random_tokens(rng, 8))
+    other_rgb = dict(obs, rgb=random_obs(jax.random.key(5))["rgb"])
+    other_depth = dict(obs, depth=random_obs(jax.random.key(6))["depth"])
+    for changed in (other_text, run(params, step_fn, encode_fn, other_rgb, tokens)[0],
+                    run(params, step_fn, encode_fn, other_depth, tokens)[0]):
+        assert np.abs(changed - base).max() > 1e-6
+
+
+def test_progress_in_range(params, step_fn, encode_fn):
+    big = jax.tree_util.tree_map(lambda x: 20.0 * x, params)  # saturate the tanh
+    for k in range(3):
+        obs = random_obs(jax.random.key(10 + k))
+        tokens = random_tokens(np.random.default_rng(k), 5 + k)
+        for p in (params, big):
+            _, _, aux = run(p, step_fn, encode_fn, obs, tokens)
+            assert -1.0 <= float(aux["progress"]) <= 1.0
+
+
+def test_vmap_and_scan(params, encode_fn):
+    rng = np.random.default_rng(5)
+    obs = random_obs(jax.random.key(7), batch=(3,))
+    tokens = jnp.stack([random_tokens(rng, n) for n in (3, 7, 12)])
+    instructions = jax.vmap(cma.encode_instruction, in_axes=(None, None, 0))(params, CONFIG, tokens)
+    carries = jax.vmap(lambda _: cma.initial_carry(CONFIG))(jnp.arange(3))
+    vstep = jax.jit(jax.vmap(cma.step, in_axes=(None, None, 0, 0, 0)), static_argnums=1)
+    logits, carries2, aux = vstep(params, CONFIG, obs, instructions, carries)
+    assert logits.shape == (3, 4) and carries2.h1.shape == (3, CONFIG.hidden_size)
+    assert aux["progress"].shape == (3,)
+    one, _, _ = jax.jit(cma.step, static_argnums=1)(
+        params, CONFIG, jax.tree_util.tree_map(lambda x: x[1], obs),
+        encode_fn(params, CONFIG, tokens[1]), cma.initial_carry(CONFIG),
+    )
+    np.testing.assert_allclose(logits[1], one, atol=1e-5)
+
+    def body(carry, obs_t):
+        logits, carry, aux = cma.step(params, CONFIG, obs_t, instructions_0, carry)
+        return carry.replace(prev_action=jnp.argmax(logits).astype(jnp.int32)), logits
+
+    instructions_0 = encode_fn(params, CONFIG, tokens[0])
+    seq = random_obs(jax.random.key(8), batch=(5,))
+    carry, scanned = jax.jit(lambda s: jax.lax.scan(body, cma.initial_carry(CONFIG), s))(seq)
+    assert scanned.shape == (5, 4) and np.all(np.isfinite(scanned))
+    loop_carry, jit_body = cma.initial_carry(CONFIG), jax.jit(body)
+    for t in range(5):
+        loop_carry, lt = jit_body(loop_carry, jax.tree_util.tree_map(lambda x: x[t], seq))
+        np.testing.assert_allclose(scanned[t], lt, atol=1e-5)
+    assert int(carry.prev_action) == int(jnp.argmax(scanned[-1]))
+
+
+def test_reset_carry():
+    key1, key2 = jax.random.split(jax.random.key(9))
+    carry = cma.Carry(
+        h1=jax.random.normal(key1, (3, CONFIG.hidden_size)),
+        h2=jax.random.normal(key2, (3, CONFIG.hidden_size)),
+        prev_action=jnp.array([1, 2, 3], jnp.int32),
+    )
+    reset = cma.reset_carry(carry, jnp.array([False, True, False]))
+    init = cma.initial_carry(CONFIG)
+    np.testing.assert_array_equal(reset.h1[1], init.h1)
+    np.testing.assert_array_equal(reset.h2[1], init.h2)
+    np.testing.assert_array_equal(reset.h1[jnp.array([0, 2])], carry.h1[jnp.array([0, 2])])
+    np.testing.assert_array_equal(reset.prev_action, [1, cma.START_ACTION, 3])
+    single = cma.reset_carry(jax.tree_util.tree_map(lambda x: x[0], carry), jnp.bool_(True))
+    assert int(single.prev_action) == cma.START_ACTION and not np.any(single.h1)
+
+
+def test_gradients_reach_every_parameter(params):
+    rng = np.random.default_rng(6)
+    b = 4
+    obs = random_obs(jax.random.key(11), batch=(b,))
+    tokens = jnp.stack([random_tokens(rng, n) for n in (4, 7, 9, 12)])
+    k1, k2 = jax.random.split(jax.random.key(12))
+    carry = cma.Carry(  # nonzero states, so the recurrent kernels get gradient in one step
+        h1=0.5 * jax.random.normal(k1, (b, CONFIG.hidden_size)),
+        h2=0.5 * jax.random.normal(k2, (b, CONFIG.hidden_size)),
+        prev_action=jnp.array([0, 1, 2, 4], jnp.int32),
+    )
+    targets = jnp.array([0, 1, 2, 3])
+
+    def loss(p):
+        instr = jax.vmap(cma.encode_instruction, in_axes=(None, None, 0))(p, CONFIG, tokens)
+        logits, _, aux = jax.vmap(cma.step, in_axes=(None, None, 0, 0, 0))(
+            p, CONFIG, obs, instr, carry
+        )
+        ce = optax.softmax_cross_entropy_with_integer_labels(logits, targets).mean()
+        return ce + jnp.mean((aux["progress"] - 0.3) ** 2)
+
+    grads = jax.jit(jax.grad(loss))(params)
+    groups = {
+        "embedding", "instruction_lstm", "rgb_cnn", "depth_cnn", "rgb_linear", "depth_linear",
+        "prev_action_embedding", "gru1", "attention", "compress", "gru2", "action_head",
+        "progress_head",
+    }
+    assert set(grads) == groups
+    for path, g in jax.tree_util.tree_leaves_with_path(grads):
+        name = jax.tree_util.keystr(path)
+        assert np.all(np.isfinite(g)), name
+        assert np.abs(g).max() > 0, name
+
+
+def test_step_compiles_once(params):
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def policy(params, obs, tokens, carry):
+        return cma.apply(params, CONFIG, obs, tokens, carry)
+
+    rng = np.random.default_rng(7)
+    carry = cma.initial_carry(CONFIG)
+    for k in range(3):
+        logits, carry = policy(params, random_obs(jax.random.key(k)), random_tokens(rng, 3 + k),
+                               carry)
+        carry = carry.replace(prev_action=jnp.int32(k))
+    assert np.all(np.isfinite(logits))
+    chex.clear_trace_counter()
+
+
+def test_overfits_a_fixed_batch(params):
+    """60 Adam steps of cross-entropy on 8 fixed (obs, instruction) -> action examples.
+
+    Example i pairs image i // 2 with instruction i % 4, and the targets differ within every pair
+    of examples sharing an image or an instruction: a policy blind to either is at most 50% right.
+    """
+    rng = np.random.default_rng(8)
+    n = 8
+    images = random_obs(jax.random.key(13), batch=(n // 2,))
+    obs = jax.tree_util.tree_map(lambda x: x[np.arange(n) // 2], images)
+    texts = jnp.stack([random_tokens(rng, int(k)) for k in rng.integers(3, L + 1, size=4)])
+    tokens = texts[np.arange(n) % 4]
+    targets = jnp.array([0, 1, 2, 3, 1, 0, 3, 2], jnp.int32)
+    carries = jax.vmap(lambda _: cma.initial_carry(CONFIG))(jnp.arange(n))
+    optimizer = optax.adam(3e-3)
+
+    def predict(p):
+        return jax.vmap(cma.apply, in_axes=(None, None, 0, 0, 0))(p, CONFIG, obs, tokens, carries)[0]
+
+    def loss(p):
+        return optax.softmax_cross_entropy_with_integer_labels(predict(p), targets).mean()
+
+    @jax.jit
+    def update(p, opt_state):
+        value, grads = jax.value_and_grad(loss)(p)
+        updates, opt_state = optimizer.update(grads, opt_state, p)
+        return optax.apply_updates(p, updates), opt_state, value
+
+    p, opt_state = params, optimizer.init(params)
+    first = float(loss(p))
+    for _ in range(60):
+        p, opt_state, value = update(p, opt_state)
+    accuracy = float(jnp.mean(jnp.argmax(predict(p), -1) == targets))
+    print("OVERFIT", first, float(value), accuracy)
+    assert accuracy >= 0.9, (first, float(value), accuracy)
+    assert float(value) < first
