@@ -49,7 +49,8 @@ class BenchConfig:
     repeats: int = 5
     steps: int = 20
     views: str = "mono"
-    caster: str = "fast"
+    caster: str = "house"
+    render_casters: tuple[str, ...] = ("house", "fast", "mjx")  # JAX casters of the render stage
     camera: CameraConfig = CameraConfig()
     seed: int = 0
     out: str = "docs/benchmarks.md"
@@ -151,13 +152,13 @@ def bench_env(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
 
 
 def bench_render(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
-    """Rays/s of jit(vmap(env.cast)) (fast and mjx casters) and of `mj_multiRay`, per batch."""
+    """Rays/s of jit(vmap(env.cast)) (each of `render_casters`) and of `mj_multiRay`, per batch."""
     radius = pool.houses[0].agent_radius
     poser = NavEnv(pool.budget, EnvConfig(camera=cfg.camera, views=cfg.views, render=False),
                    agent_radius=radius)
     casts = {c: jax.vmap(NavEnv(pool.budget, EnvConfig(camera=cfg.camera, views=cfg.views,
                                                        caster=c), agent_radius=radius).cast)
-             for c in ("fast", "mjx")}
+             for c in cfg.render_casters}
     reset = jax.jit(jax.vmap(poser.reset))
     mujoco_c = bench.MujocoCaster(pool.houses, pool.budget, cfg.camera)
     rows = []
@@ -250,9 +251,9 @@ def format_table(what: str, rows: list[dict], meta: dict) -> str:
     return "\n".join(lines)
 
 
-def section_key(device: str, what: str, views: str = "mono", caster: str = "fast") -> str:
+def section_key(device: str, what: str, views: str = "mono", caster: str = "house") -> str:
     """Sections and JSON keys: device/stage, plus the env's views and caster when not the default."""
-    variant = "" if what != "env" or (views, caster) == ("mono", "fast") else f"/{views}-{caster}"
+    variant = "" if what != "env" or (views, caster) == ("mono", "house") else f"/{views}-{caster}"
     return f"{device}/{what}{variant}"
 
 
@@ -355,7 +356,9 @@ def define_flags() -> None:
     flags.DEFINE_integer("repeats", 5, "Timed runs per row (after one warm-up run).")
     flags.DEFINE_integer("steps", 20, "Env steps per timed `lax.scan` rollout.")
     flags.DEFINE_enum("views", "mono", ["mono", "pano"], "Camera views per env.")
-    flags.DEFINE_enum("caster", "fast", ["fast", "mjx"], "Ray caster of the env stage.")
+    flags.DEFINE_enum("caster", "house", ["fast", "house", "mjx"], "Ray caster of the env stage.")
+    flags.DEFINE_list("render_casters", ["house", "fast", "mjx"],
+                      "JAX casters the render stage times, of fast, house and mjx.")
     flags.DEFINE_integer("width", 64, "Camera width in pixels.")
     flags.DEFINE_integer("height", 64, "Camera height in pixels.")
     flags.DEFINE_integer("seed", 0, "Seed of houses and start poses.")
@@ -371,6 +374,7 @@ def main(argv):
         what=tuple(f.what), device=f.device, preset=f.preset, houses=f.houses,
         batch_sizes=tuple(int(b) for b in f.batch_sizes), max_batch=f.max_batch,
         repeats=f.repeats, steps=f.steps, views=f.views, caster=f.caster,
+        render_casters=tuple(f.render_casters),
         camera=CameraConfig(width=f.width, height=f.height), seed=f.seed, out=f.out, json=f.json,
         command=shlex.join(["python", "-m", "experiments.benchmark"] + sys.argv[1:]),
     )

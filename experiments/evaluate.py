@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import sys
 
-from absl import app, flags
+from absl import app, flags, logging
 
 from phinav_jax.data.r2r_format import DatasetError
 from phinav_jax.training.run import evaluate_workdir
@@ -22,6 +22,7 @@ flags.mark_flag_as_required("workdir")
 
 def main(argv):
     del argv
+    logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
     try:
         evaluate_workdir(_WORKDIR.value, _SPLIT.value)
     except (DatasetError, FileNotFoundError) as e:

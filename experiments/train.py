@@ -14,7 +14,7 @@ from __future__ import annotations
 import sys
 
 import ml_collections
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 from phinav_jax.data.r2r_format import DatasetError
@@ -30,6 +30,7 @@ flags.mark_flag_as_required("workdir")
 
 def main(argv):
     del argv
+    logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
     config = _CONFIG.value
     if config is None:
         saved = load_config(_WORKDIR.value)

@@ -57,7 +57,8 @@ def test_benchmark_writes_tables_and_json(tmp_path):
     assert env_rows[0]["resolution"] == "16x16"
     render_rows = _table_rows(text, benchmark.RENDER_COLUMNS)
     assert [r["caster"] for r in render_rows] == [
-        "jax fast", "jax fast (scan)", "jax mjx", "jax mjx (scan)", "mujoco C"] * 2
+        "jax house", "jax house (scan)", "jax fast", "jax fast (scan)", "jax mjx",
+        "jax mjx (scan)", "mujoco C"] * 2
     for r in render_rows:
         assert _positive(r["Mrays/s (median)"]) and _positive(r["Mrays/s/core"])
 
@@ -74,7 +75,7 @@ def test_benchmark_writes_tables_and_json(tmp_path):
         assert r["rays_per_call"] == r["batch"] * 16 * 16 and r["rays_per_s_median"] > 0
         if r["caster"].startswith("jax"):
             assert r["vs_c"] > 0
-        if r["caster"] in ("jax fast", "jax mjx"):
+        if r["caster"] in ("jax house", "jax fast", "jax mjx"):
             assert r["geom_agreement"] >= 0.99  # the same rays as mj_multiRay's
 
     # A second run of the same device replaces its section, leaving the others.

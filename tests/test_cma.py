@@ -1,4 +1,4 @@
-"""The CMA policy on a tiny config and 16x16 images: shapes, masking, gradients, compiling, learning."""
+"""The CMA policy, tiny config, 16x16 images: shapes, masking, gradients, compiles, learning."""
 
 from __future__ import annotations
 
@@ -117,8 +117,11 @@ def test_instruction_and_image_matter(params, step_fn, encode_fn):
     other_text, _, _ = run(params, step_fn, encode_fn, obs, random_tokens(rng, 8))
     other_rgb = dict(obs, rgb=random_obs(jax.random.key(5))["rgb"])
     other_depth = dict(obs, depth=random_obs(jax.random.key(6))["depth"])
-    for changed in (other_text, run(params, step_fn, encode_fn, other_rgb, tokens)[0],
-                    run(params, step_fn, encode_fn, other_depth, tokens)[0]):
+    for changed in (
+        other_text,
+        run(params, step_fn, encode_fn, other_rgb, tokens)[0],
+        run(params, step_fn, encode_fn, other_depth, tokens)[0],
+    ):
         assert np.abs(changed - base).max() > 1e-6
 
 
@@ -136,20 +139,24 @@ def test_vmap_and_scan(params, encode_fn):
     rng = np.random.default_rng(5)
     obs = random_obs(jax.random.key(7), batch=(3,))
     tokens = jnp.stack([random_tokens(rng, n) for n in (3, 7, 12)])
-    instructions = jax.vmap(cma.encode_instruction, in_axes=(None, None, 0))(params, CONFIG, tokens)
+    vencode = jax.jit(jax.vmap(cma.encode_instruction, in_axes=(None, None, 0)), static_argnums=1)
+    instructions = vencode(params, CONFIG, tokens)
     carries = jax.vmap(lambda _: cma.initial_carry(CONFIG))(jnp.arange(3))
     vstep = jax.jit(jax.vmap(cma.step, in_axes=(None, None, 0, 0, 0)), static_argnums=1)
     logits, carries2, aux = vstep(params, CONFIG, obs, instructions, carries)
     assert logits.shape == (3, 4) and carries2.h1.shape == (3, CONFIG.hidden_size)
     assert aux["progress"].shape == (3,)
     one, _, _ = jax.jit(cma.step, static_argnums=1)(
-        params, CONFIG, jax.tree_util.tree_map(lambda x: x[1], obs),
-        encode_fn(params, CONFIG, tokens[1]), cma.initial_carry(CONFIG),
+        params,
+        CONFIG,
+        jax.tree_util.tree_map(lambda x: x[1], obs),
+        encode_fn(params, CONFIG, tokens[1]),
+        cma.initial_carry(CONFIG),
     )
     np.testing.assert_allclose(logits[1], one, atol=1e-5)
 
     def body(carry, obs_t):
-        logits, carry, aux = cma.step(params, CONFIG, obs_t, instructions_0, carry)
+        logits, carry, _ = cma.step(params, CONFIG, obs_t, instructions_0, carry)
         return carry.replace(prev_action=jnp.argmax(logits).astype(jnp.int32)), logits
 
     instructions_0 = encode_fn(params, CONFIG, tokens[0])
@@ -158,7 +165,8 @@ def test_vmap_and_scan(params, encode_fn):
     assert scanned.shape == (5, 4) and np.all(np.isfinite(scanned))
     loop_carry, jit_body = cma.initial_carry(CONFIG), jax.jit(body)
     for t in range(5):
-        loop_carry, lt = jit_body(loop_carry, jax.tree_util.tree_map(lambda x: x[t], seq))
+        obs_t = jax.tree_util.tree_map(lambda x, t=t: x[t], seq)
+        loop_carry, lt = jit_body(loop_carry, obs_t)
         np.testing.assert_allclose(scanned[t], lt, atol=1e-5)
     assert int(carry.prev_action) == int(jnp.argmax(scanned[-1]))
 
@@ -203,8 +211,18 @@ def test_gradients_reach_every_parameter(params):
 
     grads = jax.jit(jax.grad(loss))(params)
     groups = {
-        "embedding", "instruction_lstm", "rgb_cnn", "depth_cnn", "rgb_linear", "depth_linear",
-        "prev_action_embedding", "gru1", "attention", "compress", "gru2", "action_head",
+        "embedding",
+        "instruction_lstm",
+        "rgb_cnn",
+        "depth_cnn",
+        "rgb_linear",
+        "depth_linear",
+        "prev_action_embedding",
+        "gru1",
+        "attention",
+        "compress",
+        "gru2",
+        "action_head",
         "progress_head",
     }
     assert set(grads) == groups
@@ -223,46 +241,51 @@ def test_step_compiles_once(params):
     rng = np.random.default_rng(7)
     carry = cma.initial_carry(CONFIG)
     for k in range(3):
-        logits, carry = policy(params, random_obs(jax.random.key(k)), random_tokens(rng, 3 + k),
-                               carry)
+        logits, carry = policy(
+            params, random_obs(jax.random.key(k)), random_tokens(rng, 3 + k), carry
+        )
         carry = carry.replace(prev_action=jnp.int32(k))
     assert np.all(np.isfinite(logits))
     chex.clear_trace_counter()
 
 
 def test_overfits_a_fixed_batch(params):
-    """60 Adam steps of cross-entropy on 8 fixed (obs, instruction) -> action examples.
+    """Adam on the cross-entropy of 8 fixed (obs, instruction) -> action examples.
 
     Example i pairs image i // 2 with instruction i % 4, and the targets differ within every pair
     of examples sharing an image or an instruction: a policy blind to either is at most 50% right.
+    The image is learnt in ~20 steps, the instruction in 60-100 (it reaches GRU 2 only through
+    attention), hence 120 steps; 16 of 16 seeds of params and data reached 100% so.
     """
     rng = np.random.default_rng(8)
-    n = 8
+    n, steps = 8, 120
     images = random_obs(jax.random.key(13), batch=(n // 2,))
     obs = jax.tree_util.tree_map(lambda x: x[np.arange(n) // 2], images)
     texts = jnp.stack([random_tokens(rng, int(k)) for k in rng.integers(3, L + 1, size=4)])
     tokens = texts[np.arange(n) % 4]
     targets = jnp.array([0, 1, 2, 3, 1, 0, 3, 2], jnp.int32)
     carries = jax.vmap(lambda _: cma.initial_carry(CONFIG))(jnp.arange(n))
-    optimizer = optax.adam(3e-3)
+    optimizer = optax.adam(2e-3)
 
     def predict(p):
-        return jax.vmap(cma.apply, in_axes=(None, None, 0, 0, 0))(p, CONFIG, obs, tokens, carries)[0]
+        return jax.vmap(cma.apply, in_axes=(None, None, 0, 0, 0))(p, CONFIG, obs, tokens, carries)[
+            0
+        ]
 
     def loss(p):
         return optax.softmax_cross_entropy_with_integer_labels(predict(p), targets).mean()
 
     @jax.jit
-    def update(p, opt_state):
-        value, grads = jax.value_and_grad(loss)(p)
-        updates, opt_state = optimizer.update(grads, opt_state, p)
-        return optax.apply_updates(p, updates), opt_state, value
+    def train(p):
+        def update(state, _):
+            p, opt_state = state
+            value, grads = jax.value_and_grad(loss)(p)
+            updates, opt_state = optimizer.update(grads, opt_state, p)
+            return (optax.apply_updates(p, updates), opt_state), value
 
-    p, opt_state = params, optimizer.init(params)
-    first = float(loss(p))
-    for _ in range(60):
-        p, opt_state, value = update(p, opt_state)
-    accuracy = float(jnp.mean(jnp.argmax(predict(p), -1) == targets))
-    print("OVERFIT", first, float(value), accuracy)
-    assert accuracy >= 0.9, (first, float(value), accuracy)
-    assert float(value) < first
+        (p, _), losses = jax.lax.scan(update, (p, optimizer.init(p)), None, length=steps)
+        return losses, jnp.mean(jnp.argmax(predict(p), -1) == targets)
+
+    losses, accuracy = train(params)
+    assert float(accuracy) >= 0.9, (float(losses[0]), float(losses[-1]), float(accuracy))
+    assert float(losses[-1]) < 0.5 * float(losses[0])

@@ -15,7 +15,7 @@ import numpy as np
 
 from phinav_jax.data.dataset import SplitData
 from phinav_jax.evaluation import metrics
-from phinav_jax.sim.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, NavEnv, State
+from phinav_jax.sim.env import FORWARD, STOP, NavEnv, State
 
 Policy = Callable[[State, jax.Array], jax.Array]
 
@@ -98,9 +98,6 @@ def evaluate(env: NavEnv, split: SplitData, policy: Policy, batch_size: int = 64
     return metrics.aggregate(per), per, run
 
 
-__all__ = ["FORWARD", "STOP", "TURN_LEFT", "TURN_RIGHT", "evaluate", "expert_policy",
-           "forward_only_policy", "random_policy", "run_split", "split_metrics",
-           "train_action_stats"]
 
 
 def evaluate_policy(env: NavEnv, split: SplitData, eval_fn, params, batch_size: int = 32,

@@ -53,9 +53,15 @@ class CMAConfig:
     def tiny(cls, vocab_size: int = 50) -> CMAConfig:
         """A preset small enough for CPU tests."""
         return cls(
-            vocab_size=vocab_size, embed_dim=16, instruction_hidden=16,
-            rgb_channels=(8, 16, 16), depth_channels=(4, 8, 8), rgb_dim=32, depth_dim=16,
-            action_embed_dim=8, hidden_size=32,
+            vocab_size=vocab_size,
+            embed_dim=16,
+            instruction_hidden=16,
+            rgb_channels=(8, 16, 16),
+            depth_channels=(4, 8, 8),
+            rgb_dim=32,
+            depth_dim=16,
+            action_embed_dim=8,
+            hidden_size=32,
         )
 
 
@@ -79,7 +85,9 @@ class Instruction:
 # MODULES
 
 
-def _conv_kernel_init(key: jax.Array, shape: tuple[int, ...], dtype: Any = jnp.float32) -> jax.Array:
+def _conv_kernel_init(
+    key: jax.Array, shape: tuple[int, ...], dtype: Any = jnp.float32
+) -> jax.Array:
     """flax's default `lecun_normal`, drawn as a 2-D [k*k*C_in, C_out] matrix and reshaped.
 
     The same values as drawing the 4-D kernel directly; XLA on CPU compiles this several times
@@ -156,7 +164,11 @@ class CMA(nn.Module):
 
     def setup(self) -> None:
         c = self.config
-        self.embedding = nn.Embed(c.vocab_size, c.embed_dim)
+        # N(0, 1) as torch's nn.Embedding (VLN-CE without GloVe); flax's default std of
+        # 1/sqrt(embed_dim) leaves the text features too alike to learn from quickly.
+        self.embedding = nn.Embed(
+            c.vocab_size, c.embed_dim, embedding_init=nn.initializers.normal(1.0)
+        )
         self.instruction_lstm = nn.Bidirectional(
             nn.RNN(nn.OptimizedLSTMCell(c.instruction_hidden)),
             nn.RNN(nn.OptimizedLSTMCell(c.instruction_hidden), reverse=True, keep_order=True),
@@ -189,8 +201,8 @@ class CMA(nn.Module):
         depth = jnp.clip(obs["depth"] / MAX_DEPTH, 0.0, 1.0)[..., None]  # [H, W, 1]
         rgb_map = self.rgb_cnn(rgb)  # [h', w', C_rgb]
         depth_map = self.depth_cnn(depth)  # [h', w', C_depth]
-        rgb_cells = 0.0 * rgb_map.reshape(-1, rgb_map.shape[-1])
-        depth_cells = 0.0 * depth_map.reshape(-1, depth_map.shape[-1])
+        rgb_cells = rgb_map.reshape(-1, rgb_map.shape[-1])  # [N, C_rgb]
+        depth_cells = depth_map.reshape(-1, depth_map.shape[-1])  # [N, C_depth]
         prev_action = self.prev_action_embedding(carry.prev_action)  # [action_embed_dim]
 
         # STATE ENCODER (GRU 1)
@@ -259,7 +271,8 @@ def reset_carry(carry: Carry, done: jax.Array) -> Carry:
     Returns:
       The carry with zero GRU states and prev_action = START_ACTION where `done`.
     """
-    keep = 1.0 - jnp.asarray(done, jnp.float32)[..., None]  # [..., 1]
+    done = jnp.asarray(done, bool)
+    keep = 1.0 - done[..., None].astype(jnp.float32)  # [..., 1]
     return carry.replace(
         h1=carry.h1 * keep,
         h2=carry.h2 * keep,

@@ -22,7 +22,7 @@ from flax import struct
 from mujoco import mjx
 
 from phinav_jax.scenes.mjcf import AGENT_BODY, CameraConfig, GeomBudget, to_mjcf
-from phinav_jax.sim import geodesic, render
+from phinav_jax.sim import geodesic, house_caster, render
 
 STOP, FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
 NUM_ACTIONS = 4
@@ -37,7 +37,7 @@ class EnvConfig:
     views: str = "mono"  # "mono": the front camera; "pano": 4 views at 0/90/180/270 deg
     render: bool = True  # False: poses only (dataset building, expert rollouts)
     semantic: bool = True  # also return per-pixel semantic class and object instance
-    caster: str = "fast"  # "fast" (dense ray x primitive) or "mjx" (mujoco.mjx.ray)
+    caster: str = "house"  # "fast" (dense ray x primitive), "house" (level camera) or "mjx"
     max_steps: int = 500
     forward_step: float = 0.25
     turn_deg: float = 15.0
@@ -49,8 +49,9 @@ class EnvConfig:
     def __post_init__(self):
         if self.views not in ("mono", "pano"):
             raise ValueError(f"EnvConfig.views must be 'mono' or 'pano', got {self.views!r}")
-        if self.caster not in ("fast", "mjx"):
-            raise ValueError(f"EnvConfig.caster must be 'fast' or 'mjx', got {self.caster!r}")
+        if self.caster not in ("fast", "house", "mjx"):
+            raise ValueError(f"EnvConfig.caster must be 'fast', 'house' or 'mjx', got "
+                             f"{self.caster!r}")
 
     @property
     def num_views(self) -> int:
@@ -276,6 +277,11 @@ class NavEnv:
                 dist, geom = render.cast_fast(origin, dirs, data.geom_xpos[: self.budget.total],
                                               data.geom_xmat[: self.budget.total],
                                               m.geom_size[: self.budget.total], self.budget.counts())
+            elif self.config.caster == "house":
+                g, cam = self.budget.total, self.config.camera
+                dist, geom = house_caster.cast_house(
+                    origin, dirs, (cam.height, cam.width), data.geom_xpos[:g], data.geom_xmat[:g],
+                    m.geom_size[:g], self.budget.counts(), *house_caster.masks(scene.geom_semantic))
             else:
                 dist, geom = render.cast_mjx(m, data, origin, dirs, self.agent_body)
                 geom = jnp.where(geom >= self.budget.total, -1, geom)

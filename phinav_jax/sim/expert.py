@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from phinav_jax.sim.env import Episode, NavEnv, State
+from phinav_jax.sim.env import Episode, NavEnv
 
 
 @functools.partial(jax.jit, static_argnums=(0,))

@@ -1,5 +1,40 @@
-"""`house`: an exact ray caster for a level camera in the generated houses, several times faster
-than `render.cast_fast` on CPU (the method and why it is exact: `cast_house`'s notes below).
+"""`house`: an exact ray caster for a level camera in the generated houses, with the contract of
+`render.cast_fast` and much less work per ray.
+
+Why it can be exact. Two preconditions, which the env and the generator always meet (and
+tests/test_house_caster.py checks):
+1. The camera is level (the agent only yaws), so all rays of image column j lie in one vertical
+   plane with horizontal unit direction u_j: pixel (i, j)'s direction is d = (h_ij u_j, dz_ij),
+   h_ij = |d_xy| > 0. Going t along the ray goes s = h_ij t horizontally, at height
+   z(s) = o_z + s / w_ij with w_ij = h_ij / dz_ij.
+2. Geoms are turned about z only, boxes and ellipsoids by multiples of 90 degrees (walls, floors
+   and every landmark part are): a box is then axis-aligned in the world with half-extents
+   |R| size, an ellipsoid has world-aligned semi-axes, a capsule stands upright.
+
+The method. Each ray-geom test splits into a part that depends on the column only (W x G work,
+done once) and a few flops per pixel; the tests are `cast_fast`'s, rearranged, not approximated.
+- Boxes (floors, furniture): the x and y slabs of the slab test are the column's 2-D slab test
+  [sn_j, sf_j]; only the z slab, (z_lo - o_z, z_hi - o_z) * w_ij in units of s, is per pixel.
+- Walls: all walls span one z range [z_lo, z_hi] holding the camera height, so along any ray the
+  heights inside it are s in [0, s_top_ij] (s_top = max((z_lo - o_z) w, (z_hi - o_z) w)). For a
+  wall whose footprint the camera is outside of, the z slab is entered at s < 0, so it can never
+  decide the entry: no ray enters such a wall from above or below, the entry is the 2-D one, sn_j,
+  and the wall is hit iff sn_j <= s_top_ij. Hence the first wall a ray hits, if any, is the
+  column's nearest wall in 2-D (any farther wall is farther than s_top too): one argmin per column
+  and one compare per pixel, instead of a slab test per pixel and wall. The wall set is the
+  caller's `wall_mask` minus any box that breaks this (another z range, camera inside or within
+  1 um of the footprint); those go to the general box test, so any mask gives the same image.
+- Spheres and capsule caps: `cast_fast`'s quadratic per pixel, with the discriminant taken from
+  the ray's distance to the centre (no cancellation on grazing rays, so closer to MuJoCo's float64
+  than `cast_fast`). Capsule sides: an upright cylinder is a circle in the column's plane, so its
+  entry s_j is per column and only |z(s_j) - c_z| <= half-length is per pixel.
+- Ellipsoids: in coordinates scaled by the semi-axes e the direction is (h u_j / e_xy, dz / e_z),
+  u_j / e_xy per column.
+The general boxes and the used quadric slots are swept in chunks inside a `while_loop` that keeps
+a running nearest hit per pixel (no [G, H, W] array is formed), over a per-scene order that puts
+them first and stops after the last one, so walls and parked slots (`used_mask` False: at z = -50,
+below the floors) cost nothing per pixel. Sweeping a slot that could have been skipped is
+harmless (its test is exact); ties go to the lower slot, as `cast_fast`'s argmin.
 """
 
 from __future__ import annotations
@@ -12,41 +47,6 @@ from phinav_jax.scenes import catalogue as cat
 from phinav_jax.sim.render import FAR
 
 _EPS_T = 1e-6  # smallest accepted ray distance, as `render._first_hit`
-
-# METHOD
-#
-# Preconditions (the env and the generator always meet them; the tests check them):
-# 1. The camera is level (the agent only yaws): all rays of image column j lie in one vertical
-#    plane with horizontal unit direction u_j, and pixel (i, j)'s unit direction is
-#    d = (h_ij u_j, dz_ij) with h_ij = |d_xy| > 0. Going t along the ray goes s = h_ij t
-#    horizontally, at height z(s) = o_z + s dz_ij / h_ij.
-# 2. Geoms are turned about z only, boxes and ellipsoids by multiples of 90 degrees (walls,
-#    floors and every landmark part of the generator are): a box is then an axis-aligned box in
-#    the world with half-extents |R| size, an ellipsoid has world-aligned semi-axes, a capsule
-#    stands upright.
-#
-# Each ray-geom test then splits into a part that depends on the column only (W x G work, once)
-# and a few flops per pixel, with the same arithmetic as `render.cast_fast` rearranged:
-# - Boxes: the x and y slabs of the slab test are the column's 2-D slab test [sn_j, sf_j]; only
-#   the z slab, (z_lo - o_z, z_hi - o_z) * h / dz in units of s, is per pixel.
-# - Walls share one z range [z_lo, z_hi] that holds the camera, so along a ray the heights
-#   inside it are s in [0, s_top_ij], s_top = max((z_lo - o_z) w, (z_hi - o_z) w), w = h / dz.
-#   A wall whose footprint the camera is outside of is hit iff its 2-D entry sn_j <= s_top_ij
-#   (the z slab can never be the later entry, i.e. no ray enters such a box from above or
-#   below), so among them only the column's nearest wall in 2-D can be a ray's first wall hit:
-#   one argmin per column, one compare per pixel. Boxes that break any of this (other heights,
-#   camera inside) are simply left to the general box test, so the split is exact whatever the
-#   masks say.
-# - Spheres: (o - c).d = h P_j + dz (o - c)_z with P_j = (o - c)_xy . u_j per column.
-# - Ellipsoids: scaled by the semi-axes e, a = h^2 |u_j / e_xy|^2 + dz^2 / e_z^2 and
-#   b = h (o - c)_xy / e_xy . u_j / e_xy + dz (o - c)_z / e_z^2: per-column dots, per-pixel FMAs.
-# - Capsules: the side of an upright capsule is a 2-D circle: its entry s_j is per column, only
-#   |z(s_j) - c_z| <= half-length is per pixel; the caps are spheres.
-# The general boxes (floors, furniture, any wall left over) and the used quadric slots are then
-# swept in chunks inside a `while_loop` keeping a running nearest hit per pixel (no [G, H, W]
-# array is ever formed), over a per-scene order that puts them first, so parked slots and walls
-# cost nothing per pixel. Sweeping a slot that could have been skipped is harmless (its test is
-# exact), ties go to the lower slot as in `cast_fast`'s argmin.
 
 
 def masks(geom_semantic: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -126,8 +126,10 @@ def cast_house(
     """
     height, width = image_shape
     d = dirs.reshape(height, width, 3)
-    h = jnp.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)  # [H, W] horizontal speed, > 0 when level
-    dz = d[..., 2]
+    dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]  # [H, W] each
+    h = jnp.sqrt(dx * dx + dy * dy)  # horizontal speed, > 0 when level
+    aa = dx * dx + dy * dy + dz * dz  # [H, W] |d|^2, 1 up to rounding (kept as `cast_fast`)
+    inv_aa = 1.0 / aa
     u = d[0, :, :2] / h[0, :, None]  # [W, 2] each column's horizontal unit direction
     w = h / _safe(dz)  # [H, W] horizontal distance per metre of height
     eps_s = _EPS_T * h
@@ -141,22 +143,23 @@ def cast_house(
         sl = slots[0]
         c, e = geom_xpos[sl], _world_extent(geom_xmat[sl], geom_size[sl])
         inv = 1.0 / _safe(u)  # [W, 2]
-        lo = (c[:, None, :2] - e[:, None, :2] - origin[:2]) * inv  # [B, W, 2]
+        lo = (c[:, None, :2] - e[:, None, :2] - origin[:2]) * inv  # [nb, W, 2]
         hi = (c[:, None, :2] + e[:, None, :2] - origin[:2]) * inv
-        sn = jnp.max(jnp.minimum(lo, hi), -1)  # [B, W]
+        sn = jnp.max(jnp.minimum(lo, hi), -1)  # [nb, W]
         sf = jnp.min(jnp.maximum(lo, hi), -1)
-        zl = c[:, 2] - e[:, 2] - origin[2]  # [B]
+        zl = c[:, 2] - e[:, 2] - origin[2]  # [nb]
         zh = c[:, 2] + e[:, 2] - origin[2]
 
         # Walls: the column's nearest wall, kept where the ray is still below its top.
         ref = jnp.argmax(wall_mask[sl])
-        outside = jnp.any(jnp.abs(origin[:2] - c[:, :2]) > e[:, :2], -1)
+        # Outside by > 1 um in x or y: every entry is at s > 1 um >= the per-pixel s threshold.
+        outside = jnp.any(jnp.abs(origin[:2] - c[:, :2]) - e[:, :2] > _EPS_T, -1)
         wall = (wall_mask[sl] & used_mask[sl] & outside & (zl == zl[ref]) & (zh == zh[ref])
                 & (zl[ref] < 0) & (zh[ref] > 0))
-        cand = jnp.where(wall[:, None] & (sf >= sn) & (sn > 0), sn, FAR)  # [B, W]
+        cand = jnp.where(wall[:, None] & (sf >= sn) & (sn > 0), sn, FAR)  # [nb, W]
         s_wall, g_wall = jnp.min(cand, 0), jnp.argmin(cand, 0).astype(jnp.int32)
         s_top = jnp.maximum(zl[ref] * w, zh[ref] * w)  # [H, W]
-        wall_hit = (s_wall <= s_top) & (s_wall > eps_s)
+        wall_hit = (s_wall < FAR) & (s_wall <= s_top)
 
         def box_s(sn_g, sf_g, zl_g, zh_g):
             z0, z1 = zl_g * w, zh_g * w
@@ -171,37 +174,40 @@ def cast_house(
         bs, bg = jnp.where(take, s_wall, bs), jnp.where(take, g_wall, bg)
         best = (jnp.where(bs < FAR, bs / h, FAR), bg)
 
-    # SPHERES, CAPSULES, ELLIPSOIDS: per-column dot products, a few FMAs per pixel.
-    def sphere_t(p, rz, cc):
-        b = h * p + dz * rz  # (o - c) . d
-        disc = b * b - cc
+    # SPHERES, CAPSULES, ELLIPSOIDS
+    def roots(rx, ry, rz, r2):
+        """Both roots of |rel + t d| = r, with the discriminant from the distance of the ray to
+        the centre (no cancellation on grazing rays)."""
+        b = (dx * rx + dy * ry + dz * rz) * inv_aa  # the ray's closest approach at t = -b
+        qx, qy, qz = rx - b * dx, ry - b * dy, rz - b * dz
+        disc = (r2 - (qx * qx + qy * qy + qz * qz)) * inv_aa
+        sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+        return -b - sq, -b + sq, disc >= 0
+
+    def sphere_t(rx, ry, rz, r2):
+        t0, t1, real = roots(rx, ry, rz, r2)
+        t = jnp.where(t0 > _EPS_T, t0, t1)
+        return jnp.where(real & (t > _EPS_T), t, FAR)
+
+    def capsule_t(s_side, rx, ry, rz, half, r2):
+        t_side = s_side / h
+        ok = (jnp.abs(rz + t_side * dz) <= half) & (t_side > _EPS_T)
+        t = jnp.where(ok, t_side, FAR)
+        for cap_z in (rz - half, rz + half):  # the caps: spheres at z = +-half
+            t0, _, real = roots(rx, ry, cap_z, r2)
+            t = jnp.minimum(t, jnp.where(real & (t0 > _EPS_T), t0, FAR))
+        return t
+
+    def ellipsoid_t(ux, uy, inv_ez, ox, oy, oz):  # in coordinates scaled by the semi-axes
+        sx, sy, sz = h * ux, h * uy, dz * inv_ez
+        inv_a = 1.0 / (sx * sx + sy * sy + sz * sz)
+        b = (ox * sx + oy * sy + oz * sz) * inv_a
+        qx, qy, qz = ox - b * sx, oy - b * sy, oz - b * sz
+        disc = (1.0 - (qx * qx + qy * qy + qz * qz)) * inv_a
         sq = jnp.sqrt(jnp.maximum(disc, 0.0))
         t0, t1 = -b - sq, -b + sq
         t = jnp.where(t0 > _EPS_T, t0, t1)
         return jnp.where((disc >= 0) & (t > _EPS_T), t, FAR)
-
-    def capsule_t(s_side, rz, half, p_top, rz_top, cc_top, p_bot, rz_bot, cc_bot):
-        t_side = s_side / h
-        ok = (jnp.abs(rz + t_side * dz) <= half) & (t_side > _EPS_T)
-        t = jnp.where(ok, t_side, FAR)
-        for p, rz_cap, cc in ((p_top, rz_top, cc_top), (p_bot, rz_bot, cc_bot)):
-            b = h * p + dz * rz_cap
-            dd = b * b - cc
-            ts = -b - jnp.sqrt(jnp.maximum(dd, 0.0))
-            t = jnp.minimum(t, jnp.where((dd >= 0) & (ts > _EPS_T), ts, FAR))
-        return t
-
-    def ellipsoid_t(a_col, b_col, cz, bz, cc):
-        a = (h * h) * a_col + (dz * dz) * cz
-        b = h * b_col + dz * bz
-        disc = b * b - a * cc
-        sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-        t0, t1 = (-b - sq) / a, (-b + sq) / a
-        t = jnp.where(t0 > _EPS_T, t0, t1)
-        return jnp.where((disc >= 0) & (t > _EPS_T), t, FAR)
-
-    def column_dot(rel):  # [n, 3] -> [n, W]: rel_xy . u_j
-        return rel[:, None, 0] * u[:, 0] + rel[:, None, 1] * u[:, 1]
 
     for k in (1, 2, 3):
         if counts[k] == 0:
@@ -210,25 +216,20 @@ def cast_house(
         rel = origin - geom_xpos[sl]  # [n, 3]
         size = geom_size[sl]
         if k == 1:
-            fn, args = sphere_t, (column_dot(rel), rel[:, 2], jnp.sum(rel * rel, -1) - size[:, 0] ** 2)
+            fn, args = sphere_t, (rel[:, 0], rel[:, 1], rel[:, 2], size[:, 0] ** 2)
         elif k == 2:
-            r, half = size[:, 0], size[:, 1]
-            p = column_dot(rel)
-            disc = p * p - (rel[:, None, 0] ** 2 + rel[:, None, 1] ** 2 - r[:, None] ** 2)
+            r2, half = size[:, 0] ** 2, size[:, 1]
+            p = rel[:, None, 0] * u[:, 0] + rel[:, None, 1] * u[:, 1]  # [n, W]
+            qx, qy = rel[:, None, 0] - p * u[:, 0], rel[:, None, 1] - p * u[:, 1]
+            disc = r2[:, None] - (qx * qx + qy * qy)  # the side: a circle in the column's plane
             s_side = jnp.where(disc >= 0, -p - jnp.sqrt(jnp.maximum(disc, 0.0)), -FAR)
-            caps = []
-            for sign in (1.0, -1.0):
-                cap = rel - jnp.stack([jnp.zeros_like(half), jnp.zeros_like(half), sign * half], -1)
-                caps += [column_dot(cap), cap[:, 2], jnp.sum(cap * cap, -1) - r**2]
-            fn, args = capsule_t, (s_side, rel[:, 2], half, *caps)
+            fn, args = capsule_t, (s_side, rel[:, 0], rel[:, 1], rel[:, 2], half, r2)
         else:
             e = _world_extent(geom_xmat[sl], size)
             os_ = rel / e
             ue = u / e[:, None, :2]  # [n, W, 2]
-            a_col = jnp.sum(ue * ue, -1)
-            b_col = os_[:, None, 0] * ue[..., 0] + os_[:, None, 1] * ue[..., 1]
-            fn, args = ellipsoid_t, (a_col, b_col, 1.0 / e[:, 2] ** 2, os_[:, 2] / e[:, 2],
-                                     jnp.sum(os_ * os_, -1) - 1.0)
+            fn, args = ellipsoid_t, (ue[..., 0], ue[..., 1], 1.0 / e[:, 2], os_[:, 0],
+                                     os_[:, 1], os_[:, 2])
         order, n_active = _first(used_mask[sl])
         best = _sweep(fn, args, order, n_active, starts[k], chunk, best)
 

@@ -1,0 +1,484 @@
+"""Training on the tiny dataset: expert mixing, buffer re-rendering, the losses, learning on a fixed
+batch, compiling once, resuming a killed DAgger run, scheduled sampling, NaN stops, greedy eval.
+
+One dataset, one env and one set of compiled rollout/update functions serve the whole module
+(each compile costs 15-30 s on a CPU); every Trainer built here is handed those functions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from phinav_jax.data.builder import build_dataset
+from phinav_jax.data.dataset import SplitData, load_split
+from phinav_jax.data.presets import get_preset
+from phinav_jax.evaluation.rollouts import episode_records, evaluate_policy
+from phinav_jax.policy import cma
+from phinav_jax.scenes.mjcf import CameraConfig
+from phinav_jax.sim.env import STOP, EnvConfig
+from phinav_jax.training import losses
+from phinav_jax.training.buffer import KIND_EXPERT, KIND_HINDSIGHT, Buffer
+from phinav_jax.training.rollout import PolicyFns, make_greedy_eval, make_rollout
+from phinav_jax.training.trainer import NaNLoss, Trainer, TrainerConfig
+from phinav_jax.training.update import (LossConfig, init_train_state, make_update, render_batch,
+                                        replay)
+
+ENV_CONFIG = EnvConfig(camera=CameraConfig(width=16, height=16), semantic=False, max_steps=100)
+# The DAgger run of the resume test; every trainer here shares its compiled shapes.
+BASE = TrainerConfig(iterations=2, epochs=2, update_size=6, batch_size=3, rollout_steps=40,
+                     collect_batch=6, sample_policy=False, lr=3e-3, log_every=1)
+# Fields that change what the shared rollout/update compute; a trainer must keep them.
+COMPILED_FIELDS = ("rollout_steps", "collect_batch", "batch_size", "sample_policy", "lr",
+                   "inflection_coef", "progress_weight", "render_chunk")
+EPISODES = np.arange(0, 18, 3)  # six train episodes on six different paths
+
+
+class Killed(Exception):
+    """Raised from a `progress` callback to kill a run mid-epoch."""
+
+
+@dataclasses.dataclass
+class TraceCount:
+    n: int = 0
+
+
+def counting(policy: PolicyFns, count: TraceCount) -> PolicyFns:
+    """The same policy, counting the traces of `encode`: a rollout or an update calls it once
+    per trace (under `vmap`), so this counts the traces of the function built around it."""
+
+    def encode(params, tokens):
+        count.n += 1
+        return policy.encode(params, tokens)
+
+    return dataclasses.replace(policy, encode=encode)
+
+
+def host(tree):
+    """A numpy copy (np.asarray of a CPU array may alias a buffer that a donation reuses)."""
+    def copy(x):
+        return x if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else np.array(x, copy=True)
+
+    return jax.tree.map(copy, tree)
+
+
+@dataclasses.dataclass
+class Kit:
+    root: Path
+    train: SplitData
+    val: SplitData  # val_unseen
+    policy_cfg: cma.CMAConfig
+    shared: Trainer  # never run; owns the env, the policy and the optimizer
+    rollout: object  # make_rollout over the shared env: greedy, BASE.rollout_steps
+    update: object  # make_update over the shared env and optimizer
+    rollout_traces: TraceCount
+    update_traces: TraceCount
+    params: dict  # initial parameters of BASE.seed
+
+    @property
+    def env(self):
+        return self.shared.env
+
+    def trainer(self, name: str, log=None, **changes) -> Trainer:
+        """A Trainer in `root/name` that runs the shared compiled functions."""
+        cfg = dataclasses.replace(BASE, **changes)
+        assert all(getattr(cfg, f) == getattr(BASE, f) for f in COMPILED_FIELDS)
+        tr = Trainer(cfg, self.policy_cfg, ENV_CONFIG, self.train, self.root / name,
+                     log=log or (lambda s: None))
+        tr.rollout, tr.update = self.rollout, self.update
+        return tr
+
+    def buffer_of(self, idx: np.ndarray, traj, kind: int = KIND_EXPERT) -> Buffer:
+        buf = Buffer.empty(len(idx), BASE.rollout_steps, self.train.instruction_tokens.shape[1])
+        buf.add(idx, self.train.instruction_tokens[idx], traj, kind=kind)
+        return buf
+
+
+def init_once(init):
+    """`cma.init` with its result kept: it re-jits (and compiles, ~15 s here) at every call, and
+    `Trainer.initial` calls it at every run and every restore. Hands out copies, since an update
+    donates the parameters it is given."""
+    memo = {}
+
+    def cached(config, key, obs_shape=(64, 64)):
+        k = (config, np.asarray(jax.random.key_data(key)).tobytes(), tuple(obs_shape))
+        if k not in memo:
+            memo[k] = init(config, key, obs_shape)
+        return jax.tree.map(jnp.array, memo[k])
+
+    return cached
+
+
+@pytest.fixture(scope="module")
+def kit(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cma, "init", init_once(cma.init))
+        yield make_kit(tmp_path_factory.mktemp("training"))
+
+
+def make_kit(root: Path) -> Kit:
+    build_dataset(get_preset("tiny"), root / "data", seed=0, log=lambda s: None)
+    train = load_split(root / "data", "train")
+    val = load_split(root / "data", "val_unseen")
+    policy_cfg = cma.CMAConfig.tiny(vocab_size=len(train.vocab))
+    shared = Trainer(BASE, policy_cfg, ENV_CONFIG, train, root / "shared", log=lambda s: None)
+    rollout_traces, update_traces = TraceCount(), TraceCount()
+    # The trainer's own rollout and update, rebuilt around a trace-counting policy.
+    rollout = make_rollout(shared.env, counting(shared.policy, rollout_traces), BASE.rollout_steps,
+                           greedy=not BASE.sample_policy)
+    update = make_update(shared.env, counting(shared.policy, update_traces), shared.optimizer,
+                         LossConfig(BASE.inflection_coef, BASE.progress_weight, BASE.render_chunk))
+    return Kit(root=root, train=train, val=val, policy_cfg=policy_cfg, shared=shared,
+               rollout=rollout, update=update, rollout_traces=rollout_traces,
+               update_traces=update_traces, params=shared.initial()[0].params)
+
+
+@pytest.fixture(scope="module")
+def learned(kit, rollouts_expert):
+    """30 updates on one fixed batch of three expert trajectories: (losses, final params)."""
+    traj, _ = rollouts_expert
+    batch = kit.shared.device_batch(kit.buffer_of(EPISODES, traj).take(np.array([0, 2, 4])))
+    state = init_train_state(jax.tree.map(jnp.array, kit.params), kit.shared.optimizer)
+    history = []
+    for _ in range(30):
+        state, m = kit.update(state, batch)
+        history.append(float(m["loss"]))
+    assert int(state.step) == 30
+    return history, host(state.params)
+
+
+@pytest.fixture(scope="module")
+def rollouts_expert(kit):
+    """Numpy (Trajectory, final State) of EPISODES with beta = 1 and the initial parameters."""
+    eps, tokens = kit.train.episode_batch(EPISODES), kit.train.instruction_tokens[EPISODES]
+    return host(kit.rollout(kit.params, eps, tokens, 1.0, jax.random.key(1)))
+
+
+@pytest.fixture(scope="module")
+def rollouts(kit, rollouts_expert, learned):
+    """Also with beta = 0 (greedy) and the learned parameters: unlike the initial policy (which
+    stops at once or goes one way), its argmax changes with the state and the previous action."""
+    eps, tokens = kit.train.episode_batch(EPISODES), kit.train.instruction_tokens[EPISODES]
+    own = kit.rollout(learned[1], eps, tokens, 0.0, jax.random.key(2))
+    return {"expert": rollouts_expert, "policy": host(own)}
+
+
+@pytest.fixture(scope="module")
+def probe(kit):
+    """jit `(params, Batch) -> dict`: the env stepped from reset with the batch's actions (the
+    poses and observations it shows before each action), `render_batch` of the batch's poses,
+    and the teacher-forced `replay` logits on those re-rendered frames."""
+    env, policy = kit.env, kit.shared.policy
+
+    def through_env(ep, actions):
+        def body(st, a):
+            return env.step(st, a), (st.data.qpos, st.obs)
+
+        _, out = jax.lax.scan(body, env.reset(jax.random.key(0), ep), actions)
+        return out
+
+    @jax.jit
+    def run(params, batch):
+        pose, seen = jax.vmap(through_env)(batch.episodes, batch.action)
+        rendered = render_batch(env, batch, BASE.render_chunk)
+        logits, _ = jax.vmap(lambda o, t, a: replay(policy, params, o, t, a))(
+            rendered, batch.tokens, batch.action)
+        return dict(pose=pose, seen=seen, rendered=rendered, logits=logits)
+
+    return lambda params, batch: host(run(params, batch))
+
+
+@pytest.fixture(scope="module")
+def dagger(kit):
+    """The BASE DAgger run uninterrupted, and killed at iteration 1, epoch 0, batch 1 then
+    resumed by a new Trainer on the same workdir."""
+    full = kit.trainer("full")
+    full_state = host(full.run())
+    killed = kit.trainer("killed")
+
+    def kill(it, epoch, b):
+        if (it, epoch, b) == (1, 0, 1):
+            raise Killed
+
+    with pytest.raises(Killed):
+        killed.run(progress=kill)
+    killed_at = killed.ckpt.latest_step()
+    killed.ckpt.close()
+    log, calls = [], []
+    resumed = kit.trainer("killed", log=log.append)
+    resumed_state = host(resumed.run(progress=lambda *a: calls.append(a)))
+    return dict(full=full_state, resumed=resumed_state, killed_at=killed_at, log=log,
+                resumed_calls=calls)
+
+
+@pytest.fixture(scope="module")
+def probed(kit, rollouts, learned, probe):
+    """`probe` of each rollout's trajectories after a trip through the buffer."""
+    out = {}
+    for name, (traj, _) in rollouts.items():
+        buffer = kit.buffer_of(EPISODES, traj)
+        params = learned[1] if name == "policy" else kit.params
+        out[name] = probe(params, kit.shared.device_batch(buffer.take(np.arange(len(EPISODES)))))
+    return out
+
+
+def read_metrics(workdir: Path) -> list[dict]:
+    return [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+
+
+def valid_lengths(mask: np.ndarray) -> np.ndarray:
+    """Per row, the number of valid steps, after checking they form a prefix."""
+    n = mask.sum(-1)
+    np.testing.assert_array_equal(mask, np.arange(mask.shape[-1]) < n[..., None])
+    return n
+
+
+# 1. BETA MIXING
+
+
+def test_beta_one_executes_the_expert_to_the_goal(kit, rollouts):
+    traj, final = rollouts["expert"]
+    n = valid_lengths(traj.mask)
+    np.testing.assert_array_equal(traj.action[traj.mask], traj.expert_action[traj.mask])
+    assert (traj.action[np.arange(len(n)), n - 1] == STOP).all() and final.stop_called.all()
+    reached = final.geodesic_to_goal[np.arange(len(n)), final.path_len - 1]
+    assert (reached <= kit.env.config.expert_stop_distance + 1e-6).all(), reached
+    for i, e in enumerate(EPISODES):  # the dataset's ground truth is the same expert's path
+        gt = kit.train.gt[str(kit.train.episodes[e]["episode_id"])]
+        np.testing.assert_array_equal(traj.action[i, : n[i]], gt["actions"])
+        np.testing.assert_allclose(traj.pose[i, : n[i], :2],
+                                   np.asarray(gt["locations"])[: n[i], :2], atol=2e-4)
+
+
+def test_beta_zero_greedy_executes_the_policy_argmax(rollouts, probed):
+    """The teacher-forced replay on re-rendered frames picks the executed action at every valid
+    step, so rollout and replay see the same observations and carries."""
+    traj, _ = rollouts["policy"]
+    m = traj.mask
+    assert (traj.action[m] != traj.expert_action[m]).any()  # not the expert's path
+    assert m.sum() > 100 and (np.bincount(traj.action[m], minlength=4)[1:] > 10).all()
+    assert (np.diff(traj.action, axis=-1)[m[:, 1:]] != 0).sum() > 30  # the argmax moves a lot
+    np.testing.assert_array_equal(probed["policy"]["logits"].argmax(-1)[m], traj.action[m])
+
+
+# 2. BUFFER RE-RENDERING
+
+
+@pytest.mark.parametrize("name", ["expert", "policy"])
+def test_buffer_rerenders_what_the_env_showed(rollouts, probed, name):
+    traj, _ = rollouts[name]
+    out, m = probed[name], traj.mask
+    np.testing.assert_array_equal(out["pose"][m], traj.pose[m])  # the env retraced the path
+    seen, rendered = out["seen"], out["rendered"]
+    assert set(seen) == set(rendered) == {"rgb", "depth"}
+    assert rendered["rgb"].shape == m.shape + (16, 16, 3) and rendered["rgb"].dtype == np.uint8
+    np.testing.assert_array_equal(rendered["rgb"][m], seen["rgb"][m])
+    depth, seen_depth = rendered["depth"][m], seen["depth"][m]
+    # Float32 only: XLA compiles the caster inside render_batch's map differently from the env's
+    # step, and near-horizon floor rays amplify the last bits (measured: <0.05% of pixels off by
+    # more than 1e-5 m, at most 3.4e-5 relative).
+    assert np.mean(np.abs(depth - seen_depth) > 1e-5) < 1e-3
+    np.testing.assert_allclose(depth, seen_depth, rtol=1e-4, atol=1e-5)
+    longest = m.sum(-1).argmax()
+    assert np.abs(np.diff(seen["depth"][longest, m[longest]], axis=0)).max() > 0.01  # they move
+
+
+# 3. LOSSES
+
+
+def test_inflection_weights_on_a_hand_example():
+    a = jnp.array([1, 1, 2, 2, 2, 0])
+    np.testing.assert_allclose(losses.inflection_weights(a, jnp.ones(6, bool)),
+                               [3.2, 1, 3.2, 1, 1, 3.2])
+    mask = jnp.array([1, 1, 1, 1, 0, 0], bool)
+    np.testing.assert_allclose(losses.inflection_weights(a, mask), [3.2, 1, 3.2, 1, 0, 0])
+    both = losses.inflection_weights(jnp.stack([a, a[::-1]]), jnp.ones((2, 6), bool), coef=2.0)
+    np.testing.assert_allclose(both, [[2, 1, 2, 1, 1, 2], [2, 2, 1, 1, 2, 1]])
+
+
+def numpy_loss(logits, targets, mask, coef=3.2):
+    """Per-episode inflection-weighted cross-entropy, normalised by the episode's weight."""
+    out = []
+    for lg, tg, m in zip(np.asarray(logits, np.float64), np.asarray(targets), np.asarray(mask)):
+        w = np.array([coef if t == 0 or tg[t] != tg[t - 1] else 1.0 for t in range(len(tg))]) * m
+        logp = lg - lg.max(-1, keepdims=True)
+        logp = logp - np.log(np.exp(logp).sum(-1, keepdims=True))
+        ce = -logp[np.arange(len(tg)), tg]
+        out.append((w * ce).sum() / w.sum() if w.sum() > 0 else 0.0)
+    return np.array(out)
+
+
+def test_expert_and_hindsight_losses_match_numpy():
+    rng = np.random.default_rng(0)
+    logits = rng.normal(size=(3, 7, 4)).astype(np.float32) * 2
+    expert = rng.integers(0, 4, size=(3, 7))
+    executed = rng.integers(0, 4, size=(3, 7))
+    mask = np.arange(7) < np.array([7, 4, 0])[:, None]  # the last episode has no valid step
+    e = losses.expert_loss(jnp.asarray(logits), jnp.asarray(expert), jnp.asarray(mask))
+    h = losses.hindsight_loss(jnp.asarray(logits), jnp.asarray(executed), jnp.asarray(mask))
+    np.testing.assert_allclose(e, numpy_loss(logits, expert, mask), rtol=1e-5)
+    np.testing.assert_allclose(h, numpy_loss(logits, executed, mask), rtol=1e-5)
+    assert e[2] == 0.0 and not np.allclose(e, h)
+    uniform = losses.expert_loss(jnp.zeros((1, 7, 4)), jnp.asarray(expert[:1]), jnp.asarray(mask[:1]))
+    np.testing.assert_allclose(uniform, [math.log(4)], rtol=1e-6)
+
+
+def test_batch_loss_supervises_each_kind_with_its_own_targets(kit):
+    """Eq. 7: expert entries on the oracle's actions, hindsight entries on their executed
+    actions with weight lambda; the loss is the mean of weight * per-entry loss."""
+    from phinav_jax.training.update import Batch, batch_loss
+
+    rng = np.random.default_rng(1)
+    b, t = 4, 6
+    logits = rng.normal(size=(b, t, 4)).astype(np.float32)
+    expert, executed = rng.integers(0, 4, size=(2, b, t))
+    mask = np.arange(t) < np.array([6, 5, 6, 3])[:, None]
+    kind = np.array([KIND_EXPERT, KIND_HINDSIGHT, KIND_EXPERT, KIND_HINDSIGHT], np.int8)
+    weight = np.array([1.0, 0.5, 1.0, 0.5], np.float32)
+    # A policy whose logits are the observation: the loss sees exactly `logits`.
+    policy = PolicyFns(encode=lambda p, tok: None, init_carry=lambda: cma.initial_carry(kit.policy_cfg),
+                       step=lambda p, o, i, c: (o["logits"], c, {"progress": jnp.float32(0)}))
+    batch = Batch(episodes=None, tokens=jnp.zeros((b, 3), jnp.int32), pose=jnp.zeros((b, t, 3)),
+                  action=jnp.asarray(executed), expert_action=jnp.asarray(expert),
+                  mask=jnp.asarray(mask), progress=jnp.zeros((b, t)), weight=jnp.asarray(weight),
+                  kind=jnp.asarray(kind))
+    loss, metrics = batch_loss(policy, LossConfig(), None, {"logits": jnp.asarray(logits)}, batch)
+    target = np.where(kind[:, None] == KIND_HINDSIGHT, executed, expert)
+    per = numpy_loss(logits, target, mask)
+    np.testing.assert_allclose(loss, np.mean(weight * per), rtol=1e-5)
+    np.testing.assert_allclose(metrics["expert_loss"], per[[0, 2]].mean(), rtol=1e-5)
+    np.testing.assert_allclose(metrics["hindsight_loss"], per[[1, 3]].mean(), rtol=1e-5)
+
+
+# 4. LEARNING
+
+
+def test_updates_lower_the_loss_on_a_fixed_batch(learned):
+    history, _ = learned
+    assert np.isfinite(history).all()
+    assert history[-1] < 0.7 * history[0], history
+
+
+# 5. COMPILING ONCE
+
+
+def test_rollout_and_update_trace_once_including_after_a_resume(kit, dagger):
+    """The module's whole use of the shared functions (test runs, DAgger runs, a resume) traced
+    each once; new data and a restored state trace nothing new."""
+    assert kit.rollout_traces.n == 1 and kit.update_traces.n == 1
+    state, buffer, loop = kit.trainer("killed").restore()
+    assert loop["phase"] == BASE.iterations * (BASE.epochs + 1)
+    idx = np.arange(6, 12)
+    traj, _ = kit.rollout(state.params, kit.train.episode_batch(idx),
+                          kit.train.instruction_tokens[idx], 0.5, jax.random.key(9))
+    for rows in (np.arange(3), np.arange(3, 6)):
+        state, m = kit.update(state, kit.shared.device_batch(buffer.take(rows)))
+        assert np.isfinite(float(m["loss"]))
+    assert int(state.step) == dagger["resumed"].step + 2
+    assert kit.rollout_traces.n == 1 and kit.update_traces.n == 1
+
+
+# 6. RESUMING
+
+
+def test_a_killed_dagger_run_resumes_to_the_same_result(kit, dagger):
+    per_it = BASE.epochs + 1
+    assert dagger["killed_at"] == per_it + 1  # killed after iteration 1's collection
+    assert any("resumed from" in line for line in dagger["log"])
+    assert dagger["resumed_calls"][0] == (1, 0, 0)  # no collection again, epoch 0 from the top
+    full, resumed = dagger["full"], dagger["resumed"]
+    assert int(full.step) == int(resumed.step) == 2 * 2 + 2 * 4  # 6 then 12 entries, batches of 3
+    for a, b in zip(jax.tree.leaves(full.params), jax.tree.leaves(resumed.params)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    for a, b in zip(jax.tree.leaves(full.opt_state), jax.tree.leaves(resumed.opt_state)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    buffers = []
+    for name in ("full", "killed"):
+        workdir = kit.root / name
+        assert (workdir / "metrics.jsonl").is_file() and (workdir / "checkpoints").is_dir()
+        state, buffer, loop = kit.trainer(name).restore()
+        assert loop["phase"] == BASE.iterations * per_it and int(state.step) == int(full.step)
+        buffers.append(buffer.state_dict())
+    assert buffers[0]["size"] == BASE.iterations * BASE.update_size
+    for k in buffers[0]:
+        np.testing.assert_array_equal(buffers[0][k], buffers[1][k], err_msg=k)
+    assert read_metrics(kit.root / "full") == read_metrics(kit.root / "killed")
+
+
+# 7. SCHEDULED SAMPLING
+
+
+def test_scheduled_sampling_teacher_ratio_decays(kit):
+    tr = kit.trainer("scheduled", algorithm="scheduled_sampling", updates=4, decay_every=2)
+    betas, rollout = [], tr.rollout
+
+    def recording(params, episodes, tokens, beta, key):
+        betas.append(beta)
+        return rollout(params, episodes, tokens, beta, key)
+
+    tr.rollout = recording
+    state = tr.run()
+    assert int(state.step) == 4
+    expected = [0.75 ** (u // 2 + 1) for u in range(4)]  # 0.75, 0.75, 0.5625, 0.5625
+    records = [r for r in read_metrics(kit.root / "scheduled") if "teacher_ratio" in r]
+    assert [r["update"] for r in records] == [0, 1, 2, 3]
+    np.testing.assert_allclose([r["teacher_ratio"] for r in records], expected, rtol=1e-12)
+    np.testing.assert_allclose(betas, expected, rtol=1e-12)  # what the rollouts were given
+
+
+# 8. NAN LOSS
+
+
+def test_a_nan_loss_stops_and_keeps_the_last_good_checkpoint(kit):
+    tr = kit.trainer("nan", iterations=1)
+    returned, update = [], tr.update
+
+    def poisoned(state, batch):
+        state, metrics = update(state, batch)
+        returned.append(host(state.params))
+        if len(returned) == 3:  # iteration 0, epoch 1, batch 0
+            metrics = dict(metrics, loss=jnp.float32(jnp.nan))
+        return state, metrics
+
+    tr.update = poisoned
+    with pytest.raises(NaNLoss, match="iteration 0, epoch 1, batch 0"):
+        tr.run()
+    tr.ckpt.close()
+    assert not any(r.get("epoch") == 1 for r in read_metrics(kit.root / "nan"))
+    again = kit.trainer("nan", iterations=1)
+    state, _, loop = again.restore()
+    assert loop["phase"] == 2 and int(state.step) == 2  # epoch 0 done
+    for a, b in zip(jax.tree.leaves(returned[1]), jax.tree.leaves(state.params)):
+        np.testing.assert_array_equal(a, b)
+    assert int(again.run().step) == 4  # and it trains on from there
+
+
+# 9. GREEDY EVALUATION
+
+
+def test_greedy_evaluation_on_val_unseen(kit, dagger):
+    params = jax.tree.map(jnp.asarray, dagger["resumed"].params)
+    evaluate = make_greedy_eval(kit.env, kit.shared.policy)
+    agg, per, run = evaluate_policy(kit.env, kit.val, evaluate, params, batch_size=len(kit.val))
+    assert agg and all(math.isfinite(v) for v in agg.values()), agg
+    assert all(v.shape == (len(kit.val),) for v in per.values())
+    records = episode_records(kit.val, run, per)
+    assert [r["episode_id"] for r in records] == [ep["episode_id"] for ep in kit.val.episodes]
+    for r, n in zip(records, run["path_len"]):
+        assert {"episode_id", "positions", "stop_called", "final_geodesic_distance",
+                "start_geodesic_distance"} <= set(r)
+        assert len(r["positions"]) == n and math.isfinite(r["final_geodesic_distance"])
+    np.testing.assert_allclose([r["start_geodesic_distance"] for r in records],
+                               kit.val.geodesic_distance, atol=1e-3)
+    # The same argmax policy through the training rollout (beta = 0) walks the same path.
+    _, final = kit.rollout(params, kit.val.episode_batch(np.arange(len(kit.val))),
+                           kit.val.instruction_tokens, 0.0, jax.random.key(3))
+    for i, n in enumerate(np.asarray(final.path_len)):
+        np.testing.assert_allclose(run["path"][i, :n], np.asarray(final.path)[i, :n], atol=1e-6)
