@@ -28,16 +28,40 @@ from phinav_jax.training import losses
 from phinav_jax.training.buffer import KIND_EXPERT, KIND_HINDSIGHT, Buffer
 from phinav_jax.training.rollout import PolicyFns, make_greedy_eval, make_rollout
 from phinav_jax.training.trainer import NaNLoss, Trainer, TrainerConfig
-from phinav_jax.training.update import (LossConfig, init_train_state, make_update, render_batch,
-                                        replay)
+from phinav_jax.training.update import (
+    Batch,
+    LossConfig,
+    batch_loss,
+    init_train_state,
+    make_update,
+    render_batch,
+    replay,
+)
 
 ENV_CONFIG = EnvConfig(camera=CameraConfig(width=16, height=16), semantic=False, max_steps=100)
 # The DAgger run of the resume test; every trainer here shares its compiled shapes.
-BASE = TrainerConfig(iterations=2, epochs=2, update_size=6, batch_size=3, rollout_steps=40,
-                     collect_batch=6, sample_policy=False, lr=3e-3, log_every=1)
+BASE = TrainerConfig(
+    iterations=2,
+    epochs=2,
+    update_size=6,
+    batch_size=3,
+    rollout_steps=40,
+    collect_batch=6,
+    sample_policy=False,
+    lr=3e-3,
+    log_every=1,
+)
 # Fields that change what the shared rollout/update compute; a trainer must keep them.
-COMPILED_FIELDS = ("rollout_steps", "collect_batch", "batch_size", "sample_policy", "lr",
-                   "inflection_coef", "progress_weight", "render_chunk")
+COMPILED_FIELDS = (
+    "rollout_steps",
+    "collect_batch",
+    "batch_size",
+    "sample_policy",
+    "lr",
+    "inflection_coef",
+    "progress_weight",
+    "render_chunk",
+)
 EPISODES = np.arange(0, 18, 3)  # six train episodes on six different paths
 
 
@@ -63,6 +87,7 @@ def counting(policy: PolicyFns, count: TraceCount) -> PolicyFns:
 
 def host(tree):
     """A numpy copy (np.asarray of a CPU array may alias a buffer that a donation reuses)."""
+
     def copy(x):
         return x if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else np.array(x, copy=True)
 
@@ -90,15 +115,32 @@ class Kit:
         """A Trainer in `root/name` that runs the shared compiled functions."""
         cfg = dataclasses.replace(BASE, **changes)
         assert all(getattr(cfg, f) == getattr(BASE, f) for f in COMPILED_FIELDS)
-        tr = Trainer(cfg, self.policy_cfg, ENV_CONFIG, self.train, self.root / name,
-                     log=log or (lambda s: None))
+        tr = Trainer(
+            cfg,
+            self.policy_cfg,
+            ENV_CONFIG,
+            self.train,
+            self.root / name,
+            log=log or (lambda s: None),
+        )
         tr.rollout, tr.update = self.rollout, self.update
         return tr
 
-    def buffer_of(self, idx: np.ndarray, traj, kind: int = KIND_EXPERT) -> Buffer:
-        buf = Buffer.empty(len(idx), BASE.rollout_steps, self.train.instruction_tokens.shape[1])
-        buf.add(idx, self.train.instruction_tokens[idx], traj, kind=kind)
-        return buf
+    def restore(self, name: str):
+        """(TrainState, Buffer, loop) of the latest checkpoint in `root/name`."""
+        tr = self.trainer(name)
+        try:
+            return tr.restore()
+        finally:
+            tr.ckpt.close()
+
+    def batch_of(self, traj, rows: np.ndarray):
+        """A device Batch of EPISODES' trajectories `traj` (numpy), through a Buffer."""
+        buf = Buffer.empty(
+            len(EPISODES), BASE.rollout_steps, self.train.instruction_tokens.shape[1]
+        )
+        buf.add(EPISODES, self.train.instruction_tokens[EPISODES], traj)
+        return self.shared.device_batch(buf.take(rows))
 
 
 def init_once(init):
@@ -120,7 +162,9 @@ def init_once(init):
 def kit(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(cma, "init", init_once(cma.init))
-        yield make_kit(tmp_path_factory.mktemp("training"))
+        kit = make_kit(tmp_path_factory.mktemp("training"))
+        yield kit
+        kit.shared.ckpt.close()
 
 
 def make_kit(root: Path) -> Kit:
@@ -131,20 +175,37 @@ def make_kit(root: Path) -> Kit:
     shared = Trainer(BASE, policy_cfg, ENV_CONFIG, train, root / "shared", log=lambda s: None)
     rollout_traces, update_traces = TraceCount(), TraceCount()
     # The trainer's own rollout and update, rebuilt around a trace-counting policy.
-    rollout = make_rollout(shared.env, counting(shared.policy, rollout_traces), BASE.rollout_steps,
-                           greedy=not BASE.sample_policy)
-    update = make_update(shared.env, counting(shared.policy, update_traces), shared.optimizer,
-                         LossConfig(BASE.inflection_coef, BASE.progress_weight, BASE.render_chunk))
-    return Kit(root=root, train=train, val=val, policy_cfg=policy_cfg, shared=shared,
-               rollout=rollout, update=update, rollout_traces=rollout_traces,
-               update_traces=update_traces, params=shared.initial()[0].params)
+    rollout = make_rollout(
+        shared.env,
+        counting(shared.policy, rollout_traces),
+        BASE.rollout_steps,
+        greedy=not BASE.sample_policy,
+    )
+    update = make_update(
+        shared.env,
+        counting(shared.policy, update_traces),
+        shared.optimizer,
+        LossConfig(BASE.inflection_coef, BASE.progress_weight, BASE.render_chunk),
+    )
+    return Kit(
+        root=root,
+        train=train,
+        val=val,
+        policy_cfg=policy_cfg,
+        shared=shared,
+        rollout=rollout,
+        update=update,
+        rollout_traces=rollout_traces,
+        update_traces=update_traces,
+        params=shared.initial()[0].params,
+    )
 
 
 @pytest.fixture(scope="module")
 def learned(kit, rollouts_expert):
     """30 updates on one fixed batch of three expert trajectories: (losses, final params)."""
     traj, _ = rollouts_expert
-    batch = kit.shared.device_batch(kit.buffer_of(EPISODES, traj).take(np.array([0, 2, 4])))
+    batch = kit.batch_of(traj, np.array([0, 2, 4]))
     state = init_train_state(jax.tree.map(jnp.array, kit.params), kit.shared.optimizer)
     history = []
     for _ in range(30):
@@ -189,8 +250,9 @@ def probe(kit):
         pose, seen = jax.vmap(through_env)(batch.episodes, batch.action)
         rendered = render_batch(env, batch, BASE.render_chunk)
         logits, _ = jax.vmap(lambda o, t, a: replay(policy, params, o, t, a))(
-            rendered, batch.tokens, batch.action)
-        return dict(pose=pose, seen=seen, rendered=rendered, logits=logits)
+            rendered, batch.tokens, batch.action
+        )
+        return {"pose": pose, "seen": seen, "rendered": rendered, "logits": logits}
 
     return lambda params, batch: host(run(params, batch))
 
@@ -214,8 +276,13 @@ def dagger(kit):
     log, calls = [], []
     resumed = kit.trainer("killed", log=log.append)
     resumed_state = host(resumed.run(progress=lambda *a: calls.append(a)))
-    return dict(full=full_state, resumed=resumed_state, killed_at=killed_at, log=log,
-                resumed_calls=calls)
+    return {
+        "full": full_state,
+        "resumed": resumed_state,
+        "killed_at": killed_at,
+        "log": log,
+        "resumed_calls": calls,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -223,9 +290,8 @@ def probed(kit, rollouts, learned, probe):
     """`probe` of each rollout's trajectories after a trip through the buffer."""
     out = {}
     for name, (traj, _) in rollouts.items():
-        buffer = kit.buffer_of(EPISODES, traj)
         params = learned[1] if name == "policy" else kit.params
-        out[name] = probe(params, kit.shared.device_batch(buffer.take(np.arange(len(EPISODES)))))
+        out[name] = probe(params, kit.batch_of(traj, np.arange(len(EPISODES))))
     return out
 
 
@@ -253,8 +319,9 @@ def test_beta_one_executes_the_expert_to_the_goal(kit, rollouts):
     for i, e in enumerate(EPISODES):  # the dataset's ground truth is the same expert's path
         gt = kit.train.gt[str(kit.train.episodes[e]["episode_id"])]
         np.testing.assert_array_equal(traj.action[i, : n[i]], gt["actions"])
-        np.testing.assert_allclose(traj.pose[i, : n[i], :2],
-                                   np.asarray(gt["locations"])[: n[i], :2], atol=2e-4)
+        np.testing.assert_allclose(
+            traj.pose[i, : n[i], :2], np.asarray(gt["locations"])[: n[i], :2], atol=2e-4
+        )
 
 
 def test_beta_zero_greedy_executes_the_policy_argmax(rollouts, probed):
@@ -280,12 +347,9 @@ def test_buffer_rerenders_what_the_env_showed(rollouts, probed, name):
     assert set(seen) == set(rendered) == {"rgb", "depth"}
     assert rendered["rgb"].shape == m.shape + (16, 16, 3) and rendered["rgb"].dtype == np.uint8
     np.testing.assert_array_equal(rendered["rgb"][m], seen["rgb"][m])
-    depth, seen_depth = rendered["depth"][m], seen["depth"][m]
-    # Float32 only: XLA compiles the caster inside render_batch's map differently from the env's
-    # step, and near-horizon floor rays amplify the last bits (measured: <0.05% of pixels off by
-    # more than 1e-5 m, at most 3.4e-5 relative).
-    assert np.mean(np.abs(depth - seen_depth) > 1e-5) < 1e-3
-    np.testing.assert_allclose(depth, seen_depth, rtol=1e-4, atol=1e-5)
+    # Float32 rounding only: render_batch's map compiles differently from the env's step
+    # (measured at most 4.3e-6 m with the default "house" caster).
+    np.testing.assert_allclose(rendered["depth"][m], seen["depth"][m], rtol=0, atol=1e-5)
     longest = m.sum(-1).argmax()
     assert np.abs(np.diff(seen["depth"][longest, m[longest]], axis=0)).max() > 0.01  # they move
 
@@ -295,8 +359,9 @@ def test_buffer_rerenders_what_the_env_showed(rollouts, probed, name):
 
 def test_inflection_weights_on_a_hand_example():
     a = jnp.array([1, 1, 2, 2, 2, 0])
-    np.testing.assert_allclose(losses.inflection_weights(a, jnp.ones(6, bool)),
-                               [3.2, 1, 3.2, 1, 1, 3.2])
+    np.testing.assert_allclose(
+        losses.inflection_weights(a, jnp.ones(6, bool)), [3.2, 1, 3.2, 1, 1, 3.2]
+    )
     mask = jnp.array([1, 1, 1, 1, 0, 0], bool)
     np.testing.assert_allclose(losses.inflection_weights(a, mask), [3.2, 1, 3.2, 1, 0, 0])
     both = losses.inflection_weights(jnp.stack([a, a[::-1]]), jnp.ones((2, 6), bool), coef=2.0)
@@ -326,15 +391,15 @@ def test_expert_and_hindsight_losses_match_numpy():
     np.testing.assert_allclose(e, numpy_loss(logits, expert, mask), rtol=1e-5)
     np.testing.assert_allclose(h, numpy_loss(logits, executed, mask), rtol=1e-5)
     assert e[2] == 0.0 and not np.allclose(e, h)
-    uniform = losses.expert_loss(jnp.zeros((1, 7, 4)), jnp.asarray(expert[:1]), jnp.asarray(mask[:1]))
+    uniform = losses.expert_loss(
+        jnp.zeros((1, 7, 4)), jnp.asarray(expert[:1]), jnp.asarray(mask[:1])
+    )
     np.testing.assert_allclose(uniform, [math.log(4)], rtol=1e-6)
 
 
 def test_batch_loss_supervises_each_kind_with_its_own_targets(kit):
     """Eq. 7: expert entries on the oracle's actions, hindsight entries on their executed
     actions with weight lambda; the loss is the mean of weight * per-entry loss."""
-    from phinav_jax.training.update import Batch, batch_loss
-
     rng = np.random.default_rng(1)
     b, t = 4, 6
     logits = rng.normal(size=(b, t, 4)).astype(np.float32)
@@ -343,18 +408,30 @@ def test_batch_loss_supervises_each_kind_with_its_own_targets(kit):
     kind = np.array([KIND_EXPERT, KIND_HINDSIGHT, KIND_EXPERT, KIND_HINDSIGHT], np.int8)
     weight = np.array([1.0, 0.5, 1.0, 0.5], np.float32)
     # A policy whose logits are the observation: the loss sees exactly `logits`.
-    policy = PolicyFns(encode=lambda p, tok: None, init_carry=lambda: cma.initial_carry(kit.policy_cfg),
-                       step=lambda p, o, i, c: (o["logits"], c, {"progress": jnp.float32(0)}))
-    batch = Batch(episodes=None, tokens=jnp.zeros((b, 3), jnp.int32), pose=jnp.zeros((b, t, 3)),
-                  action=jnp.asarray(executed), expert_action=jnp.asarray(expert),
-                  mask=jnp.asarray(mask), progress=jnp.zeros((b, t)), weight=jnp.asarray(weight),
-                  kind=jnp.asarray(kind))
+    policy = PolicyFns(
+        encode=lambda p, tok: None,
+        init_carry=lambda: cma.initial_carry(kit.policy_cfg),
+        step=lambda p, o, i, c: (o["logits"], c, {"progress": jnp.float32(0)}),
+    )
+    batch = Batch(
+        episodes=None,
+        tokens=jnp.zeros((b, 3), jnp.int32),
+        pose=jnp.zeros((b, t, 3)),
+        action=jnp.asarray(executed),
+        expert_action=jnp.asarray(expert),
+        mask=jnp.asarray(mask),
+        progress=jnp.zeros((b, t)),
+        weight=jnp.asarray(weight),
+        kind=jnp.asarray(kind),
+    )
     loss, metrics = batch_loss(policy, LossConfig(), None, {"logits": jnp.asarray(logits)}, batch)
     target = np.where(kind[:, None] == KIND_HINDSIGHT, executed, expert)
     per = numpy_loss(logits, target, mask)
     np.testing.assert_allclose(loss, np.mean(weight * per), rtol=1e-5)
     np.testing.assert_allclose(metrics["expert_loss"], per[[0, 2]].mean(), rtol=1e-5)
     np.testing.assert_allclose(metrics["hindsight_loss"], per[[1, 3]].mean(), rtol=1e-5)
+    hits = (logits.argmax(-1) == target)[mask]
+    np.testing.assert_allclose(metrics["accuracy"], hits.mean(), rtol=1e-6)
 
 
 # 4. LEARNING
@@ -373,11 +450,17 @@ def test_rollout_and_update_trace_once_including_after_a_resume(kit, dagger):
     """The module's whole use of the shared functions (test runs, DAgger runs, a resume) traced
     each once; new data and a restored state trace nothing new."""
     assert kit.rollout_traces.n == 1 and kit.update_traces.n == 1
-    state, buffer, loop = kit.trainer("killed").restore()
+    state, buffer, loop = kit.restore("killed")
     assert loop["phase"] == BASE.iterations * (BASE.epochs + 1)
     idx = np.arange(6, 12)
-    traj, _ = kit.rollout(state.params, kit.train.episode_batch(idx),
-                          kit.train.instruction_tokens[idx], 0.5, jax.random.key(9))
+    traj, _ = kit.rollout(
+        state.params,
+        kit.train.episode_batch(idx),
+        kit.train.instruction_tokens[idx],
+        0.5,
+        jax.random.key(9),
+    )
+    assert traj.mask[:, 0].all()
     for rows in (np.arange(3), np.arange(3, 6)):
         state, m = kit.update(state, kit.shared.device_batch(buffer.take(rows)))
         assert np.isfinite(float(m["loss"]))
@@ -389,6 +472,7 @@ def test_rollout_and_update_trace_once_including_after_a_resume(kit, dagger):
 
 
 def test_a_killed_dagger_run_resumes_to_the_same_result(kit, dagger):
+    """Same parameters, optimizer state, buffer and metrics as the uninterrupted run."""
     per_it = BASE.epochs + 1
     assert dagger["killed_at"] == per_it + 1  # killed after iteration 1's collection
     assert any("resumed from" in line for line in dagger["log"])
@@ -403,7 +487,7 @@ def test_a_killed_dagger_run_resumes_to_the_same_result(kit, dagger):
     for name in ("full", "killed"):
         workdir = kit.root / name
         assert (workdir / "metrics.jsonl").is_file() and (workdir / "checkpoints").is_dir()
-        state, buffer, loop = kit.trainer(name).restore()
+        state, buffer, loop = kit.restore(name)
         assert loop["phase"] == BASE.iterations * per_it and int(state.step) == int(full.step)
         buffers.append(buffer.state_dict())
     assert buffers[0]["size"] == BASE.iterations * BASE.update_size
@@ -463,8 +547,8 @@ def test_a_nan_loss_stops_and_keeps_the_last_good_checkpoint(kit):
 # 9. GREEDY EVALUATION
 
 
-def test_greedy_evaluation_on_val_unseen(kit, dagger):
-    params = jax.tree.map(jnp.asarray, dagger["resumed"].params)
+def test_greedy_evaluation_on_val_unseen(kit, learned):
+    params = jax.tree.map(jnp.asarray, learned[1])
     evaluate = make_greedy_eval(kit.env, kit.shared.policy)
     agg, per, run = evaluate_policy(kit.env, kit.val, evaluate, params, batch_size=len(kit.val))
     assert agg and all(math.isfinite(v) for v in agg.values()), agg
@@ -472,13 +556,24 @@ def test_greedy_evaluation_on_val_unseen(kit, dagger):
     records = episode_records(kit.val, run, per)
     assert [r["episode_id"] for r in records] == [ep["episode_id"] for ep in kit.val.episodes]
     for r, n in zip(records, run["path_len"]):
-        assert {"episode_id", "positions", "stop_called", "final_geodesic_distance",
-                "start_geodesic_distance"} <= set(r)
+        assert {
+            "episode_id",
+            "positions",
+            "stop_called",
+            "final_geodesic_distance",
+            "start_geodesic_distance",
+        } <= set(r)
         assert len(r["positions"]) == n and math.isfinite(r["final_geodesic_distance"])
-    np.testing.assert_allclose([r["start_geodesic_distance"] for r in records],
-                               kit.val.geodesic_distance, atol=1e-3)
+    np.testing.assert_allclose(
+        [r["start_geodesic_distance"] for r in records], kit.val.geodesic_distance, atol=1e-3
+    )
     # The same argmax policy through the training rollout (beta = 0) walks the same path.
-    _, final = kit.rollout(params, kit.val.episode_batch(np.arange(len(kit.val))),
-                           kit.val.instruction_tokens, 0.0, jax.random.key(3))
+    _, final = kit.rollout(
+        params,
+        kit.val.episode_batch(np.arange(len(kit.val))),
+        kit.val.instruction_tokens,
+        0.0,
+        jax.random.key(3),
+    )
     for i, n in enumerate(np.asarray(final.path_len)):
         np.testing.assert_allclose(run["path"][i, :n], np.asarray(final.path)[i, :n], atol=1e-6)

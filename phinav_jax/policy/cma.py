@@ -9,6 +9,7 @@ from scratch rather than pretrained ResNets; their spatial maps are kept for att
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -240,14 +241,19 @@ def init(config: CMAConfig, key: jax.Array, obs_shape: tuple[int, int] = (64, 64
     Returns:
       The parameter pytree (flax's "params" collection).
     """
+    return _init(config, tuple(obs_shape), key)
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _init(config: CMAConfig, obs_shape: tuple[int, int], key: jax.Array) -> Params:
+    # Jitted once per (config, shape): one XLA program compiles faster than dispatching every
+    # initializer eagerly, and a second call with the same sizes reuses it.
     obs = {
         "rgb": jnp.zeros((*obs_shape, 3), jnp.uint8),
         "depth": jnp.zeros(obs_shape, jnp.float32),
     }
     tokens = jnp.ones((4,), jnp.int32)
-    # Jitted: one XLA program compiles faster than dispatching every initializer eagerly.
-    variables = jax.jit(CMA(config).init)(key, obs, tokens, initial_carry(config))
-    return variables["params"]
+    return CMA(config).init(key, obs, tokens, initial_carry(config))["params"]
 
 
 def initial_carry(config: CMAConfig) -> Carry:

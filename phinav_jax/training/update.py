@@ -107,7 +107,7 @@ def make_update(env: NavEnv, policy: PolicyFns, optimizer: optax.GradientTransfo
                                   has_aux=True)(state.params)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics["grad_norm"] = optax.global_norm(grads)
+        metrics["grad_norm"] = optax.tree_utils.tree_norm(grads)
         return TrainState(params=params, opt_state=opt_state, step=state.step + 1), metrics
 
     return jax.jit(update, donate_argnums=(0,))
