@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import functools
 import importlib.util
+import io
 import math
 import os
 import tempfile
@@ -21,9 +22,13 @@ from matplotlib.patches import Circle, Polygon, Rectangle
 from PIL import Image
 
 from phinav_jax.data.dataset import SplitData
-from phinav_jax.data.r2r_format import DatasetError
-from phinav_jax.evaluation.rollouts import (expert_policy, forward_only_policy, random_policy,
-                                            train_action_stats)
+from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
+from phinav_jax.evaluation.rollouts import (
+    expert_policy,
+    forward_only_policy,
+    random_policy,
+    train_action_stats,
+)
 from phinav_jax.scenes import catalogue as cat
 from phinav_jax.scenes.house import House
 from phinav_jax.sim.env import EnvConfig, NavEnv
@@ -379,31 +384,15 @@ def write_video(path: str | os.PathLike, frames: np.ndarray, fps: int = 6,
 
 def write_png(path: str | os.PathLike, image: np.ndarray) -> Path:
     """Writes an [H, W, 3] uint8 image as a PNG, atomically; returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        Image.fromarray(np.asarray(image, np.uint8)).save(tmp, format="PNG")
-        _replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG")
+    atomic_write_bytes(path, buf.getvalue())
+    return Path(path)
 
 
 def write_npz(path: str | os.PathLike, **arrays: np.ndarray) -> Path:
     """Writes `arrays` into a compressed .npz, atomically; returns the path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        _replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+    return Path(path)
