@@ -2,7 +2,9 @@
 # One device-machine call (see /work/.library/device): install the carried mujoco wheels, record
 # versions, run the env benchmarks on the GPU into $OUT, then the env/render/metric tests there.
 set -uo pipefail
-pip install -q --no-deps --no-index .whl/*.whl 2>&1 | grep -v WARNING | tail -3
+ls .whl/*.whl >/dev/null || { echo "no .whl/ here: run scripts/fetch_wheels.sh and carry .whl"; exit 1; }
+python -m pip install --no-deps --no-index .whl/*.whl 2>&1 | tail -3
+python -c "import mujoco, mujoco.mjx" || { echo "mujoco did not install"; exit 1; }
 export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python -c "import jax, flax, optax, orbax.checkpoint as oc, mujoco, scipy; print('jax', jax.__version__, 'flax', flax.__version__, 'optax', optax.__version__, 'mujoco', mujoco.__version__, 'scipy', scipy.__version__, jax.devices())"
