@@ -15,6 +15,7 @@ import numpy as np
 
 from phinav_jax.data.dataset import SplitData
 from phinav_jax.evaluation import metrics
+from phinav_jax.sim.batch import padded_chunks
 from phinav_jax.sim.env import FORWARD, STOP, NavEnv, State
 
 Policy = Callable[[State, jax.Array], jax.Array]
@@ -65,12 +66,10 @@ def run_split(env: NavEnv, split: SplitData, policy: Policy, batch_size: int = 6
               seed: int = 0, runner=None) -> dict[str, np.ndarray]:
     """Runs `policy` from every start of `split`; returns per-episode numpy arrays."""
     runner = runner or _make_runner(env, policy)
-    n = len(split)
     outs = []
-    for s in range(0, n, batch_size):
-        idx = np.arange(s, min(s + batch_size, n))
-        pad = np.concatenate([idx, np.repeat(idx[:1], batch_size - len(idx))])
-        keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), s), batch_size)
+    for idx, pad in padded_chunks(len(split), batch_size):
+        keys = jax.random.split(jax.random.fold_in(jax.random.key(seed), int(idx[0])),
+                                batch_size)
         res = runner(keys, split.episode_batch(pad))
         outs.append({k: np.asarray(v)[: len(idx)] for k, v in res.items()})
     return {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
@@ -104,13 +103,10 @@ def evaluate_policy(env: NavEnv, split: SplitData, eval_fn, params, batch_size: 
                     seed: int = 0):
     """Greedy evaluation of a learned policy (`training.rollout.make_greedy_eval`) on a split:
     (aggregate metrics, per-episode metrics, raw rollout)."""
-    n = len(split)
     outs = []
-    for s in range(0, n, batch_size):
-        idx = np.arange(s, min(s + batch_size, n))
-        pad = np.concatenate([idx, np.repeat(idx[:1], batch_size - len(idx))])
+    for idx, pad in padded_chunks(len(split), batch_size):
         final = eval_fn(params, split.episode_batch(pad), split.instruction_tokens[pad],
-                        jax.random.fold_in(jax.random.key(seed), s))
+                        jax.random.fold_in(jax.random.key(seed), int(idx[0])))
         res = dict(path=final.path, path_len=final.path_len, stop_called=final.stop_called,
                    geodesic_to_goal=final.geodesic_to_goal, collisions=final.collisions)
         outs.append({k: np.asarray(v)[: len(idx)] for k, v in res.items()})

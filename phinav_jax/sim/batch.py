@@ -37,6 +37,14 @@ def scene_from_house(house: House, budget: GeomBudget, grid_shape: tuple[int, in
     )
 
 
+def padded_chunks(n: int, batch_size: int):
+    """Yields (idx, padded) over range(n) in chunks: `idx` the real indices, `padded` the same
+    topped up with its first index to exactly `batch_size`, so one compiled shape serves all."""
+    for s in range(0, n, batch_size):
+        idx = np.arange(s, min(s + batch_size, n))
+        yield idx, np.concatenate([idx, np.repeat(idx[:1], batch_size - len(idx))])
+
+
 def stack(trees: Sequence) -> object:
     """Stacks a list of equal pytrees along a new leading axis (numpy)."""
     return jax.tree.map(lambda *xs: np.stack(xs), *trees)

@@ -24,6 +24,7 @@ import optax
 from phinav_jax.data.dataset import SplitData
 from phinav_jax.data.r2r_format import atomic_write_bytes
 from phinav_jax.policy import cma
+from phinav_jax.sim.batch import padded_chunks
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training.buffer import Buffer
 from phinav_jax.training.checkpoint import Checkpointer
@@ -119,15 +120,13 @@ class Trainer:
 
     def collect(self, params, idx: np.ndarray, beta: float, key) -> tuple[dict, np.ndarray]:
         """Stage 1 on train episodes `idx`: numpy trajectories [len(idx), T, ...]."""
-        n, b = len(idx), self.cfg.collect_batch
         parts = []
-        for s in range(0, n, b):
-            chunk = idx[s : s + b]
-            padded = np.concatenate([chunk, np.repeat(chunk[:1], b - len(chunk))])
+        for pos, padded_pos in padded_chunks(len(idx), self.cfg.collect_batch):
+            padded = idx[padded_pos]
             traj, _ = self.rollout(params, self.train.episode_batch(padded),
                                    self.train.instruction_tokens[padded], beta,
-                                   jax.random.fold_in(key, s))
-            parts.append(jax.tree.map(lambda x: np.asarray(x)[: len(chunk)], traj))
+                                   jax.random.fold_in(key, int(pos[0])))
+            parts.append(jax.tree.map(lambda x: np.asarray(x)[: len(pos)], traj))
         return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
 
     def device_batch(self, entries: dict) -> Batch:
