@@ -1,8 +1,11 @@
-"""Throughput of the batched env (env steps/s of jit(vmap(step)) inside a jitted `lax.scan`) and of
-the batched JAX ray caster against MuJoCo's C `mj_multiRay` on the same scenes, poses and rays.
+"""Throughput of the batched env (env steps/s of jit(vmap(step)) inside a jitted `lax.scan`), of
+the batched JAX ray caster against MuJoCo's C `mj_multiRay` on the same scenes, poses and rays,
+of the Stage 1 training rollout with the CMA policy (steps/s) and of the training update
+(re-render + teacher-forced replay + Adam: updates/s and samples/s).
 
   python -m experiments.benchmark --what=env,render --device=cpu --batch_sizes=1,4,16,64
   python -m experiments.benchmark --what=env --device=gpu --batch_sizes=1,64,512,4096 --views=pano
+  python -m experiments.benchmark --what=rollout,train --device=gpu --batch_sizes=5,32,128
 
 Results replace this device's section in docs/benchmarks.md and its key in docs/benchmarks.json.
 """
@@ -16,6 +19,7 @@ import os
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -28,12 +32,14 @@ from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim import bench
 from phinav_jax.sim.env import EnvConfig, NavEnv
 
-STAGES = ("env", "render")
+STAGES = ("env", "render", "rollout", "train")
 ENV_COLUMNS = ("stage", "views", "caster", "batch", "resolution", "env-steps/s (median)", "min",
                "compile s", "device", "commit")
 RENDER_COLUMNS = ("stage", "views", "caster", "batch", "resolution", "Mrays/s (median)", "min",
                   "Mrays/s/core", "vs C", "vs C per core", "geom ids = C", "compile s", "device",
                   "commit")
+POLICY_COLUMNS = ("stage", "views", "policy", "batch", "resolution", "steps", "rate (median)",
+                  "min", "samples/s", "compile s", "device", "commit")
 MD_TITLE = ("# Benchmarks\n\nWritten by `python -m experiments.benchmark` (see its docstring); "
             "a run replaces only the section of its own device and stage.\n")
 SECTION_MARK = "<!-- benchmark:"
@@ -52,6 +58,8 @@ class BenchConfig:
     caster: str = "house"
     render_casters: tuple[str, ...] = ("house", "fast", "mjx")  # JAX casters of the render stage
     camera: CameraConfig = CameraConfig()
+    policy: str = "full"  # CMA size of the rollout/train stages (experiments/configs/common.py)
+    train_steps: int = 64  # T of a training batch (time steps per episode) in the train stage
     seed: int = 0
     out: str = "docs/benchmarks.md"
     json: str = "docs/benchmarks.json"
@@ -219,6 +227,117 @@ def _render_batch(cfg, pool, base, reset, casts, mujoco_c) -> list[dict]:
     return rows + [c_row]
 
 
+# ROLLOUT AND TRAIN: THE CMA POLICY IN THE LOOP
+
+
+def _policy_kit(cfg: BenchConfig, pool: bench.EpisodePool):
+    from experiments.configs.common import POLICY
+    from phinav_jax.policy import cma
+    from phinav_jax.training.trainer import cma_policy
+
+    if cfg.policy not in POLICY:
+        raise ValueError(f"unknown policy size {cfg.policy!r}; expected one of {sorted(POLICY)}")
+    pc = cma.CMAConfig(vocab_size=256, **POLICY[cfg.policy])
+    env = NavEnv(pool.budget, EnvConfig(camera=cfg.camera, views=cfg.views, caster=cfg.caster,
+                                        semantic=False), agent_radius=pool.houses[0].agent_radius)
+    params = cma.init(pc, jax.random.key(cfg.seed), (cfg.camera.height, cfg.camera.width))
+    return env, cma_policy(pc), params, cma.num_params(params)
+
+
+def _tokens(b: int, seed: int) -> np.ndarray:
+    """[b, 80] i32 instruction ids, 30-80 words each (R2R's lengths), zero-padded."""
+    rng = np.random.default_rng(seed)
+    tok = rng.integers(4, 256, size=(b, 80)).astype(np.int32)
+    tok[np.arange(80)[None] >= rng.integers(30, 80, size=(b, 1))] = 0
+    return tok
+
+
+def bench_rollout(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
+    """Steps/s of the jitted Stage 1 rollout (`training.rollout.make_rollout`, beta = 0.5): the
+    CMA policy, the expert, the env and the camera in one `lax.scan` of `cfg.steps` steps."""
+    from phinav_jax.training.rollout import make_rollout
+
+    env, policy, params, n_params = _policy_kit(cfg, pool)
+    rollout = make_rollout(env, policy, cfg.steps)
+    rows = []
+    for b in _batches(cfg):
+        base = {"stage": "rollout", "views": cfg.views, "policy": f"{cfg.policy} ({n_params:,})",
+                "batch": b, "resolution": cfg.resolution, "steps": cfg.steps}
+        try:
+            eps, _ = pool.episodes(b, cfg.seed)
+            args = (params, jax.device_put(eps), jax.device_put(_tokens(b, cfg.seed)),
+                    np.float32(0.5), jax.random.key(cfg.seed))
+            fn, compile_s = bench.compile_timed(rollout, *args)
+            times = bench.time_runs(fn, args, cfg.repeats)
+        except Exception as err:  # XLA raises RESOURCE_EXHAUSTED as a runtime error
+            if not bench.is_out_of_memory(err):
+                raise
+            rows.append(_oom_row(base, err))
+            break
+        r = bench.rates(b * cfg.steps, times)
+        rows.append({**base, "status": "ok", "rate_median": r["median"], "rate_min": r["min"],
+                     "samples_per_s": r["median"], "unit": "steps/s", "compile_s": compile_s,
+                     "times_s": times})
+        print(f"  rollout batch {b:>5}: {r['median']:10.1f} steps/s (compile {compile_s:.1f} s)",
+              flush=True)
+    return rows
+
+
+def bench_train(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
+    """Updates/s of the jitted training update (`training.update.make_update`) on batches of
+    `batch` episodes x `train_steps` time steps: re-rendering every pose, the teacher-forced
+    replay, the loss of Eq. 1 (Eq. 7 with lambda = 0), its gradient and Adam."""
+    import optax
+
+    from phinav_jax.training.rollout import make_rollout
+    from phinav_jax.training.update import Batch, init_train_state, make_update
+
+    env, policy, params, n_params = _policy_kit(cfg, pool)
+    collect = make_rollout(env, policy, cfg.train_steps)
+    optimizer = optax.adam(2.5e-4)
+    update = make_update(env, policy, optimizer)
+    rows = []
+    for b in _batches(cfg):
+        base = {"stage": "train", "views": cfg.views, "policy": f"{cfg.policy} ({n_params:,})",
+                "batch": b, "resolution": cfg.resolution, "steps": cfg.train_steps}
+        try:
+            eps, _ = pool.episodes(b, cfg.seed)
+            eps, tokens = jax.device_put(eps), jax.device_put(_tokens(b, cfg.seed))
+            traj, _ = collect(params, eps, tokens, np.float32(0.5), jax.random.key(cfg.seed))
+            batch = Batch(episodes=eps, tokens=tokens, pose=traj.pose, action=traj.action,
+                          expert_action=traj.expert_action,
+                          mask=np.ones(traj.mask.shape, bool), progress=traj.progress,
+                          weight=np.ones(b, np.float32), kind=np.zeros(b, np.int8))
+            state = init_train_state(jax.tree.map(jax.numpy.array, params), optimizer)
+            t0 = time.perf_counter()
+            fn = update.lower(state, batch).compile()
+            compile_s = time.perf_counter() - t0
+            state, _ = jax.block_until_ready(fn(state, batch))  # warm-up
+            times = []
+            for _ in range(cfg.repeats):  # the update donates its state: feed it back
+                t0 = time.perf_counter()
+                state, m = jax.block_until_ready(fn(state, batch))
+                times.append(time.perf_counter() - t0)
+        except Exception as err:  # XLA raises RESOURCE_EXHAUSTED as a runtime error
+            if not bench.is_out_of_memory(err):
+                raise
+            rows.append(_oom_row(base, err))
+            break
+        r = bench.rates(1, times)
+        rows.append({**base, "status": "ok", "rate_median": r["median"], "rate_min": r["min"],
+                     "samples_per_s": r["median"] * b * cfg.train_steps, "unit": "updates/s",
+                     "compile_s": compile_s, "times_s": times,
+                     "final_loss": float(m["loss"])})
+        print(f"  train batch {b:>5} x {cfg.train_steps}: {r['median']:8.3f} updates/s, "
+              f"{r['median'] * b * cfg.train_steps:10.1f} samples/s (compile {compile_s:.1f} s)",
+              flush=True)
+    return rows
+
+
+STAGE_FNS = {"env": bench_env, "render": bench_render, "rollout": bench_rollout,
+             "train": bench_train}
+
+
 # OUTPUT
 
 
@@ -230,16 +349,23 @@ def _num(x, digits: int = 1) -> str:
 
 def format_table(what: str, rows: list[dict], meta: dict) -> str:
     """The Markdown table of one stage's rows."""
-    columns = ENV_COLUMNS if what == "env" else RENDER_COLUMNS
+    columns = {"env": ENV_COLUMNS, "render": RENDER_COLUMNS}.get(what, POLICY_COLUMNS)
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for r in rows:
-        head = [r["stage"], r["views"], r["caster"], str(r["batch"]), r["resolution"]]
+        head = [r["stage"], r["views"], r.get("caster", r.get("policy")), str(r["batch"]),
+                r["resolution"]]
         tail = [meta["device"], meta["commit"]]
+        if what in ("rollout", "train"):
+            head.append(str(r["steps"]))
         if r["status"] != "ok":
             mid = [r["status"]] + ["-"] * (len(columns) - len(head) - len(tail) - 1)
         elif what == "env":
             mid = [_num(r["steps_per_s_median"]), _num(r["steps_per_s_min"]),
                    _num(r["compile_s"])]
+        elif what in ("rollout", "train"):
+            digits = 3 if what == "train" else 1
+            mid = [f"{_num(r['rate_median'], digits)} {r['unit']}", _num(r["rate_min"], digits),
+                   _num(r["samples_per_s"]), _num(r["compile_s"])]
         else:
             mega = lambda x: None if x is None else x / 1e6  # noqa: E731
             mid = [_num(mega(r["rays_per_s_median"]), 2), _num(mega(r["rays_per_s_min"]), 2),
@@ -279,7 +405,18 @@ def format_section(what: str, rows: list[dict], meta: dict, key: str | None = No
         format_table(what, rows, meta),
         "",
     ]
-    if what == "env":
+    if what == "rollout":
+        lines.append(f"steps/s = batch x {meta['steps']} steps / seconds of one call of the "
+                     "jitted Stage 1 rollout (`training.rollout.make_rollout`, beta = 0.5, "
+                     f"caster {meta['caster']}): the CMA policy, the expert, the env and its "
+                     "camera in one `lax.scan`; instructions of 30-80 random tokens.")
+    elif what == "train":
+        lines.append("updates/s of the jitted training update (`training.update.make_update`) "
+                     "on a batch of `batch` episodes x `steps` time steps: every pose "
+                     "re-rendered, the teacher-forced replay, the inflection-weighted loss, its "
+                     "gradient and Adam; samples/s = updates/s x batch x steps. The update "
+                     "donates its state, which each run feeds back.")
+    elif what == "env":
         lines.append(f"env-steps/s = batch x {meta['steps']} steps / seconds of one jitted "
                      "`lax.scan` over jit(vmap(step)) (a fixed FORWARD-heavy action pattern); "
                      "`min` is the slowest run.")
@@ -333,9 +470,12 @@ def run(cfg: BenchConfig) -> dict[str, dict]:
     for w in cfg.what:
         print(f"{w}:")
         other = bench.OtherLoad()
-        rows = bench_env(cfg, pool) if w == "env" else bench_render(cfg, pool)
+        rows = STAGE_FNS[w](cfg, pool)
         key = section_key(meta["device"], w, cfg.views, cfg.caster)
-        stage_meta = {**meta, "other_cores": other.cores()}
+        if w in ("rollout", "train") and (cfg.policy, cfg.resolution) != ("full", "64x64"):
+            key += f"/{cfg.policy}-{cfg.resolution}"
+        stage_meta = {**meta, "other_cores": other.cores(), "caster": cfg.caster,
+                      "policy": cfg.policy, "train_steps": cfg.train_steps}
         results[key] = {"meta": stage_meta, "rows": rows}
         update_markdown(cfg.out, key, format_section(w, rows, stage_meta, key))
         update_json(cfg.json, key, results[key])
@@ -362,6 +502,9 @@ def define_flags() -> None:
     flags.DEFINE_integer("width", 64, "Camera width in pixels.")
     flags.DEFINE_integer("height", 64, "Camera height in pixels.")
     flags.DEFINE_integer("seed", 0, "Seed of houses and start poses.")
+    flags.DEFINE_enum("policy", "full", ["tiny", "small", "full"],
+                      "CMA size of the rollout and train stages (full: the r2r configs').")
+    flags.DEFINE_integer("train_steps", 64, "Time steps per episode of a train-stage batch.")
     flags.DEFINE_string("out", "docs/benchmarks.md", "Markdown file to update.")
     flags.DEFINE_string("json", "docs/benchmarks.json", "JSON file of raw numbers to update.")
 
@@ -376,6 +519,7 @@ def main(argv):
         repeats=f.repeats, steps=f.steps, views=f.views, caster=f.caster,
         render_casters=tuple(f.render_casters),
         camera=CameraConfig(width=f.width, height=f.height), seed=f.seed, out=f.out, json=f.json,
+        policy=f.policy, train_steps=f.train_steps,
         command=shlex.join(["python", "-m", "experiments.benchmark"] + sys.argv[1:]),
     )
     run(cfg)

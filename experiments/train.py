@@ -28,6 +28,18 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Run folder: checkpoints, logs, 
 flags.mark_flag_as_required("workdir")
 
 
+def parse_flags(argv: list[str]) -> list[str]:
+    """absl's parsing, with an override of a key the config does not have reported in a line."""
+    try:
+        return flags.FLAGS(argv)
+    except (AttributeError, KeyError, flags.Error) as e:
+        bad = [a.split("=")[0] for a in argv[1:] if a.startswith("--config.")]
+        print(f"error: bad config override ({type(e).__name__}: {e}); overrides given: "
+              f"{', '.join(bad) or 'none'}; see experiments/configs/common.py for the keys",
+              file=sys.stderr)
+        sys.exit(2)
+
+
 def main(argv):
     del argv
     logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
@@ -45,4 +57,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    app.run(main, flags_parser=parse_flags)

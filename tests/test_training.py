@@ -27,7 +27,7 @@ from phinav_jax.sim.env import STOP, EnvConfig
 from phinav_jax.training import losses
 from phinav_jax.training.buffer import KIND_EXPERT, KIND_HINDSIGHT, Buffer
 from phinav_jax.training.rollout import PolicyFns, make_greedy_eval, make_rollout
-from phinav_jax.training.trainer import NaNLoss, Trainer, TrainerConfig
+from phinav_jax.training.trainer import NaNLoss, Trainer, TrainerConfig, seed_slice
 from phinav_jax.training.update import (
     Batch,
     LossConfig,
@@ -50,6 +50,7 @@ BASE = TrainerConfig(
     sample_policy=False,
     lr=3e-3,
     log_every=1,
+    progress_bar=False,
 )
 # Fields that change what the shared rollout/update compute; a trainer must keep them.
 COMPILED_FIELDS = (
@@ -101,11 +102,22 @@ class Kit:
     val: SplitData  # val_unseen
     policy_cfg: cma.CMAConfig
     shared: Trainer  # never run; owns the env, the policy and the optimizer
-    rollout: object  # make_rollout over the shared env: greedy, BASE.rollout_steps
-    update: object  # make_update over the shared env and optimizer
+    seeded_rollout: object  # make_rollout(seeds=True) over the shared env: greedy, BASE steps
+    seeded_update: object  # make_update(seeds=True) over the shared env and optimizer
     rollout_traces: TraceCount
     update_traces: TraceCount
-    params: dict  # initial parameters of BASE.seed
+    params: dict  # initial parameters of BASE.seed (no seed axis)
+
+    def rollout(self, params, episodes, tokens, beta, key):
+        """The trainer's rollout for one seed (an axis of one added and taken off)."""
+        one = lambda t: jax.tree.map(lambda x: x[None], t)  # noqa: E731
+        return seed_slice(self.seeded_rollout(one(params), one(episodes), one(tokens), beta,
+                                              key[None]), 0)
+
+    def update(self, state, batch):
+        """The trainer's update for one seed."""
+        one = lambda t: jax.tree.map(lambda x: x[None], t)  # noqa: E731
+        return seed_slice(self.seeded_update(one(state), one(batch)), 0)
 
     @property
     def env(self):
@@ -123,16 +135,19 @@ class Kit:
             self.root / name,
             log=log or (lambda s: None),
         )
-        tr.rollout, tr.update = self.rollout, self.update
+        tr.rollout, tr.update = self.seeded_rollout, self.seeded_update
         return tr
 
     def restore(self, name: str):
-        """(TrainState, Buffer, loop) of the latest checkpoint in `root/name`."""
+        """(TrainState of the one seed, its Buffer, loop) of the latest checkpoint in
+        `root/name`."""
         tr = self.trainer(name)
         try:
-            return tr.restore()
+            state, buffers, loop = tr.restore()
         finally:
             tr.ckpt.close()
+        assert len(buffers) == 1
+        return seed_slice(state, 0), buffers[0], loop
 
     def batch_of(self, traj, rows: np.ndarray):
         """A device Batch of EPISODES' trajectories `traj` (numpy), through a Buffer."""
@@ -140,7 +155,7 @@ class Kit:
             len(EPISODES), BASE.rollout_steps, self.train.instruction_tokens.shape[1]
         )
         buf.add(EPISODES, self.train.instruction_tokens[EPISODES], traj)
-        return self.shared.device_batch(buf.take(rows))
+        return seed_slice(self.shared.device_batch([buf.take(rows)]), 0)
 
 
 def init_once(init):
@@ -180,12 +195,14 @@ def make_kit(root: Path) -> Kit:
         counting(shared.policy, rollout_traces),
         BASE.rollout_steps,
         greedy=not BASE.sample_policy,
+        seeds=True,
     )
     update = make_update(
         shared.env,
         counting(shared.policy, update_traces),
         shared.optimizer,
         LossConfig(BASE.inflection_coef, BASE.progress_weight, BASE.render_chunk),
+        seeds=True,
     )
     return Kit(
         root=root,
@@ -193,11 +210,11 @@ def make_kit(root: Path) -> Kit:
         val=val,
         policy_cfg=policy_cfg,
         shared=shared,
-        rollout=rollout,
-        update=update,
+        seeded_rollout=rollout,
+        seeded_update=update,
         rollout_traces=rollout_traces,
         update_traces=update_traces,
-        params=shared.initial()[0].params,
+        params=seed_slice(shared.initial()[0].params, 0),
     )
 
 
@@ -262,7 +279,7 @@ def dagger(kit):
     """The BASE DAgger run uninterrupted, and killed at iteration 1, epoch 0, batch 1 then
     resumed by a new Trainer on the same workdir."""
     full = kit.trainer("full")
-    full_state = host(full.run())
+    full_state = host(seed_slice(full.run(), 0))
     killed = kit.trainer("killed")
 
     def kill(it, epoch, b):
@@ -275,7 +292,7 @@ def dagger(kit):
     killed.ckpt.close()
     log, calls = [], []
     resumed = kit.trainer("killed", log=log.append)
-    resumed_state = host(resumed.run(progress=lambda *a: calls.append(a)))
+    resumed_state = host(seed_slice(resumed.run(progress=lambda *a: calls.append(a)), 0))
     return {
         "full": full_state,
         "resumed": resumed_state,
@@ -462,7 +479,7 @@ def test_rollout_and_update_trace_once_including_after_a_resume(kit, dagger):
     )
     assert traj.mask[:, 0].all()
     for rows in (np.arange(3), np.arange(3, 6)):
-        state, m = kit.update(state, kit.shared.device_batch(buffer.take(rows)))
+        state, m = kit.update(state, seed_slice(kit.shared.device_batch([buffer.take(rows)]), 0))
         assert np.isfinite(float(m["loss"]))
     assert int(state.step) == dagger["resumed"].step + 2
     assert kit.rollout_traces.n == 1 and kit.update_traces.n == 1
@@ -509,7 +526,7 @@ def test_scheduled_sampling_teacher_ratio_decays(kit):
 
     tr.rollout = recording
     state = tr.run()
-    assert int(state.step) == 4
+    assert int(state.step[0]) == 4
     expected = [0.75 ** (u // 2 + 1) for u in range(4)]  # 0.75, 0.75, 0.5625, 0.5625
     records = [r for r in read_metrics(kit.root / "scheduled") if "teacher_ratio" in r]
     assert [r["update"] for r in records] == [0, 1, 2, 3]
@@ -526,7 +543,7 @@ def test_a_nan_loss_stops_and_keeps_the_last_good_checkpoint(kit):
 
     def poisoned(state, batch):
         state, metrics = update(state, batch)
-        returned.append(host(state.params))
+        returned.append(host(seed_slice(state.params, 0)))
         if len(returned) == 3:  # iteration 0, epoch 1, batch 0
             metrics = dict(metrics, loss=jnp.float32(jnp.nan))
         return state, metrics
@@ -538,10 +555,10 @@ def test_a_nan_loss_stops_and_keeps_the_last_good_checkpoint(kit):
     assert not any(r.get("epoch") == 1 for r in read_metrics(kit.root / "nan"))
     again = kit.trainer("nan", iterations=1)
     state, _, loop = again.restore()
-    assert loop["phase"] == 2 and int(state.step) == 2  # epoch 0 done
-    for a, b in zip(jax.tree.leaves(returned[1]), jax.tree.leaves(state.params)):
+    assert loop["phase"] == 2 and int(state.step[0]) == 2  # epoch 0 done
+    for a, b in zip(jax.tree.leaves(returned[1]), jax.tree.leaves(seed_slice(state.params, 0))):
         np.testing.assert_array_equal(a, b)
-    assert int(again.run().step) == 4  # and it trains on from there
+    assert int(again.run().step[0]) == 4  # and it trains on from there
 
 
 # 9. GREEDY EVALUATION
@@ -577,3 +594,56 @@ def test_greedy_evaluation_on_val_unseen(kit, learned):
     )
     for i, n in enumerate(np.asarray(final.path_len)):
         np.testing.assert_allclose(run["path"][i, :n], np.asarray(final.path)[i, :n], atol=1e-6)
+
+
+# 10. SEEDS IN ONE PROGRAM
+
+
+def test_two_seeds_in_one_program_are_two_independent_runs(kit, dagger):
+    """num_seeds=2 vmaps the rollout and the update over a seed axis: seed 0 of that run is the
+    uninterrupted BASE run (seed 0), seed 1 is a BASE run with seed=1."""
+    two = Trainer(dataclasses.replace(BASE, num_seeds=2), kit.policy_cfg, ENV_CONFIG, kit.train,
+                  kit.root / "two_seeds", log=lambda s: None)
+    state = host(two.run())
+    assert state.step.tolist() == [12, 12]
+    alone = host(seed_slice(kit.trainer("seed_1", seed=1).run(), 0))
+    # Batching over seeds changes float rounding; Adam turns that into differences up to about
+    # 7e-5 (measured) on near-zero biases, while the two seeds differ by 1e-2 to 5 per leaf.
+    for k, single in enumerate([dagger["full"], alone]):
+        for a, b in zip(jax.tree.leaves(seed_slice(state.params, k)),
+                        jax.tree.leaves(single.params)):
+            np.testing.assert_allclose(a, b, rtol=0, atol=3e-4)
+    gaps = [float(np.abs(a[0] - a[1]).max()) for a in jax.tree.leaves(state.params)]
+    assert max(gaps) > 1.0 and np.median(gaps) > 1e-2  # the two seeds are different runs
+    epochs = [r for r in read_metrics(kit.root / "two_seeds") if "epoch" in r]
+    assert epochs and all(r["loss_std"] > 0 for r in epochs)
+
+
+# 11. AUGMENTATION PAIRS
+
+
+def test_augmentation_pairs_join_the_training_pool(kit):
+    from phinav_jax.data.builder import build_augmentation
+    from phinav_jax.data.dataset import merge_splits
+
+    root = kit.root / "data"
+    stats = build_augmentation(root, 1.0, seed=5, log=lambda s: None)
+    with pytest.raises(FileExistsError):
+        build_augmentation(root, 1.0, seed=5, log=lambda s: None)
+    aug = load_split(root, "train_aug")
+    assert len(aug) == stats["episodes"] == len({e["trajectory_id"] for e in kit.train.episodes})
+    assert {e["scene_id"] for e in aug.episodes} <= {e["scene_id"] for e in kit.train.episodes}
+    train_texts = {e["instruction"]["instruction_text"] for e in kit.train.episodes}
+    assert not train_texts & {e["instruction"]["instruction_text"] for e in aug.episodes}
+    pool = merge_splits(kit.train, aug)
+    assert len(pool) == len(kit.train) + len(aug)
+    n = len(kit.train)
+    for own, idx in ((kit.train, np.arange(3)), (aug, np.arange(len(aug)))):
+        offset = n if own is aug else 0
+        a, b = own.episode_batch(idx), pool.episode_batch(idx + offset)
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            np.testing.assert_array_equal(x, y)
+        width = own.instruction_tokens.shape[1]
+        np.testing.assert_array_equal(pool.instruction_tokens[idx + offset, :width],
+                                      own.instruction_tokens[idx])
+        assert not pool.instruction_tokens[idx + offset, width:].any()

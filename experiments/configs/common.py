@@ -11,7 +11,7 @@ import ml_collections
 SIZES = {
     # data_dir, width, iterations, update_size, epochs, batch, rollout_steps, policy size
     "tiny": ("data/tiny", 16, 2, 8, 1, 4, 60, "tiny"),
-    "small": ("data/small", 32, 4, 96, 2, 8, 120, "small"),
+    "small": ("data/small", 32, 6, 150, 2, 8, 100, "small"),
     "r2r": ("data/r2r", 64, 10, 5000, 4, 5, 500, "full"),
 }
 POLICY = {
@@ -35,13 +35,18 @@ def base_config(size: str = "small") -> ml_collections.ConfigDict:
     c.size = size
     c.data_dir = data_dir
     c.seed = 0
+    c.num_seeds = 1  # K > 1: seeds seed..seed+K-1 in one compiled program; mean and std reported
     c.env = ml_collections.ConfigDict(dict(width=width, height=width, views="mono",
-                                           caster="fast"))
+                                           caster="house"))
     c.policy = ml_collections.ConfigDict(dict(POLICY[policy], use_progress_monitor=False))
     c.trainer = ml_collections.ConfigDict(dict(
         algorithm="dagger", lr=2.5e-4, batch_size=batch, rollout_steps=steps, collect_batch=32,
         iterations=iterations, epochs=epochs, p=0.75, update_size=update_size,
         updates=200, decay_every=50, ratio_base=0.75, sample_policy=True,
-        inflection_coef=3.2, progress_weight=0.0, render_chunk=16, log_every=10))
+        inflection_coef=3.2, progress_weight=0.0, render_chunk=16, log_every=10,
+        progress_bar=True))
+    # The "-Aug" pairs (builder.build_augmentation): sampled with the train episodes when enabled.
+    c.augment = ml_collections.ConfigDict(dict(enabled=False, paths_per_train_path=2.0, seed=1,
+                                               styles=("terse", "directional", "precise")))
     c.eval = ml_collections.ConfigDict(dict(splits=("val_seen", "val_unseen"), batch_size=32))
     return c

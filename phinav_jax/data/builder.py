@@ -15,8 +15,16 @@ from pathlib import Path
 import numpy as np
 
 from phinav_jax.data import annotator, path_facts
-from phinav_jax.data.presets import Preset
-from phinav_jax.data.r2r_format import SPLITS, atomic_write_bytes, dumps_json, write_json_gz
+from phinav_jax.data.presets import Preset, get_preset
+from phinav_jax.data.r2r_format import (
+    AUG_SPLIT,
+    SPLITS,
+    DatasetError,
+    atomic_write_bytes,
+    dumps_json,
+    read_episodes,
+    write_json_gz,
+)
 from phinav_jax.data.vocab import Vocab, tokenize
 from phinav_jax.scenes.generator import generate_house
 from phinav_jax.scenes.house import House, dumps_metadata
@@ -265,3 +273,69 @@ def _episode_json(eid: int, tid: int, rec: dict, text: str, vocab: Vocab) -> dic
         "reference_path": rec["reference"],
         "info": {"geodesic_distance": rec["geodesic"]},
     }
+
+
+# Personas of the augmentation pairs: a narrower, more formulaic mix than the training set's
+# six (EnvDrop's speaker writes shorter, more regular text than people do).
+AUG_STYLES = ("terse", "directional", "precise")
+
+
+def build_augmentation(
+    data_dir: str | os.PathLike,
+    paths_per_train_path: float = 2.0,
+    seed: int = 1,
+    styles: tuple[str, ...] = AUG_STYLES,
+    overwrite: bool = False,
+    log: Callable[[str], None] = print,
+) -> dict:
+    """Adds `train_aug` (the "-Aug" pairs) to a built dataset: new paths in the train houses,
+    one instruction each from the annotator with its own seed and persona mix, encoded with the
+    train vocabulary (unknown words become UNK). Writes `train_aug.json.gz`,
+    `train_aug_gt.json.gz` and `train_aug_stats.json`; returns the statistics.
+    """
+    from phinav_jax.data.dataset import load_house, read_manifest
+
+    root = Path(data_dir)
+    manifest = read_manifest(root)
+    out = root / f"{AUG_SPLIT}.json.gz"
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
+    episodes, vocab_json = read_episodes(root, "train")
+    vocab = Vocab.from_json(vocab_json)
+    scene_ids = sorted({ep["scene_id"] for ep in episodes})
+    n_train_paths = len({ep["trajectory_id"] for ep in episodes})
+    n_paths = max(1, round(paths_per_train_path * n_train_paths))
+    try:
+        preset = get_preset(manifest.preset)
+    except ValueError as e:
+        raise DatasetError(f"{root / 'dataset.json'}: field 'preset': {e}") from e
+    houses = [load_house(root, sid, f"{root / 'train.json.gz'}: ") for sid in scene_ids]
+    env = NavEnv(manifest.budget, EnvConfig(render=False, grid_resolution=manifest.grid_resolution),
+                 agent_radius=manifest.agent_radius)
+    path_seq, text_seq = np.random.SeedSequence([seed, 0xA06]).spawn(2)
+    path_rng, text_rng = np.random.default_rng(path_seq), np.random.default_rng(text_seq)
+    per_house = [n_paths // len(houses) + (i < n_paths % len(houses)) for i in range(len(houses))]
+    records = []
+    for house, n in zip(houses, per_house):
+        records += _expert_paths(env, house, n, preset, path_rng, manifest.grid_shape)
+    eps, gt = [], {}
+    unknown = 0
+    for eid, rec in enumerate(records, start=1):
+        (text,) = annotator.annotate(rec["facts"], text_rng, style=manifest.style, num=1,
+                                     styles=styles)
+        ep = _episode_json(eid, eid, rec, text, vocab)
+        unknown += sum(t == Vocab.UNK for t in ep["instruction"]["instruction_tokens"])
+        eps.append(ep)
+        gt[str(eid)] = rec["gt"]
+    write_json_gz(root / f"{AUG_SPLIT}_gt.json.gz", gt)
+    write_json_gz(out, {"episodes": eps, "instruction_vocab": vocab.to_json()})
+    lengths = np.array([e["info"]["geodesic_distance"] for e in eps])
+    words = np.array([len(tokenize(e["instruction"]["instruction_text"])) for e in eps])
+    stats = {"split": AUG_SPLIT, "seed": seed, "styles": list(styles), "episodes": len(eps),
+             "scenes": len(houses), "path_length_mean": round(float(lengths.mean()), 3),
+             "instruction_words_mean": round(float(words.mean()), 2),
+             "unknown_tokens": int(unknown)}
+    atomic_write_bytes(root / f"{AUG_SPLIT}_stats.json", dumps_json(stats))
+    log(f"{AUG_SPLIT}: {len(eps)} episodes in {len(houses)} train scenes, styles {styles}, "
+        f"{words.mean():.1f} words, {unknown} unknown tokens")
+    return stats

@@ -171,3 +171,46 @@ def load_split(data_dir: str | Path, split: str) -> SplitData:
         reference=reference, reference_len=np.array([len(r) for r in refs], np.int32),
         geodesic_distance=np.array([ep["info"]["geodesic_distance"] for ep in episodes], np.float32),
     )
+
+
+def merge_splits(a: SplitData, b: SplitData) -> SplitData:
+    """One training pool of two splits of the same dataset (e.g. train and train_aug): episode
+    i < len(a) is a's, the rest b's. The vocabularies must be the same; b's ground-truth keys
+    become "<b.split>/<episode_id>"."""
+    if a.vocab.itos != b.vocab.itos:
+        raise DatasetError(f"{b.data_dir / (b.split + '.json.gz')}: field 'instruction_vocab' "
+                           f"differs from {a.split}'s; the pairs must share one vocabulary")
+    if a.manifest.budget != b.manifest.budget or a.manifest.grid_shape != b.manifest.grid_shape:
+        raise DatasetError(f"{a.split} and {b.split} come from different datasets")
+
+    def pad(x: np.ndarray, n: int, edge: bool) -> np.ndarray:
+        widths = [(0, 0), (0, n - x.shape[1])] + [(0, 0)] * (x.ndim - 2)
+        return np.pad(x, widths, mode="edge" if edge else "constant")
+
+    length = max(a.instruction_tokens.shape[1], b.instruction_tokens.shape[1])
+    refs = max(a.reference.shape[1], b.reference.shape[1])
+    cat = np.concatenate
+    return SplitData(
+        data_dir=a.data_dir, split=f"{a.split}+{b.split}", manifest=a.manifest,
+        episodes=a.episodes + b.episodes,
+        gt=a.gt | {f"{b.split}/{k}": v for k, v in b.gt.items()}, vocab=a.vocab,
+        houses=a.houses + b.houses,
+        scenes=concat_scenes(a.scenes, b.scenes),
+        scene_index=cat([a.scene_index, b.scene_index + len(a.houses)]),
+        start_position=cat([a.start_position, b.start_position]),
+        start_yaw=cat([a.start_yaw, b.start_yaw]),
+        goal_position=cat([a.goal_position, b.goal_position]),
+        fields=cat([a.fields, b.fields]),
+        field_index=cat([a.field_index, b.field_index + len(a.fields)]),
+        instruction_tokens=cat([pad(a.instruction_tokens, length, False),
+                                pad(b.instruction_tokens, length, False)]),
+        reference=cat([pad(a.reference, refs, True), pad(b.reference, refs, True)]),
+        reference_len=cat([a.reference_len, b.reference_len]),
+        geodesic_distance=cat([a.geodesic_distance, b.geodesic_distance]),
+    )
+
+
+def concat_scenes(a: Scene, b: Scene) -> Scene:
+    """Two stacked Scenes [Sa] and [Sb] as one [Sa + Sb] (numpy leaves)."""
+    return Scene(**{f.name: np.concatenate([getattr(a, f.name), getattr(b, f.name)])
+                    for f in dataclasses.fields(Scene)})

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 SPLITS = ("train", "val_seen", "val_unseen")
+AUG_SPLIT = "train_aug"  # the augmentation pairs (`builder.build_augmentation`), EnvDrop's place
 
 
 class DatasetError(ValueError):
@@ -106,11 +107,13 @@ def validate_episode(path: Path, ep: Any, index: int) -> dict[str, Any]:
 
 def read_episodes(data_dir: str | os.PathLike, split: str) -> tuple[list[dict], dict]:
     """The validated episodes and the `instruction_vocab` of `data_dir/{split}.json.gz`."""
-    if split not in SPLITS:
-        raise DatasetError(f"unknown split {split!r}; expected one of {SPLITS}")
+    if split not in SPLITS + (AUG_SPLIT,):
+        raise DatasetError(f"unknown split {split!r}; expected one of {SPLITS + (AUG_SPLIT,)}")
     path = Path(data_dir) / f"{split}.json.gz"
     if not path.exists():
-        raise DatasetError(f"{path}: split {split!r} is missing from dataset {data_dir}")
+        hint = (" (build it with `python -m experiments.build_dataset --augment_only "
+                f"--out_dir={data_dir}`)" if split == AUG_SPLIT else "")
+        raise DatasetError(f"{path}: split {split!r} is missing from dataset {data_dir}{hint}")
     blob = read_json_gz(path)
     if not isinstance(blob, dict) or "episodes" not in blob:
         raise DatasetError(f"{path}: top level must be an object with 'episodes'")

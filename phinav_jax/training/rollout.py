@@ -44,11 +44,14 @@ class Trajectory:
     progress: jax.Array  # [T] f32 progress-monitor target at that state
 
 
-def make_rollout(env: NavEnv, policy: PolicyFns, num_steps: int, greedy: bool = False):
+def make_rollout(env: NavEnv, policy: PolicyFns, num_steps: int, greedy: bool = False,
+                 seeds: bool = False):
     """A jitted `rollout(params, episodes, tokens, beta, key) -> (Trajectory, final State)`.
 
     Args of the returned function: episodes (batched `Episode`, B), tokens [B, L] i32, beta []
     f32 (expert probability), key. Episodes that run past `num_steps` are cut there (done=False).
+    With `seeds=True` every argument but beta has a leading seed axis S (params [S, ...],
+    episodes [S, B, ...], tokens [S, B, L], key [S]): K independent runs in one program.
     """
 
     def one(params, ep: Episode, tokens: jax.Array, beta: jax.Array, key: jax.Array):
@@ -76,6 +79,8 @@ def make_rollout(env: NavEnv, policy: PolicyFns, num_steps: int, greedy: bool = 
         beta = jnp.asarray(beta, jnp.float32)
         return jax.vmap(one, in_axes=(None, 0, 0, None, 0))(params, episodes, tokens, beta, keys)
 
+    if seeds:
+        return jax.jit(jax.vmap(rollout, in_axes=(0, 0, 0, None, 0)))
     return jax.jit(rollout)
 
 

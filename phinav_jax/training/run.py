@@ -9,15 +9,24 @@ import time
 from pathlib import Path
 
 import jax
+import numpy as np
 
-from phinav_jax.data.dataset import load_split
+from phinav_jax.data.builder import build_augmentation
+from phinav_jax.data.dataset import SplitData, load_split, merge_splits
+from phinav_jax.data.r2r_format import AUG_SPLIT
 from phinav_jax.evaluation import metrics, rollouts
 from phinav_jax.policy import cma
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training.checkpoint import Checkpointer, load_config, save_config
 from phinav_jax.training.rollout import make_greedy_eval
-from phinav_jax.training.trainer import Trainer, TrainerConfig, cma_policy, write_json
+from phinav_jax.training.trainer import (
+    Trainer,
+    TrainerConfig,
+    cma_policy,
+    seed_slice,
+    write_json,
+)
 
 
 def _configs(config: dict, vocab_size: int):
@@ -28,8 +37,25 @@ def _configs(config: dict, vocab_size: int):
     e = config["env"]
     env_cfg = EnvConfig(camera=CameraConfig(e["width"], e["height"]), views=e["views"],
                         caster=e["caster"], semantic=False)
-    tc = TrainerConfig(seed=config["seed"], **config["trainer"])
+    tc = TrainerConfig(seed=config["seed"], num_seeds=config.get("num_seeds", 1),
+                       **config["trainer"])
     return pc, env_cfg, tc
+
+
+def training_pool(config: dict, log=print) -> SplitData:
+    """The train split, with the augmentation pairs appended when `augment.enabled` (built into
+    the dataset folder first if absent)."""
+    train = load_split(config["data_dir"], "train")
+    aug = config.get("augment", {})
+    if not aug.get("enabled", False):
+        return train
+    if not (Path(config["data_dir"]) / f"{AUG_SPLIT}.json.gz").exists():
+        log(f"building {AUG_SPLIT} in {config['data_dir']} ...")
+        build_augmentation(config["data_dir"], aug["paths_per_train_path"], aug["seed"],
+                           tuple(aug["styles"]), log=log)
+    pool = merge_splits(train, load_split(config["data_dir"], AUG_SPLIT))
+    log(f"training on {len(train)} train + {len(pool) - len(train)} {AUG_SPLIT} episodes")
+    return pool
 
 
 def commit() -> str:
@@ -45,35 +71,57 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     save_config(workdir, config)
-    train = load_split(config["data_dir"], "train")
+    train = training_pool(config, log)
     pc, env_cfg, tc = _configs(config, len(train.vocab))
     t0 = time.time()
     trainer = Trainer(tc, pc, env_cfg, train, workdir, log=log)
     state = trainer.run()
     wall = time.time() - t0
-    log(f"trained in {wall:.1f} s ({int(state.step)} updates)")
+    log(f"trained in {wall:.1f} s ({int(state.step[0])} updates"
+        + (f" of each of {tc.num_seeds} seeds)" if tc.num_seeds > 1 else ")"))
     results = {}
     for split in config["eval"]["splits"]:
         results[split] = evaluate_params(config, state.params, split, workdir, log=log)
     write_json(workdir / "run.json", {"train_wall_s": wall, "device": jax.devices()[0].device_kind,
                                       "platform": platform.platform(), "commit": commit(),
-                                      "updates": int(state.step)})
+                                      "updates": int(state.step[0]), "seeds": tc.seeds})
     return results
 
 
 def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=print) -> dict:
+    """Greedy evaluation of every seed of `params` [K, ...] on one split.
+
+    Writes `workdir/eval_<split>.json`: `aggregate` (the mean over seeds, fractions; the metrics
+    of the one seed when K = 1), `aggregate_std` (std over seeds), `seeds` (each seed's
+    aggregate) and `episodes` (per episode of the first seed; `seed_episodes` has all of them).
+    Returns that dict.
+    """
     split = load_split(config["data_dir"], split_name)
-    pc, env_cfg, _ = _configs(config, len(split.vocab))
+    pc, env_cfg, tc = _configs(config, len(split.vocab))
     m = split.manifest
     env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
     eval_fn = make_greedy_eval(env, cma_policy(pc))
-    agg, per, run = rollouts.evaluate_policy(env, split, eval_fn, params,
-                                             batch_size=config["eval"]["batch_size"])
-    write_json(workdir / f"eval_{split_name}.json",
-               {"split": split_name, "aggregate": agg,
-                "episodes": rollouts.episode_records(split, run, per)})
-    log(f"{split_name}:\n" + metrics.format_table({config.get("name", "policy"): agg}))
-    return agg
+    per_seed, episodes = [], []
+    for k in range(tc.num_seeds):
+        agg, per, run = rollouts.evaluate_policy(env, split, eval_fn, seed_slice(params, k),
+                                                 batch_size=config["eval"]["batch_size"])
+        per_seed.append(agg)
+        episodes.append(rollouts.episode_records(split, run, per))
+    mean = {k: float(np.mean([a[k] for a in per_seed])) for k in per_seed[0]}
+    std = {k: float(np.std([a[k] for a in per_seed])) for k in per_seed[0]}
+    out = {"split": split_name, "aggregate": mean, "aggregate_std": std, "seeds": tc.seeds,
+           "seed_aggregates": per_seed, "episodes": episodes[0]}
+    if tc.num_seeds > 1:
+        out["seed_episodes"] = episodes
+    write_json(workdir / f"eval_{split_name}.json", out)
+    name = config.get("name", "policy")
+    if tc.num_seeds > 1:
+        rows = {f"{name} seed {s}": a for s, a in zip(tc.seeds, per_seed)}
+        table = metrics.format_table(rows | {f"{name} mean": mean, f"{name} std": std})
+        log(f"{split_name} ({tc.num_seeds} seeds):\n{table}")
+    else:
+        log(f"{split_name}:\n" + metrics.format_table({name: mean}))
+    return out
 
 
 def evaluate_workdir(workdir: str | Path, split_name: str, log=print) -> dict:
@@ -82,7 +130,7 @@ def evaluate_workdir(workdir: str | Path, split_name: str, log=print) -> dict:
     config = load_config(workdir)
     if config is None:
         raise FileNotFoundError(f"{workdir}/config.json not found: not a training workdir")
-    train = load_split(config["data_dir"], "train")
+    train = training_pool(config, log)
     pc, env_cfg, tc = _configs(config, len(train.vocab))
     trainer = Trainer(tc, pc, env_cfg, train, workdir, log=log)
     if Checkpointer(workdir).latest_step() is None:

@@ -1,10 +1,16 @@
 """The on-policy imitation trainers: DAgger (CMA-D, VLN-CE) and scheduled sampling (ETPNav's).
 
 DAgger: iteration i collects episodes with beta = p^i, adds them to the aggregated buffer, and
-trains several epochs over the whole buffer. Scheduled sampling: every update collects one batch
-with the teacher ratio 0.75^(k+1) (k = update // decay_every) and trains on it at once. Both
-checkpoint at every phase boundary, so a killed run resumes to the same parameters: all
-randomness is derived from (seed, iteration, epoch) or (seed, update).
+trains several epochs over the whole buffer (paper Eq. 1 on every visited state). Scheduled
+sampling: every update collects one batch with the teacher ratio 0.75^(k+1)
+(k = update // decay_every) and trains on it at once. Both checkpoint at every phase boundary, so
+a killed run resumes to the same parameters: all randomness is derived from (seed, iteration,
+epoch) or (seed, update).
+
+`num_seeds = K` trains the seeds seed, seed+1, ..., seed+K-1 side by side: the train state has a
+leading seed axis [K, ...], each seed has its own buffer and episode draws, and the rollout and
+the update are `vmap`ped over that axis, so the K runs are one compiled program. K = 1 is the
+same code with an axis of one.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from tqdm.auto import tqdm
 
 from phinav_jax.data.dataset import SplitData
 from phinav_jax.data.r2r_format import atomic_write_bytes
@@ -28,7 +35,7 @@ from phinav_jax.sim.batch import padded_chunks
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training.buffer import Buffer
 from phinav_jax.training.checkpoint import Checkpointer
-from phinav_jax.training.rollout import PolicyFns, make_rollout
+from phinav_jax.training.rollout import PolicyFns, Trajectory, make_rollout
 from phinav_jax.training.update import Batch, LossConfig, init_train_state, make_update
 
 
@@ -68,6 +75,12 @@ class TrainerConfig:
     progress_weight: float = 0.0
     render_chunk: int = 16
     log_every: int = 10
+    num_seeds: int = 1  # K seeds trained in one program (vmap over a leading seed axis)
+    progress_bar: bool = True
+
+    @property
+    def seeds(self) -> list[int]:
+        return [self.seed + k for k in range(self.num_seeds)]
 
 
 class Trainer:
@@ -81,11 +94,14 @@ class Trainer:
         self.env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
         self.policy = cma_policy(policy_cfg)
         self.optimizer = optax.adam(cfg.lr)
+        if cfg.num_seeds < 1:
+            raise ValueError(f"num_seeds must be >= 1, got {cfg.num_seeds}")
+        # Both with a leading seed axis [K] (see the module docstring).
         self.rollout = make_rollout(self.env, self.policy, cfg.rollout_steps,
-                                    greedy=not cfg.sample_policy)
+                                    greedy=not cfg.sample_policy, seeds=True)
         self.update = make_update(self.env, self.policy, self.optimizer,
                                   LossConfig(cfg.inflection_coef, cfg.progress_weight,
-                                             cfg.render_chunk))
+                                             cfg.render_chunk), seeds=True)
         self.ckpt = Checkpointer(self.workdir)
         self.log = log
         self.metrics_path = self.workdir / "metrics.jsonl"
@@ -94,55 +110,79 @@ class Trainer:
     # --- state --------------------------------------------------------------------------
 
     def initial(self):
+        """(TrainState [K, ...], one Buffer per seed, loop counters) of a fresh run."""
         cam = self.env.config.camera
-        params = cma.init(self.policy_cfg, jax.random.key(self.cfg.seed), (cam.height, cam.width))
+        params = [cma.init(self.policy_cfg, jax.random.key(seed), (cam.height, cam.width))
+                  for seed in self.cfg.seeds]
+        params = jax.tree.map(lambda *xs: jnp.stack(xs), *params)
+        state = jax.vmap(lambda p: init_train_state(p, self.optimizer))(params)
         capacity = (self.cfg.iterations * self.cfg.update_size if self.cfg.algorithm == "dagger"
                     else self.cfg.batch_size)
-        buffer = Buffer.empty(capacity, self.cfg.rollout_steps, self.train.instruction_tokens.shape[1])
-        return init_train_state(params, self.optimizer), buffer, {"phase": 0}
+        tokens = self.train.instruction_tokens.shape[1]
+        buffers = [Buffer.empty(capacity, self.cfg.rollout_steps, tokens)
+                   for _ in self.cfg.seeds]
+        return state, buffers, {"phase": 0}
 
     def restore(self):
-        state, buffer, loop = self.initial()
+        state, buffers, loop = self.initial()
         step = self.ckpt.latest_step()
         if step is None:
-            return state, buffer, loop
-        tree = self.ckpt.restore(step, {"state": state, "buffer": buffer.state_dict(),
+            return state, buffers, loop
+        tree = self.ckpt.restore(step, {"state": state,
+                                        "buffers": [b.state_dict() for b in buffers],
                                         "loop": {"phase": np.int64(0)}})
         self.log(f"resumed from {self.ckpt.directory}/{step}")
         state = jax.tree.map(jnp.asarray, tree["state"])
-        return state, Buffer.from_state_dict(tree["buffer"]), {"phase": int(tree["loop"]["phase"])}
+        buffers = [Buffer.from_state_dict(b) for b in tree["buffers"]]
+        return state, buffers, {"phase": int(tree["loop"]["phase"])}
 
-    def save(self, phase: int, state, buffer: Buffer) -> None:
-        self.ckpt.save(phase, {"state": state, "buffer": buffer.state_dict(),
+    def save(self, phase: int, state, buffers: list[Buffer]) -> None:
+        self.ckpt.save(phase, {"state": state, "buffers": [b.state_dict() for b in buffers],
                                "loop": {"phase": np.int64(phase)}})
 
     # --- stages -------------------------------------------------------------------------
 
-    def collect(self, params, idx: np.ndarray, beta: float, key) -> tuple[dict, np.ndarray]:
-        """Stage 1 on train episodes `idx`: numpy trajectories [len(idx), T, ...]."""
+    def collect(self, params, idx: np.ndarray, beta: float, keys) -> Trajectory:
+        """Stage 1 on train episodes `idx` [K, n] (a row per seed) with the seeds' `params`
+        [K, ...] and `keys` [K]: numpy trajectories [K, n, T, ...]."""
         parts = []
-        for pos, padded_pos in padded_chunks(len(idx), self.cfg.collect_batch):
-            padded = idx[padded_pos]
+        for pos, padded_pos in padded_chunks(idx.shape[1], self.cfg.collect_batch):
+            padded = idx[:, padded_pos]
+            chunk_keys = jax.vmap(lambda k: jax.random.fold_in(k, int(pos[0])))(keys)
             traj, _ = self.rollout(params, self.train.episode_batch(padded),
-                                   self.train.instruction_tokens[padded], beta,
-                                   jax.random.fold_in(key, int(pos[0])))
-            parts.append(jax.tree.map(lambda x: np.asarray(x)[: len(pos)], traj))
-        return jax.tree.map(lambda *xs: np.concatenate(xs), *parts)
+                                   self.train.instruction_tokens[padded], beta, chunk_keys)
+            parts.append(jax.tree.map(lambda x: np.asarray(x)[:, : len(pos)], traj))
+        return jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
 
-    def device_batch(self, entries: dict) -> Batch:
+    def device_batch(self, entries: list[dict]) -> Batch:
+        """A Batch [K, B, ...] of one buffer draw per seed (`Buffer.take` dicts)."""
+        e = {k: np.stack([d[k] for d in entries]) for k in entries[0]}
         return Batch(
-            episodes=self.train.episode_batch(entries["episode_index"]), tokens=entries["tokens"],
-            pose=entries["pose"], action=entries["action"],
-            expert_action=entries["expert_action"], mask=entries["mask"],
-            progress=entries["progress"], weight=entries["weight"], kind=entries["kind"])
+            episodes=self.train.episode_batch(e["episode_index"]), tokens=e["tokens"],
+            pose=e["pose"], action=e["action"], expert_action=e["expert_action"], mask=e["mask"],
+            progress=e["progress"], weight=e["weight"], kind=e["kind"])
 
-    def train_step(self, state, entries: dict, where: str):
+    def train_step(self, state, entries: list[dict], where: str):
+        """One update of every seed; metrics as numpy arrays [K]."""
         state, metrics = self.update(state, self.device_batch(entries))
-        metrics = {k: float(v) for k, v in metrics.items()}
-        if not math.isfinite(metrics["loss"]):
-            raise NaNLoss(f"non-finite loss {metrics['loss']} at {where}; the last good "
-                          f"checkpoint is kept in {self.ckpt.directory}")
+        metrics = {k: np.broadcast_to(np.asarray(v, np.float64), (self.cfg.num_seeds,))
+                   for k, v in metrics.items()}
+        bad = [s for s, v in zip(self.cfg.seeds, metrics["loss"]) if not math.isfinite(v)]
+        if bad:
+            raise NaNLoss(f"non-finite loss {metrics['loss'].tolist()} at {where} (seed "
+                          f"{', '.join(map(str, bad))}); the last good checkpoint is kept in "
+                          f"{self.ckpt.directory}")
         return state, metrics
+
+    def summarise(self, sums: dict, count: int) -> dict:
+        """Means over updates and seeds, with the std over seeds where there are several."""
+        rec = {}
+        for k, v in sums.items():
+            per_seed = v / count
+            rec[k] = float(per_seed.mean())
+            if self.cfg.num_seeds > 1:
+                rec[f"{k}_std"] = float(per_seed.std())
+        return rec
 
     def write_metrics(self, record: dict) -> None:
         with open(self.metrics_path, "a") as f:
@@ -159,12 +199,15 @@ class Trainer:
     # --- loops --------------------------------------------------------------------------
 
     def run(self, progress: Callable | None = None):
-        """Runs (or resumes) the loop to the end; returns the final TrainState."""
-        state, buffer, loop = self.restore()
+        """Runs (or resumes) the loop to the end; returns the final TrainState [K, ...].
+
+        `progress(iteration, epoch, batch)` is called after every update (tests kill runs there).
+        """
+        state, buffers, loop = self.restore()
         if self.cfg.algorithm == "dagger":
-            state = self._dagger(state, buffer, loop["phase"], progress)
+            state = self._dagger(state, buffers, loop["phase"], progress)
         elif self.cfg.algorithm == "scheduled_sampling":
-            state = self._scheduled(state, buffer, loop["phase"], progress)
+            state = self._scheduled(state, buffers, loop["phase"], progress)
         else:
             raise ValueError(f"unknown algorithm {self.cfg.algorithm!r}")
         self.ckpt.close()
@@ -172,74 +215,99 @@ class Trainer:
             self._tb.close()
         return state
 
-    def _dagger(self, state, buffer: Buffer, phase: int, progress):
+    def _keys(self, *path: int):
+        return jnp.stack([jax.random.fold_in(jax.random.key(seed), path[0])
+                          for seed in self.cfg.seeds])
+
+    def _dagger(self, state, buffers: list[Buffer], phase: int, progress):
         cfg = self.cfg
         per_it = cfg.epochs + 1  # phase = it * per_it + (0: collect, 1..epochs: epoch done)
         n = len(self.train)
+        bar = tqdm(total=cfg.iterations * cfg.epochs, initial=max(0, phase - phase // per_it - 1),
+                   desc="dagger epochs", disable=not cfg.progress_bar, leave=False)
         for it in range(phase // per_it, cfg.iterations):
             done_in_it = phase - it * per_it if phase >= it * per_it else 0
             if done_in_it == 0:
                 beta = cfg.p**it
-                rng = np.random.default_rng([cfg.seed, it])
-                idx = rng.choice(n, cfg.update_size, replace=cfg.update_size > n)
+                idx = np.stack([np.random.default_rng([seed, it]).choice(
+                    n, cfg.update_size, replace=cfg.update_size > n) for seed in cfg.seeds])
                 t0 = time.time()
-                traj = self.collect(state.params, idx, beta,
-                                    jax.random.fold_in(jax.random.key(cfg.seed), it))
-                buffer.add(idx, self.train.instruction_tokens[idx], traj)
+                traj = self.collect(state.params, idx, beta, self._keys(it))
+                for k, buf in enumerate(buffers):
+                    one = jax.tree.map(lambda x, k=k: x[k], traj)
+                    buf.add(idx[k], self.train.instruction_tokens[idx[k]], one)
                 frames = int(traj.mask.sum())
-                self.log(f"iteration {it}: beta={beta:.3f} collected {len(idx)} episodes, "
-                         f"{frames} steps in {time.time() - t0:.1f} s; buffer {buffer.size}")
+                self.log(f"iteration {it}: beta={beta:.3f} collected {idx.size} episodes, "
+                         f"{frames} steps in {time.time() - t0:.1f} s; buffer {buffers[0].size}"
+                         + (f" per seed x {cfg.num_seeds}" if cfg.num_seeds > 1 else ""))
                 self.write_metrics({"iteration": it, "beta": beta, "collected_steps": frames,
-                                    "buffer": buffer.size, "step": int(state.step)})
+                                    "buffer": buffers[0].size, "step": int(state.step[0])})
                 phase = it * per_it + 1
-                self.save(phase, state, buffer)
+                self.save(phase, state, buffers)
             for epoch in range(phase - it * per_it - 1, cfg.epochs):
-                rng = np.random.default_rng([cfg.seed, it, epoch])
+                orders = [list(buf.batches(cfg.batch_size, np.random.default_rng([seed, it, epoch])))
+                          for seed, buf in zip(cfg.seeds, buffers)]
                 sums, count = {}, 0
-                for b, idx in enumerate(buffer.batches(cfg.batch_size, rng)):
-                    state, m = self.train_step(state, buffer.take(idx),
-                                               f"iteration {it}, epoch {epoch}, batch {b}")
+                for b, rows in enumerate(zip(*orders)):
+                    state, m = self.train_step(
+                        state, [buf.take(r) for buf, r in zip(buffers, rows)],
+                        f"iteration {it}, epoch {epoch}, batch {b}")
                     for k, v in m.items():
                         sums[k] = sums.get(k, 0.0) + v
                     count += 1
                     if progress:
                         progress(it, epoch, b)
-                rec = {k: v / count for k, v in sums.items()}
-                rec.update(iteration=it, epoch=epoch, step=int(state.step))
+                rec = self.summarise(sums, count)
+                rec.update(iteration=it, epoch=epoch, step=int(state.step[0]))
                 self.write_metrics(rec)
                 self.log(f"iteration {it} epoch {epoch}: loss {rec['loss']:.4f} "
                          f"acc {rec['accuracy']:.3f} ({count} updates)")
+                bar.update(1)
+                bar.set_postfix(loss=f"{rec['loss']:.3f}", acc=f"{rec['accuracy']:.3f}")
                 phase = it * per_it + epoch + 2
-                self.save(phase, state, buffer)
+                self.save(phase, state, buffers)
+        bar.close()
         return state
 
-    def _scheduled(self, state, buffer: Buffer, phase: int, progress):
+    def _scheduled(self, state, buffers: list[Buffer], phase: int, progress):
         cfg = self.cfg
         n = len(self.train)
         sums, count = {}, 0
+        bar = tqdm(total=cfg.updates, initial=phase, desc="scheduled sampling",
+                   disable=not cfg.progress_bar, leave=False)
         for u in range(phase, cfg.updates):
             ratio = cfg.ratio_base ** (u // cfg.decay_every + 1)
-            rng = np.random.default_rng([cfg.seed, u])
-            idx = rng.choice(n, cfg.batch_size, replace=cfg.batch_size > n)
-            traj = self.collect(state.params, idx, ratio,
-                                jax.random.fold_in(jax.random.key(cfg.seed), u))
-            buffer.size = buffer.cursor = 0
-            buffer.add(idx, self.train.instruction_tokens[idx], traj)
-            state, m = self.train_step(state, buffer.take(np.arange(len(idx))), f"update {u}")
+            idx = np.stack([np.random.default_rng([seed, u]).choice(
+                n, cfg.batch_size, replace=cfg.batch_size > n) for seed in cfg.seeds])
+            traj = self.collect(state.params, idx, ratio, self._keys(u))
+            for k, buf in enumerate(buffers):
+                buf.size = buf.cursor = 0
+                buf.add(idx[k], self.train.instruction_tokens[idx[k]],
+                        jax.tree.map(lambda x, k=k: x[k], traj))
+            rows = np.arange(idx.shape[1])
+            state, m = self.train_step(state, [buf.take(rows) for buf in buffers], f"update {u}")
             for k, v in m.items():
                 sums[k] = sums.get(k, 0.0) + v
             count += 1
+            bar.update(1)
             if progress:
                 progress(0, 0, u)
             if (u + 1) % cfg.log_every == 0 or u + 1 == cfg.updates:
-                rec = {k: v / count for k, v in sums.items()}
-                rec.update(update=u, teacher_ratio=ratio, step=int(state.step))
+                rec = self.summarise(sums, count)
+                rec.update(update=u, teacher_ratio=ratio, step=int(state.step[0]))
                 self.write_metrics(rec)
                 self.log(f"update {u + 1}: ratio {ratio:.3f} loss {rec['loss']:.4f} "
                          f"acc {rec['accuracy']:.3f}")
+                bar.set_postfix(loss=f"{rec['loss']:.3f}", ratio=f"{ratio:.3f}")
                 sums, count = {}, 0
-                self.save(u + 1, state, buffer)
+                self.save(u + 1, state, buffers)
+        bar.close()
         return state
+
+
+def seed_slice(tree, k: int):
+    """Seed k's part of a tree with a leading seed axis (e.g. `TrainState.params`)."""
+    return jax.tree.map(lambda x: x[k], tree)
 
 
 def write_json(path: str | Path, obj) -> None:

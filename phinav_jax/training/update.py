@@ -98,8 +98,10 @@ def batch_loss(policy: PolicyFns, cfg: LossConfig, params, obs, batch: Batch):
 
 
 def make_update(env: NavEnv, policy: PolicyFns, optimizer: optax.GradientTransformation,
-                cfg: LossConfig = LossConfig()):
-    """A jitted `update(state, batch) -> (state, metrics)` with the state's buffers donated."""
+                cfg: LossConfig = LossConfig(), seeds: bool = False):
+    """A jitted `update(state, batch) -> (state, metrics)` with the state's buffers donated.
+
+    With `seeds=True` the state, the batch and the metrics have a leading seed axis S."""
 
     def update(state: TrainState, batch: Batch):
         obs = jax.lax.stop_gradient(render_batch(env, batch, cfg.render_chunk))
@@ -110,7 +112,7 @@ def make_update(env: NavEnv, policy: PolicyFns, optimizer: optax.GradientTransfo
         metrics["grad_norm"] = optax.tree_utils.tree_norm(grads)
         return TrainState(params=params, opt_state=opt_state, step=state.step + 1), metrics
 
-    return jax.jit(update, donate_argnums=(0,))
+    return jax.jit(jax.vmap(update) if seeds else update, donate_argnums=(0,))
 
 
 def init_train_state(params, optimizer: optax.GradientTransformation) -> TrainState:

@@ -1,0 +1,106 @@
+"""The experiment scripts end to end on the tiny dataset, as a user runs them: `experiments.train`
+with a config file and overrides (here CMA-PM-D-A: the progress monitor, the augmentation pairs
+and two seeds in one program), `experiments.evaluate` on the workdir, and the clear errors for a
+config key that does not exist, a workdir of another config and a dataset missing a split.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from phinav_jax.data.builder import build_dataset
+from phinav_jax.data.presets import get_preset
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = "experiments/configs/cma_pm_dagger_aug.py:tiny"
+
+
+def run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-m", *args], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=900)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{args} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("experiments") / "tiny"
+    build_dataset(get_preset("tiny"), root, seed=0, log=lambda s: None)
+    return root
+
+
+@pytest.fixture(scope="module")
+def trained(data, tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("run") / "w"
+    proc = run("experiments.train", f"--config={CONFIG}", f"--workdir={workdir}",
+               f"--config.data_dir={data}", "--config.num_seeds=2",
+               "--config.trainer.iterations=1", "--config.trainer.epochs=1",
+               "--config.trainer.update_size=6", "--config.trainer.rollout_steps=30",
+               "--config.trainer.progress_bar=False", "--config.eval.batch_size=8")
+    return workdir, proc
+
+
+def test_train_writes_checkpoints_metrics_and_evaluations(data, trained):
+    workdir, proc = trained
+    assert (data / "train_aug.json.gz").is_file()  # built at the first run
+    assert "train_aug episodes" in proc.stdout
+    config = json.loads((workdir / "config.json").read_text())
+    assert config["num_seeds"] == 2 and config["augment"]["enabled"]
+    assert any((workdir / "checkpoints").iterdir()) and list((workdir / "tb").iterdir())
+    records = [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert {"loss", "loss_std", "progress_loss", "accuracy"} <= set(records[-1])
+    for split in ("val_seen", "val_unseen"):
+        ev = json.loads((workdir / f"eval_{split}.json").read_text())
+        assert ev["seeds"] == [0, 1] and len(ev["seed_aggregates"]) == 2
+        for key in ("tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw"):
+            values = [a[key] for a in ev["seed_aggregates"]]
+            assert ev["aggregate"][key] == pytest.approx(sum(values) / 2)
+        assert len(ev["seed_episodes"]) == 2 and ev["episodes"] == ev["seed_episodes"][0]
+        first = ev["episodes"][0]
+        assert {"episode_id", "positions", "stop_called", "final_geodesic_distance",
+                "start_geodesic_distance"} <= set(first)
+        assert f"{split} (2 seeds)" in proc.stdout and "cma_pm_dagger_aug std" in proc.stdout
+    run_info = json.loads((workdir / "run.json").read_text())
+    assert run_info["seeds"] == [0, 1] and run_info["updates"] > 0
+
+
+def test_evaluate_prints_the_table_and_writes_the_json(trained):
+    workdir, _ = trained
+    (workdir / "eval_val_unseen.json").unlink()
+    proc = run("experiments.evaluate", f"--workdir={workdir}", "--split=val_unseen")
+    assert "SPL" in proc.stdout and "nDTW" in proc.stdout
+    ev = json.loads((workdir / "eval_val_unseen.json").read_text())
+    assert 0.0 <= ev["aggregate"]["sr"] <= 1.0
+
+
+def test_an_unknown_config_key_is_refused(data, tmp_path):
+    proc = run("experiments.train", f"--config={CONFIG}", f"--workdir={tmp_path / 'w'}",
+               "--config.trainer.no_such_key=3", check=False)
+    assert proc.returncode != 0 and "no_such_key" in proc.stderr
+
+
+def test_a_workdir_of_another_config_is_refused(data, trained):
+    workdir, _ = trained
+    proc = run("experiments.train", f"--config={CONFIG}", f"--workdir={workdir}",
+               f"--config.data_dir={data}", "--config.trainer.lr=0.5", check=False)
+    assert proc.returncode == 1
+    assert "another config" in proc.stderr and "trainer.lr" in proc.stderr
+
+
+def test_a_dataset_missing_a_split_is_refused(data, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(data, broken)
+    (broken / "train.json.gz").unlink()
+    proc = run("experiments.train", f"--config={CONFIG}", f"--workdir={tmp_path / 'w'}",
+               f"--config.data_dir={broken}", check=False)
+    assert proc.returncode == 1
+    assert "train.json.gz" in proc.stderr and "missing" in proc.stderr
