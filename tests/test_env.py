@@ -169,11 +169,11 @@ def test_bad_action_is_an_error(world):
 
 def test_vmap_over_different_houses():
     """One program steps a batch of episodes in two different houses."""
-    from tests.conftest import TINY_CAMERA, TINY_HOUSE
     from phinav_jax.scenes.generator import generate_house
     from phinav_jax.scenes.mjcf import GeomBudget
     from phinav_jax.sim import batch
     from phinav_jax.sim.env import EnvConfig, NavEnv
+    from tests.conftest import TINY_CAMERA, TINY_HOUSE
 
     houses = [generate_house(f"scenes/h{i}.xml", 100 + i, TINY_HOUSE) for i in range(2)]
     budget = GeomBudget.fitting(houses)

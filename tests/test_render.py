@@ -13,7 +13,7 @@ import pytest
 from phinav_jax.scenes import catalogue as cat
 from phinav_jax.scenes.mjcf import to_mjcf
 from phinav_jax.sim import render
-from phinav_jax.sim.env import EnvConfig, TURN_LEFT
+from phinav_jax.sim.env import TURN_LEFT, EnvConfig
 from tests.conftest import TINY_CAMERA, make_world
 
 

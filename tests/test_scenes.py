@@ -125,8 +125,9 @@ def test_budget_overflow_is_an_error(houses):
 
 
 def test_train_and_unseen_seeds_disjoint():
-    from phinav_jax.data.presets import get_preset
     import numpy.random as npr
+
+    from phinav_jax.data.presets import get_preset
 
     p = get_preset("r2r")
     seeds = npr.SeedSequence([0, 0x5EED]).spawn(3)[0].generate_state(p.train_scenes + p.unseen_scenes)
