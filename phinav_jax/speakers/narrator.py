@@ -1,0 +1,115 @@
+"""The `narrator` hindsight speaker: privileged, it reads the simulator's truth along the executed
+path (rooms, turns, landmarks in view: `data.path_facts`) and puts it into words.
+
+Modes, matching the LVLM speaker's (paper Sec. 3.3 and Table 4):
+  in_context  imitates the sampled expert example's style and granularity: of the annotator's
+              personas, the text whose length is closest to the example's is kept;
+  zero_shot   no example: a style unlike the training set's (the other of r2r / rxr);
+  template    one fixed template, the same sentence frames for every path.
+`hallucination_rate` swaps each landmark mention for a category never seen on the path and
+`omission_rate` leaves landmarks out, to make speakers of known faithfulness for TIAW's tests.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from phinav_jax.data import annotator
+from phinav_jax.data.path_facts import Landmark, PathDescription, describe_path
+from phinav_jax.data.vocab import tokenize
+from phinav_jax.scenes.catalogue import CATEGORIES
+from phinav_jax.scenes.house import House
+
+MODES = ("in_context", "zero_shot", "template")
+
+
+@dataclasses.dataclass(frozen=True)
+class NarratorConfig:
+    mode: str = "in_context"
+    style: str = "r2r"  # the training set's instruction style
+    hallucination_rate: float = 0.0
+    omission_rate: float = 0.0
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"unknown speaker mode {self.mode!r}; expected one of {MODES}")
+        for name in ("hallucination_rate", "omission_rate"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"NarratorConfig.{name} must be in [0, 1], got {v}")
+
+
+def corrupt(desc: PathDescription, rng: np.random.Generator, hallucination_rate: float,
+            omission_rate: float) -> PathDescription:
+    """The description with landmarks left out (omission) or swapped for categories that appear
+    nowhere along the path (hallucination), each landmark independently."""
+    seen = {lm.category for lm in desc.all_landmarks()}
+    unseen = [c for c in CATEGORIES if c.name not in seen]
+
+    def swap(lm: Landmark | None) -> Landmark | None:
+        if lm is None or not unseen or rng.random() >= hallucination_rate:
+            return lm
+        cat = unseen[int(rng.integers(len(unseen)))]
+        return dataclasses.replace(lm, category=cat.name,
+                                   colour=cat.colours[int(rng.integers(len(cat.colours)))])
+
+    def keep(lms: tuple[Landmark, ...]) -> tuple[Landmark, ...]:
+        return tuple(swap(lm) for lm in lms if rng.random() >= omission_rate)
+
+    def anchor(lm: Landmark | None) -> Landmark | None:
+        return None if lm is not None and rng.random() < omission_rate else swap(lm)
+
+    segments = tuple(dataclasses.replace(s, landmarks=keep(s.landmarks), anchor=anchor(s.anchor))
+                     for s in desc.segments)
+    stop_lm = anchor(desc.stop.landmark)
+    stop = dataclasses.replace(desc.stop, landmark=stop_lm,
+                               relation=desc.stop.relation if stop_lm is not None else None,
+                               landmarks=keep(desc.stop.landmarks))
+    return dataclasses.replace(desc, start_landmarks=keep(desc.start_landmarks),
+                               segments=segments, stop=stop)
+
+
+def template_text(desc: PathDescription) -> str:
+    """The fixed template: one sentence frame per part of the path."""
+    out = [f"Start in the {desc.start_room}."]
+    for seg in desc.segments:
+        move = f"walk {seg.length:.0f} meters" if seg.length >= 0.5 else "wait"
+        turn = "Go straight and" if seg.turn == "none" else f"Turn {seg.turn} and"
+        room = f" into the {seg.room_entered}" if seg.room_entered else ""
+        mark = f" past the {seg.landmarks[0].category}" if seg.landmarks else ""
+        out.append(f"{turn} {move}{room}{mark}.")
+    stop = desc.stop
+    near = (f" {stop.relation} the {stop.landmark.category}" if stop.landmark is not None
+            and stop.relation else "")
+    out.append(f"Stop in the {stop.room}{near}.")
+    return " ".join(out)
+
+
+def narrate(desc: PathDescription, rng: np.random.Generator, config: NarratorConfig,
+            example: str | None = None) -> str:
+    """One instruction for a described path; `example` is the expert example's instruction
+    (needed by `in_context`)."""
+    desc = corrupt(desc, rng, config.hallucination_rate, config.omission_rate)
+    if config.mode == "template":
+        return template_text(desc)
+    if config.mode == "zero_shot":
+        other = "rxr" if config.style == "r2r" else "r2r"
+        return annotator.annotate(desc, rng, style=other, num=1)[0]
+    if example is None:
+        raise ValueError("the in_context narrator needs the expert example's instruction")
+    target = len(tokenize(example))
+    candidates = annotator.annotate(desc, rng, style=config.style,
+                                    num=len(annotator.ANNOTATOR_STYLES))
+    return min(candidates, key=lambda t: abs(len(tokenize(t)) - target))
+
+
+def narrate_trajectory(house: House, pose: np.ndarray, actions: np.ndarray, n: int,
+                       rng: np.random.Generator, config: NarratorConfig,
+                       example: str | None = None) -> str:
+    """`narrate` of an executed trajectory: `pose` [T, 3] (x, y, yaw) and `actions` [T] of which
+    the first `n` steps are valid (a Stage 1 `Trajectory` row)."""
+    n = max(int(n), 1)
+    desc = describe_path(house, pose[:n, :2], pose[:n, 2], np.asarray(actions[:n]))
+    return narrate(desc, rng, config, example)

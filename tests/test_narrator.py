@@ -1,0 +1,89 @@
+"""The narrator hindsight speaker on the tiny dataset's expert paths: its three modes, the
+corruptions that make it unfaithful on purpose, and its errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from phinav_jax.data.builder import build_dataset
+from phinav_jax.data.dataset import load_split
+from phinav_jax.data.path_facts import describe_path
+from phinav_jax.data.presets import get_preset
+from phinav_jax.data.vocab import tokenize
+from phinav_jax.speakers.narrator import NarratorConfig, corrupt, narrate, narrate_trajectory
+
+
+@pytest.fixture(scope="module")
+def paths(tmp_path_factory):
+    root = tmp_path_factory.mktemp("narrator") / "tiny"
+    build_dataset(get_preset("tiny"), root, seed=0, log=lambda s: None)
+    split = load_split(root, "train")
+    houses = {h.scene_id: h for h in split.houses}
+    out = []
+    for ep in split.episodes[::3]:
+        gt = split.gt[str(ep["episode_id"])]
+        loc = np.asarray(gt["locations"])
+        house = houses[ep["scene_id"]]
+        # Headings from the actions: the dataset's start yaw, then +-15 degrees per turn.
+        yaw = [split.start_yaw[split.episodes.index(ep)]]
+        for a in gt["actions"]:
+            yaw.append(yaw[-1] + {2: np.radians(15), 3: -np.radians(15)}.get(a, 0.0))
+        out.append((house, loc, np.asarray(yaw[: len(loc)]), gt["actions"], ep))
+    return out
+
+
+def test_modes_write_text_of_their_kind(paths):
+    rng = np.random.default_rng(0)
+    lengths = {"short": [], "long": [], "zero_shot": []}
+    for house, loc, yaw, actions, ep in paths:
+        desc = describe_path(house, loc, yaw, actions)
+        short = narrate(desc, rng, NarratorConfig(), example="Go left and stop.")
+        long = narrate(desc, rng, NarratorConfig(), example=" ".join(["word"] * 60))
+        zero = narrate(desc, rng, NarratorConfig(mode="zero_shot"))
+        lengths["short"].append(len(tokenize(short)))
+        lengths["long"].append(len(tokenize(long)))
+        lengths["zero_shot"].append(len(tokenize(zero)))
+        t1 = narrate(desc, rng, NarratorConfig(mode="template"))
+        t2 = narrate(desc, np.random.default_rng(99), NarratorConfig(mode="template"))
+        assert t1 == t2 and t1.startswith(f"Start in the {desc.start_room}.")
+        assert t1.endswith(".") and f"Stop in the {desc.stop.room}" in t1
+    # in_context follows the example's granularity; zero_shot writes the other (rxr) style.
+    assert np.mean(lengths["short"]) < np.mean(lengths["long"])
+    assert np.mean(lengths["zero_shot"]) > np.mean(lengths["long"])
+
+
+def test_hallucination_swaps_and_omission_drops_landmarks(paths):
+    rng = np.random.default_rng(1)
+    some = 0
+    for house, loc, yaw, actions, _ in paths:
+        desc = describe_path(house, loc, yaw, actions)
+        seen = {lm.category for lm in desc.all_landmarks()}
+        some += len(seen)
+        fake = corrupt(desc, rng, hallucination_rate=1.0, omission_rate=0.0)
+        assert len(list(fake.all_landmarks())) == len(list(desc.all_landmarks()))
+        assert not {lm.category for lm in fake.all_landmarks()} & seen
+        assert corrupt(desc, rng, 0.0, 0.0) == desc
+        gone = corrupt(desc, rng, 0.0, 1.0)
+        assert not list(gone.all_landmarks()) and gone.stop.relation is None
+        text = narrate(desc, rng, NarratorConfig(mode="template", omission_rate=1.0))
+        assert not any(f" {c} " in f" {text} " for c in seen if len(c) > 3)
+    assert some > 0  # the paths do pass landmarks
+
+
+def test_narrate_trajectory_and_errors(paths):
+    house, loc, yaw, actions, ep = paths[0]
+    n = len(loc)
+    pose = np.zeros((n + 5, 3), np.float32)
+    pose[:n, :2], pose[:n, 2] = loc[:, :2], yaw
+    acts = np.zeros(n + 5, np.int32)
+    acts[: len(actions)] = actions
+    text = narrate_trajectory(house, pose, acts, n, np.random.default_rng(0), NarratorConfig(),
+                              example=ep["instruction"]["instruction_text"])
+    assert len(tokenize(text)) > 3
+    with pytest.raises(ValueError, match="unknown speaker mode"):
+        NarratorConfig(mode="few_shot")
+    with pytest.raises(ValueError, match="hallucination_rate"):
+        NarratorConfig(hallucination_rate=1.5)
+    with pytest.raises(ValueError, match="expert example"):
+        narrate_trajectory(house, pose, acts, n, np.random.default_rng(0), NarratorConfig())
