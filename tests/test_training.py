@@ -647,3 +647,53 @@ def test_augmentation_pairs_join_the_training_pool(kit):
         np.testing.assert_array_equal(pool.instruction_tokens[idx + offset, :width],
                                       own.instruction_tokens[idx])
         assert not pool.instruction_tokens[idx + offset, width:].any()
+
+
+# 12. THE HINDSIGHT CYCLE (narrator speaker, fixed lambda)
+
+
+def test_phinav_adds_a_hindsight_pair_per_rollout(kit):
+    from phinav_jax.training.hindsight import PhiNavConfig
+
+    phinav = PhiNavConfig(enabled=True, scorer="none", lambda_mode="fixed", fixed_lambda=0.5)
+    tr = kit.trainer("phinav", iterations=1, epochs=1, phinav=phinav)
+    state = seed_slice(tr.run(), 0)
+    _, buffer, _ = kit.restore("phinav")
+    n = BASE.update_size
+    assert buffer.size == 2 * n and int(state.step) == 2 * n // BASE.batch_size
+    expert, hind = buffer.take(np.arange(n)), buffer.take(np.arange(n, 2 * n))
+    assert (expert["kind"] == KIND_EXPERT).all() and (hind["kind"] == KIND_HINDSIGHT).all()
+    np.testing.assert_array_equal(hind["weight"], np.full(n, 0.5, np.float32))
+    for name in ("episode_index", "pose", "action", "mask"):  # the same executed paths
+        np.testing.assert_array_equal(hind[name], expert[name])
+    vocab = kit.train.vocab
+    texts = [vocab.decode(t) for t in hind["tokens"]]
+    originals = [vocab.decode(t) for t in expert["tokens"]]
+    assert all(len(t.split()) > 3 for t in texts) and texts != originals
+    records = read_metrics(kit.root / "phinav")
+    collect = next(r for r in records if "beta" in r)
+    assert collect["hindsight_pairs"] == n and collect["speaker_failures"] == 0
+    epoch = next(r for r in records if "epoch" in r)
+    assert epoch["hindsight_loss"] > 0 and epoch["expert_loss"] > 0
+
+
+def test_a_failing_speaker_costs_only_the_hindsight_pass(kit):
+    from phinav_jax.training.hindsight import PhiNavConfig
+
+    phinav = PhiNavConfig(enabled=True, scorer="none", lambda_mode="fixed")
+    tr = kit.trainer("phinav_fail", iterations=1, epochs=1, phinav=phinav)
+    calls = []
+
+    def flaky(requests, rng):
+        calls.append(len(requests))
+        if len(calls) == 1:
+            raise RuntimeError("speaker crashed")
+        return ["" for _ in requests]
+
+    tr.hindsight.speaker = flaky
+    tr.run()
+    _, buffer, _ = kit.restore("phinav_fail")
+    hind = buffer.take(np.arange(BASE.update_size, 2 * BASE.update_size))
+    assert (hind["weight"] == 0).all() and (hind["kind"] == KIND_HINDSIGHT).all()
+    collect = next(r for r in read_metrics(kit.root / "phinav_fail") if "beta" in r)
+    assert collect["speaker_failures"] == BASE.update_size and calls == [BASE.update_size]

@@ -48,5 +48,11 @@ def base_config(size: str = "small") -> ml_collections.ConfigDict:
     # The "-Aug" pairs (builder.build_augmentation): sampled with the train episodes when enabled.
     c.augment = ml_collections.ConfigDict(dict(enabled=False, paths_per_train_path=2.0, seed=1,
                                                styles=("terse", "directional", "precise")))
+    # Phi-Nav's hindsight cycle (phinav_jax/training/hindsight.py: PhiNavConfig); off here.
+    c.phinav = ml_collections.ConfigDict(dict(
+        enabled=False, speaker="narrator", mode="in_context", scorer="navclip",
+        lambda_mode="tiaw_landmark", fixed_lambda=1.0, navclip_dir="runs/navclip",
+        max_landmarks=8, landmark_tokens=6, hallucination_rate=0.0, omission_rate=0.0,
+        speaker_timeout_s=0.0, score_chunk=16))
     c.eval = ml_collections.ConfigDict(dict(splits=("val_seen", "val_unseen"), batch_size=32))
     return c

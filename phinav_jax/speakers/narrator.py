@@ -13,6 +13,7 @@ Modes, matching the LVLM speaker's (paper Sec. 3.3 and Table 4):
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 
@@ -113,3 +114,14 @@ def narrate_trajectory(house: House, pose: np.ndarray, actions: np.ndarray, n: i
     n = max(int(n), 1)
     desc = describe_path(house, pose[:n, :2], pose[:n, 2], np.asarray(actions[:n]))
     return narrate(desc, rng, config, example)
+
+
+def narrator_backend(config: NarratorConfig) -> Callable:
+    """The narrator as a `speakers.base.Backend`."""
+
+    def backend(requests, rng):
+        return [narrate_trajectory(r.house, r.pose, r.actions, len(r.pose), rng, config,
+                                   r.example if config.mode == "in_context" else None)
+                for r in requests]
+
+    return backend

@@ -19,6 +19,7 @@ from phinav_jax.policy import cma
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training.checkpoint import Checkpointer, load_config, save_config
+from phinav_jax.training.hindsight import PhiNavConfig
 from phinav_jax.training.rollout import make_greedy_eval
 from phinav_jax.training.trainer import (
     Trainer,
@@ -38,7 +39,7 @@ def _configs(config: dict, vocab_size: int):
     env_cfg = EnvConfig(camera=CameraConfig(e["width"], e["height"]), views=e["views"],
                         caster=e["caster"], semantic=False)
     tc = TrainerConfig(seed=config["seed"], num_seeds=config.get("num_seeds", 1),
-                       **config["trainer"])
+                       phinav=PhiNavConfig(**config.get("phinav", {})), **config["trainer"])
     return pc, env_cfg, tc
 
 

@@ -33,8 +33,9 @@ from phinav_jax.data.r2r_format import atomic_write_bytes
 from phinav_jax.policy import cma
 from phinav_jax.sim.batch import padded_chunks
 from phinav_jax.sim.env import EnvConfig, NavEnv
-from phinav_jax.training.buffer import Buffer
+from phinav_jax.training.buffer import KIND_HINDSIGHT, Buffer
 from phinav_jax.training.checkpoint import Checkpointer
+from phinav_jax.training.hindsight import HindsightStage, PhiNavConfig
 from phinav_jax.training.rollout import PolicyFns, Trajectory, make_rollout
 from phinav_jax.training.update import Batch, LossConfig, init_train_state, make_update
 
@@ -77,6 +78,7 @@ class TrainerConfig:
     log_every: int = 10
     num_seeds: int = 1  # K seeds trained in one program (vmap over a leading seed axis)
     progress_bar: bool = True
+    phinav: PhiNavConfig = PhiNavConfig()  # the hindsight cycle (off: the plain baseline)
 
     @property
     def seeds(self) -> list[int]:
@@ -104,6 +106,10 @@ class Trainer:
                                              cfg.render_chunk), seeds=True)
         self.ckpt = Checkpointer(self.workdir)
         self.log = log
+        self.hindsight = None
+        if cfg.phinav.enabled:
+            self.hindsight = HindsightStage(cfg.phinav, train, self.env,
+                                            train.instruction_tokens.shape[1], log)
         self.metrics_path = self.workdir / "metrics.jsonl"
         self._tb = None
 
@@ -118,6 +124,8 @@ class Trainer:
         state = jax.vmap(lambda p: init_train_state(p, self.optimizer))(params)
         capacity = (self.cfg.iterations * self.cfg.update_size if self.cfg.algorithm == "dagger"
                     else self.cfg.batch_size)
+        if self.hindsight is not None:
+            capacity *= 2  # one hindsight pair beside every expert-supervised entry
         tokens = self.train.instruction_tokens.shape[1]
         buffers = [Buffer.empty(capacity, self.cfg.rollout_steps, tokens)
                    for _ in self.cfg.seeds]
@@ -173,6 +181,21 @@ class Trainer:
                           f"{', '.join(map(str, bad))}); the last good checkpoint is kept in "
                           f"{self.ckpt.directory}")
         return state, metrics
+
+    def add_hindsight(self, buffers: list[Buffer], traj: Trajectory, idx: np.ndarray,
+                      *path: int) -> dict:
+        """Stage 2 for every seed's trajectories: I_H, lambda, and hindsight buffer entries.
+        Returns the stats summed over seeds (and the first texts, for the log)."""
+        total: dict = {}
+        for k, (seed, buf) in enumerate(zip(self.cfg.seeds, buffers)):
+            one = jax.tree.map(lambda x, k=k: x[k], traj)
+            tokens, weight, stats, texts = self.hindsight(
+                one, idx[k], np.random.default_rng([seed, *path, 0x4D]))
+            buf.add(idx[k], tokens, one, weight=weight, kind=KIND_HINDSIGHT)
+            for key, v in stats.items():
+                total[key] = total.get(key, 0) + v / (1 if isinstance(v, int) else len(buffers))
+            total.setdefault("example_text", next((t for t in texts if t), ""))
+        return total
 
     def summarise(self, sums: dict, count: int) -> dict:
         """Means over updates and seeds, with the std over seeds where there are several."""
@@ -237,11 +260,22 @@ class Trainer:
                     one = jax.tree.map(lambda x, k=k: x[k], traj)
                     buf.add(idx[k], self.train.instruction_tokens[idx[k]], one)
                 frames = int(traj.mask.sum())
+                record = {"iteration": it, "beta": beta, "collected_steps": frames,
+                          "collect_s": time.time() - t0}
+                if self.hindsight is not None:
+                    t1 = time.time()
+                    h = self.add_hindsight(buffers, traj, idx, it)
+                    self.log(f"iteration {it}: hindsight {h['hindsight_pairs']} pairs, "
+                             f"lambda {h['lambda_mean']:.3f}, {h['speaker_failures']} speaker "
+                             f"failures, in {time.time() - t1:.1f} s; e.g. "
+                             f"{h.pop('example_text')!r}")
+                    record.update(h, hindsight_s=time.time() - t1)
                 self.log(f"iteration {it}: beta={beta:.3f} collected {idx.size} episodes, "
-                         f"{frames} steps in {time.time() - t0:.1f} s; buffer {buffers[0].size}"
+                         f"{frames} steps in {record['collect_s']:.1f} s; buffer "
+                         f"{buffers[0].size}"
                          + (f" per seed x {cfg.num_seeds}" if cfg.num_seeds > 1 else ""))
-                self.write_metrics({"iteration": it, "beta": beta, "collected_steps": frames,
-                                    "buffer": buffers[0].size, "step": int(state.step[0])})
+                record.update(buffer=buffers[0].size, step=int(state.step[0]))
+                self.write_metrics(record)
                 phase = it * per_it + 1
                 self.save(phase, state, buffers)
             for epoch in range(phase - it * per_it - 1, cfg.epochs):
@@ -284,7 +318,12 @@ class Trainer:
                 buf.size = buf.cursor = 0
                 buf.add(idx[k], self.train.instruction_tokens[idx[k]],
                         jax.tree.map(lambda x, k=k: x[k], traj))
-            rows = np.arange(idx.shape[1])
+            if self.hindsight is not None:  # the three-stage cycle on this batch
+                h = self.add_hindsight(buffers, traj, idx, u)
+                h.pop("example_text")
+                for key, v in h.items():
+                    sums[key] = sums.get(key, 0.0) + np.full(cfg.num_seeds, v, np.float64)
+            rows = np.arange(buffers[0].size)
             state, m = self.train_step(state, [buf.take(rows) for buf in buffers], f"update {u}")
             for k, v in m.items():
                 sums[k] = sums.get(k, 0.0) + v

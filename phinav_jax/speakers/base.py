@@ -1,0 +1,58 @@
+"""The hindsight speaker protocol (paper Sec. 3.3): a batch of executed trajectories, each with one
+expert example (tau*, I*) sampled from the training set, in; one instruction I_H each, out.
+
+A backend returns None (or raises) where it fails; `speak` turns failures, timeouts and empty
+texts into None and counts them, so that the trainer gives those episodes lambda = 0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from phinav_jax.scenes.house import House
+
+
+@dataclasses.dataclass(frozen=True)
+class Request:
+    """One trajectory to describe."""
+
+    house: House
+    pose: np.ndarray  # [n, 3] f32 (x, y, yaw) of the valid steps
+    actions: np.ndarray  # [n] i32 executed actions
+    example: str | None  # the expert example's instruction I* (None: zero-shot)
+    example_pose: np.ndarray | None = None  # [m, 3] the example's path tau*
+    frames: np.ndarray | None = None  # [n, H, W, 3] u8 where a backend needs pixels
+
+
+Backend = Callable[[Sequence[Request], np.random.Generator], list[str | None]]
+
+
+@dataclasses.dataclass
+class SpeakStats:
+    requests: int = 0
+    failures: int = 0  # raised, timed out or returned empty text
+    seconds: float = 0.0
+
+
+def speak(backend: Backend, requests: Sequence[Request], rng: np.random.Generator,
+          stats: SpeakStats, timeout_s: float | None = None) -> list[str | None]:
+    """The backend's texts, with every failure as None (counted in `stats`)."""
+    t0 = time.time()
+    try:
+        out = list(backend(requests, rng))
+        if len(out) != len(requests):
+            raise ValueError(f"speaker returned {len(out)} texts for {len(requests)} requests")
+    except Exception:  # noqa: BLE001 - a failing speaker costs the hindsight pass, not the run
+        out = [None] * len(requests)
+    took = time.time() - t0
+    if timeout_s is not None and took > timeout_s:
+        out = [None] * len(requests)
+    out = [t if isinstance(t, str) and t.strip() else None for t in out]
+    stats.requests += len(requests)
+    stats.failures += sum(t is None for t in out)
+    stats.seconds += took
+    return out

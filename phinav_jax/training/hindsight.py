@@ -1,0 +1,161 @@
+"""Stage 2 of the Phi-Nav cycle (paper Secs. 3.3-3.4) on the host, between the jitted stages: a
+hindsight speaker writes I_H for each executed trajectory (with one expert example from the train
+split in its context), spaCy finds I_H's landmark nouns, and a jitted scorer embeds the re-rendered
+frames, I_H and the landmarks and turns them into TIAW's lambda (Eqs. 2-5). The pairs go into the
+buffer as hindsight entries, supervised by their own executed actions with weight lambda (Eq. 7).
+
+A speaker failure or an empty text gives lambda = 0 for that episode (counted); a non-finite
+lambda becomes 0 (counted); an I_H longer than the buffer's token width is truncated (counted).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from phinav_jax.data.dataset import SplitData
+from phinav_jax.scoring.tiaw import LAMBDA_MODES, tiaw
+from phinav_jax.sim.env import NavEnv
+from phinav_jax.speakers import SPEAKERS, make_speaker
+from phinav_jax.speakers.base import Request, SpeakStats, speak
+
+SCORERS = ("navclip", "none")
+SPEAKER_MODES = ("in_context", "zero_shot", "template")
+
+
+@dataclasses.dataclass(frozen=True)
+class PhiNavConfig:
+    """`--config.phinav.*`: the hindsight cycle's switches."""
+
+    enabled: bool = False
+    speaker: str = "narrator"
+    mode: str = "in_context"  # in_context | zero_shot | template
+    scorer: str = "navclip"  # navclip | none (lambda_mode fixed only)
+    lambda_mode: str = "tiaw_landmark"  # tiaw_landmark | tiaw | fixed
+    fixed_lambda: float = 1.0
+    navclip_dir: str = "runs/navclip"  # a trained navclip (experiments/train_navclip.py)
+    max_landmarks: int = 8  # M of Eqs. 3-4 (more are dropped)
+    landmark_tokens: int = 6  # tokens per landmark phrase
+    hallucination_rate: float = 0.0  # narrator only
+    omission_rate: float = 0.0  # narrator only
+    speaker_timeout_s: float = 0.0  # > 0: a speaker call slower than this counts as failed
+    score_chunk: int = 16  # trajectories re-rendered and embedded at once
+
+    def __post_init__(self):
+        checks = (("speaker", SPEAKERS), ("mode", SPEAKER_MODES), ("scorer", SCORERS),
+                  ("lambda_mode", LAMBDA_MODES))
+        for field, allowed in checks:
+            if getattr(self, field) not in allowed:
+                raise ValueError(f"phinav.{field}: unknown value {getattr(self, field)!r}; "
+                                 f"expected one of {allowed}")
+        if self.lambda_mode != "fixed" and self.scorer == "none":
+            raise ValueError(f"phinav.lambda_mode {self.lambda_mode!r} needs a scorer "
+                             "(phinav.scorer='navclip')")
+
+
+def make_scorer(env: NavEnv, navclip_module, params, config, chunk: int) -> Callable:
+    """jit `(params, scenes [B], pose [B,T,3], mask [B,T], sentence [B,L], marks [B,M,Lp],
+    mark_mask [B,M]) -> (lambda, coarse, fine) [B]`: frames re-rendered on the device."""
+    del params
+
+    def one(p, scene, pose, mask, sentence, marks, mark_mask):
+        rgb = jax.vmap(lambda q: env.render_pose(scene, q)["rgb"])(pose)  # [T, H, W, 3]
+        frames = navclip_module.embed_frames(p, config, rgb)  # [T, D]
+        sent = navclip_module.embed_text(p, config, sentence)  # [D]
+        lms = navclip_module.embed_text(p, config, marks)  # [M, D]
+        lam, coarse, fine = tiaw(frames, mask, sent, lms, mark_mask)
+        return jnp.stack([lam, coarse, fine])
+
+    def run(p, scenes, pose, mask, sentence, marks, mark_mask):
+        out = jax.lax.map(lambda a: one(p, *a), (scenes, pose, mask, sentence, marks, mark_mask),
+                          batch_size=chunk)  # [B, 3]
+        return out[:, 0], out[:, 1], out[:, 2]
+
+    return jax.jit(run)
+
+
+class HindsightStage:
+    """`stage(traj, idx, rng) -> (tokens [n, L], weight [n], stats)` for one seed's rollouts."""
+
+    def __init__(self, cfg: PhiNavConfig, train: SplitData, env: NavEnv, max_tokens: int,
+                 log: Callable[[str], None] = print):
+        self.cfg, self.train, self.env, self.max_tokens = cfg, train, env, max_tokens
+        self.log = log
+        extra = {}
+        if cfg.speaker == "narrator":
+            extra = dict(hallucination_rate=cfg.hallucination_rate,
+                         omission_rate=cfg.omission_rate)
+        self.speaker = make_speaker(cfg.speaker, cfg.mode, train.manifest.style, **extra)
+        self.stats = SpeakStats()
+        self.scorer = None
+        if cfg.lambda_mode != "fixed":
+            from phinav_jax.scoring import navclip
+            from phinav_jax.scoring.landmarks import LandmarkExtractor
+
+            self.navclip_params, self.navclip_config = navclip.load(cfg.navclip_dir)
+            if self.navclip_config.vocab_size != len(train.vocab):
+                raise ValueError(f"{cfg.navclip_dir}: navclip vocab_size "
+                                 f"{self.navclip_config.vocab_size} != the dataset's "
+                                 f"{len(train.vocab)}; train it on this dataset")
+            self.scorer = make_scorer(env, navclip, None, self.navclip_config, cfg.score_chunk)
+            self.landmarks = LandmarkExtractor()
+        self.houses = train.houses
+
+    def requests(self, traj, idx: np.ndarray, rng: np.random.Generator) -> list[Request]:
+        n_valid = traj.mask.sum(-1)
+        examples = rng.integers(len(self.train), size=len(idx))
+        out = []
+        for i, (e, n) in enumerate(zip(idx, n_valid)):
+            n = max(int(n), 1)
+            ex = self.train.episodes[int(examples[i])]
+            gt = self.train.gt.get(str(ex["episode_id"]))
+            out.append(Request(
+                house=self.houses[int(self.train.scene_index[e])], pose=traj.pose[i, :n],
+                actions=traj.action[i, :n], example=ex["instruction"]["instruction_text"],
+                example_pose=None if gt is None else np.asarray(gt["locations"], np.float32)))
+        return out
+
+    def __call__(self, traj, idx: np.ndarray, rng: np.random.Generator):
+        cfg = self.cfg
+        texts = speak(self.speaker, self.requests(traj, idx, rng), rng, self.stats,
+                      cfg.speaker_timeout_s or None)
+        vocab = self.train.vocab
+        tokens = np.zeros((len(idx), self.max_tokens), np.int32)
+        truncated = 0
+        for i, t in enumerate(texts):
+            if t is not None:
+                ids, cut = vocab.encode(t, self.max_tokens, return_truncated=True)
+                tokens[i] = ids
+                truncated += cut > 0
+        ok = np.array([t is not None for t in texts])
+        stats = {"hindsight_pairs": int(ok.sum()), "speaker_failures": int((~ok).sum()),
+                 "hindsight_truncated": int(truncated)}
+        if self.scorer is None:
+            weight = np.where(ok, cfg.fixed_lambda, 0.0).astype(np.float32)
+            stats["lambda_mean"] = float(weight[ok].mean()) if ok.any() else 0.0
+            return tokens, weight, stats, texts
+        words = self.landmarks.batch([t or "" for t in texts], cfg.lambda_mode)
+        m, lp = cfg.max_landmarks, cfg.landmark_tokens
+        marks = np.zeros((len(idx), m, lp), np.int32)
+        mark_mask = np.zeros((len(idx), m), bool)
+        for i, ws in enumerate(words):
+            for j, w in enumerate(ws[:m]):
+                marks[i, j] = vocab.encode(w, lp)
+                mark_mask[i, j] = True
+        scenes = jax.tree.map(lambda x: x[self.train.scene_index[idx]], self.train.scenes)
+        mask = traj.mask.copy()
+        mask[:, 0] = True  # at least one frame
+        lam, coarse, fine = (np.asarray(x) for x in self.scorer(
+            self.navclip_params, scenes, traj.pose, mask, tokens, marks, mark_mask))
+        bad = ~np.isfinite(lam)
+        # lambda < 0 (a negative coarse cosine) would push the executed actions away: clip at 0.
+        weight = np.where(ok & ~bad, np.maximum(lam, 0.0), 0.0).astype(np.float32)
+        stats.update(lambda_nan=int(bad.sum()),
+                     lambda_mean=float(weight[ok].mean()) if ok.any() else 0.0,
+                     coarse_mean=float(np.nanmean(coarse)), fine_mean=float(np.nanmean(fine)),
+                     landmarks_mean=float(mark_mask.sum(1).mean()))
+        return tokens, weight, stats, texts
