@@ -510,7 +510,9 @@ def test_a_killed_dagger_run_resumes_to_the_same_result(kit, dagger):
     assert buffers[0]["size"] == BASE.iterations * BASE.update_size
     for k in buffers[0]:
         np.testing.assert_array_equal(buffers[0][k], buffers[1][k], err_msg=k)
-    assert read_metrics(kit.root / "full") == read_metrics(kit.root / "killed")
+    untimed = [[{k: v for k, v in r.items() if not k.endswith("_s")} for r in read_metrics(
+        kit.root / name)] for name in ("full", "killed")]  # wall times differ, nothing else
+    assert untimed[0] == untimed[1]
 
 
 # 7. SCHEDULED SAMPLING

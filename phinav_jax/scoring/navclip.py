@@ -38,7 +38,7 @@ from phinav_jax.data.dataset import SplitData
 from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
 from phinav_jax.data.vocab import Vocab
 from phinav_jax.scenes.catalogue import CATEGORIES, COLOURS, SEMANTIC_CLASSES, SEMANTIC_ID
-from phinav_jax.sim.env import TURN_LEFT, TURN_RIGHT, NavEnv
+from phinav_jax.sim.env import TURN_LEFT, TURN_RIGHT, EnvConfig, NavEnv
 
 PAD = 0  # token id of padding (`phinav_jax.data.vocab.Vocab.PAD`)
 PARAMS_FILE = "navclip.msgpack"
@@ -265,13 +265,19 @@ def embed_text_np(params: Params, config: NavCLIPConfig, tokens: np.ndarray,
     return _chunked(lambda x: _embed_text_jit(params, config, x), np.asarray(tokens), chunk)
 
 
+def _bucket(n: int, chunk: int) -> int:
+    """The padded batch size for n items: `chunk`, or the power of two >= n below it (so a few
+    compiled shapes serve every size)."""
+    return chunk if n >= chunk else min(chunk, 1 << max(n - 1, 0).bit_length())
+
+
 def _chunked(fn, x: np.ndarray, chunk: int) -> np.ndarray:
     n = len(x)
-    size = min(chunk, max(n, 1))
+    size = _bucket(n, chunk)
     outs = []
     for s in range(0, n, size):
         part = x[s: s + size]
-        if len(part) < size:  # pad to the chunk size so one program serves all
+        if len(part) < size:  # pad to the bucket so few programs serve all sizes
             part = np.concatenate([part, np.repeat(part[:1], size - len(part), 0)])
         outs.append(np.asarray(fn(part))[: min(size, n - s)])
     return np.concatenate(outs) if outs else np.zeros((0,), np.float32)
@@ -311,8 +317,8 @@ def load(directory: str | Path) -> tuple[Params, NavCLIPConfig]:
     try:
         restored = flax.serialization.msgpack_restore(params_path.read_bytes())
     except Exception as e:  # msgpack raises several unrelated types on a truncated file
-        raise NavCLIPFileError(f"{params_path}: not a complete msgpack file ({type(e).__name__}: "
-                         f"{e})") from e
+        raise NavCLIPFileError(f"{params_path}: not a complete msgpack file "
+                               f"({type(e).__name__}: {e})") from e
     if not isinstance(restored, dict):
         raise NavCLIPFileError(f"{params_path}: expected a parameter tree, got "
                                f"{type(restored).__name__}")
@@ -415,8 +421,9 @@ class FramePhraseData:
 def path_poses(split: SplitData, i: int) -> np.ndarray:
     """The (x, y, yaw) after every ground-truth action of episode i: [n, 3] f32.
 
-    The positions are the ground truth's `locations`; the headings are the start yaw turned
-    +-`turn` per TURN_LEFT / TURN_RIGHT, which is how the env moves (FORWARD and STOP keep it).
+    The positions are the ground truth's `locations`; the headings are the start yaw turned by
+    +-`EnvConfig().turn_deg` (the builder's expert env) per TURN_LEFT / TURN_RIGHT, which is how
+    the env moves (FORWARD and STOP keep the heading).
     """
     ep = split.episodes[i]
     gt = split.gt.get(str(ep["episode_id"]))
@@ -428,11 +435,11 @@ def path_poses(split: SplitData, i: int) -> np.ndarray:
     if len(loc) != len(actions) + 1:
         raise DatasetError(f"{gt_file}: episode {ep['episode_id']}: field 'locations' has "
                            f"{len(loc)} entries, expected len(actions) + 1 = {len(actions) + 1}")
-    return _poses(loc, actions, float(split.start_yaw[i]))
+    return _poses(loc, actions, float(split.start_yaw[i]), EnvConfig().turn_deg)
 
 
 def _poses(loc: np.ndarray, actions: np.ndarray, start_yaw: float,
-           turn_deg: float = 15.0) -> np.ndarray:
+           turn_deg: float) -> np.ndarray:
     turn = math.radians(turn_deg)
     delta = np.where(actions == TURN_LEFT, turn, np.where(actions == TURN_RIGHT, -turn, 0.0))
     yaw = start_yaw + np.concatenate([[0.0], np.cumsum(delta)])  # [n]
@@ -455,7 +462,7 @@ def render_frames(env: NavEnv, split: SplitData, scene_idx: np.ndarray, poses: n
     """rgb [F, H, W, 3] u8, semantic [F, H, W] u8 and instance [F, H, W] i16 of poses [F, 3] in
     the split's scenes `scene_idx` [F], rendered in fixed-size chunks (one compile per chunk)."""
     n = len(poses)
-    size = min(chunk, max(n, 1))
+    size = _bucket(n, chunk)
     outs = []
     for s in range(0, n, size):
         idx = np.arange(s, min(s + size, n))
@@ -487,8 +494,7 @@ def visible_phrases(phrases: Phrases, semantic: np.ndarray, instance: np.ndarray
     f = len(semantic)
     n_cls = len(SEMANTIC_CLASSES)
     sem = semantic.reshape(f, -1).astype(np.int64)  # [F, HW]
-    cls_counts = np.zeros((f, n_cls), np.int64)
-    np.add.at(cls_counts, (np.repeat(np.arange(f), sem.shape[1]), sem.ravel()), 1)
+    cls_counts = _row_counts(sem, n_cls)  # [F, n_cls]
     visible = np.zeros((f, len(phrases)), bool)
     cat = np.arange(len(phrases)) < phrases.num_categories  # [P]
     visible[:, cat] = cls_counts[:, phrases.semantic_id[cat]] >= min_pixels
@@ -498,9 +504,7 @@ def visible_phrases(phrases: Phrases, semantic: np.ndarray, instance: np.ndarray
         if rows.size == 0 or not house.objects:
             continue
         n_obj = max(o.index for o in house.objects) + 1
-        counts = np.zeros((rows.size, n_obj + 1), np.int64)  # column 0: no object
-        np.add.at(counts, (np.repeat(np.arange(rows.size), inst.shape[1]),
-                           inst[rows].ravel() + 1), 1)
+        counts = _row_counts(inst[rows] + 1, n_obj + 1)  # [R, O + 1], column 0: no object
         match = np.zeros((n_obj, len(phrases)), bool)  # object o is phrase p
         for o in house.objects:
             colour = COLOUR_WORDS.index(o.colour) if o.colour in COLOUR_WORDS else -2
@@ -509,6 +513,12 @@ def visible_phrases(phrases: Phrases, semantic: np.ndarray, instance: np.ndarray
         seen = counts[:, 1:] >= min_pixels  # [R, O]
         visible[rows] |= (seen.astype(np.int64) @ match.astype(np.int64)) > 0
     return visible
+
+
+def _row_counts(x: np.ndarray, n: int) -> np.ndarray:
+    """Per-row counts of the values 0..n-1 of x [R, M]: [R, n]."""
+    offset = np.arange(len(x))[:, None] * n  # [R, 1]
+    return np.bincount((x + offset).ravel(), minlength=len(x) * n).reshape(len(x), n)
 
 
 def frame_phrase_data(split: SplitData, env: NavEnv, vocab: Vocab | None = None, every: int = 2,
@@ -581,7 +591,7 @@ def frame_phrase_data(split: SplitData, env: NavEnv, vocab: Vocab | None = None,
 class TrainConfig:
     """Batch sizes and optimiser of `fit` (hashable: a static argument of `train_step`)."""
 
-    steps: int = 1500
+    steps: int = 1000
     batch_size: int = 128  # frames, each paired with one phrase in view
     paths_per_batch: int = 32  # trajectory-instruction pairs
     frames_per_path: int = 8  # frames sampled from each path for its mean embedding

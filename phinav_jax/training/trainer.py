@@ -150,16 +150,33 @@ class Trainer:
 
     # --- stages -------------------------------------------------------------------------
 
-    def collect(self, params, idx: np.ndarray, beta: float, keys) -> Trajectory:
+    def collect(self, params, idx: np.ndarray, beta: float, keys,
+                on_chunk: Callable | None = None) -> Trajectory:
         """Stage 1 on train episodes `idx` [K, n] (a row per seed) with the seeds' `params`
-        [K, ...] and `keys` [K]: numpy trajectories [K, n, T, ...]."""
-        parts = []
+        [K, ...] and `keys` [K]: numpy trajectories [K, n, T, ...].
+
+        The chunks of `collect_batch` episodes are dispatched one ahead: `on_chunk(rows, traj)`
+        (the host's Stage 2 for chunk c, with its episode positions `rows` and its numpy
+        trajectories [K, len(rows), T]) runs while the device rolls out chunk c + 1.
+        """
+        parts, pending = [], None
+
+        def finish(job):
+            rows, traj = job
+            traj = jax.tree.map(lambda x: np.asarray(x)[:, : len(rows)], traj)
+            if on_chunk is not None:
+                on_chunk(rows, traj)
+            parts.append(traj)
+
         for pos, padded_pos in padded_chunks(idx.shape[1], self.cfg.collect_batch):
             padded = idx[:, padded_pos]
             chunk_keys = jax.vmap(lambda k: jax.random.fold_in(k, int(pos[0])))(keys)
             traj, _ = self.rollout(params, self.train.episode_batch(padded),
                                    self.train.instruction_tokens[padded], beta, chunk_keys)
-            parts.append(jax.tree.map(lambda x: np.asarray(x)[:, : len(pos)], traj))
+            if pending is not None:
+                finish(pending)  # on the host, while this chunk runs on the device
+            pending = (pos, traj)
+        finish(pending)
         return jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
 
     def device_batch(self, entries: list[dict]) -> Batch:
@@ -182,20 +199,35 @@ class Trainer:
                           f"{self.ckpt.directory}")
         return state, metrics
 
-    def add_hindsight(self, buffers: list[Buffer], traj: Trajectory, idx: np.ndarray,
-                      *path: int) -> dict:
-        """Stage 2 for every seed's trajectories: I_H, lambda, and hindsight buffer entries.
-        Returns the stats summed over seeds (and the first texts, for the log)."""
-        total: dict = {}
-        for k, (seed, buf) in enumerate(zip(self.cfg.seeds, buffers)):
-            one = jax.tree.map(lambda x, k=k: x[k], traj)
-            tokens, weight, stats, texts = self.hindsight(
-                one, idx[k], np.random.default_rng([seed, *path, 0x4D]))
-            buf.add(idx[k], tokens, one, weight=weight, kind=KIND_HINDSIGHT)
-            for key, v in stats.items():
-                total[key] = total.get(key, 0) + v / (1 if isinstance(v, int) else len(buffers))
-            total.setdefault("example_text", next((t for t in texts if t), ""))
-        return total
+    def hindsight_chunk(self, buffers: list[Buffer], idx: np.ndarray, totals: dict,
+                        *path: int) -> Callable:
+        """An `on_chunk` for `collect`: Stage 2 of each seed's trajectories of the chunk (I_H,
+        lambda) into hindsight buffer entries, after the chunk's expert-supervised entries."""
+
+        def run(rows: np.ndarray, traj: Trajectory) -> None:
+            for k, (seed, buf) in enumerate(zip(self.cfg.seeds, buffers)):
+                one = jax.tree.map(lambda x, k=k: x[k], traj)
+                ep = idx[k, rows]
+                buf.add(ep, self.train.instruction_tokens[ep], one)
+                tokens, weight, stats, texts = self.hindsight(
+                    one, ep, np.random.default_rng([seed, *path, int(rows[0]), 0x4D]))
+                buf.add(ep, tokens, one, weight=weight, kind=KIND_HINDSIGHT)
+                n = len(ep)
+                for key, v in stats.items():  # sums, and means weighted by episodes
+                    w = 1 if key in ("hindsight_pairs", "speaker_failures",
+                                     "hindsight_truncated", "lambda_nan") else n
+                    totals[key] = totals.get(key, 0) + v * w
+                totals["_n"] = totals.get("_n", 0) + n
+                totals.setdefault("example_text", next((t for t in texts if t), ""))
+
+        return run
+
+    @staticmethod
+    def hindsight_summary(totals: dict) -> dict:
+        n = max(totals.pop("_n", 1), 1)
+        counts = ("hindsight_pairs", "speaker_failures", "hindsight_truncated", "lambda_nan")
+        return {k: (v if k in counts or k == "example_text" else v / n)
+                for k, v in totals.items()}
 
     def summarise(self, sums: dict, count: int) -> dict:
         """Means over updates and seeds, with the std over seeds where there are several."""
@@ -255,21 +287,25 @@ class Trainer:
                 idx = np.stack([np.random.default_rng([seed, it]).choice(
                     n, cfg.update_size, replace=cfg.update_size > n) for seed in cfg.seeds])
                 t0 = time.time()
-                traj = self.collect(state.params, idx, beta, self._keys(it))
-                for k, buf in enumerate(buffers):
-                    one = jax.tree.map(lambda x, k=k: x[k], traj)
-                    buf.add(idx[k], self.train.instruction_tokens[idx[k]], one)
+                totals: dict = {}
+                if self.hindsight is not None:
+                    on_chunk = self.hindsight_chunk(buffers, idx, totals, it)
+                else:
+                    def on_chunk(rows, traj):
+                        for k, buf in enumerate(buffers):
+                            ep = idx[k, rows]
+                            buf.add(ep, self.train.instruction_tokens[ep],
+                                    jax.tree.map(lambda x, k=k: x[k], traj))
+                traj = self.collect(state.params, idx, beta, self._keys(it), on_chunk)
                 frames = int(traj.mask.sum())
                 record = {"iteration": it, "beta": beta, "collected_steps": frames,
                           "collect_s": time.time() - t0}
                 if self.hindsight is not None:
-                    t1 = time.time()
-                    h = self.add_hindsight(buffers, traj, idx, it)
+                    h = self.hindsight_summary(totals)
                     self.log(f"iteration {it}: hindsight {h['hindsight_pairs']} pairs, "
                              f"lambda {h['lambda_mean']:.3f}, {h['speaker_failures']} speaker "
-                             f"failures, in {time.time() - t1:.1f} s; e.g. "
-                             f"{h.pop('example_text')!r}")
-                    record.update(h, hindsight_s=time.time() - t1)
+                             f"failures; e.g. {h.pop('example_text')!r}")
+                    record.update(h, speaker_s=self.hindsight.stats.seconds)
                 self.log(f"iteration {it}: beta={beta:.3f} collected {idx.size} episodes, "
                          f"{frames} steps in {record['collect_s']:.1f} s; buffer "
                          f"{buffers[0].size}"
@@ -313,16 +349,21 @@ class Trainer:
             ratio = cfg.ratio_base ** (u // cfg.decay_every + 1)
             idx = np.stack([np.random.default_rng([seed, u]).choice(
                 n, cfg.batch_size, replace=cfg.batch_size > n) for seed in cfg.seeds])
-            traj = self.collect(state.params, idx, ratio, self._keys(u))
-            for k, buf in enumerate(buffers):
+            for buf in buffers:
                 buf.size = buf.cursor = 0
-                buf.add(idx[k], self.train.instruction_tokens[idx[k]],
-                        jax.tree.map(lambda x, k=k: x[k], traj))
             if self.hindsight is not None:  # the three-stage cycle on this batch
-                h = self.add_hindsight(buffers, traj, idx, u)
+                totals: dict = {}
+                self.collect(state.params, idx, ratio, self._keys(u),
+                             self.hindsight_chunk(buffers, idx, totals, u))
+                h = self.hindsight_summary(totals)
                 h.pop("example_text")
                 for key, v in h.items():
                     sums[key] = sums.get(key, 0.0) + np.full(cfg.num_seeds, v, np.float64)
+            else:
+                traj = self.collect(state.params, idx, ratio, self._keys(u))
+                for k, buf in enumerate(buffers):
+                    buf.add(idx[k], self.train.instruction_tokens[idx[k]],
+                            jax.tree.map(lambda x, k=k: x[k], traj))
             rows = np.arange(buffers[0].size)
             state, m = self.train_step(state, [buf.take(rows) for buf in buffers], f"update {u}")
             for k, v in m.items():

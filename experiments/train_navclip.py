@@ -1,0 +1,136 @@
+"""Trains NavCLIP, the frame/text dual encoder of TIAW (paper Sec. 3.4), on a dataset's train paths.
+
+  python -m experiments.train_navclip --data_dir=data/small --out=runs/navclip [--steps=1000]
+
+Renders the frames along the ground-truth paths of `train`, `val_seen` and `val_unseen` with the
+landmark phrases in view, trains frame<->phrase and trajectory<->instruction InfoNCE on `train`,
+prints the retrieval metrics of the two validation splits beside their chance levels, and writes
+OUT/navclip.msgpack, OUT/navclip_config.json (`phinav_jax.scoring.navclip.load` reads them back)
+and OUT/navclip_eval.json.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+from absl import app, flags
+
+from phinav_jax.data.dataset import load_split
+from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
+from phinav_jax.scenes.mjcf import CameraConfig
+from phinav_jax.scoring import navclip
+from phinav_jax.sim.env import EnvConfig, NavEnv
+
+_DATA = flags.DEFINE_string("data_dir", None, "A dataset built by experiments.build_dataset.")
+_OUT = flags.DEFINE_string("out", None, "Folder for the model and navclip_eval.json.")
+_STEPS = flags.DEFINE_integer("steps", 1000, "Training steps.")
+_SEED = flags.DEFINE_integer("seed", 0, "Seed of the initial params and the batches.")
+_WIDTH = flags.DEFINE_integer("width", 32, "Frame width (pixels).")
+_HEIGHT = flags.DEFINE_integer("height", 32, "Frame height (pixels).")
+_BATCH = flags.DEFINE_integer("batch_size", 128, "Frame-phrase pairs per step.")
+_PATHS = flags.DEFINE_integer("paths_per_batch", 32, "Trajectory-instruction pairs per step.")
+_LR = flags.DEFINE_float("lr", 3e-3, "Peak learning rate (AdamW, warm-up then cosine).")
+_EVERY = flags.DEFINE_integer("every", 2, "Keep every n-th frame of a path.")
+_MIN_PIXELS = flags.DEFINE_integer("min_pixels", 12, "Pixels a landmark must cover to be seen.")
+_CANDIDATES = flags.DEFINE_integer(
+    "num_candidates", 0, "Paths per retrieval group for trajectory<->instruction R@1; 0: all.")
+_TINY = flags.DEFINE_bool("tiny_model", False, "Use NavCLIPConfig.tiny (for smoke tests).")
+flags.mark_flags_as_required(["data_dir", "out"])
+
+EVAL_SPLITS = ("val_seen", "val_unseen")
+
+
+def check_flags() -> None:
+    data_dir = Path(_DATA.value)
+    if not data_dir.is_dir():
+        raise DatasetError(f"--data_dir={_DATA.value!r}: folder not found")
+    for name, value in (("steps", _STEPS.value), ("width", _WIDTH.value),
+                        ("height", _HEIGHT.value), ("batch_size", _BATCH.value),
+                        ("paths_per_batch", _PATHS.value), ("every", _EVERY.value),
+                        ("min_pixels", _MIN_PIXELS.value)):
+        if value < 1:
+            raise app.UsageError(f"--{name}={value}: must be >= 1")
+
+
+def format_metrics(split: str, m: dict[str, float]) -> str:
+    head = (f"{split}: {int(m['frames'])} frames, {int(m['paths'])} paths, "
+            f"{int(m['instructions'])} instructions")
+    lines = [head]
+    lines.append(f"  frame->landmark top-1  {m['frame_landmark_top1']:.3f}   (chance "
+                 f"{m['frame_landmark_chance']:.3f}, best constant {m['frame_landmark_prior']:.3f};"
+                 f" {int(m['frame_landmark_frames'])} frames, {int(m['categories'])} categories)")
+    lines.append(f"  frame->phrase top-1    {m['frame_phrase_top1']:.3f}   (chance "
+                 f"{m['frame_phrase_chance']:.3f}, best constant {m['frame_phrase_prior']:.3f}; "
+                 f"{int(m['phrases'])} phrases with colours)")
+    lines.append(f"  instruction->traj R@1  {m['instr_to_traj_r1']:.3f}   (chance "
+                 f"{m['instr_to_traj_chance']:.3f}; {m['candidates']:.0f} candidates)")
+    lines.append(f"  traj->instruction R@1  {m['traj_to_instr_r1']:.3f}   (chance "
+                 f"{m['traj_to_instr_chance']:.3f})")
+    return "\n".join(lines)
+
+
+def run() -> dict:
+    check_flags()
+    t0 = time.time()
+    splits = {name: load_split(_DATA.value, name) for name in ("train", *EVAL_SPLITS)}
+    train = splits["train"]
+    m = train.manifest
+    env = NavEnv(m.budget, EnvConfig(camera=CameraConfig(_WIDTH.value, _HEIGHT.value),
+                                     semantic=True, grid_resolution=m.grid_resolution),
+                 agent_radius=m.agent_radius)
+    data = {name: navclip.frame_phrase_data(s, env, train.vocab, every=_EVERY.value,
+                                            min_pixels=_MIN_PIXELS.value)
+            for name, s in splits.items()}
+    ph = data["train"].phrases
+    print(f"rendered {sum(d.num_frames for d in data.values())} frames "
+          f"({_WIDTH.value}x{_HEIGHT.value}) in {time.time() - t0:.1f} s; "
+          f"{len(ph)} phrases ({ph.num_categories} categories), not in the vocabulary: "
+          f"{', '.join(ph.skipped) or 'none'}")
+    vocab_size = len(train.vocab)
+    config = (navclip.NavCLIPConfig.tiny(vocab_size) if _TINY.value
+              else navclip.NavCLIPConfig(vocab_size=vocab_size))
+    tc = navclip.TrainConfig(steps=_STEPS.value, batch_size=_BATCH.value,
+                             paths_per_batch=_PATHS.value, lr=_LR.value)
+    t1 = time.time()
+    params, history = navclip.fit(data["train"], config, tc, seed=_SEED.value,
+                                  log_every=max(_STEPS.value // 10, 1))
+    train_s = time.time() - t1
+    print(f"trained {tc.steps} steps in {train_s:.1f} s "
+          f"({navclip.num_params(params)} parameters)")
+    results = {}
+    for name in ("train", *EVAL_SPLITS):
+        results[name] = navclip.retrieval_metrics(params, config, data[name],
+                                                  _CANDIDATES.value or None, seed=_SEED.value)
+        print(format_metrics(name, results[name]))
+    out = Path(_OUT.value)
+    navclip.save(out, params, config)
+    report = {
+        "data_dir": _DATA.value, "seed": _SEED.value, "frame_size": [_HEIGHT.value, _WIDTH.value],
+        "every": _EVERY.value, "min_pixels": _MIN_PIXELS.value, "config": config.to_json(),
+        "train_config": dataclasses.asdict(tc), "phrases": list(ph.texts),
+        "skipped_phrases": list(ph.skipped), "history": history, "train_s": round(train_s, 1),
+        "wall_s": round(time.time() - t0, 1), "device": jax.devices()[0].device_kind,
+        "metrics": results,
+    }
+    atomic_write_bytes(out / "navclip_eval.json", (json.dumps(report, indent=1) + "\n").encode())
+    print(f"wrote {out / navclip.PARAMS_FILE}, {out / navclip.CONFIG_FILE} and "
+          f"{out / 'navclip_eval.json'} ({time.time() - t0:.1f} s in all)")
+    return report
+
+
+def main(argv):
+    del argv
+    try:
+        run()
+    except (DatasetError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    app.run(main)
