@@ -699,3 +699,48 @@ def test_a_failing_speaker_costs_only_the_hindsight_pass(kit):
     assert (hind["weight"] == 0).all() and (hind["kind"] == KIND_HINDSIGHT).all()
     collect = next(r for r in read_metrics(kit.root / "phinav_fail") if "beta" in r)
     assert collect["speaker_failures"] == BASE.update_size and calls == [BASE.update_size]
+
+
+def test_phinav_tiaw_lambda_is_eqs_2_to_5_on_the_executed_frames(kit, tmp_path):
+    """With navclip and tiaw_landmark, each hindsight entry's weight is TIAW of the re-rendered
+    frames of its executed path, its I_H and I_H's spaCy landmarks (clipped at 0)."""
+    from phinav_jax.scoring import navclip
+    from phinav_jax.scoring.landmarks import LandmarkExtractor
+    from phinav_jax.scoring.tiaw import tiaw
+    from phinav_jax.training.hindsight import PhiNavConfig
+
+    clip_cfg = navclip.NavCLIPConfig.tiny(len(kit.train.vocab))
+    navclip.save(tmp_path / "clip", navclip.init(clip_cfg, jax.random.key(0), (16, 16)), clip_cfg)
+    phinav = PhiNavConfig(enabled=True, navclip_dir=str(tmp_path / "clip"))
+    tr = kit.trainer("phinav_tiaw", iterations=1, epochs=1, phinav=phinav)
+    tr.run()
+    _, buffer, _ = kit.restore("phinav_tiaw")
+    n = BASE.update_size
+    hind = buffer.take(np.arange(n, 2 * n))
+    assert (hind["kind"] == KIND_HINDSIGHT).all() and np.isfinite(hind["weight"]).all()
+    assert (hind["weight"] >= 0).all() and len(set(hind["weight"].tolist())) > 1
+    params, cfg = navclip.load(tmp_path / "clip")
+    extractor = LandmarkExtractor()
+    vocab = kit.train.vocab
+    written = [json.loads(x) for x in (kit.root / "phinav_tiaw" / "hindsight.jsonl").read_text()
+               .splitlines()]
+    assert [w["episode_index"] for w in written] == hind["episode_index"].tolist()
+    for i in range(n):
+        steps = max(int(hind["mask"][i].sum()), 1)
+        scene = jax.tree.map(lambda x: jnp.asarray(x[kit.train.scene_index[hind["episode_index"][i]]]),
+                             kit.train.scenes)
+        frames = jax.vmap(lambda p: kit.env.render_pose(scene, p)["rgb"])(
+            jnp.asarray(hind["pose"][i, :steps]))
+        text = written[i]["text"]
+        assert vocab.encode(text, hind["tokens"].shape[1]) == hind["tokens"][i].tolist()
+        marks = extractor.landmarks(text)[: phinav.max_landmarks]
+        assert list(marks) == written[i]["landmarks"]
+        mark_tokens = np.array([vocab.encode(m, phinav.landmark_tokens) for m in marks]
+                               or np.zeros((0, phinav.landmark_tokens)), np.int32)
+        lam, _, _ = tiaw(navclip.embed_frames(params, cfg, frames), jnp.ones(steps, bool),
+                         navclip.embed_text(params, cfg, jnp.asarray(hind["tokens"][i])),
+                         navclip.embed_text(params, cfg, jnp.asarray(mark_tokens)).reshape(
+                             len(marks), -1), jnp.ones(len(marks), bool))
+        np.testing.assert_allclose(hind["weight"][i], max(float(lam), 0.0), atol=1e-4)
+    collect = next(r for r in read_metrics(kit.root / "phinav_tiaw") if "beta" in r)
+    assert collect["lambda_nan"] == 0 and collect["landmarks_mean"] > 0

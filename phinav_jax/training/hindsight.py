@@ -104,6 +104,7 @@ class HindsightStage:
             self.scorer = make_scorer(env, navclip, None, self.navclip_config, cfg.score_chunk)
             self.landmarks = LandmarkExtractor()
         self.houses = train.houses
+        self.last: list[dict] = []  # per pair of the latest call: text, lambda (and TIAW parts)
 
     def requests(self, traj, idx: np.ndarray, rng: np.random.Generator) -> list[Request]:
         n_valid = traj.mask.sum(-1)
@@ -137,6 +138,7 @@ class HindsightStage:
         if self.scorer is None:
             weight = np.where(ok, cfg.fixed_lambda, 0.0).astype(np.float32)
             stats["lambda_mean"] = float(weight[ok].mean()) if ok.any() else 0.0
+            self.last = [{"text": t, "lambda": float(w)} for t, w in zip(texts, weight)]
             return tokens, weight, stats, texts
         words = self.landmarks.batch([t or "" for t in texts], cfg.lambda_mode)
         m, lp = cfg.max_landmarks, cfg.landmark_tokens
@@ -154,6 +156,9 @@ class HindsightStage:
         bad = ~np.isfinite(lam)
         # lambda < 0 (a negative coarse cosine) would push the executed actions away: clip at 0.
         weight = np.where(ok & ~bad, np.maximum(lam, 0.0), 0.0).astype(np.float32)
+        self.last = [{"text": t, "lambda": float(w), "tiaw": float(la), "coarse": float(c),
+                      "fine": float(f), "landmarks": list(ws[:m])}
+                     for t, w, la, c, f, ws in zip(texts, weight, lam, coarse, fine, words)]
         stats.update(lambda_nan=int(bad.sum()),
                      lambda_mean=float(weight[ok].mean()) if ok.any() else 0.0,
                      coarse_mean=float(np.nanmean(coarse)), fine_mean=float(np.nanmean(fine)),

@@ -212,6 +212,10 @@ class Trainer:
                 tokens, weight, stats, texts = self.hindsight(
                     one, ep, np.random.default_rng([seed, *path, int(rows[0]), 0x4D]))
                 buf.add(ep, tokens, one, weight=weight, kind=KIND_HINDSIGHT)
+                with open(self.workdir / "hindsight.jsonl", "a") as f:  # what the speaker wrote
+                    for e, rec in zip(ep, self.hindsight.last):
+                        f.write(json.dumps({"seed": seed, "step": list(path),
+                                            "episode_index": int(e), **rec}) + "\n")
                 n = len(ep)
                 for key, v in stats.items():  # sums, and means weighted by episodes
                     w = 1 if key in ("hindsight_pairs", "speaker_failures",
