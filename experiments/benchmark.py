@@ -32,7 +32,7 @@ from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim import bench
 from phinav_jax.sim.env import EnvConfig, NavEnv
 
-STAGES = ("env", "render", "rollout", "train")
+STAGES = ("env", "render", "rollout", "train", "pairs")
 ENV_COLUMNS = ("stage", "views", "caster", "batch", "resolution", "env-steps/s (median)", "min",
                "compile s", "device", "commit")
 RENDER_COLUMNS = ("stage", "views", "caster", "batch", "resolution", "Mrays/s (median)", "min",
@@ -40,6 +40,8 @@ RENDER_COLUMNS = ("stage", "views", "caster", "batch", "resolution", "Mrays/s (m
                   "commit")
 POLICY_COLUMNS = ("stage", "views", "policy", "batch", "resolution", "steps", "rate (median)",
                   "min", "samples/s", "compile s", "device", "commit")
+PAIRS_COLUMNS = ("stage", "views", "method", "chunk", "resolution", "rollout steps", "TPS",
+                 "APS", "rollouts/s", "compile s", "device", "commit")
 MD_TITLE = ("# Benchmarks\n\nWritten by `python -m experiments.benchmark` (see its docstring); "
             "a run replaces only the section of its own device and stage.\n")
 SECTION_MARK = "<!-- benchmark:"
@@ -59,6 +61,9 @@ class BenchConfig:
     render_casters: tuple[str, ...] = ("house", "fast", "mjx")  # JAX casters of the render stage
     camera: CameraConfig = CameraConfig()
     policy: str = "full"  # CMA size of the rollout/train stages (experiments/configs/common.py)
+    data_dir: str = "data/small"  # the pairs stage: a built dataset (instructions, examples)
+    budget_s: float = 600.0  # the pairs stage: seconds of collection per method (paper: 600)
+    navclip_dir: str = "runs/navclip"  # the pairs stage's scorer (fixed lambda if absent)
     train_steps: int = 64  # T of a training batch (time steps per episode) in the train stage
     seed: int = 0
     out: str = "docs/benchmarks.md"
@@ -334,8 +339,79 @@ def bench_train(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     return rows
 
 
+def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
+    """TPS and APS (paper Appendix C): trajectory-instruction and action-instruction pairs made
+    per second by DAgger's collection within a time budget, for the baseline (one pair per
+    rollout: the expert's instruction) and with Phi-Nav (plus the hindsight pair: the narrator's
+    I_H scored by TIAW with navclip, or a fixed lambda where no navclip is trained). The
+    `small`-size CMA and config; beta = 0.5; `batch` episodes per collection chunk."""
+    del pool
+    from pathlib import Path as _Path
+
+    from experiments.configs.cma_dagger import get_config
+    from phinav_jax.data.dataset import load_split
+    from phinav_jax.training import run as run_lib
+
+    train = load_split(cfg.data_dir, "train")
+    rows = []
+    have_clip = (_Path(cfg.navclip_dir) / "navclip.msgpack").exists()
+    for method in ("baseline", "phinav"):
+        config = get_config("small").to_dict()
+        config["data_dir"] = cfg.data_dir
+        config["env"].update(width=cfg.camera.width, height=cfg.camera.height)
+        config["phinav"].update(enabled=method == "phinav", navclip_dir=cfg.navclip_dir,
+                                **({} if have_clip else {"scorer": "none",
+                                                         "lambda_mode": "fixed"}))
+        for b in _batches(cfg):
+            config["trainer"].update(collect_batch=b, update_size=b, progress_bar=False)
+            pc, env_cfg, tc = run_lib._configs(config, len(train.vocab))
+            import tempfile
+
+            with tempfile.TemporaryDirectory() as tmp:
+                trainer = run_lib.Trainer(tc, pc, env_cfg, train, tmp, log=lambda s: None)
+                state, buffers, _ = trainer.initial()
+                n_traj = n_pairs = n_actions = n_action_pairs = rounds = 0
+                t0 = compile_until = time.perf_counter()
+                while True:
+                    idx = np.random.default_rng([cfg.seed, rounds]).choice(len(train), (1, b))
+                    totals: dict = {}
+                    on_chunk = (trainer.hindsight_chunk(buffers, idx, totals, rounds)
+                                if trainer.hindsight else None)
+                    traj = trainer.collect(state.params, idx, 0.5, trainer._keys(rounds),
+                                           on_chunk)
+                    if rounds == 0:  # the first round compiles: not counted
+                        compile_until = time.perf_counter()
+                        rounds += 1
+                        continue
+                    steps = int(traj.mask.sum())
+                    pairs = 1 + (trainer.hindsight is not None)
+                    ok = totals.get("hindsight_pairs", 0) if trainer.hindsight else 0
+                    n_traj += b
+                    n_pairs += b + ok
+                    n_actions += steps
+                    n_action_pairs += steps * pairs if ok == b else steps + ok * steps // b
+                    rounds += 1
+                    if time.perf_counter() - compile_until >= cfg.budget_s:
+                        break
+                seconds = time.perf_counter() - compile_until
+                trainer.ckpt.close()
+            lam = totals.get("lambda_mean") if trainer.hindsight else None
+            rows.append({"stage": "pairs", "views": cfg.views, "policy": method, "batch": b,
+                         "resolution": cfg.resolution, "steps": tc.rollout_steps,
+                         "status": "ok", "rate_median": n_pairs / seconds,
+                         "rate_min": n_action_pairs / seconds, "samples_per_s":
+                         n_traj / seconds, "unit": "TPS", "compile_s":
+                         compile_until - t0, "seconds": seconds, "trajectories": n_traj,
+                         "pairs": n_pairs, "action_pairs": n_action_pairs,
+                         "scorer": "navclip" if have_clip else "fixed", "last_lambda": lam})
+            print(f"  pairs {method:<8} chunk {b:>4}: TPS {n_pairs / seconds:8.2f}, APS "
+                  f"{n_action_pairs / seconds:9.1f} ({n_traj} rollouts in {seconds:.0f} s)",
+                  flush=True)
+    return rows
+
+
 STAGE_FNS = {"env": bench_env, "render": bench_render, "rollout": bench_rollout,
-             "train": bench_train}
+             "train": bench_train, "pairs": bench_pairs}
 
 
 # OUTPUT
@@ -349,19 +425,23 @@ def _num(x, digits: int = 1) -> str:
 
 def format_table(what: str, rows: list[dict], meta: dict) -> str:
     """The Markdown table of one stage's rows."""
-    columns = {"env": ENV_COLUMNS, "render": RENDER_COLUMNS}.get(what, POLICY_COLUMNS)
+    columns = {"env": ENV_COLUMNS, "render": RENDER_COLUMNS, "pairs": PAIRS_COLUMNS}.get(
+        what, POLICY_COLUMNS)
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     for r in rows:
         head = [r["stage"], r["views"], r.get("caster", r.get("policy")), str(r["batch"]),
                 r["resolution"]]
         tail = [meta["device"], meta["commit"]]
-        if what in ("rollout", "train"):
+        if what in ("rollout", "train", "pairs"):
             head.append(str(r["steps"]))
         if r["status"] != "ok":
             mid = [r["status"]] + ["-"] * (len(columns) - len(head) - len(tail) - 1)
         elif what == "env":
             mid = [_num(r["steps_per_s_median"]), _num(r["steps_per_s_min"]),
                    _num(r["compile_s"])]
+        elif what == "pairs":
+            mid = [f"{_num(r['rate_median'], 2)} TPS", f"{_num(r['rate_min'], 1)} APS",
+                   f"{_num(r['samples_per_s'], 2)} rollouts/s", _num(r["compile_s"])]
         elif what in ("rollout", "train"):
             digits = 3 if what == "train" else 1
             mid = [f"{_num(r['rate_median'], digits)} {r['unit']}", _num(r["rate_min"], digits),
@@ -405,7 +485,14 @@ def format_section(what: str, rows: list[dict], meta: dict, key: str | None = No
         format_table(what, rows, meta),
         "",
     ]
-    if what == "rollout":
+    if what == "pairs":
+        lines.append(f"TPS / APS (paper Appendix C): trajectory-instruction and action-"
+                     f"instruction pairs made per second by DAgger's collection (beta = 0.5, the "
+                     f"`small` CMA, data {meta['data_dir']}) in {meta['budget_s']:.0f} s after "
+                     "a compiling round; Phi-Nav adds a hindsight pair per rollout (the "
+                     "narrator in context, TIAW with navclip), its Stage 2 run on the host "
+                     "while the device rolls out the next chunk. The paper measures 600 s.")
+    elif what == "rollout":
         lines.append(f"steps/s = batch x {meta['steps']} steps / seconds of one call of the "
                      "jitted Stage 1 rollout (`training.rollout.make_rollout`, beta = 0.5, "
                      f"caster {meta['caster']}): the CMA policy, the expert, the env and its "
@@ -475,7 +562,8 @@ def run(cfg: BenchConfig) -> dict[str, dict]:
         if w in ("rollout", "train") and (cfg.policy, cfg.resolution) != ("full", "64x64"):
             key += f"/{cfg.policy}-{cfg.resolution}"
         stage_meta = {**meta, "other_cores": other.cores(), "caster": cfg.caster,
-                      "policy": cfg.policy, "train_steps": cfg.train_steps}
+                      "policy": cfg.policy, "train_steps": cfg.train_steps,
+                      "data_dir": cfg.data_dir, "budget_s": cfg.budget_s}
         results[key] = {"meta": stage_meta, "rows": rows}
         update_markdown(cfg.out, key, format_section(w, rows, stage_meta, key))
         update_json(cfg.json, key, results[key])
@@ -505,6 +593,9 @@ def define_flags() -> None:
     flags.DEFINE_enum("policy", "full", ["tiny", "small", "full"],
                       "CMA size of the rollout and train stages (full: the r2r configs').")
     flags.DEFINE_integer("train_steps", 64, "Time steps per episode of a train-stage batch.")
+    flags.DEFINE_string("data_dir", "data/small", "Dataset of the pairs stage.")
+    flags.DEFINE_float("budget_s", 600.0, "Seconds of collection per method (pairs stage).")
+    flags.DEFINE_string("navclip_dir", "runs/navclip", "navclip of the pairs stage.")
     flags.DEFINE_string("out", "docs/benchmarks.md", "Markdown file to update.")
     flags.DEFINE_string("json", "docs/benchmarks.json", "JSON file of raw numbers to update.")
 
@@ -519,7 +610,8 @@ def main(argv):
         repeats=f.repeats, steps=f.steps, views=f.views, caster=f.caster,
         render_casters=tuple(f.render_casters),
         camera=CameraConfig(width=f.width, height=f.height), seed=f.seed, out=f.out, json=f.json,
-        policy=f.policy, train_steps=f.train_steps,
+        policy=f.policy, train_steps=f.train_steps, data_dir=f.data_dir, budget_s=f.budget_s,
+        navclip_dir=f.navclip_dir,
         command=shlex.join(["python", "-m", "experiments.benchmark"] + sys.argv[1:]),
     )
     run(cfg)
