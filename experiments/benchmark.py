@@ -19,6 +19,7 @@ import os
 import shlex
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -346,15 +347,13 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     I_H scored by TIAW with navclip, or a fixed lambda where no navclip is trained). The
     `small`-size CMA and config; beta = 0.5; `batch` episodes per collection chunk."""
     del pool
-    from pathlib import Path as _Path
-
     from experiments.configs.cma_dagger import get_config
     from phinav_jax.data.dataset import load_split
     from phinav_jax.training import run as run_lib
 
     train = load_split(cfg.data_dir, "train")
     rows = []
-    have_clip = (_Path(cfg.navclip_dir) / "navclip.msgpack").exists()
+    have_clip = (Path(cfg.navclip_dir) / "navclip.msgpack").exists()
     for method in ("baseline", "phinav"):
         config = get_config("small").to_dict()
         config["data_dir"] = cfg.data_dir
@@ -365,8 +364,6 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
         for b in _batches(cfg):
             config["trainer"].update(collect_batch=b, update_size=b, progress_bar=False)
             pc, env_cfg, tc = run_lib._configs(config, len(train.vocab))
-            import tempfile
-
             with tempfile.TemporaryDirectory() as tmp:
                 trainer = run_lib.Trainer(tc, pc, env_cfg, train, tmp, log=lambda s: None)
                 state, buffers, _ = trainer.initial()
