@@ -45,7 +45,7 @@ def test_benchmark_writes_tables_and_json(tmp_path):
     device = jax.devices()[0].device_kind
     text = md.read_text()
     assert "## keep me" in text
-    for what in benchmark.STAGES:
+    for what in ("env", "render"):
         assert f"{benchmark.SECTION_MARK} {device}/{what} -->" in text
 
     env_rows = _table_rows(text, benchmark.ENV_COLUMNS)
@@ -84,3 +84,32 @@ def test_benchmark_writes_tables_and_json(tmp_path):
     text = md.read_text()
     assert "## replaced" in text and "## keep me" in text
     assert "| env (no render) |" not in text and "| render | mono | jax fast |" in text
+
+
+@pytest.mark.slow
+def test_rollout_and_train_stages_with_the_policy(tmp_path):
+    md, js = tmp_path / "benchmarks.md", tmp_path / "benchmarks.json"
+    cfg = benchmark.BenchConfig(
+        what=("rollout", "train"), preset="tiny", houses=2, batch_sizes=(2,), repeats=1,
+        steps=3, train_steps=3, policy="tiny", camera=TINY_CAMERA, out=str(md), json=str(js),
+        command="pytest",
+    )
+    benchmark.run(cfg)
+    device = jax.devices()[0].device_kind
+    data = json.loads(js.read_text())
+    keys = {f"{device}/rollout/tiny-16x16", f"{device}/train/tiny-16x16"}
+    assert set(data) == keys
+    text = md.read_text()
+    cut = text.index("/train/")  # each stage has its own section and table
+    rows = (_table_rows(text[:cut], benchmark.POLICY_COLUMNS)
+            + _table_rows(text[cut:], benchmark.POLICY_COLUMNS))
+    assert [(r["stage"], r["batch"], r["steps"]) for r in rows] == [
+        ("rollout", "2", "3"), ("train", "2", "3")]
+    assert rows[0]["rate (median)"].endswith("steps/s")
+    assert rows[1]["rate (median)"].endswith("updates/s")
+    for key in keys:
+        (r,) = data[key]["rows"]
+        assert r["status"] == "ok" and r["rate_median"] >= r["rate_min"] > 0
+    (train,) = data[f"{device}/train/tiny-16x16"]["rows"]
+    assert train["samples_per_s"] == pytest.approx(train["rate_median"] * 2 * 3)
+    assert train["final_loss"] > 0
