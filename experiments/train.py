@@ -51,7 +51,9 @@ def main(argv):
         config = ml_collections.ConfigDict(saved)
     try:
         train_and_evaluate(config.to_dict(), _WORKDIR.value)
-    except (DatasetError, ConfigMismatch, NaNLoss) as e:
+    except (DatasetError, ConfigMismatch, NaNLoss, FileNotFoundError, ValueError) as e:
+        # DatasetError and ConfigMismatch are ValueErrors too; ValueError also covers bad
+        # phinav names (speaker, scorer, mode, lambda_mode) and a navclip of another vocabulary.
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)
 
