@@ -104,3 +104,11 @@ def test_a_dataset_missing_a_split_is_refused(data, tmp_path):
                f"--config.data_dir={broken}", check=False)
     assert proc.returncode == 1
     assert "train.json.gz" in proc.stderr and "missing" in proc.stderr
+
+
+def test_an_unknown_speaker_is_refused(data, tmp_path):
+    proc = run("experiments.train", f"--config={CONFIG}", f"--workdir={tmp_path / 'w'}",
+               f"--config.data_dir={data}", "--config.phinav.enabled=True",
+               "--config.phinav.speaker=gpt", check=False)
+    assert proc.returncode == 1
+    assert "phinav.speaker" in proc.stderr and "'gpt'" in proc.stderr
