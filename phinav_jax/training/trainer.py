@@ -292,6 +292,7 @@ class Trainer:
                     n, cfg.update_size, replace=cfg.update_size > n) for seed in cfg.seeds])
                 t0 = time.time()
                 totals: dict = {}
+                spoken_s = self.hindsight.stats.seconds if self.hindsight is not None else 0.0
                 if self.hindsight is not None:
                     on_chunk = self.hindsight_chunk(buffers, idx, totals, it)
                 else:
@@ -309,7 +310,7 @@ class Trainer:
                     self.log(f"iteration {it}: hindsight {h['hindsight_pairs']} pairs, "
                              f"lambda {h['lambda_mean']:.3f}, {h['speaker_failures']} speaker "
                              f"failures; e.g. {h.pop('example_text')!r}")
-                    record.update(h, speaker_s=self.hindsight.stats.seconds)
+                    record.update(h, speaker_s=self.hindsight.stats.seconds - spoken_s)
                 self.log(f"iteration {it}: beta={beta:.3f} collected {idx.size} episodes, "
                          f"{frames} steps in {record['collect_s']:.1f} s; buffer "
                          f"{buffers[0].size}"
