@@ -21,6 +21,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -126,6 +127,23 @@ def _oom_row(base: dict, err: BaseException) -> dict:
     return {**base, "status": "OOM", "error": str(err).splitlines()[0][:300]}
 
 
+def _sweep(cfg: BenchConfig, base_of: Callable[[int], dict],
+           measure: Callable[[int], dict]) -> list[dict]:
+    """One row per batch size b: `base_of(b)` with `measure(b)`'s fields and status ok; the first
+    out-of-memory error ends the sweep with an OOM row (larger batches would fail too)."""
+    rows = []
+    for b in _batches(cfg):
+        base = base_of(b)
+        try:
+            rows.append({**base, "status": "ok", **measure(b)})
+        except Exception as err:  # XLA raises RESOURCE_EXHAUSTED as a runtime error
+            if not bench.is_out_of_memory(err):
+                raise
+            rows.append(_oom_row(base, err))
+            break
+    return rows
+
+
 # ENV STEPS/S
 
 
@@ -139,26 +157,25 @@ def bench_env(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                                             caster=cfg.caster), agent_radius=radius)
         reset = jax.jit(jax.vmap(env.reset))
         rollout = bench.make_rollout(env)
-        for b in _batches(cfg):
-            base = {"stage": stage, "views": cfg.views if render else "-",
+
+        def base_of(b):  # called within this iteration of the loop
+            return {"stage": stage, "views": cfg.views if render else "-",
                     "caster": cfg.caster if render else "-", "batch": b,
                     "resolution": cfg.resolution if render else "-", "steps": cfg.steps}
-            try:
-                eps, _ = pool.episodes(b, cfg.seed)
-                states = reset(jax.random.split(jax.random.key(cfg.seed), b), jax.device_put(eps))
-                actions = jax.device_put(bench.action_pattern(cfg.steps, b))
-                fn, compile_s = bench.compile_timed(rollout, states, actions)
-                times = bench.time_runs(fn, (states, actions), cfg.repeats)
-            except Exception as err:  # XLA raises RESOURCE_EXHAUSTED as a runtime error
-                if not bench.is_out_of_memory(err):
-                    raise
-                rows.append(_oom_row(base, err))
-                break
+
+        def measure(b):
+            eps, _ = pool.episodes(b, cfg.seed)
+            states = reset(jax.random.split(jax.random.key(cfg.seed), b), jax.device_put(eps))
+            actions = jax.device_put(bench.action_pattern(cfg.steps, b))
+            fn, compile_s = bench.compile_timed(rollout, states, actions)
+            times = bench.time_runs(fn, (states, actions), cfg.repeats)
             r = bench.rates(b * cfg.steps, times)
-            rows.append({**base, "status": "ok", "steps_per_s_median": r["median"],
-                         "steps_per_s_min": r["min"], "compile_s": compile_s, "times_s": times})
             print(f"  {stage:<16} batch {b:>5}: {r['median']:10.1f} env-steps/s "
                   f"(min {r['min']:.1f}, compile {compile_s:.1f} s)", flush=True)
+            return {"steps_per_s_median": r["median"], "steps_per_s_min": r["min"],
+                    "compile_s": compile_s, "times_s": times}
+
+        rows += _sweep(cfg, base_of, measure)
     return rows
 
 
@@ -265,28 +282,22 @@ def bench_rollout(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
 
     env, policy, params, n_params = _policy_kit(cfg, pool)
     rollout = make_rollout(env, policy, cfg.steps)
-    rows = []
-    for b in _batches(cfg):
-        base = {"stage": "rollout", "views": cfg.views, "policy": f"{cfg.policy} ({n_params:,})",
-                "batch": b, "resolution": cfg.resolution, "steps": cfg.steps}
-        try:
-            eps, _ = pool.episodes(b, cfg.seed)
-            args = (params, jax.device_put(eps), jax.device_put(_tokens(b, cfg.seed)),
-                    np.float32(0.5), jax.random.key(cfg.seed))
-            fn, compile_s = bench.compile_timed(rollout, *args)
-            times = bench.time_runs(fn, args, cfg.repeats)
-        except Exception as err:  # XLA raises RESOURCE_EXHAUSTED as a runtime error
-            if not bench.is_out_of_memory(err):
-                raise
-            rows.append(_oom_row(base, err))
-            break
+
+    def measure(b: int) -> dict:
+        eps, _ = pool.episodes(b, cfg.seed)
+        args = (params, jax.device_put(eps), jax.device_put(_tokens(b, cfg.seed)),
+                np.float32(0.5), jax.random.key(cfg.seed))
+        fn, compile_s = bench.compile_timed(rollout, *args)
+        times = bench.time_runs(fn, args, cfg.repeats)
         r = bench.rates(b * cfg.steps, times)
-        rows.append({**base, "status": "ok", "rate_median": r["median"], "rate_min": r["min"],
-                     "samples_per_s": r["median"], "unit": "steps/s", "compile_s": compile_s,
-                     "times_s": times})
         print(f"  rollout batch {b:>5}: {r['median']:10.1f} steps/s (compile {compile_s:.1f} s)",
               flush=True)
-    return rows
+        return {"rate_median": r["median"], "rate_min": r["min"], "samples_per_s": r["median"],
+                "unit": "steps/s", "compile_s": compile_s, "times_s": times}
+
+    return _sweep(cfg, lambda b: {"stage": "rollout", "views": cfg.views,
+                                  "policy": f"{cfg.policy} ({n_params:,})", "batch": b,
+                                  "resolution": cfg.resolution, "steps": cfg.steps}, measure)
 
 
 def bench_train(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
@@ -302,42 +313,37 @@ def bench_train(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     collect = make_rollout(env, policy, cfg.train_steps)
     optimizer = optax.adam(2.5e-4)
     update = make_update(env, policy, optimizer)
-    rows = []
-    for b in _batches(cfg):
-        base = {"stage": "train", "views": cfg.views, "policy": f"{cfg.policy} ({n_params:,})",
-                "batch": b, "resolution": cfg.resolution, "steps": cfg.train_steps}
-        try:
-            eps, _ = pool.episodes(b, cfg.seed)
-            eps, tokens = jax.device_put(eps), jax.device_put(_tokens(b, cfg.seed))
-            traj, _ = collect(params, eps, tokens, np.float32(0.5), jax.random.key(cfg.seed))
-            batch = Batch(episodes=eps, tokens=tokens, pose=traj.pose, action=traj.action,
-                          expert_action=traj.expert_action,
-                          mask=np.ones(traj.mask.shape, bool), progress=traj.progress,
-                          weight=np.ones(b, np.float32), kind=np.zeros(b, np.int8))
-            state = init_train_state(jax.tree.map(jax.numpy.array, params), optimizer)
+
+    def measure(b: int) -> dict:
+        eps, _ = pool.episodes(b, cfg.seed)
+        eps, tokens = jax.device_put(eps), jax.device_put(_tokens(b, cfg.seed))
+        traj, _ = collect(params, eps, tokens, np.float32(0.5), jax.random.key(cfg.seed))
+        batch = Batch(episodes=eps, tokens=tokens, pose=traj.pose, action=traj.action,
+                      expert_action=traj.expert_action, mask=np.ones(traj.mask.shape, bool),
+                      progress=traj.progress, weight=np.ones(b, np.float32),
+                      kind=np.zeros(b, np.int8))
+        state = init_train_state(jax.tree.map(jax.numpy.array, params), optimizer)
+        t0 = time.perf_counter()
+        fn = update.lower(state, batch).compile()
+        compile_s = time.perf_counter() - t0
+        state, _ = jax.block_until_ready(fn(state, batch))  # warm-up
+        times = []
+        for _ in range(cfg.repeats):  # the update donates its state: feed it back
             t0 = time.perf_counter()
-            fn = update.lower(state, batch).compile()
-            compile_s = time.perf_counter() - t0
-            state, _ = jax.block_until_ready(fn(state, batch))  # warm-up
-            times = []
-            for _ in range(cfg.repeats):  # the update donates its state: feed it back
-                t0 = time.perf_counter()
-                state, m = jax.block_until_ready(fn(state, batch))
-                times.append(time.perf_counter() - t0)
-        except Exception as err:  # XLA raises RESOURCE_EXHAUSTED as a runtime error
-            if not bench.is_out_of_memory(err):
-                raise
-            rows.append(_oom_row(base, err))
-            break
+            state, m = jax.block_until_ready(fn(state, batch))
+            times.append(time.perf_counter() - t0)
         r = bench.rates(1, times)
-        rows.append({**base, "status": "ok", "rate_median": r["median"], "rate_min": r["min"],
-                     "samples_per_s": r["median"] * b * cfg.train_steps, "unit": "updates/s",
-                     "compile_s": compile_s, "times_s": times,
-                     "final_loss": float(m["loss"])})
         print(f"  train batch {b:>5} x {cfg.train_steps}: {r['median']:8.3f} updates/s, "
               f"{r['median'] * b * cfg.train_steps:10.1f} samples/s (compile {compile_s:.1f} s)",
               flush=True)
-    return rows
+        return {"rate_median": r["median"], "rate_min": r["min"],
+                "samples_per_s": r["median"] * b * cfg.train_steps, "unit": "updates/s",
+                "compile_s": compile_s, "times_s": times, "final_loss": float(m["loss"])}
+
+    return _sweep(cfg, lambda b: {"stage": "train", "views": cfg.views,
+                                  "policy": f"{cfg.policy} ({n_params:,})", "batch": b,
+                                  "resolution": cfg.resolution, "steps": cfg.train_steps},
+                  measure)
 
 
 def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
@@ -367,7 +373,7 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
             with tempfile.TemporaryDirectory() as tmp:
                 trainer = run_lib.Trainer(tc, pc, env_cfg, train, tmp, log=lambda s: None)
                 state, buffers, _ = trainer.initial()
-                n_traj = n_pairs = n_actions = n_action_pairs = rounds = 0
+                n_traj = n_pairs = n_action_pairs = rounds = 0
                 t0 = compile_until = time.perf_counter()
                 while True:
                     idx = np.random.default_rng([cfg.seed, rounds]).choice(len(train), (1, b))
@@ -381,12 +387,12 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                         rounds += 1
                         continue
                     steps = int(traj.mask.sum())
-                    pairs = 1 + (trainer.hindsight is not None)
-                    ok = totals.get("hindsight_pairs", 0) if trainer.hindsight else 0
+                    ok = totals.get("hindsight_pairs", 0)  # 0 for the baseline
                     n_traj += b
                     n_pairs += b + ok
-                    n_actions += steps
-                    n_action_pairs += steps * pairs if ok == b else steps + ok * steps // b
+                    # Every step pairs with the expert instruction, and with I_H where one was
+                    # written (its share of the steps, taken as the share of rollouts).
+                    n_action_pairs += steps + steps * ok // b
                     rounds += 1
                     if time.perf_counter() - compile_until >= cfg.budget_s:
                         break
