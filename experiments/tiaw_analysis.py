@@ -31,7 +31,7 @@ from phinav_jax.scoring import navclip
 from phinav_jax.scoring.landmarks import LandmarkExtractor
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.speakers.narrator import NarratorConfig, narrate_trajectory
-from phinav_jax.training.hindsight import make_scorer
+from phinav_jax.training.hindsight import encode_landmarks, make_scorer
 
 _DATA = flags.DEFINE_string("data_dir", "data/small", "Dataset folder.")
 _CLIP = flags.DEFINE_string("navclip_dir", "runs/navclip", "A trained navclip.")
@@ -96,7 +96,7 @@ def main(argv):
         "template": narrator(NarratorConfig(mode="template", style=m.style)),
         "mismatched": [refs[j] for j in shift],
     }
-    scorer = make_scorer(env, navclip, None, config, 16)
+    scorer = make_scorer(env, navclip, config, 16)
     extractor = LandmarkExtractor()
     scenes = jax.tree.map(lambda x: x[split.scene_index[:n]], split.scenes)
     vocab = split.vocab
@@ -106,12 +106,8 @@ def main(argv):
         results[mode] = {}
         for name, texts in sources.items():
             tokens = np.array([vocab.encode(t, width) for t in texts], np.int32)
-            words = extractor.batch(texts, mode)
-            marks = np.zeros((n, MAX_LANDMARKS, LANDMARK_TOKENS), np.int32)
-            mark_mask = np.zeros((n, MAX_LANDMARKS), bool)
-            for i, ws in enumerate(words):
-                for j, w in enumerate(ws[:MAX_LANDMARKS]):
-                    marks[i, j], mark_mask[i, j] = vocab.encode(w, LANDMARK_TOKENS), True
+            marks, mark_mask = encode_landmarks(vocab, extractor.batch(texts, mode),
+                                                MAX_LANDMARKS, LANDMARK_TOKENS)
             lam, coarse, fine = (np.asarray(x) for x in scorer(params, scenes, pose, mask, tokens,
                                                                marks, mark_mask))
             results[mode][name] = {"lambda": lam.tolist(), "coarse": coarse.tolist(),

@@ -57,10 +57,21 @@ class PhiNavConfig:
                              "(phinav.scorer='navclip')")
 
 
-def make_scorer(env: NavEnv, navclip_module, params, config, chunk: int) -> Callable:
+def encode_landmarks(vocab, words: list[tuple[str, ...]], max_landmarks: int,
+                     tokens: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each text's landmark phrases (the first `max_landmarks`) as ids [B, M, tokens] i32, with
+    the mask of the real ones [B, M] bool."""
+    marks = np.zeros((len(words), max_landmarks, tokens), np.int32)
+    mask = np.zeros((len(words), max_landmarks), bool)
+    for i, ws in enumerate(words):
+        for j, w in enumerate(ws[:max_landmarks]):
+            marks[i, j], mask[i, j] = vocab.encode(w, tokens), True
+    return marks, mask
+
+
+def make_scorer(env: NavEnv, navclip_module, config, chunk: int) -> Callable:
     """jit `(params, scenes [B], pose [B,T,3], mask [B,T], sentence [B,L], marks [B,M,Lp],
     mark_mask [B,M]) -> (lambda, coarse, fine) [B]`: frames re-rendered on the device."""
-    del params
 
     def one(p, scene, pose, mask, sentence, marks, mark_mask):
         rgb = jax.vmap(lambda q: env.render_pose(scene, q)["rgb"])(pose)  # [T, H, W, 3]
@@ -101,7 +112,7 @@ class HindsightStage:
                 raise ValueError(f"{cfg.navclip_dir}: navclip vocab_size "
                                  f"{self.navclip_config.vocab_size} != the dataset's "
                                  f"{len(train.vocab)}; train it on this dataset")
-            self.scorer = make_scorer(env, navclip, None, self.navclip_config, cfg.score_chunk)
+            self.scorer = make_scorer(env, navclip, self.navclip_config, cfg.score_chunk)
             self.landmarks = LandmarkExtractor()
         self.houses = train.houses
         self.last: list[dict] = []  # per pair of the latest call: text, lambda (and TIAW parts)
@@ -141,13 +152,8 @@ class HindsightStage:
             self.last = [{"text": t, "lambda": float(w)} for t, w in zip(texts, weight)]
             return tokens, weight, stats, texts
         words = self.landmarks.batch([t or "" for t in texts], cfg.lambda_mode)
-        m, lp = cfg.max_landmarks, cfg.landmark_tokens
-        marks = np.zeros((len(idx), m, lp), np.int32)
-        mark_mask = np.zeros((len(idx), m), bool)
-        for i, ws in enumerate(words):
-            for j, w in enumerate(ws[:m]):
-                marks[i, j] = vocab.encode(w, lp)
-                mark_mask[i, j] = True
+        m = cfg.max_landmarks
+        marks, mark_mask = encode_landmarks(vocab, words, m, cfg.landmark_tokens)
         scenes = jax.tree.map(lambda x: x[self.train.scene_index[idx]], self.train.scenes)
         mask = traj.mask.copy()
         mask[:, 0] = True  # at least one frame

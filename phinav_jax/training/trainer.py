@@ -39,6 +39,9 @@ from phinav_jax.training.hindsight import HindsightStage, PhiNavConfig
 from phinav_jax.training.rollout import PolicyFns, Trajectory, make_rollout
 from phinav_jax.training.update import Batch, LossConfig, init_train_state, make_update
 
+# Stage 2 stats that are counts (summed over chunks and seeds); the others are means.
+COUNT_STATS = ("hindsight_pairs", "speaker_failures", "hindsight_truncated", "lambda_nan")
+
 
 class NaNLoss(FloatingPointError):
     """A non-finite loss; the message names the iteration, the last good checkpoint is kept."""
@@ -199,16 +202,18 @@ class Trainer:
                           f"{self.ckpt.directory}")
         return state, metrics
 
-    def hindsight_chunk(self, buffers: list[Buffer], idx: np.ndarray, totals: dict,
-                        *path: int) -> Callable:
-        """An `on_chunk` for `collect`: Stage 2 of each seed's trajectories of the chunk (I_H,
-        lambda) into hindsight buffer entries, after the chunk's expert-supervised entries."""
+    def add_chunk(self, buffers: list[Buffer], idx: np.ndarray, totals: dict,
+                  *path: int) -> Callable:
+        """An `on_chunk` for `collect`: each seed's trajectories of the chunk into its buffer,
+        supervised by the expert; with Phi-Nav also Stage 2 (I_H, lambda) as hindsight entries
+        right after them, its stats summed into `totals` (see `hindsight_summary`)."""
 
         def run(rows: np.ndarray, traj: Trajectory) -> None:
             for k, (seed, buf) in enumerate(zip(self.cfg.seeds, buffers)):
-                one = jax.tree.map(lambda x, k=k: x[k], traj)
-                ep = idx[k, rows]
+                one, ep = seed_slice(traj, k), idx[k, rows]
                 buf.add(ep, self.train.instruction_tokens[ep], one)
+                if self.hindsight is None:
+                    continue
                 tokens, weight, stats, texts = self.hindsight(
                     one, ep, np.random.default_rng([seed, *path, int(rows[0]), 0x4D]))
                 buf.add(ep, tokens, one, weight=weight, kind=KIND_HINDSIGHT)
@@ -217,10 +222,8 @@ class Trainer:
                         f.write(json.dumps({"seed": seed, "step": list(path),
                                             "episode_index": int(e), **rec}) + "\n")
                 n = len(ep)
-                for key, v in stats.items():  # sums, and means weighted by episodes
-                    w = 1 if key in ("hindsight_pairs", "speaker_failures",
-                                     "hindsight_truncated", "lambda_nan") else n
-                    totals[key] = totals.get(key, 0) + v * w
+                for key, v in stats.items():  # counts summed, means weighted by episodes
+                    totals[key] = totals.get(key, 0) + v * (1 if key in COUNT_STATS else n)
                 totals["_n"] = totals.get("_n", 0) + n
                 totals.setdefault("example_text", next((t for t in texts if t), ""))
 
@@ -229,8 +232,7 @@ class Trainer:
     @staticmethod
     def hindsight_summary(totals: dict) -> dict:
         n = max(totals.pop("_n", 1), 1)
-        counts = ("hindsight_pairs", "speaker_failures", "hindsight_truncated", "lambda_nan")
-        return {k: (v if k in counts or k == "example_text" else v / n)
+        return {k: (v if k in COUNT_STATS or k == "example_text" else v / n)
                 for k, v in totals.items()}
 
     def summarise(self, sums: dict, count: int) -> dict:
@@ -293,15 +295,8 @@ class Trainer:
                 t0 = time.time()
                 totals: dict = {}
                 spoken_s = self.hindsight.stats.seconds if self.hindsight is not None else 0.0
-                if self.hindsight is not None:
-                    on_chunk = self.hindsight_chunk(buffers, idx, totals, it)
-                else:
-                    def on_chunk(rows, traj):
-                        for k, buf in enumerate(buffers):
-                            ep = idx[k, rows]
-                            buf.add(ep, self.train.instruction_tokens[ep],
-                                    jax.tree.map(lambda x, k=k: x[k], traj))
-                traj = self.collect(state.params, idx, beta, self._keys(it), on_chunk)
+                traj = self.collect(state.params, idx, beta, self._keys(it),
+                                    self.add_chunk(buffers, idx, totals, it))
                 frames = int(traj.mask.sum())
                 record = {"iteration": it, "beta": beta, "collected_steps": frames,
                           "collect_s": time.time() - t0}
@@ -356,19 +351,14 @@ class Trainer:
                 n, cfg.batch_size, replace=cfg.batch_size > n) for seed in cfg.seeds])
             for buf in buffers:
                 buf.size = buf.cursor = 0
+            totals: dict = {}
+            self.collect(state.params, idx, ratio, self._keys(u),
+                         self.add_chunk(buffers, idx, totals, u))
             if self.hindsight is not None:  # the three-stage cycle on this batch
-                totals: dict = {}
-                self.collect(state.params, idx, ratio, self._keys(u),
-                             self.hindsight_chunk(buffers, idx, totals, u))
                 h = self.hindsight_summary(totals)
                 h.pop("example_text")
                 for key, v in h.items():
                     sums[key] = sums.get(key, 0.0) + np.full(cfg.num_seeds, v, np.float64)
-            else:
-                traj = self.collect(state.params, idx, ratio, self._keys(u))
-                for k, buf in enumerate(buffers):
-                    buf.add(idx[k], self.train.instruction_tokens[idx[k]],
-                            jax.tree.map(lambda x, k=k: x[k], traj))
             rows = np.arange(buffers[0].size)
             state, m = self.train_step(state, [buf.take(rows) for buf in buffers], f"update {u}")
             for k, v in m.items():
