@@ -3,6 +3,8 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 DATA ?= data/small
+# torch for the HF backends (lvlm, hf_clip) on the host: a CPU build. On a GPU host use TORCH=torch.
+TORCH ?= torch==2.13.0
 
 .PHONY: install main test wheels
 install: $(VENV)/.installed
@@ -10,6 +12,7 @@ install: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q $(TORCH)
 	$(BIN)/pip install -q -e ".[test]"
 	touch $@
 

@@ -77,8 +77,11 @@ def main(argv):
                 for j in rng.integers(len(train), size=n)]
 
     def narrator(cfg: NarratorConfig) -> list[str]:
+        # One generator per path, the same for every narrator source: h = 0 and h = 0.5 word a
+        # path alike and differ only in the landmarks swapped (narrator.narrate).
         return [narrate_trajectory(houses[int(split.scene_index[i])], poses[i], actions[i],
-                                   len(poses[i]), rng, cfg, examples[i]) for i in range(n)]
+                                   len(poses[i]), np.random.default_rng([_SEED.value, i]), cfg,
+                                   examples[i]) for i in range(n)]
 
     refs = [split.episodes[i]["instruction"]["instruction_text"] for i in range(n)]
     shift = rng.permutation(n)
@@ -125,10 +128,21 @@ def main(argv):
         a_h = auroc(per["narrator h=0"]["lambda"], per["narrator h=0.5"]["lambda"])
         a_m = auroc(per["reference"]["lambda"], per["mismatched"]["lambda"])
         a_z = auroc(per["reference"]["lambda"], per["zero-shot"]["lambda"])
+        h0 = np.asarray(per["narrator h=0"]["lambda"])
+        h5 = np.asarray(per["narrator h=0.5"]["lambda"])
+        changed = np.array([a != b for a, b in zip(sources["narrator h=0"],
+                                                   sources["narrator h=0.5"])])
+        # Paired: on the same path, does the faithful text outscore its corrupted twin? (over
+        # the paths where the corruption changed the text; ties count a half)
+        paired = float(np.mean((h0 > h5)[changed]) + 0.5 * np.mean((h0 == h5)[changed]))
         summary[mode]["auroc"] = {"h0_vs_h0.5": a_h, "reference_vs_mismatched": a_m,
                                   "reference_vs_zero_shot": a_z}
+        summary[mode]["paired_h0_over_h0.5"] = paired
+        summary[mode]["paths_changed_by_h0.5"] = int(changed.sum())
         print(f"{'':<{len(mode) + 3}}AUROC narrator h=0 vs h=0.5: {a_h:.3f}; reference vs "
               f"mismatched: {a_m:.3f}; reference vs zero-shot: {a_z:.3f}")
+        print(f"{'':<{len(mode) + 3}}paired, same path: h=0 above h=0.5 on {paired:.3f} of the "
+              f"{int(changed.sum())} paths whose text h=0.5 changed")
     out = _OUT.value or f"{_CLIP.value}/tiaw_analysis_{_SPLIT.value}.json"
     record = {"data_dir": _DATA.value, "split": _SPLIT.value, "episodes": n, "seed": _SEED.value,
               "navclip_dir": _CLIP.value, "width": _WIDTH.value, "summary": summary,

@@ -1,9 +1,12 @@
 """Trains NavCLIP, the frame/text dual encoder of TIAW (paper Sec. 3.4), on a dataset's train paths.
 
-  python -m experiments.train_navclip --data_dir=data/small --out=runs/navclip [--steps=1000]
+  python -m experiments.train_navclip --data_dir=data/small --out=runs/navclip \
+      [--steps=2000 --extra_houses=150]
 
 Renders the frames along the ground-truth paths of `train`, `val_seen` and `val_unseen` with the
-landmark phrases in view, trains frame<->phrase and trajectory<->instruction InfoNCE on `train`,
+landmark phrases in view, adds the frames of `--extra_houses` new procedural houses (their own seed
+stream: none is a val_unseen house) to the frame<->phrase pool, trains frame<->phrase and
+trajectory<->instruction InfoNCE on `train`,
 prints the retrieval metrics of the two validation splits beside their chance levels, and writes
 OUT/navclip.msgpack, OUT/navclip_config.json (`phinav_jax.scoring.navclip.load` reads them back)
 and OUT/navclip_eval.json.
@@ -21,6 +24,7 @@ import jax
 from absl import app, flags
 
 from phinav_jax.data.dataset import load_split
+from phinav_jax.data.presets import get_preset
 from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.scoring import navclip
@@ -28,7 +32,7 @@ from phinav_jax.sim.env import EnvConfig, NavEnv
 
 _DATA = flags.DEFINE_string("data_dir", None, "A dataset built by experiments.build_dataset.")
 _OUT = flags.DEFINE_string("out", None, "Folder for the model and navclip_eval.json.")
-_STEPS = flags.DEFINE_integer("steps", 1000, "Training steps.")
+_STEPS = flags.DEFINE_integer("steps", 2000, "Training steps.")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of the initial params and the batches.")
 _WIDTH = flags.DEFINE_integer("width", 32, "Frame width (pixels).")
 _HEIGHT = flags.DEFINE_integer("height", 32, "Frame height (pixels).")
@@ -39,6 +43,10 @@ _EVERY = flags.DEFINE_integer("every", 2, "Keep every n-th frame of a path.")
 _MIN_PIXELS = flags.DEFINE_integer("min_pixels", 12, "Pixels a landmark must cover to be seen.")
 _CANDIDATES = flags.DEFINE_integer(
     "num_candidates", 0, "Paths per retrieval group for trajectory<->instruction R@1; 0: all.")
+_EXTRA = flags.DEFINE_integer(
+    "extra_houses", 150, "Extra procedural houses (own seed stream, none of the dataset's) whose "
+    "frames join the frame<->phrase pool; 0: the train split's frames only.")
+_EXTRA_FRAMES = flags.DEFINE_integer("extra_frames_per_house", 64, "Frames per extra house.")
 _TINY = flags.DEFINE_bool("tiny_model", False, "Use NavCLIPConfig.tiny (for smoke tests).")
 flags.mark_flags_as_required(["data_dir", "out"])
 
@@ -52,7 +60,8 @@ def check_flags() -> None:
     for name, value in (("steps", _STEPS.value), ("width", _WIDTH.value),
                         ("height", _HEIGHT.value), ("batch_size", _BATCH.value),
                         ("paths_per_batch", _PATHS.value), ("every", _EVERY.value),
-                        ("min_pixels", _MIN_PIXELS.value)):
+                        ("min_pixels", _MIN_PIXELS.value),
+                        ("extra_frames_per_house", _EXTRA_FRAMES.value)):
         if value < 1:
             raise app.UsageError(f"--{name}={value}: must be >= 1")
 
@@ -86,6 +95,15 @@ def run() -> dict:
     data = {name: navclip.frame_phrase_data(s, env, train.vocab, every=_EVERY.value,
                                             min_pixels=_MIN_PIXELS.value)
             for name, s in splits.items()}
+    if _EXTRA.value > 0:
+        extra = navclip.extra_house_data(
+            train.vocab, get_preset(m.preset).house, _EXTRA.value, _EXTRA_FRAMES.value,
+            CameraConfig(_WIDTH.value, _HEIGHT.value), seed=_SEED.value,
+            min_pixels=_MIN_PIXELS.value, grid_resolution=m.grid_resolution,
+            agent_radius=m.agent_radius)
+        print(f"extra houses: {_EXTRA.value} houses, {extra.num_frames} frames "
+              f"({int(extra.visible.any(1).sum())} with a landmark in view)")
+    fit_data = data["train"] if _EXTRA.value <= 0 else navclip.merge_frames(data["train"], extra)
     ph = data["train"].phrases
     print(f"rendered {sum(d.num_frames for d in data.values())} frames "
           f"({_WIDTH.value}x{_HEIGHT.value}) in {time.time() - t0:.1f} s; "
@@ -97,7 +115,7 @@ def run() -> dict:
     tc = navclip.TrainConfig(steps=_STEPS.value, batch_size=_BATCH.value,
                              paths_per_batch=_PATHS.value, lr=_LR.value)
     t1 = time.time()
-    params, history = navclip.fit(data["train"], config, tc, seed=_SEED.value,
+    params, history = navclip.fit(fit_data, config, tc, seed=_SEED.value,
                                   log_every=max(_STEPS.value // 10, 1))
     train_s = time.time() - t1
     print(f"trained {tc.steps} steps in {train_s:.1f} s "
@@ -111,7 +129,8 @@ def run() -> dict:
     navclip.save(out, params, config)
     report = {
         "data_dir": _DATA.value, "seed": _SEED.value, "frame_size": [_HEIGHT.value, _WIDTH.value],
-        "every": _EVERY.value, "min_pixels": _MIN_PIXELS.value, "config": config.to_json(),
+        "every": _EVERY.value, "min_pixels": _MIN_PIXELS.value, "extra_houses": _EXTRA.value,
+        "extra_frames_per_house": _EXTRA_FRAMES.value, "config": config.to_json(),
         "train_config": dataclasses.asdict(tc), "phrases": list(ph.texts),
         "skipped_phrases": list(ph.skipped), "history": history, "train_s": round(train_s, 1),
         "wall_s": round(time.time() - t0, 1), "device": jax.devices()[0].device_kind,

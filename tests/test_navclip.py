@@ -254,3 +254,33 @@ def test_errors(kit):
         navclip.frame_phrase_data(kit.split, flat)
     with pytest.raises(ValueError, match="vocab_size"):
         navclip.NavCLIPConfig(vocab_size=1)
+
+
+def test_extra_houses_are_new_houses_whose_frames_join_the_phrase_pool(kit):
+    m = kit.split.manifest
+    preset = get_preset("tiny")
+    extra = navclip.extra_house_data(kit.split.vocab, preset.house, 2, 6, CameraConfig(SIZE, SIZE),
+                                     seed=0, grid_resolution=m.grid_resolution,
+                                     agent_radius=m.agent_radius, chunk=16)
+    again = navclip.extra_house_data(kit.split.vocab, preset.house, 2, 6,
+                                     CameraConfig(SIZE, SIZE), seed=0,
+                                     grid_resolution=m.grid_resolution,
+                                     agent_radius=m.agent_radius, chunk=16)
+    assert extra.num_frames == 12 and extra.num_paths == 0
+    np.testing.assert_array_equal(extra.rgb, again.rgb)  # seeded
+    assert extra.phrases.texts == kit.data.phrases.texts
+    # the semantic pixels decide what is visible, as for the split's own frames
+    cats = extra.visible[:, : extra.phrases.num_categories]
+    for f in range(extra.num_frames):
+        for p in range(extra.phrases.num_categories):
+            seen = np.sum(extra.semantic[f] == SEMANTIC_ID[extra.phrases.texts[p]]) >= 12
+            assert cats[f, p] == seen
+    merged = navclip.merge_frames(kit.data, extra)
+    assert merged.num_frames == kit.data.num_frames + 12 and merged.num_paths == kit.data.num_paths
+    np.testing.assert_array_equal(merged.rgb[: kit.data.num_frames], kit.data.rgb)
+    assert np.all(merged.frame_path[kit.data.num_frames:] == -1)
+    assert np.all(merged.frame_scene[kit.data.num_frames:] == -1)
+    batch = navclip.sample_batch(merged, np.random.default_rng(0), TRAIN)  # paths still sampled
+    assert batch["path_frames"].shape[0] == TRAIN.paths_per_batch
+    with pytest.raises(ValueError, match="num_houses"):
+        navclip.extra_house_data(kit.split.vocab, preset.house, 0, 6, CameraConfig(SIZE, SIZE))

@@ -695,8 +695,9 @@ def test_a_failing_speaker_costs_only_the_hindsight_pass(kit):
     tr.hindsight.speaker = flaky
     tr.run()
     _, buffer, _ = kit.restore("phinav_fail")
-    hind = buffer.take(np.arange(BASE.update_size, 2 * BASE.update_size))
-    assert (hind["weight"] == 0).all() and (hind["kind"] == KIND_HINDSIGHT).all()
+    # lambda = 0 for every episode: no hindsight entry, the expert entries as without Phi-Nav
+    assert buffer.size == BASE.update_size
+    assert (buffer.take(np.arange(buffer.size))["kind"] == KIND_EXPERT).all()
     collect = next(r for r in read_metrics(kit.root / "phinav_fail") if "beta" in r)
     assert collect["speaker_failures"] == BASE.update_size and calls == [BASE.update_size]
 
@@ -716,31 +717,110 @@ def test_phinav_tiaw_lambda_is_eqs_2_to_5_on_the_executed_frames(kit, tmp_path):
     tr.run()
     _, buffer, _ = kit.restore("phinav_tiaw")
     n = BASE.update_size
-    hind = buffer.take(np.arange(n, 2 * n))
-    assert (hind["kind"] == KIND_HINDSIGHT).all() and np.isfinite(hind["weight"]).all()
-    assert (hind["weight"] >= 0).all() and len(set(hind["weight"].tolist())) > 1
+    expert = buffer.take(np.arange(n))  # the executed paths, in the order of hindsight.jsonl
     params, cfg = navclip.load(tmp_path / "clip")
     extractor = LandmarkExtractor()
     vocab = kit.train.vocab
     written = [json.loads(x) for x in (kit.root / "phinav_tiaw" / "hindsight.jsonl").read_text()
                .splitlines()]
-    assert [w["episode_index"] for w in written] == hind["episode_index"].tolist()
+    assert [w["episode_index"] for w in written] == expert["episode_index"].tolist()
+    width = expert["tokens"].shape[1]
     for i in range(n):
-        steps = max(int(hind["mask"][i].sum()), 1)
-        scene = jax.tree.map(lambda x: jnp.asarray(x[kit.train.scene_index[hind["episode_index"][i]]]),
-                             kit.train.scenes)
+        steps = max(int(expert["mask"][i].sum()), 1)
+        scene = jax.tree.map(
+            lambda x: jnp.asarray(x[kit.train.scene_index[expert["episode_index"][i]]]),
+            kit.train.scenes)
         frames = jax.vmap(lambda p: kit.env.render_pose(scene, p)["rgb"])(
-            jnp.asarray(hind["pose"][i, :steps]))
+            jnp.asarray(expert["pose"][i, :steps]))
         text = written[i]["text"]
-        assert vocab.encode(text, hind["tokens"].shape[1]) == hind["tokens"][i].tolist()
         marks = extractor.landmarks(text)[: phinav.max_landmarks]
         assert list(marks) == written[i]["landmarks"]
         mark_tokens = np.array([vocab.encode(m, phinav.landmark_tokens) for m in marks]
                                or np.zeros((0, phinav.landmark_tokens)), np.int32)
         lam, _, _ = tiaw(navclip.embed_frames(params, cfg, frames), jnp.ones(steps, bool),
-                         navclip.embed_text(params, cfg, jnp.asarray(hind["tokens"][i])),
+                         navclip.embed_text(params, cfg, jnp.asarray(vocab.encode(text, width))),
                          navclip.embed_text(params, cfg, jnp.asarray(mark_tokens)).reshape(
                              len(marks), -1), jnp.ones(len(marks), bool))
-        np.testing.assert_allclose(hind["weight"][i], max(float(lam), 0.0), atol=1e-4)
+        np.testing.assert_allclose(written[i]["tiaw"], float(lam), atol=1e-4)
+        np.testing.assert_allclose(written[i]["lambda"], max(float(lam), 0.0), atol=1e-4)
+    # lambda > 0: a hindsight entry with that weight and I_H's tokens; lambda = 0: none
+    kept = [i for i in range(n) if written[i]["lambda"] > 0]
+    assert buffer.size == n + len(kept) and 0 < len(kept)
+    assert len({written[i]["lambda"] for i in range(n)}) > 1
+    hind = buffer.take(np.arange(n, buffer.size))
+    assert (hind["kind"] == KIND_HINDSIGHT).all()
+    np.testing.assert_allclose(hind["weight"], [written[i]["lambda"] for i in kept], rtol=1e-6)
+    np.testing.assert_array_equal(hind["episode_index"], expert["episode_index"][kept])
+    np.testing.assert_array_equal(hind["pose"], expert["pose"][kept])
+    assert hind["tokens"].tolist() == [vocab.encode(written[i]["text"], width) for i in kept]
     collect = next(r for r in read_metrics(kit.root / "phinav_tiaw") if "beta" in r)
     assert collect["lambda_nan"] == 0 and collect["landmarks_mean"] > 0
+
+
+@pytest.mark.parametrize("backend", ["learned", "lvlm"])
+def test_one_phinav_iteration_with_each_speaker_backend(kit, tmp_path, backend):
+    """The whole cycle on tiny with a real backend: Stage 1 rollouts, the executed paths'
+    frames re-rendered for the speaker (and the sampled expert example's for its context), text
+    decoded, TIAW scored (navclip for learned; transformers' CLIP for lvlm, on the host), and
+    the hindsight entries trained on. (The narrator's cycle is the tests above.)"""
+    from phinav_jax.scoring import navclip
+    from phinav_jax.speakers import learned, lvlm
+    from phinav_jax.training.hindsight import PhiNavConfig
+
+    vocab = kit.train.vocab
+    if backend == "learned":
+        cfg = learned.SpeakerConfig.preset("tiny", len(vocab))
+        learned.save(tmp_path / "speaker", learned.init(cfg, jax.random.key(0)), cfg, vocab)
+        clip_cfg = navclip.NavCLIPConfig.tiny(len(vocab))
+        navclip.save(tmp_path / "clip", navclip.init(clip_cfg, jax.random.key(0), (16, 16)),
+                     clip_cfg)
+        phinav = PhiNavConfig(enabled=True, speaker="learned",
+                              speaker_dir=str(tmp_path / "speaker"),
+                              navclip_dir=str(tmp_path / "clip"))
+    else:
+        from tests.tiny_clip import make_tiny_clip
+        from tests.tiny_qwen import make_tiny_qwen
+
+        phinav = PhiNavConfig(enabled=True, speaker="lvlm", lvlm_max_new_tokens=8,
+                              lvlm_model=make_tiny_qwen(tmp_path / "qwen"), scorer="hf_clip",
+                              hf_clip_dir=make_tiny_clip(tmp_path / "clip"))
+    name = f"phinav_{backend}"
+    tr = kit.trainer(name, iterations=1, epochs=1, phinav=phinav)
+    seen = []
+    if backend == "lvlm":  # what the LVLM is shown: the prompt and the parsed videos
+        original = tr.hindsight.speaker.prompt
+
+        def spy(req):
+            text, videos = original(req)
+            seen.append((req, text, videos))
+            return text, videos
+
+        tr.hindsight.speaker.prompt = spy
+    tr.run()
+    n = BASE.update_size
+    written = [json.loads(x) for x in (kit.root / name / "hindsight.jsonl").read_text()
+               .splitlines()]
+    assert len(written) == n and all(isinstance(w["text"], str) and w["text"] for w in written)
+    assert all(np.isfinite(w["tiaw"]) and w["lambda"] == max(w["tiaw"], 0.0) for w in written)
+    _, buffer, _ = kit.restore(name)
+    kept = [w for w in written if w["lambda"] > 0]
+    assert buffer.size == n + len(kept)
+    hind = buffer.take(np.arange(n, buffer.size))
+    assert (hind["kind"] == KIND_HINDSIGHT).all()
+    np.testing.assert_allclose(hind["weight"], [w["lambda"] for w in kept], rtol=1e-6)
+    assert [vocab.decode(t) for t in hind["tokens"]] == [
+        vocab.decode(vocab.encode(w["text"], hind["tokens"].shape[1])) for w in kept]
+    collect = next(r for r in read_metrics(kit.root / name) if "beta" in r)
+    assert collect["hindsight_pairs"] == n and collect["speaker_failures"] == 0
+    epoch = next(r for r in read_metrics(kit.root / name) if "epoch" in r)
+    assert epoch["expert_loss"] > 0 and (epoch["hindsight_loss"] > 0) == bool(kept)
+    if backend == "lvlm":
+        assert len(seen) == n
+        for req, text, videos in seen:
+            steps = len(req.pose)
+            assert req.frames.shape == (steps, 16, 16, 3) and req.frames.dtype == np.uint8
+            assert req.example in text and "Expert-In-Context Example:" in text
+            example, main = videos  # example first, then the on-policy path
+            assert len(main) == len(range(0, steps, 2)) + (steps % 2 == 0)  # every 2nd + last
+            assert len(example) == len(lvlm.parse_video(req.example_frames, "mono"))
+            assert all(im.size == (300, 300) for im in example + main)

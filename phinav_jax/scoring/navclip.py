@@ -402,7 +402,7 @@ class FramePhraseData:
     instance: np.ndarray  # [F, H, W] i16, object index in the frame's house, -1 for none
     visible: np.ndarray  # [F, P] bool, phrase p is truly in view in frame f
     pose: np.ndarray  # [F, 3] f32 (x, y, yaw)
-    frame_scene: np.ndarray  # [F] i32, index into the split's houses
+    frame_scene: np.ndarray  # [F] i32, index into the split's houses (-1: an extra house)
     frame_path: np.ndarray  # [F] i32
     path_start: np.ndarray  # [K] i32
     path_len: np.ndarray  # [K] i32
@@ -461,13 +461,19 @@ def render_frames(env: NavEnv, split: SplitData, scene_idx: np.ndarray, poses: n
                   chunk: int = 256) -> dict[str, np.ndarray]:
     """rgb [F, H, W, 3] u8, semantic [F, H, W] u8 and instance [F, H, W] i16 of poses [F, 3] in
     the split's scenes `scene_idx` [F], rendered in fixed-size chunks (one compile per chunk)."""
+    return render_scene_frames(env, split.scenes, scene_idx, poses, chunk)
+
+
+def render_scene_frames(env: NavEnv, scenes, scene_idx: np.ndarray, poses: np.ndarray,
+                        chunk: int = 256) -> dict[str, np.ndarray]:
+    """`render_frames` over any stacked scenes (leaves [S, ...])."""
     n = len(poses)
     size = _bucket(n, chunk)
     outs = []
     for s in range(0, n, size):
         idx = np.arange(s, min(s + size, n))
         pad = np.concatenate([idx, np.repeat(idx[:1], size - len(idx))])
-        obs = _render(env, split.scenes, scene_idx[pad], poses[pad])
+        obs = _render(env, scenes, scene_idx[pad], poses[pad])
         outs.append({k: np.asarray(v)[: len(idx)] for k, v in obs.items()})
     out = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
     out["semantic"] = out["semantic"].astype(np.uint8)
@@ -582,6 +588,79 @@ def frame_phrase_data(split: SplitData, env: NavEnv, vocab: Vocab | None = None,
         episode_path=episode_path,
         instruction_tokens=np.ascontiguousarray(split.instruction_tokens[:, :length]),
     )
+
+
+def extra_house_data(vocab: Vocab, house_config, num_houses: int, frames_per_house: int,
+                     camera, seed: int = 0, min_pixels: int = 12, grid_resolution: float = 0.1,
+                     agent_radius: float = 0.18, chunk: int = 256) -> FramePhraseData:
+    """Frames in `num_houses` extra procedural houses, for pretraining the frame<->phrase part.
+
+    A dataset's train split has few houses (10 in `small`), and a frame encoder trained on their
+    frames alone learns those houses more than the categories (val_seen frame->landmark top-1
+    0.77 against val_unseen 0.38). These houses come from the same generator with their own seed
+    stream (`SeedSequence([seed, 0xE47A])`, apart from the dataset builder's `[seed, 0x5EED]`),
+    so no val_unseen house is among them. Each frame stands at a random navigable cell; half of
+    them face a random object of the house (yaw jittered by up to 30 deg), half a random heading.
+    They carry no path and no instruction: `merge_frames` adds them to the frame<->phrase pool.
+    """
+    from phinav_jax.scenes.generator import generate_house
+    from phinav_jax.scenes.mjcf import GeomBudget
+    from phinav_jax.sim import batch
+
+    if num_houses < 1 or frames_per_house < 1:
+        raise ValueError(f"num_houses and frames_per_house must be >= 1, got {num_houses} and "
+                         f"{frames_per_house}")
+    seeds = np.random.SeedSequence([seed, 0xE47A]).generate_state(num_houses)
+    houses = [generate_house(f"extra_{k:04d}", int(s), house_config) for k, s in enumerate(seeds)]
+    budget = GeomBudget.fitting(houses)
+    grid_shape = tuple(int(v) for v in np.max([h.grid.navigable.shape for h in houses], axis=0))
+    scenes = batch.stack([batch.scene_from_house(h, budget, grid_shape) for h in houses])
+    env = NavEnv(budget, EnvConfig(camera=camera, semantic=True, grid_resolution=grid_resolution),
+                 agent_radius=agent_radius)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0xE47B]))
+    poses, scene_of = [], []
+    for k, h in enumerate(houses):
+        cells = np.argwhere(h.grid.navigable)  # [C, 2] (row, col)
+        xy = h.grid.cell_to_world(cells[rng.integers(len(cells), size=frames_per_house)])
+        yaw = rng.uniform(-np.pi, np.pi, frames_per_house)
+        if h.objects:
+            obj = np.array([h.objects[i].position[:2]
+                            for i in rng.integers(len(h.objects), size=frames_per_house)])
+            to_obj = np.arctan2(obj[:, 1] - xy[:, 1], obj[:, 0] - xy[:, 0])
+            aim = rng.random(frames_per_house) < 0.5
+            yaw = np.where(aim, to_obj + rng.uniform(-0.5, 0.5, frames_per_house), yaw)
+        poses.append(np.concatenate([xy, yaw[:, None]], 1))
+        scene_of.append(np.full(frames_per_house, k, np.int32))
+    pose = np.concatenate(poses).astype(np.float32)  # [F, 3]
+    frame_scene = np.concatenate(scene_of)  # [F]
+    obs = render_scene_frames(env, scenes, frame_scene, pose, chunk)
+    phrases = landmark_phrases(vocab)
+    visible = visible_phrases(phrases, obs["semantic"], obs["instance"], frame_scene, houses,
+                              min_pixels)
+    empty = np.zeros(0, np.int32)
+    return FramePhraseData(
+        split="extra_houses", phrases=phrases, min_pixels=min_pixels, rgb=obs["rgb"],
+        semantic=obs["semantic"], instance=obs["instance"], visible=visible, pose=pose,
+        frame_scene=frame_scene, frame_path=np.full(len(pose), -1, np.int32),
+        path_start=empty, path_len=empty, episode_path=empty,
+        instruction_tokens=np.zeros((0, 1), np.int32))
+
+
+def merge_frames(data: FramePhraseData, extra: FramePhraseData) -> FramePhraseData:
+    """`data` with `extra`'s frames appended to its frame<->phrase pool (paths unchanged: they
+    index the first frames). The phrases must be the same (one vocabulary)."""
+    if data.phrases.texts != extra.phrases.texts:
+        raise ValueError("merge_frames: the two frame sets were built with different phrases")
+    if data.rgb.shape[1:] != extra.rgb.shape[1:]:
+        raise ValueError(f"merge_frames: frame shapes differ: {data.rgb.shape[1:]} and "
+                         f"{extra.rgb.shape[1:]}")
+    cat = lambda a, b: np.concatenate([a, b])  # noqa: E731
+    return dataclasses.replace(
+        data, rgb=cat(data.rgb, extra.rgb), semantic=cat(data.semantic, extra.semantic),
+        instance=cat(data.instance, extra.instance), visible=cat(data.visible, extra.visible),
+        pose=cat(data.pose, extra.pose),
+        frame_scene=cat(data.frame_scene, np.full(extra.num_frames, -1, np.int32)),
+        frame_path=cat(data.frame_path, np.full(extra.num_frames, -1, np.int32)))
 
 
 # LOSS AND TRAINING

@@ -1,11 +1,17 @@
 """Hindsight speakers (paper Sec. 3.3): write an instruction I_H for the path the agent executed.
 
-`make_speaker(name, mode, style, **options)` builds a backend of `speakers.base.Backend`.
+`make_speaker(name, mode, style, **options)` builds a backend of `speakers.base.Backend`:
+  narrator  privileged, reads the simulator's truth (`speakers.narrator`); options
+            hallucination_rate, omission_rate
+  learned   a Speaker-Follower encoder-decoder trained in-project (`speakers.learned`,
+            `python -m experiments.train_speaker`); option directory
+  lvlm      Qwen2.5-VL / Qwen3-VL through transformers with the paper's prompt (`speakers.lvlm`);
+            options model (a local directory or hub id), max_new_tokens, device, ...
 """
 
 from __future__ import annotations
 
-SPEAKERS = ("narrator",)
+SPEAKERS = ("narrator", "learned", "lvlm")
 
 
 def make_speaker(name: str, mode: str = "in_context", style: str = "r2r", **options):
@@ -13,4 +19,12 @@ def make_speaker(name: str, mode: str = "in_context", style: str = "r2r", **opti
         from phinav_jax.speakers.narrator import NarratorConfig, narrator_backend
 
         return narrator_backend(NarratorConfig(mode=mode, style=style, **options))
+    if name == "learned":
+        from phinav_jax.speakers.learned import learned_backend
+
+        return learned_backend(mode=mode, **options)
+    if name == "lvlm":
+        from phinav_jax.speakers.lvlm import LVLMConfig, lvlm_backend
+
+        return lvlm_backend(LVLMConfig(mode=mode, **options))
     raise ValueError(f"unknown speaker {name!r}; expected one of {SPEAKERS}")

@@ -24,8 +24,12 @@ class Request:
     pose: np.ndarray  # [n, 3] f32 (x, y, yaw) of the valid steps
     actions: np.ndarray  # [n] i32 executed actions
     example: str | None  # the expert example's instruction I* (None: zero-shot)
-    example_pose: np.ndarray | None = None  # [m, 3] the example's path tau*
-    frames: np.ndarray | None = None  # [n, H, W, 3] u8 where a backend needs pixels
+    example_pose: np.ndarray | None = None  # [m, 3] (x, y, yaw) along the example's path tau*
+    # Pixels, only for a backend whose `needs_frames` attribute is True (lvlm, learned): the
+    # executed path's observations [n, H, W, 3] u8 (mono) or [n, 4, H, W, 3] u8 (pano, views at
+    # 0/90/180/270 deg), and the expert example's along tau* (None in zero-shot mode).
+    frames: np.ndarray | None = None
+    example_frames: np.ndarray | None = None
 
 
 Backend = Callable[[Sequence[Request], np.random.Generator], list[str | None]]

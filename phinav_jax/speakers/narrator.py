@@ -91,8 +91,13 @@ def template_text(desc: PathDescription) -> str:
 def narrate(desc: PathDescription, rng: np.random.Generator, config: NarratorConfig,
             example: str | None = None) -> str:
     """One instruction for a described path; `example` is the expert example's instruction
-    (needed by `in_context`)."""
-    desc = corrupt(desc, rng, config.hallucination_rate, config.omission_rate)
+    (needed by `in_context`).
+
+    The corruption draws from a generator of its own, seeded by one draw of `rng` whatever the
+    rates: the same `rng` state gives the same wording at every hallucination rate, so texts at
+    rates 0 and 0.5 differ only in the landmarks swapped."""
+    own = np.random.default_rng(int(rng.integers(2**63)))
+    desc = corrupt(desc, own, config.hallucination_rate, config.omission_rate)
     if config.mode == "template":
         return template_text(desc)
     if config.mode == "zero_shot":

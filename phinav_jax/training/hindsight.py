@@ -23,7 +23,7 @@ from phinav_jax.sim.env import NavEnv
 from phinav_jax.speakers import SPEAKERS, make_speaker
 from phinav_jax.speakers.base import Request, SpeakStats, speak
 
-SCORERS = ("navclip", "none")
+SCORERS = ("navclip", "hf_clip", "none")
 SPEAKER_MODES = ("in_context", "zero_shot", "template")
 
 
@@ -38,6 +38,11 @@ class PhiNavConfig:
     lambda_mode: str = "tiaw_landmark"  # tiaw_landmark | tiaw | fixed
     fixed_lambda: float = 1.0
     navclip_dir: str = "runs/navclip"  # a trained navclip (experiments/train_navclip.py)
+    hf_clip_dir: str = ""  # scorer hf_clip: a local transformers CLIPModel directory
+    speaker_dir: str = "runs/speaker"  # speaker learned: experiments/train_speaker.py's --out
+    lvlm_model: str = "Qwen/Qwen2.5-VL-7B-Instruct"  # speaker lvlm: a local directory or hub id
+    lvlm_max_new_tokens: int = 160
+    hf_device: str = "cpu"  # where the HF models (lvlm, hf_clip) run on the host: cpu | cuda
     max_landmarks: int = 8  # M of Eqs. 3-4 (more are dropped)
     landmark_tokens: int = 6  # tokens per landmark phrase
     hallucination_rate: float = 0.0  # narrator only
@@ -54,7 +59,20 @@ class PhiNavConfig:
                                  f"expected one of {allowed}")
         if self.lambda_mode != "fixed" and self.scorer == "none":
             raise ValueError(f"phinav.lambda_mode {self.lambda_mode!r} needs a scorer "
-                             "(phinav.scorer='navclip')")
+                             "(phinav.scorer='navclip' or 'hf_clip')")
+        if self.scorer == "hf_clip" and self.lambda_mode != "fixed" and not self.hf_clip_dir:
+            raise ValueError("phinav.scorer 'hf_clip' needs phinav.hf_clip_dir (a local "
+                             "transformers CLIP directory)")
+
+    def speaker_options(self, views: str = "mono") -> dict:
+        """The keyword arguments of `make_speaker` for this speaker (`views`: the env's)."""
+        if self.speaker == "narrator":
+            return dict(hallucination_rate=self.hallucination_rate,
+                        omission_rate=self.omission_rate)
+        if self.speaker == "learned":
+            return dict(directory=self.speaker_dir, views=views)
+        return dict(model=self.lvlm_model, max_new_tokens=self.lvlm_max_new_tokens,
+                    device=self.hf_device, views=views)
 
 
 def encode_landmarks(vocab, words: list[tuple[str, ...]], max_landmarks: int,
@@ -89,6 +107,24 @@ def make_scorer(env: NavEnv, navclip_module, config, chunk: int) -> Callable:
     return jax.jit(run)
 
 
+def make_path_renderer(env: NavEnv, chunk: int) -> Callable:
+    """jit `(scenes [B], pose [B,T,3]) -> rgb [B,T,H,W,3] u8` (mono) or `[B,T,4,H,W,3]` (pano):
+    the frames of whole paths, for speakers and scorers that read pixels on the host."""
+
+    def run(scenes, pose):
+        def one(a):
+            scene, p = a
+            return jax.vmap(lambda q: env.render_pose(scene, q)["rgb"])(p)
+
+        return jax.lax.map(one, (scenes, pose), batch_size=chunk)
+
+    return jax.jit(run)
+
+
+def _bucket(n: int, step: int = 16) -> int:
+    return max(step, -(-n // step) * step)
+
+
 class HindsightStage:
     """`stage(traj, idx, rng) -> (tokens [n, L], weight [n], stats)` for one seed's rollouts."""
 
@@ -96,39 +132,71 @@ class HindsightStage:
                  log: Callable[[str], None] = print):
         self.cfg, self.train, self.env, self.max_tokens = cfg, train, env, max_tokens
         self.log = log
-        extra = {}
-        if cfg.speaker == "narrator":
-            extra = dict(hallucination_rate=cfg.hallucination_rate,
-                         omission_rate=cfg.omission_rate)
-        self.speaker = make_speaker(cfg.speaker, cfg.mode, train.manifest.style, **extra)
+        options = cfg.speaker_options(env.config.views)
+        if cfg.speaker == "learned":
+            options["vocab"] = train.vocab  # a speaker trained on another dataset is refused
+        self.speaker = make_speaker(cfg.speaker, cfg.mode, train.manifest.style, **options)
+        self.needs_frames = bool(getattr(self.speaker, "needs_frames", False))
         self.stats = SpeakStats()
-        self.scorer = None
+        self.scorer = self.hf_clip = None
+        if self.needs_frames or (cfg.scorer == "hf_clip" and cfg.lambda_mode != "fixed"):
+            self.render_paths = make_path_renderer(env, cfg.score_chunk)
         if cfg.lambda_mode != "fixed":
-            from phinav_jax.scoring import navclip
             from phinav_jax.scoring.landmarks import LandmarkExtractor
 
-            self.navclip_params, self.navclip_config = navclip.load(cfg.navclip_dir)
-            if self.navclip_config.vocab_size != len(train.vocab):
-                raise ValueError(f"{cfg.navclip_dir}: navclip vocab_size "
-                                 f"{self.navclip_config.vocab_size} != the dataset's "
-                                 f"{len(train.vocab)}; train it on this dataset")
-            self.scorer = make_scorer(env, navclip, self.navclip_config, cfg.score_chunk)
             self.landmarks = LandmarkExtractor()
+            if cfg.scorer == "hf_clip":
+                from phinav_jax.scoring import hf_clip
+
+                self.hf_clip = hf_clip.load(cfg.hf_clip_dir, device=cfg.hf_device)
+            else:
+                from phinav_jax.scoring import navclip
+
+                self.navclip_params, self.navclip_config = navclip.load(cfg.navclip_dir)
+                if self.navclip_config.vocab_size != len(train.vocab):
+                    raise ValueError(f"{cfg.navclip_dir}: navclip vocab_size "
+                                     f"{self.navclip_config.vocab_size} != the dataset's "
+                                     f"{len(train.vocab)}; train it on this dataset")
+                self.scorer = make_scorer(env, navclip, self.navclip_config, cfg.score_chunk)
         self.houses = train.houses
         self.last: list[dict] = []  # per pair of the latest call: text, lambda (and TIAW parts)
 
+    def scenes_of(self, episodes: np.ndarray):
+        """The train scenes of `episodes` [B] (leaves [B, ...])."""
+        return jax.tree.map(lambda x: x[self.train.scene_index[episodes]], self.train.scenes)
+
+    def frames(self, episodes: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """Re-rendered frames [B, T, (4,) H, W, 3] u8 of poses [B, T, 3] in the episodes' scenes
+        (T padded to a multiple of 16, so that few shapes compile)."""
+        t = pose.shape[1]
+        padded = np.concatenate([pose, np.repeat(pose[:, -1:], _bucket(t) - t, 1)], 1)
+        return np.asarray(self.render_paths(self.scenes_of(episodes), padded))[:, :t]
+
     def requests(self, traj, idx: np.ndarray, rng: np.random.Generator) -> list[Request]:
-        n_valid = traj.mask.sum(-1)
+        from phinav_jax.scoring.navclip import path_poses
+
+        n_valid = np.maximum(traj.mask.sum(-1), 1)
         examples = rng.integers(len(self.train), size=len(idx))
+        in_context = self.cfg.mode == "in_context"
+        ex_pose = [path_poses(self.train, int(x)) for x in examples]  # tau*: [m, 3] each
+        frames = ex_frames = None
+        if self.needs_frames:
+            frames = self.frames(idx, traj.pose[:, : int(n_valid.max())])
+            if in_context:
+                m = max(len(p) for p in ex_pose)
+                stacked = np.stack([np.concatenate([p, np.repeat(p[-1:], m - len(p), 0)])
+                                    for p in ex_pose])
+                ex_frames = self.frames(examples, stacked)
         out = []
         for i, (e, n) in enumerate(zip(idx, n_valid)):
-            n = max(int(n), 1)
+            n = int(n)
             ex = self.train.episodes[int(examples[i])]
-            gt = self.train.gt.get(str(ex["episode_id"]))
             out.append(Request(
                 house=self.houses[int(self.train.scene_index[e])], pose=traj.pose[i, :n],
                 actions=traj.action[i, :n], example=ex["instruction"]["instruction_text"],
-                example_pose=None if gt is None else np.asarray(gt["locations"], np.float32)))
+                example_pose=ex_pose[i],
+                frames=None if frames is None else frames[i, :n],
+                example_frames=None if ex_frames is None else ex_frames[i, : len(ex_pose[i])]))
         return out
 
     def __call__(self, traj, idx: np.ndarray, rng: np.random.Generator):
@@ -146,19 +214,26 @@ class HindsightStage:
         ok = np.array([t is not None for t in texts])
         stats = {"hindsight_pairs": int(ok.sum()), "speaker_failures": int((~ok).sum()),
                  "hindsight_truncated": int(truncated)}
-        if self.scorer is None:
+        if cfg.lambda_mode == "fixed":
             weight = np.where(ok, cfg.fixed_lambda, 0.0).astype(np.float32)
             stats["lambda_mean"] = float(weight[ok].mean()) if ok.any() else 0.0
             self.last = [{"text": t, "lambda": float(w)} for t, w in zip(texts, weight)]
             return tokens, weight, stats, texts
         words = self.landmarks.batch([t or "" for t in texts], cfg.lambda_mode)
         m = cfg.max_landmarks
-        marks, mark_mask = encode_landmarks(vocab, words, m, cfg.landmark_tokens)
-        scenes = jax.tree.map(lambda x: x[self.train.scene_index[idx]], self.train.scenes)
         mask = traj.mask.copy()
         mask[:, 0] = True  # at least one frame
-        lam, coarse, fine = (np.asarray(x) for x in self.scorer(
-            self.navclip_params, scenes, traj.pose, mask, tokens, marks, mark_mask))
+        if self.hf_clip is not None:  # frames rendered on the device, CLIP on the host
+            scored = self.hf_clip.score(self.frames(idx, traj.pose), mask,
+                                        [t or "" for t in texts], words, m)
+            lam, coarse, fine = scored["lambda"], scored["coarse"], scored["fine"]
+            stats["clip_truncated"] = int(scored["truncated"])  # past CLIP's text length
+            mark_mask = np.array([[j < len(ws) for j in range(m)] for ws in words])
+        else:
+            marks, mark_mask = encode_landmarks(vocab, words, m, cfg.landmark_tokens)
+            lam, coarse, fine = (np.asarray(x) for x in self.scorer(
+                self.navclip_params, self.scenes_of(idx), traj.pose, mask, tokens, marks,
+                mark_mask))
         bad = ~np.isfinite(lam)
         # lambda < 0 (a negative coarse cosine) would push the executed actions away: clip at 0.
         weight = np.where(ok & ~bad, np.maximum(lam, 0.0), 0.0).astype(np.float32)

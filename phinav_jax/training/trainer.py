@@ -40,7 +40,8 @@ from phinav_jax.training.rollout import PolicyFns, Trajectory, make_rollout
 from phinav_jax.training.update import Batch, LossConfig, init_train_state, make_update
 
 # Stage 2 stats that are counts (summed over chunks and seeds); the others are means.
-COUNT_STATS = ("hindsight_pairs", "speaker_failures", "hindsight_truncated", "lambda_nan")
+COUNT_STATS = ("hindsight_pairs", "speaker_failures", "hindsight_truncated", "clip_truncated",
+               "lambda_nan")
 
 
 class NaNLoss(FloatingPointError):
@@ -216,7 +217,12 @@ class Trainer:
                     continue
                 tokens, weight, stats, texts = self.hindsight(
                     one, ep, np.random.default_rng([seed, *path, int(rows[0]), 0x4D]))
-                buf.add(ep, tokens, one, weight=weight, kind=KIND_HINDSIGHT)
+                # lambda = 0 (a failed speaker, a NaN or a clipped lambda) costs the episode its
+                # hindsight pass: no entry, so it neither dilutes the batches nor costs updates.
+                keep = weight > 0
+                if keep.any():
+                    buf.add(ep[keep], tokens[keep], jax.tree.map(lambda x: x[keep], one),
+                            weight=weight[keep], kind=KIND_HINDSIGHT)
                 with open(self.workdir / "hindsight.jsonl", "a") as f:  # what the speaker wrote
                     for e, rec in zip(ep, self.hindsight.last):
                         f.write(json.dumps({"seed": seed, "step": list(path),

@@ -1,0 +1,289 @@
+"""The learned (Speaker-Follower style) hindsight speaker and the language metrics, on a tiny
+config and synthetic frames."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from phinav_jax.data.vocab import Vocab
+from phinav_jax.evaluation.language import bleu, language_metrics, rouge_l
+from phinav_jax.speakers import learned
+from phinav_jax.speakers.base import Request, SpeakStats, speak
+
+WORDS = ["turn", "left", "right", "walk", "to", "the", "door", "kitchen", "stop", "go", "into",
+         "hall"]
+B, T, HW = 4, 8, 8
+
+
+@pytest.fixture(scope="module")
+def vocab() -> Vocab:
+    return Vocab(WORDS)
+
+
+@pytest.fixture(scope="module")
+def config(vocab) -> learned.SpeakerConfig:
+    return learned.SpeakerConfig.preset("tiny", len(vocab), image_shape=(HW, HW), max_len=10,
+                                        max_frames=T, dropout=0.0)
+
+
+@pytest.fixture(scope="module")
+def params(config):
+    return learned.init(config, jax.random.key(0))
+
+
+@pytest.fixture(scope="module")
+def batch(vocab, config):
+    rng = np.random.default_rng(0)
+    lengths = np.array([8, 5, 3, 1])
+    texts = ["turn left and walk to the door", "go into the hall", "stop", "turn right"]
+    tokens = np.stack([learned.target_tokens(np.array(vocab.encode(t, 20)), config.max_len)
+                       for t in texts])
+    return {
+        "frames": rng.integers(0, 256, (B, T, HW, HW, 3)).astype(np.uint8),
+        "actions": rng.integers(0, 3, (B, T, 4)).astype(np.float32),
+        "step_mask": np.arange(T)[None] < lengths[:, None],
+        "bucket": np.array([0, 3, 1, config.no_example_bucket], np.int32),
+        "tokens": tokens,
+    }
+
+
+def _sample(params, config, batch, key=0, **kw):
+    return np.asarray(learned.sample(params, config, batch["frames"], batch["actions"],
+                                     batch["step_mask"], batch["bucket"], jax.random.key(key),
+                                     **kw))
+
+
+def _eos_heavy(params):
+    """The params with the EOS logit raised, so that rows end at various steps."""
+    out = jax.tree.map(lambda x: x, params)
+    out["out"] = dict(out["out"], bias=out["out"]["bias"].at[learned.EOS].add(2.5))
+    return out
+
+
+# CONFIG AND STEPS
+
+
+def test_config_validation_and_json(config):
+    assert learned.SpeakerConfig.from_json(json.loads(json.dumps(config.to_json()))) == config
+    with pytest.raises(ValueError, match="views"):
+        learned.SpeakerConfig(vocab_size=20, views="fisheye")
+    with pytest.raises(ValueError, match="length_edges"):
+        learned.SpeakerConfig(vocab_size=20, length_edges=(10, 5))
+    with pytest.raises(learned.SpeakerFileError, match="'frame_dim'"):
+        learned.SpeakerConfig.from_json({**config.to_json(), "frame_dim": "big"})
+    with pytest.raises(learned.SpeakerFileError, match="unknown field 'colour'"):
+        learned.SpeakerConfig.from_json({**config.to_json(), "colour": 1})
+    assert config.num_buckets == len(config.length_edges) + 2
+    np.testing.assert_array_equal(learned.length_bucket(np.array([3, 20, 24, 25, 99]), config),
+                                  [0, 1, 1, 2, 5])
+
+
+def test_select_steps_and_action_counts(config):
+    np.testing.assert_array_equal(learned.select_steps(7, config), [0, 2, 4, 6])
+    np.testing.assert_array_equal(learned.select_steps(6, config), [0, 2, 4, 5])
+    keep = learned.select_steps(40, config)  # 21 kept steps thinned to max_frames
+    assert len(keep) == config.max_frames and keep[0] == 0 and keep[-1] == 39
+    actions = np.array([3, 3, 1, 1, 1, 2, 0])  # R R F F F L STOP
+    counts = learned.action_counts(actions, learned.select_steps(7, config))
+    np.testing.assert_array_equal(counts, [[0, 0, 0, 2], [0, 2, 0, 0], [0, 1, 1, 0],
+                                           [1, 0, 0, 0]])
+    np.testing.assert_array_equal(learned.target_tokens(np.array([5, 6, 0, 0]), 4), [5, 6, 3, 0])
+    np.testing.assert_array_equal(learned.target_tokens(np.array([5, 6, 7, 8, 9]), 4),
+                                  [5, 6, 7, 3])
+
+
+# LOSS AND SAMPLING
+
+
+def test_loss_decreases(params, config, batch):
+    tc = learned.TrainConfig(steps=30, lr=1e-2, warmup=1)
+    opt_state = learned.optimizer(tc).init(params)
+    first, _ = learned.loss(params, config, batch)
+    p = params
+    for _ in range(30):
+        p, opt_state, _ = learned.train_step(p, opt_state, batch, config, tc,
+                                                   jax.random.key(1))
+    last, aux = learned.loss(p, config, batch)
+    assert np.isfinite(float(first)) and float(last) < 0.5 * float(first)
+    assert float(aux["token_acc"]) > 0.5
+
+
+def test_pano_and_dropout(vocab, batch):
+    config = learned.SpeakerConfig.preset("tiny", len(vocab), image_shape=(HW, HW), max_len=4,
+                                          max_frames=2, views="pano", dropout=0.5)
+    params = learned.init(config, jax.random.key(0))
+    rng = np.random.default_rng(0)
+    pano = {"frames": rng.integers(0, 256, (2, 2, 4, HW, HW, 3)).astype(np.uint8),
+            "actions": np.ones((2, 2, 4), np.float32), "step_mask": np.ones((2, 2), bool),
+            "bucket": np.array([0, config.no_example_bucket], np.int32),
+            "tokens": batch["tokens"][:2, :4]}
+    plain, _ = learned.loss(params, config, pano)
+    dropped, _ = learned.loss(params, config, pano, jax.random.key(3))
+    assert np.isfinite(float(plain)) and float(plain) != float(dropped)
+    tokens = learned.sample(params, config, pano["frames"], pano["actions"], pano["step_mask"],
+                            pano["bucket"], jax.random.key(0), greedy=True)
+    assert tokens.shape == (2, 4)
+    with pytest.raises(ValueError, match="4, H, W, 3"):
+        learned.loss(params, config, batch)  # mono frames for a pano speaker
+
+
+def test_sample_shapes_and_eos_masking(params, config, batch):
+    heavy = _eos_heavy(params)
+    ended = 0
+    for greedy in (False, True):
+        tokens = _sample(heavy, config, batch, greedy=greedy)
+        assert tokens.shape == (B, config.max_len) and tokens.dtype == np.int32
+        for row in tokens:
+            eos = np.nonzero(row == learned.EOS)[0]
+            stop = eos[0] if len(eos) else len(row)
+            assert not np.isin(row[:stop], [learned.PAD, learned.BOS]).any()
+            assert (row[stop + 1:] == learned.PAD).all()
+            ended += len(eos) > 0
+    assert ended > 0
+    tokens = _sample(heavy, config, batch)
+    texts = learned.decode(Vocab(WORDS), tokens)
+    assert len(texts) == B and all(isinstance(t, str) for t in texts)
+
+
+def test_top_k_1_equals_greedy(params, config, batch):
+    greedy = _sample(params, config, batch, greedy=True)
+    for key in (1, 2):
+        np.testing.assert_array_equal(_sample(params, config, batch, key=key, top_k=1), greedy)
+    # Sampling with the paper's settings is random: two keys differ somewhere.
+    assert (_sample(params, config, batch, key=1) != _sample(params, config, batch, key=2)).any()
+
+
+def test_repetition_penalty_as_in_hf():
+    logits = jnp.array([[2.0, -1.0, 0.5, 3.0, 0.0, -2.0]])
+    seen = jnp.array([[True, True, False, False, True, False]])
+    out = np.asarray(learned.apply_repetition_penalty(logits, seen, 2.0))
+    np.testing.assert_allclose(out, [[1.0, -2.0, 0.5, 3.0, 0.0, -2.0]])
+    # process_logits without the warpers: the penalty, and PAD / BOS (ids 0, 2) removed.
+    full = np.asarray(learned.process_logits(logits, seen, temperature=1.0, top_k=0, top_p=1.0,
+                                             repetition_penalty=2.0))
+    np.testing.assert_allclose(full, [[-np.inf, -2.0, -np.inf, 3.0, 0.0, -2.0]])
+    # The penalty lowers the probability of generated tokens (of a non-zero logit) and raises the
+    # others'.
+    p0, p1 = jax.nn.softmax(logits), jax.nn.softmax(jnp.asarray(out))
+    lowered = seen & (logits != 0)
+    assert (p1[lowered] < p0[lowered]).all() and (p1[~lowered] > p0[~lowered]).all()
+    assert np.asarray(learned.apply_repetition_penalty(logits, seen, 1.0) == logits).all()
+
+
+def test_warpers_temperature_top_k_top_p():
+    probs = np.array([0.05, 0.5, 0.15, 0.3])
+    logits = jnp.log(jnp.asarray(probs))[None]
+    keep = np.isfinite(np.asarray(learned.warp_logits(logits, 1.0, 2, 1.0)))[0]
+    np.testing.assert_array_equal(keep, [False, True, False, True])
+    # top-p 0.7: 0.5 + 0.3 is the smallest set reaching 0.7 (HF: remove cumsum <= 0.3 ascending).
+    keep = np.isfinite(np.asarray(learned.warp_logits(logits, 1.0, 0, 0.7)))[0]
+    np.testing.assert_array_equal(keep, [False, True, False, True])
+    keep = np.isfinite(np.asarray(learned.warp_logits(logits, 1.0, 0, 0.9)))[0]
+    np.testing.assert_array_equal(keep, [False, True, True, True])
+    keep = np.isfinite(np.asarray(learned.warp_logits(logits, 1.0, 0, 0.1)))[0]
+    np.testing.assert_array_equal(keep, [False, True, False, False])  # the best always stays
+    np.testing.assert_allclose(np.asarray(learned.warp_logits(logits, 0.5, 0, 1.0)),
+                               np.asarray(logits) * 2.0, rtol=1e-6)
+
+
+# SAVE, LOAD, BACKEND
+
+
+def test_save_load_round_trip(tmp_path, params, config, vocab, batch):
+    out = tmp_path / "speaker"
+    learned.save(out, params, config, vocab)
+    (out / "metrics.json").write_text("{}")
+    learned.save(out, params, config, vocab)  # replaces the speaker, keeps the other files
+    assert (out / "metrics.json").read_text() == "{}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["speaker"]  # no temporary left
+    p2, c2, v2 = learned.load(out)
+    assert c2 == config and v2 == vocab
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(p2)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(_sample(params, config, batch, key=5),
+                                  _sample(p2, c2, batch, key=5))
+
+
+def test_load_errors(tmp_path, params, config, vocab):
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        learned.load(tmp_path / "nowhere")
+    out = tmp_path / "speaker"
+    learned.save(out, params, config, vocab)
+    other = Vocab(["go", *WORDS[1:]])
+    with pytest.raises(learned.SpeakerFileError, match=r"speaker_vocab\.json.*differs.*id 4"):
+        learned.learned_backend(out, vocab=other)
+    with pytest.raises(learned.SpeakerFileError, match="field 'views'"):
+        learned.learned_backend(out, views="pano")
+    (out / learned.VOCAB_FILE).write_text(json.dumps(Vocab(WORDS[:-1]).to_json()))
+    with pytest.raises(learned.SpeakerFileError, match="'vocab_size'"):
+        learned.load(out)
+    (out / learned.CONFIG_FILE).write_text('{"vocab_size": ')
+    with pytest.raises(learned.SpeakerFileError, match=r"speaker_config\.json: not valid JSON"):
+        learned.load(out)
+    (out / learned.CONFIG_FILE).write_text(json.dumps({**config.to_json(), "max_len": 1.5}))
+    with pytest.raises(learned.SpeakerFileError, match=r"speaker_config\.json.*'max_len'"):
+        learned.load(out)
+    (out / learned.PARAMS_FILE).unlink()
+    with pytest.raises(FileNotFoundError, match=r"speaker\.msgpack"):
+        learned.load(out)
+
+
+def test_backend(tmp_path, params, config, vocab):
+    out = tmp_path / "speaker"
+    learned.save(out, params, config, vocab)
+    with pytest.raises(ValueError, match="no 'template' mode"):
+        learned.learned_backend(out, mode="template")
+    with pytest.raises(ValueError, match="unknown speaker mode"):
+        learned.learned_backend(out, mode="poetry")
+    backend = learned.learned_backend(out, mode="in_context", batch_size=4, vocab=vocab)
+    assert backend.needs_frames is True
+    rng = np.random.default_rng(0)
+
+    def request(n, example):
+        return Request(house=None, pose=np.zeros((n, 3), np.float32),
+                       actions=rng.integers(0, 4, n).astype(np.int32), example=example,
+                       frames=rng.integers(0, 256, (n, HW, HW, 3)).astype(np.uint8))
+
+    reqs = [request(3, "turn left " * 15), request(9, None), request(17, "go")]
+    texts = backend(reqs, np.random.default_rng(1))
+    assert len(texts) == 3 and all(isinstance(t, str) for t in texts)
+    assert backend.bucket(reqs[0]) == learned.length_bucket(30, config)
+    assert backend.bucket(reqs[1]) == config.no_example_bucket  # no example: the "none" bucket
+    zero = learned.learned_backend(out, mode="zero_shot", batch_size=4)
+    assert zero.bucket(reqs[0]) == config.no_example_bucket
+    assert len(zero(reqs * 2, np.random.default_rng(1))) == 6  # two chunks of 4 and 2
+    stats = SpeakStats()
+    assert len(speak(backend, reqs, np.random.default_rng(2), stats)) == 3
+    with pytest.raises(ValueError, match="request 0: the learned speaker needs the frames"):
+        backend([Request(house=None, pose=np.zeros((2, 3)), actions=np.zeros(2), example=None)],
+                rng)
+    bad = Request(house=None, pose=np.zeros((2, 3)), actions=np.zeros(2), example=None,
+                  frames=np.zeros((2, 16, 16, 3), np.uint8))
+    with pytest.raises(ValueError, match="image_shape"):
+        backend([bad], rng)
+
+
+# LANGUAGE METRICS
+
+
+def test_bleu_rouge():
+    hyps = ["Turn left and walk into the kitchen.", "go up the stairs and stop at the top"]
+    refs = [["turn left and walk into the kitchen"],
+            ["walk to the door", "Go up the stairs, and stop at the top!"]]
+    for n in (1, 4):
+        assert bleu(hyps, refs, n) == pytest.approx(100.0)
+    assert rouge_l(hyps, refs) == pytest.approx(100.0)
+    disjoint = [["exit via a red door please"], ["wait near one blue sofa"]]
+    assert bleu(hyps, disjoint, 1) == 0.0 and bleu(hyps, disjoint, 4) == 0.0
+    assert rouge_l(hyps, disjoint) == 0.0
+    m = language_metrics(["turn left and walk to the door"], [["turn right and walk to the door"]])
+    assert 0 < m["bleu4"] < m["bleu1"] < 100 and 0 < m["rouge_l"] < 100 and m["words"] == 7
+    with pytest.raises(ValueError, match="reference"):
+        bleu(hyps, refs[:1])
+    with pytest.raises(ValueError, match="no reference"):
+        rouge_l(["a b"], [[]])
