@@ -66,6 +66,9 @@ class BenchConfig:
     data_dir: str = "data/small"  # the pairs stage: a built dataset (instructions, examples)
     budget_s: float = 600.0  # the pairs stage: seconds of collection per method (paper: 600)
     navclip_dir: str = "runs/navclip"  # the pairs stage's scorer (fixed lambda if absent)
+    speakers: tuple[str, ...] = ("narrator", "learned")  # the pairs stage's Phi-Nav backends
+    speaker_dir: str = "runs/speaker"  # the learned speaker (experiments/train_speaker.py)
+    lvlm_model: str = ""  # the lvlm speaker's checkpoint (a local directory or hub id)
     train_steps: int = 64  # T of a training batch (time steps per episode) in the train stage
     seed: int = 0
     out: str = "docs/benchmarks.md"
@@ -349,9 +352,11 @@ def bench_train(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
 def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     """TPS and APS (paper Appendix C): trajectory-instruction and action-instruction pairs made
     per second by DAgger's collection within a time budget, for the baseline (one pair per
-    rollout: the expert's instruction) and with Phi-Nav (plus the hindsight pair: the narrator's
-    I_H scored by TIAW with navclip, or a fixed lambda where no navclip is trained). The
-    `small`-size CMA and config; beta = 0.5; `batch` episodes per collection chunk."""
+    rollout: the expert's instruction) and with Phi-Nav for each of `cfg.speakers` (plus the
+    hindsight pair: that speaker's I_H scored by TIAW with navclip, or a fixed lambda where no
+    navclip is trained; a pair whose lambda is 0 is not counted). The `small`-size CMA and
+    config (`tiny` with `policy="tiny"`, for tests); beta = 0.5; `batch` episodes per chunk. Both methods put their pairs into
+    the DAgger buffer, so the host work per chunk is the trainer's own (`Trainer.add_chunk`)."""
     del pool
     from experiments.configs.cma_dagger import get_config
     from phinav_jax.data.dataset import load_split
@@ -360,11 +365,17 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     train = load_split(cfg.data_dir, "train")
     rows = []
     have_clip = (Path(cfg.navclip_dir) / "navclip.msgpack").exists()
-    for method in ("baseline", "phinav"):
-        config = get_config("small").to_dict()
+    for speaker in (None, *cfg.speakers):
+        if speaker == "lvlm" and not cfg.lvlm_model:
+            print("  pairs phinav/lvlm: skipped (no --lvlm_model)", flush=True)
+            continue
+        method = "baseline" if speaker is None else f"phinav/{speaker}"
+        config = get_config("tiny" if cfg.policy == "tiny" else "small").to_dict()
         config["data_dir"] = cfg.data_dir
         config["env"].update(width=cfg.camera.width, height=cfg.camera.height)
-        config["phinav"].update(enabled=method == "phinav", navclip_dir=cfg.navclip_dir,
+        config["phinav"].update(enabled=speaker is not None, speaker=speaker or "narrator",
+                                navclip_dir=cfg.navclip_dir, speaker_dir=cfg.speaker_dir,
+                                lvlm_model=cfg.lvlm_model or "unused",
                                 **({} if have_clip else {"scorer": "none",
                                                          "lambda_mode": "fixed"}))
         for b in _batches(cfg):
@@ -378,16 +389,14 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                 while True:
                     idx = np.random.default_rng([cfg.seed, rounds]).choice(len(train), (1, b))
                     totals: dict = {}
-                    on_chunk = (trainer.hindsight_chunk(buffers, idx, totals, rounds)
-                                if trainer.hindsight else None)
                     traj = trainer.collect(state.params, idx, 0.5, trainer._keys(rounds),
-                                           on_chunk)
+                                           trainer.add_chunk(buffers, idx, totals, rounds))
                     if rounds == 0:  # the first round compiles: not counted
                         compile_until = time.perf_counter()
                         rounds += 1
                         continue
                     steps = int(traj.mask.sum())
-                    ok = totals.get("hindsight_pairs", 0)  # 0 for the baseline
+                    ok = totals.get("hindsight_kept", 0)  # 0 for the baseline
                     n_traj += b
                     n_pairs += b + ok
                     # Every step pairs with the expert instruction, and with I_H where one was
@@ -407,7 +416,7 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                          compile_until - t0, "seconds": seconds, "trajectories": n_traj,
                          "pairs": n_pairs, "action_pairs": n_action_pairs,
                          "scorer": "navclip" if have_clip else "fixed", "last_lambda": lam})
-            print(f"  pairs {method:<8} chunk {b:>4}: TPS {n_pairs / seconds:8.2f}, APS "
+            print(f"  pairs {method:<16} chunk {b:>4}: TPS {n_pairs / seconds:8.2f}, APS "
                   f"{n_action_pairs / seconds:9.1f} ({n_traj} rollouts in {seconds:.0f} s)",
                   flush=True)
     return rows
@@ -599,6 +608,10 @@ def define_flags() -> None:
     flags.DEFINE_string("data_dir", "data/small", "Dataset of the pairs stage.")
     flags.DEFINE_float("budget_s", 600.0, "Seconds of collection per method (pairs stage).")
     flags.DEFINE_string("navclip_dir", "runs/navclip", "navclip of the pairs stage.")
+    flags.DEFINE_list("speakers", ["narrator", "learned"],
+                      "Phi-Nav speaker backends of the pairs stage (narrator, learned, lvlm).")
+    flags.DEFINE_string("speaker_dir", "runs/speaker", "The learned speaker of the pairs stage.")
+    flags.DEFINE_string("lvlm_model", "", "The lvlm speaker's checkpoint (pairs stage).")
     flags.DEFINE_string("out", "docs/benchmarks.md", "Markdown file to update.")
     flags.DEFINE_string("json", "docs/benchmarks.json", "JSON file of raw numbers to update.")
 
@@ -614,7 +627,8 @@ def main(argv):
         render_casters=tuple(f.render_casters),
         camera=CameraConfig(width=f.width, height=f.height), seed=f.seed, out=f.out, json=f.json,
         policy=f.policy, train_steps=f.train_steps, data_dir=f.data_dir, budget_s=f.budget_s,
-        navclip_dir=f.navclip_dir,
+        navclip_dir=f.navclip_dir, speakers=tuple(f.speakers), speaker_dir=f.speaker_dir,
+        lvlm_model=f.lvlm_model,
         command=shlex.join(["python", "-m", "experiments.benchmark"] + sys.argv[1:]),
     )
     run(cfg)

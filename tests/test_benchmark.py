@@ -113,3 +113,28 @@ def test_rollout_and_train_stages_with_the_policy(tmp_path):
     (train,) = data[f"{device}/train/tiny-16x16"]["rows"]
     assert train["samples_per_s"] == pytest.approx(train["rate_median"] * 2 * 3)
     assert train["final_loss"] > 0
+
+
+@pytest.mark.slow
+def test_pairs_stage_counts_tps_and_aps_for_the_baseline_and_phinav(tmp_path):
+    from phinav_jax.data.builder import build_dataset
+    from phinav_jax.data.presets import get_preset
+
+    build_dataset(get_preset("tiny"), tmp_path / "data", seed=0, log=lambda s: None)
+    md, js = tmp_path / "benchmarks.md", tmp_path / "benchmarks.json"
+    cfg = benchmark.BenchConfig(
+        what=("pairs",), policy="tiny", batch_sizes=(2,), camera=TINY_CAMERA, budget_s=0.5,
+        data_dir=str(tmp_path / "data"), navclip_dir=str(tmp_path / "no_navclip"),
+        speakers=("narrator", "lvlm"), out=str(md), json=str(js), command="pytest")
+    benchmark.run(cfg)
+    (section,) = json.loads(js.read_text()).values()
+    rows = {r["policy"]: r for r in section["rows"]}
+    assert set(rows) == {"baseline", "phinav/narrator"}  # lvlm skipped: no --lvlm_model
+    base, phi = rows["baseline"], rows["phinav/narrator"]
+    assert base["pairs"] == base["trajectories"] > 0  # one pair (the expert's) per rollout
+    assert phi["pairs"] == 2 * phi["trajectories"]  # + the hindsight pair (fixed lambda 1)
+    for r in (base, phi):
+        assert r["rate_median"] == pytest.approx(r["pairs"] / r["seconds"])
+        assert r["rate_min"] == pytest.approx(r["action_pairs"] / r["seconds"])
+        assert r["action_pairs"] > r["pairs"] and r["scorer"] == "fixed"
+    assert "phinav/narrator" in md.read_text()

@@ -539,6 +539,33 @@ def test_scheduled_sampling_teacher_ratio_decays(kit):
 # 8. NAN LOSS
 
 
+def test_scheduled_sampling_with_phinav_runs_the_three_stages_on_every_batch(kit):
+    from phinav_jax.training.hindsight import PhiNavConfig
+
+    phinav = PhiNavConfig(enabled=True, scorer="none", lambda_mode="fixed", fixed_lambda=0.5)
+    tr = kit.trainer("scheduled_phinav", algorithm="scheduled_sampling", updates=2,
+                     decay_every=1, phinav=phinav)
+    calls = []
+    speaker = tr.hindsight.speaker
+    tr.hindsight.speaker = lambda reqs, rng: calls.append(len(reqs)) or speaker(reqs, rng)
+    state = seed_slice(tr.run(), 0)
+    b = BASE.batch_size
+    assert calls == [b, b] and int(state.step) == 2  # a speaker call per batch, then its update
+    _, buffer, _ = kit.restore("scheduled_phinav")  # holds the last batch: both kinds
+    entries = buffer.take(np.arange(buffer.size))
+    assert buffer.size == 2 * b
+    assert entries["kind"].tolist() == [KIND_EXPERT] * b + [KIND_HINDSIGHT] * b
+    np.testing.assert_array_equal(entries["weight"], [1.0] * b + [0.5] * b)
+    batch = tr.whole_batch(buffer)  # the fixed width; with a lambda = 0 pair it is topped up
+    assert len(batch["weight"]) == 2 * b
+    buffer.size -= 1
+    topped = tr.whole_batch(buffer)
+    assert len(topped["weight"]) == 2 * b and topped["weight"][-1] == 0.0
+    records = [r for r in read_metrics(kit.root / "scheduled_phinav") if "teacher_ratio" in r]
+    assert records and all(r["hindsight_pairs"] == b for r in records)
+    assert all(r["hindsight_loss"] > 0 for r in records)
+
+
 def test_a_nan_loss_stops_and_keeps_the_last_good_checkpoint(kit):
     tr = kit.trainer("nan", iterations=1)
     returned, update = [], tr.update

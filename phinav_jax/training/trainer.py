@@ -40,8 +40,8 @@ from phinav_jax.training.rollout import PolicyFns, Trajectory, make_rollout
 from phinav_jax.training.update import Batch, LossConfig, init_train_state, make_update
 
 # Stage 2 stats that are counts (summed over chunks and seeds); the others are means.
-COUNT_STATS = ("hindsight_pairs", "speaker_failures", "hindsight_truncated", "clip_truncated",
-               "lambda_nan")
+COUNT_STATS = ("hindsight_pairs", "hindsight_kept", "speaker_failures", "hindsight_truncated",
+               "clip_truncated", "lambda_nan")
 
 
 class NaNLoss(FloatingPointError):
@@ -220,6 +220,7 @@ class Trainer:
                 # lambda = 0 (a failed speaker, a NaN or a clipped lambda) costs the episode its
                 # hindsight pass: no entry, so it neither dilutes the batches nor costs updates.
                 keep = weight > 0
+                stats = {**stats, "hindsight_kept": int(keep.sum())}
                 if keep.any():
                     buf.add(ep[keep], tokens[keep], jax.tree.map(lambda x: x[keep], one),
                             weight=weight[keep], kind=KIND_HINDSIGHT)
@@ -345,6 +346,16 @@ class Trainer:
         bar.close()
         return state
 
+    def whole_batch(self, buf: Buffer) -> dict:
+        """A scheduled-sampling update's batch: all of `buf` (this batch's expert entries and,
+        with Phi-Nav, the hindsight entries of lambda > 0), topped up to a fixed width with
+        weight-0 copies so that every update has one compiled shape."""
+        width = self.cfg.batch_size * (1 if self.hindsight is None else 2)
+        entries = buf.take(np.arange(width) % buf.size)
+        entries["weight"] = np.where(np.arange(width) < buf.size, entries["weight"],
+                                     0.0).astype(np.float32)
+        return entries
+
     def _scheduled(self, state, buffers: list[Buffer], phase: int, progress):
         cfg = self.cfg
         n = len(self.train)
@@ -365,8 +376,8 @@ class Trainer:
                 h.pop("example_text")
                 for key, v in h.items():
                     sums[key] = sums.get(key, 0.0) + np.full(cfg.num_seeds, v, np.float64)
-            rows = np.arange(buffers[0].size)
-            state, m = self.train_step(state, [buf.take(rows) for buf in buffers], f"update {u}")
+            state, m = self.train_step(state, [self.whole_batch(buf) for buf in buffers],
+                                       f"update {u}")
             for k, v in m.items():
                 sums[k] = sums.get(k, 0.0) + v
             count += 1
