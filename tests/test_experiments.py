@@ -112,3 +112,25 @@ def test_an_unknown_speaker_is_refused(data, tmp_path):
                "--config.phinav.speaker=gpt", check=False)
     assert proc.returncode == 1
     assert "phinav.speaker" in proc.stderr and "'gpt'" in proc.stderr
+
+
+@pytest.mark.parametrize("override, words", [
+    (("--config.phinav.speaker=lvlm", "--config.phinav.lvlm_model={tmp}/no_qwen"),
+     ("no_qwen", "does not exist")),
+    (("--config.phinav.speaker=lvlm", "--config.phinav.lvlm_model={tmp}/clip_dir"),
+     ("clip_dir/config.json", "model_type", "'clip'")),
+    (("--config.phinav.scorer=hf_clip", "--config.phinav.hf_clip_dir={tmp}/qwen_dir",
+      "--config.phinav.speaker=narrator"), ("qwen_dir/config.json", "model_type", "'qwen2_5_vl'")),
+    (("--config.phinav.speaker=learned", "--config.phinav.speaker_dir={tmp}/no_speaker"),
+     ("no_speaker",)),
+])
+def test_a_missing_or_wrong_model_directory_is_refused(data, tmp_path, override, words):
+    for name, model_type in (("clip_dir", "clip"), ("qwen_dir", "qwen2_5_vl")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps({"model_type": model_type}))
+    proc = run("experiments.train", f"--config={CONFIG}", f"--workdir={tmp_path / 'w'}",
+               f"--config.data_dir={data}", "--config.phinav.enabled=True",
+               *(o.format(tmp=tmp_path) for o in override), check=False)
+    assert proc.returncode == 1, proc.stderr
+    err = proc.stderr.strip().splitlines()[-1]
+    assert err.startswith("error: ") and all(w in err for w in words), err

@@ -471,5 +471,8 @@ class LVLMBackend:
 
 
 def lvlm_backend(config: LVLMConfig) -> LVLMBackend:
-    """The LVLM as a `speakers.base.Backend` (with `needs_frames = True`)."""
+    """The LVLM as a `speakers.base.Backend` (with `needs_frames = True`). A local checkpoint
+    that is missing or of another architecture is refused here, before a run starts; the
+    weights load on the first call."""
+    check_checkpoint(config.model)
     return LVLMBackend(config)
