@@ -38,6 +38,7 @@ from phinav_jax.data.dataset import SplitData
 from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
 from phinav_jax.data.vocab import Vocab
 from phinav_jax.scenes.catalogue import CATEGORIES, COLOURS, SEMANTIC_CLASSES, SEMANTIC_ID
+from phinav_jax.serialization import config_from_json, config_to_json
 from phinav_jax.sim.env import TURN_LEFT, TURN_RIGHT, EnvConfig, NavEnv
 
 PAD = 0  # token id of padding (`phinav_jax.data.vocab.Vocab.PAD`)
@@ -86,41 +87,18 @@ class NavCLIPConfig:
                    frame_hidden=32, text_hidden=32)
 
     def to_json(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v
-                for k, v in dataclasses.asdict(self).items()}
+        return config_to_json(self)
 
     @classmethod
     def from_json(cls, d: Any) -> NavCLIPConfig:
         """Inverse of `to_json`; raises NavCLIPFileError naming an unknown, missing or bad field."""
-        if not isinstance(d, dict):
-            raise NavCLIPFileError(f"the config must be a JSON object, got {type(d).__name__}")
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - set(fields))
-        if unknown:
-            raise NavCLIPFileError(f"unknown field {unknown[0]!r}")
-        if "vocab_size" not in d:
-            raise NavCLIPFileError("missing field 'vocab_size'")
-        kw = {}
-        for k, v in d.items():
-            default = fields[k].default
-            if isinstance(default, tuple):
-                if not isinstance(v, list) or not all(isinstance(x, int) for x in v):
-                    raise NavCLIPFileError(f"field {k!r} must be a list of integers, got {v!r}")
-                v = tuple(v)
-            elif isinstance(default, float):
-                if not isinstance(v, (int, float)) or isinstance(v, bool):
-                    raise NavCLIPFileError(f"field {k!r} must be a number, got {v!r}")
-                v = float(v)
-            elif not isinstance(v, int) or isinstance(v, bool):
-                raise NavCLIPFileError(f"field {k!r} must be an integer, got {v!r}")
-            kw[k] = v
-        return cls(**kw)
+        return config_from_json(cls, d, NavCLIPFileError)
 
 
 # MODULES
 
 
-def _conv_kernel_init(
+def conv_kernel_init(
     key: jax.Array, shape: tuple[int, ...], dtype: Any = jnp.float32
 ) -> jax.Array:
     """`lecun_normal` drawn as a 2-D matrix and reshaped (compiles faster on CPU; see cma.py)."""
@@ -139,7 +117,7 @@ class FrameEncoder(nn.Module):
         x = rgb.astype(jnp.float32) / 255.0 - 0.5  # [B, H, W, 3]
         k = (c.kernel_size, c.kernel_size)
         for ch, s in zip(c.channels, c.strides):
-            x = nn.relu(nn.Conv(ch, k, (s, s), "SAME", kernel_init=_conv_kernel_init)(x))
+            x = nn.relu(nn.Conv(ch, k, (s, s), "SAME", kernel_init=conv_kernel_init)(x))
         # Mean pooling says what the view is made of (room colours), max pooling whether some
         # object is anywhere in it.
         pooled = jnp.concatenate([x.mean(axis=(1, 2)), x.max(axis=(1, 2))], -1)  # [B, 2C]
@@ -265,7 +243,7 @@ def embed_text_np(params: Params, config: NavCLIPConfig, tokens: np.ndarray,
     return _chunked(lambda x: _embed_text_jit(params, config, x), np.asarray(tokens), chunk)
 
 
-def _bucket(n: int, chunk: int) -> int:
+def padded_size(n: int, chunk: int) -> int:
     """The padded batch size for n items: `chunk`, or the power of two >= n below it (so a few
     compiled shapes serve every size)."""
     return chunk if n >= chunk else min(chunk, 1 << max(n - 1, 0).bit_length())
@@ -273,7 +251,7 @@ def _bucket(n: int, chunk: int) -> int:
 
 def _chunked(fn, x: np.ndarray, chunk: int) -> np.ndarray:
     n = len(x)
-    size = _bucket(n, chunk)
+    size = padded_size(n, chunk)
     outs = []
     for s in range(0, n, size):
         part = x[s: s + size]
@@ -468,7 +446,7 @@ def render_scene_frames(env: NavEnv, scenes, scene_idx: np.ndarray, poses: np.nd
                         chunk: int = 256) -> dict[str, np.ndarray]:
     """`render_frames` over any stacked scenes (leaves [S, ...])."""
     n = len(poses)
-    size = _bucket(n, chunk)
+    size = padded_size(n, chunk)
     outs = []
     for s in range(0, n, size):
         idx = np.arange(s, min(s + size, n))

@@ -53,7 +53,8 @@ from flax.traverse_util import flatten_dict
 from phinav_jax.data.dataset import SplitData
 from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
 from phinav_jax.data.vocab import Vocab, tokenize
-from phinav_jax.scoring.navclip import _bucket, _conv_kernel_init, path_poses, render_frames
+from phinav_jax.scoring.navclip import conv_kernel_init, padded_size, path_poses, render_frames
+from phinav_jax.serialization import config_from_json, config_to_json
 from phinav_jax.sim.env import NUM_ACTIONS, NavEnv
 from phinav_jax.speakers.base import Request
 
@@ -167,42 +168,12 @@ class SpeakerConfig:
         return cls(vocab_size=vocab_size, **{**sizes[size], **overrides})
 
     def to_json(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v
-                for k, v in dataclasses.asdict(self).items()}
+        return config_to_json(self)
 
     @classmethod
     def from_json(cls, d: Any) -> SpeakerConfig:
         """Inverse of `to_json`; raises SpeakerFileError naming an unknown, missing or bad field."""
-        if not isinstance(d, dict):
-            raise SpeakerFileError(f"the config must be a JSON object, got {type(d).__name__}")
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - set(fields))
-        if unknown:
-            raise SpeakerFileError(f"unknown field {unknown[0]!r}")
-        if "vocab_size" not in d:
-            raise SpeakerFileError("missing field 'vocab_size'")
-        kw = {}
-        for k, v in d.items():
-            default = fields[k].default
-            if isinstance(default, tuple):
-                if not isinstance(v, list) or not all(
-                        isinstance(x, int) and not isinstance(x, bool) for x in v):
-                    raise SpeakerFileError(f"field {k!r} must be a list of integers, got {v!r}")
-                v = tuple(v)
-            elif isinstance(default, str):
-                if not isinstance(v, str):
-                    raise SpeakerFileError(f"field {k!r} must be a string, got {v!r}")
-            elif isinstance(default, float):
-                if not isinstance(v, (int, float)) or isinstance(v, bool):
-                    raise SpeakerFileError(f"field {k!r} must be a number, got {v!r}")
-                v = float(v)
-            elif not isinstance(v, int) or isinstance(v, bool):
-                raise SpeakerFileError(f"field {k!r} must be an integer, got {v!r}")
-            kw[k] = v
-        try:
-            return cls(**kw)
-        except ValueError as e:
-            raise SpeakerFileError(str(e)) from e
+        return config_from_json(cls, d, SpeakerFileError)
 
 
 def length_bucket(num_words: int | np.ndarray, config: SpeakerConfig) -> np.ndarray:
@@ -275,7 +246,7 @@ class FrameCNN(nn.Module):
         x = rgb.astype(jnp.float32) / 255.0 - 0.5  # [N, H, W, 3]
         k = (c.kernel_size, c.kernel_size)
         for ch, s in zip(c.channels, c.strides):
-            x = nn.relu(nn.Conv(ch, k, (s, s), "SAME", kernel_init=_conv_kernel_init)(x))
+            x = nn.relu(nn.Conv(ch, k, (s, s), "SAME", kernel_init=conv_kernel_init)(x))
         return jnp.concatenate([x.mean(axis=(1, 2)), x.max(axis=(1, 2))], -1)  # [N, 2C]
 
 
@@ -731,7 +702,7 @@ class LearnedSpeaker:
             items = [self._steps(s + i, r) for i, r in enumerate(chunk)]
             buckets = [self.bucket(r) for r in chunk]
             steps = min(c.max_frames, 8 * math.ceil(max(len(f) for f, _ in items) / 8))
-            size = _bucket(len(chunk), self.batch_size)
+            size = padded_size(len(chunk), self.batch_size)
             items += [items[0]] * (size - len(chunk))  # padding rows, dropped below
             buckets += [buckets[0]] * (size - len(chunk))
             frames, actions, mask = pad_steps(items, steps)
@@ -962,7 +933,7 @@ def generate(params: Params, config: SpeakerConfig, data: SpeakerData, bucket: n
              **sampling: Any) -> np.ndarray:
     """`sample` of every path of `data` with buckets [K], in fixed-size batches; [K, max_len]."""
     k = data.num_paths
-    size = _bucket(k, batch_size)
+    size = padded_size(k, batch_size)
     opts = {**SAMPLING, **sampling}
     out = []
     for i, s in enumerate(range(0, k, size)):

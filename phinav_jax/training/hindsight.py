@@ -121,7 +121,7 @@ def make_path_renderer(env: NavEnv, chunk: int) -> Callable:
     return jax.jit(run)
 
 
-def _bucket(n: int, step: int = 16) -> int:
+def _round_up(n: int, step: int = 16) -> int:
     return max(step, -(-n // step) * step)
 
 
@@ -169,7 +169,7 @@ class HindsightStage:
         """Re-rendered frames [B, T, (4,) H, W, 3] u8 of poses [B, T, 3] in the episodes' scenes
         (T padded to a multiple of 16, so that few shapes compile)."""
         t = pose.shape[1]
-        padded = np.concatenate([pose, np.repeat(pose[:, -1:], _bucket(t) - t, 1)], 1)
+        padded = np.concatenate([pose, np.repeat(pose[:, -1:], _round_up(t) - t, 1)], 1)
         return np.asarray(self.render_paths(self.scenes_of(episodes), padded))[:, :t]
 
     def requests(self, traj, idx: np.ndarray, rng: np.random.Generator) -> list[Request]:
