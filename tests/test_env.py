@@ -213,3 +213,21 @@ def test_expert_reaches_the_goal_and_progress_rises(world):
         # Geodesic distance never rises along the expert's path (turns keep it, steps lower it).
         geo = np.asarray(st.geodesic_to_goal[: int(st.path_len)])
         assert np.all(np.diff(geo) <= 1e-4)
+
+
+def test_geodesic_lookup_falls_back_to_the_nearest_reachable_cell():
+    from phinav_jax.sim import geodesic
+
+    res = 0.1
+    field = np.full((12, 12), geodesic.UNREACHABLE, np.float32)
+    field[:, :4] = np.arange(4, dtype=np.float32)[None, :] * res + 1.0  # reachable columns 0-3
+    origin = jnp.zeros(2)
+    # inside the reachable part: bilinear between cell centres (column 1.5 -> 1.15 m)
+    np.testing.assert_allclose(geodesic.lookup(jnp.asarray(field), origin, res,
+                                               jnp.array([0.2, 0.55])), 1.15, atol=1e-5)
+    # at the centre of cell (5, 6): no neighbour reachable; nearest is column 3, 3 cells away
+    got = geodesic.lookup(jnp.asarray(field), origin, res, jnp.array([0.65, 0.55]))
+    np.testing.assert_allclose(got, field[5, 3] + 3 * res, atol=1e-5)
+    # beyond the search radius: unreachable
+    far = geodesic.lookup(jnp.asarray(field), origin, res, jnp.array([1.15, 0.55]))
+    assert float(far) == geodesic.UNREACHABLE

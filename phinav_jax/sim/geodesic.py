@@ -15,6 +15,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 UNREACHABLE = 1e4  # metres; larger than any house
+FALLBACK_CELLS = 3  # lookup's search radius (cells) where no neighbouring cell is reachable
 
 # (drow, dcol) moves and the cells each one passes through (which must be navigable too).
 _MOVES = [
@@ -84,7 +85,10 @@ def lookup(field: jax.Array, origin: jax.Array, resolution: float, xy: jax.Array
       xy: [..., 2] query points.
 
     Returns:
-      [...] metres; UNREACHABLE where no neighbour is reachable.
+      [...] metres. Where none of the four neighbouring cell centres is reachable (the agent's
+      sub-steps can slip past a blocked corner that the 16-connected graph does not cut, into a
+      pocket the field never reaches), the nearest reachable cell within `FALLBACK_CELLS` plus
+      the straight-line distance to it; UNREACHABLE only beyond that.
     """
     h, w = field.shape
     u = (xy[..., 0] - origin[0]) / resolution - 0.5  # continuous column of cell centres
@@ -103,7 +107,16 @@ def lookup(field: jax.Array, origin: jax.Array, resolution: float, xy: jax.Array
         wts.append(jnp.where(good, wgt, 0.0))
     total = sum(wts)
     interp = sum(v_ * w_ for v_, w_ in zip(vals, wts)) / jnp.maximum(total, 1e-9)
-    # Query point outside every reachable neighbour's support: fall back to its own cell.
-    own = field[jnp.clip(jnp.floor(v + 0.5).astype(jnp.int32), 0, h - 1),
-                jnp.clip(jnp.floor(u + 0.5).astype(jnp.int32), 0, w - 1)]
-    return jnp.where(total > 1e-6, interp, own)
+    # Query point outside every reachable neighbour's support: the nearest reachable cell of
+    # the window around its own cell, plus the way there.
+    rc = jnp.floor(v + 0.5).astype(jnp.int32)
+    cc = jnp.floor(u + 0.5).astype(jnp.int32)
+    k = FALLBACK_CELLS
+    best = jnp.full(jnp.shape(u), UNREACHABLE, field.dtype)
+    for dr in range(-k, k + 1):
+        for dc in range(-k, k + 1):
+            r, c = jnp.clip(rc + dr, 0, h - 1), jnp.clip(cc + dc, 0, w - 1)
+            val = field[r, c]
+            away = resolution * jnp.hypot(u - c.astype(u.dtype), v - r.astype(v.dtype))
+            best = jnp.where(val < UNREACHABLE, jnp.minimum(best, val + away), best)
+    return jnp.where(total > 1e-6, interp, best)

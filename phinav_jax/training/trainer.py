@@ -256,9 +256,16 @@ class Trainer:
         with open(self.metrics_path, "a") as f:
             f.write(json.dumps(record, sort_keys=True) + "\n")
         if self._tb is None:
-            from tensorboardX import SummaryWriter
-
-            self._tb = SummaryWriter(str(self.workdir / "tb"))
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:  # metrics.jsonl has it all; TensorBoard is a convenience
+                self.log("tensorboardX is not installed: no TensorBoard events (metrics.jsonl "
+                         "is written)")
+                self._tb = False
+            else:
+                self._tb = SummaryWriter(str(self.workdir / "tb"))
+        if self._tb is False:
+            return
         for k, v in record.items():
             if isinstance(v, (int, float)) and k != "step":
                 self._tb.add_scalar(k, v, record.get("step", 0))
