@@ -1,8 +1,10 @@
 """Stage 2 of the Phi-Nav cycle (paper Secs. 3.3-3.4) on the host, between the jitted stages: a
-hindsight speaker writes I_H for each executed trajectory (with one expert example from the train
-split in its context), spaCy finds I_H's landmark nouns, and a jitted scorer embeds the re-rendered
-frames, I_H and the landmarks and turns them into TIAW's lambda (Eqs. 2-5). The pairs go into the
-buffer as hindsight entries, supervised by their own executed actions with weight lambda (Eq. 7).
+hindsight speaker writes I_H for each executed trajectory (with one expert example (tau*, I*)
+from the train split in its context; for a speaker that reads pixels, both paths' frames are
+re-rendered on the device first), spaCy finds I_H's landmark nouns, and TIAW's lambda (Eqs. 2-5)
+comes from a jitted navclip program that re-renders and embeds the frames on the device, or from
+transformers' CLIP on the host (`hf_clip`). The pairs go into the buffer as hindsight entries,
+supervised by their own executed actions with weight lambda (Eq. 7).
 
 A speaker failure or an empty text gives lambda = 0 for that episode (counted); a non-finite
 lambda becomes 0 (counted); an I_H longer than the buffer's token width is truncated (counted).
@@ -126,7 +128,8 @@ def _round_up(n: int, step: int = 16) -> int:
 
 
 class HindsightStage:
-    """`stage(traj, idx, rng) -> (tokens [n, L], weight [n], stats)` for one seed's rollouts."""
+    """`stage(traj, idx, rng) -> (tokens [n, L], weight [n], stats, texts)` for one seed's
+    rollouts `traj` of train episodes `idx` [n]; `self.last` then holds each pair's record."""
 
     def __init__(self, cfg: PhiNavConfig, train: SplitData, env: NavEnv, max_tokens: int,
                  log: Callable[[str], None] = print):
