@@ -693,8 +693,15 @@ def test_phinav_adds_a_hindsight_pair_per_rollout(kit):
     expert, hind = buffer.take(np.arange(n)), buffer.take(np.arange(n, 2 * n))
     assert (expert["kind"] == KIND_EXPERT).all() and (hind["kind"] == KIND_HINDSIGHT).all()
     np.testing.assert_array_equal(hind["weight"], np.full(n, 0.5, np.float32))
-    for name in ("episode_index", "pose", "action", "mask"):  # the same executed paths
+    for name in ("episode_index", "pose", "mask"):  # the same executed paths
         np.testing.assert_array_equal(hind[name], expert[name])
+    # their executed actions, with STOP at the last visited step: where I_H's path ends
+    last = expert["mask"].sum(1) - 1
+    rows = np.arange(n)
+    assert (hind["action"][rows, last] == STOP).all()
+    action = expert["action"].copy()
+    action[rows, last] = STOP
+    np.testing.assert_array_equal(hind["action"], action)
     vocab = kit.train.vocab
     texts = [vocab.decode(t) for t in hind["tokens"]]
     originals = [vocab.decode(t) for t in expert["tokens"]]
@@ -704,6 +711,21 @@ def test_phinav_adds_a_hindsight_pair_per_rollout(kit):
     assert collect["hindsight_pairs"] == n and collect["speaker_failures"] == 0
     epoch = next(r for r in records if "epoch" in r)
     assert epoch["hindsight_loss"] > 0 and epoch["expert_loss"] > 0
+
+
+def test_hindsight_targets_stop_where_the_described_path_ends():
+    from phinav_jax.training.hindsight import hindsight_targets
+    from phinav_jax.training.rollout import Trajectory
+
+    mask = np.array([[1, 1, 1, 0], [1, 1, 1, 1]], bool)  # stopped at step 2; cut after step 3
+    action = np.array([[1, 2, STOP, 0], [1, 1, 3, 1]], np.int32)
+    traj = Trajectory(pose=np.zeros((2, 4, 3), np.float32), action=action,
+                      expert_action=np.zeros((2, 4), np.int32), mask=mask,
+                      progress=np.zeros((2, 4), np.float32))
+    out = hindsight_targets(traj, stop_at_end=True)
+    np.testing.assert_array_equal(out.action, [[1, 2, STOP, 0], [1, 1, 3, STOP]])
+    np.testing.assert_array_equal(traj.action[1], [1, 1, 3, 1])  # the input is not changed
+    assert hindsight_targets(traj, stop_at_end=False) is traj
 
 
 def test_a_failing_speaker_costs_only_the_hindsight_pass(kit):

@@ -21,7 +21,7 @@ import numpy as np
 
 from phinav_jax.data.dataset import SplitData
 from phinav_jax.scoring.tiaw import LAMBDA_MODES, tiaw
-from phinav_jax.sim.env import NavEnv
+from phinav_jax.sim.env import STOP, NavEnv
 from phinav_jax.speakers import SPEAKERS, make_speaker
 from phinav_jax.speakers.base import Request, SpeakStats, speak
 
@@ -51,6 +51,10 @@ class PhiNavConfig:
     omission_rate: float = 0.0  # narrator only
     speaker_timeout_s: float = 0.0  # > 0: a speaker call slower than this counts as failed
     score_chunk: int = 16  # trajectories re-rendered and embedded at once
+    # The path I_H describes ends at the last visited pose, so a hindsight entry's target there
+    # is STOP, also where the rollout was cut at `rollout_steps` before the agent stopped (else
+    # every cut rollout teaches "keep going" at the place its instruction says to stop).
+    stop_at_end: bool = True
 
     def __post_init__(self):
         checks = (("speaker", SPEAKERS), ("mode", SPEAKER_MODES), ("scorer", SCORERS),
@@ -107,6 +111,17 @@ def make_scorer(env: NavEnv, navclip_module, config, chunk: int) -> Callable:
         return out[:, 0], out[:, 1], out[:, 2]
 
     return jax.jit(run)
+
+
+def hindsight_targets(traj, stop_at_end: bool):
+    """The executed trajectories as Stage 3's targets (Eq. 6): the executed actions, with STOP at
+    each path's last visited step where `stop_at_end` (numpy leaves, [B, T])."""
+    if not stop_at_end:
+        return traj
+    last = np.maximum(np.asarray(traj.mask).sum(-1), 1) - 1  # [B]
+    action = np.array(traj.action, copy=True)
+    action[np.arange(len(last)), last] = STOP
+    return traj.replace(action=action)
 
 
 def make_path_renderer(env: NavEnv, chunk: int) -> Callable:

@@ -35,7 +35,7 @@ from phinav_jax.sim.batch import padded_chunks
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training.buffer import KIND_HINDSIGHT, Buffer
 from phinav_jax.training.checkpoint import Checkpointer
-from phinav_jax.training.hindsight import HindsightStage, PhiNavConfig
+from phinav_jax.training.hindsight import HindsightStage, PhiNavConfig, hindsight_targets
 from phinav_jax.training.rollout import PolicyFns, Trajectory, make_rollout
 from phinav_jax.training.update import Batch, LossConfig, init_train_state, make_update
 
@@ -222,7 +222,8 @@ class Trainer:
                 keep = weight > 0
                 stats = {**stats, "hindsight_kept": int(keep.sum())}
                 if keep.any():
-                    buf.add(ep[keep], tokens[keep], jax.tree.map(lambda x: x[keep], one),
+                    hind = hindsight_targets(one, self.cfg.phinav.stop_at_end)
+                    buf.add(ep[keep], tokens[keep], jax.tree.map(lambda x: x[keep], hind),
                             weight=weight[keep], kind=KIND_HINDSIGHT)
                 with open(self.workdir / "hindsight.jsonl", "a") as f:  # what the speaker wrote
                     for e, rec in zip(ep, self.hindsight.last):
