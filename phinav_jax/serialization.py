@@ -1,11 +1,18 @@
-"""JSON round trips of the frozen config dataclasses that are saved beside model parameters
-(`scoring.navclip.NavCLIPConfig`, `speakers.learned.SpeakerConfig`), with errors that name the
-field."""
+"""Saved models of this project (`scoring.navclip`, `speakers.learned`): JSON round trips of their
+frozen config dataclasses and the checked restore of their msgpack parameters, with errors that
+name the file, the field or the parameter."""
 
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax.traverse_util import flatten_dict
 
 
 def config_to_json(config: Any) -> dict[str, Any]:
@@ -49,3 +56,29 @@ def config_from_json(cls: type, d: Any, error: type[Exception], required=("vocab
         return cls(**kw)
     except ValueError as e:  # the dataclass's own checks
         raise error(str(e)) from e
+
+
+def restore_params(params_path: Path, template: Any, config_path: Path, error: type[Exception]):
+    """The parameters in the msgpack file `params_path`, checked against `template` (the
+    `jax.eval_shape` of the model's init for the config in `config_path`): every parameter
+    present, none extra, each of the template's shape, cast to its dtype. Raises `error`."""
+    try:
+        restored = flax.serialization.msgpack_restore(params_path.read_bytes())
+    except Exception as e:  # msgpack raises several unrelated types on a truncated file
+        raise error(f"{params_path}: not a complete msgpack file "
+                    f"({type(e).__name__}: {e})") from e
+    if not isinstance(restored, dict):
+        raise error(f"{params_path}: expected a parameter tree, got {type(restored).__name__}")
+    expected, got = flatten_dict(template, sep="/"), flatten_dict(restored, sep="/")
+    where = f"{params_path}: does not match the architecture of {config_path}"
+    for name in sorted(set(expected) | set(got)):
+        if name not in got:
+            raise error(f"{where}: parameter {name!r} is missing")
+        if name not in expected:
+            raise error(f"{where}: unexpected parameter {name!r}")
+        shape = tuple(np.shape(got[name]))
+        if shape != tuple(expected[name].shape):
+            raise error(f"{where}: parameter {name!r} has shape {shape}, the config "
+                        f"needs {tuple(expected[name].shape)}")
+    params = flax.serialization.from_state_dict(template, restored)
+    return jax.tree.map(lambda e, g: jnp.asarray(g, e.dtype), template, params)

@@ -32,13 +32,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax.traverse_util import flatten_dict
 
 from phinav_jax.data.dataset import SplitData
 from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
 from phinav_jax.data.vocab import Vocab
 from phinav_jax.scenes.catalogue import CATEGORIES, COLOURS, SEMANTIC_CLASSES, SEMANTIC_ID
-from phinav_jax.serialization import config_from_json, config_to_json
+from phinav_jax.serialization import config_from_json, config_to_json, restore_params
 from phinav_jax.sim.env import TURN_LEFT, TURN_RIGHT, EnvConfig, NavEnv
 
 PAD = 0  # token id of padding (`phinav_jax.data.vocab.Vocab.PAD`)
@@ -292,29 +291,8 @@ def load(directory: str | Path) -> tuple[Params, NavCLIPConfig]:
         config = NavCLIPConfig.from_json(json.loads(config_path.read_text()))
     except (json.JSONDecodeError, UnicodeDecodeError, ValueError, TypeError) as e:
         raise NavCLIPFileError(f"{config_path}: malformed NavCLIP config: {e}") from e
-    try:
-        restored = flax.serialization.msgpack_restore(params_path.read_bytes())
-    except Exception as e:  # msgpack raises several unrelated types on a truncated file
-        raise NavCLIPFileError(f"{params_path}: not a complete msgpack file "
-                               f"({type(e).__name__}: {e})") from e
-    if not isinstance(restored, dict):
-        raise NavCLIPFileError(f"{params_path}: expected a parameter tree, got "
-                               f"{type(restored).__name__}")
     template = jax.eval_shape(lambda: init(config, jax.random.key(0)))
-    expected = flatten_dict(template, sep="/")
-    got = flatten_dict(restored, sep="/")
-    where = f"{params_path}: does not match the architecture of {config_path}"
-    for name in sorted(set(expected) | set(got)):
-        if name not in got:
-            raise NavCLIPFileError(f"{where}: parameter {name!r} is missing")
-        if name not in expected:
-            raise NavCLIPFileError(f"{where}: unexpected parameter {name!r}")
-        shape = tuple(np.shape(got[name]))
-        if shape != tuple(expected[name].shape):
-            raise NavCLIPFileError(f"{where}: parameter {name!r} has shape {shape}, the config "
-                                   f"needs {tuple(expected[name].shape)}")
-    params = flax.serialization.from_state_dict(template, restored)
-    params = jax.tree.map(lambda e, g: jnp.asarray(g, e.dtype), template, params)
+    params = restore_params(params_path, template, config_path, NavCLIPFileError)
     return params, config
 
 

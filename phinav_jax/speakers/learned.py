@@ -48,13 +48,12 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import struct
-from flax.traverse_util import flatten_dict
 
 from phinav_jax.data.dataset import SplitData
 from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
 from phinav_jax.data.vocab import Vocab, tokenize
 from phinav_jax.scoring.navclip import conv_kernel_init, padded_size, path_poses, render_frames
-from phinav_jax.serialization import config_from_json, config_to_json
+from phinav_jax.serialization import config_from_json, config_to_json, restore_params
 from phinav_jax.sim.env import NUM_ACTIONS, NavEnv
 from phinav_jax.speakers.base import Request
 
@@ -602,28 +601,8 @@ def load(directory: str | Path) -> tuple[Params, SpeakerConfig, Vocab]:
     if len(vocab) != config.vocab_size:
         raise SpeakerFileError(f"{vocab_path}: {len(vocab)} words, but field 'vocab_size' of "
                                f"{config_path} is {config.vocab_size}")
-    try:
-        restored = flax.serialization.msgpack_restore(params_path.read_bytes())
-    except Exception as e:  # msgpack raises several unrelated types on a truncated file
-        raise SpeakerFileError(f"{params_path}: not a complete msgpack file "
-                               f"({type(e).__name__}: {e})") from e
-    if not isinstance(restored, dict):
-        raise SpeakerFileError(f"{params_path}: expected a parameter tree, got "
-                               f"{type(restored).__name__}")
     template = jax.eval_shape(lambda: init(config, jax.random.key(0)))
-    expected, got = flatten_dict(template, sep="/"), flatten_dict(restored, sep="/")
-    where = f"{params_path}: does not match the architecture of {config_path}"
-    for name in sorted(set(expected) | set(got)):
-        if name not in got:
-            raise SpeakerFileError(f"{where}: parameter {name!r} is missing")
-        if name not in expected:
-            raise SpeakerFileError(f"{where}: unexpected parameter {name!r}")
-        shape = tuple(np.shape(got[name]))
-        if shape != tuple(expected[name].shape):
-            raise SpeakerFileError(f"{where}: parameter {name!r} has shape {shape}, the config "
-                                   f"needs {tuple(expected[name].shape)}")
-    params = flax.serialization.from_state_dict(template, restored)
-    params = jax.tree.map(lambda e, g: jnp.asarray(g, e.dtype), template, params)
+    params = restore_params(params_path, template, config_path, SpeakerFileError)
     return params, config, vocab
 
 

@@ -190,21 +190,22 @@ class HindsightStage:
         padded = np.concatenate([pose, np.repeat(pose[:, -1:], _round_up(t) - t, 1)], 1)
         return np.asarray(self.render_paths(self.scenes_of(episodes), padded))[:, :t]
 
-    def requests(self, traj, idx: np.ndarray, rng: np.random.Generator) -> list[Request]:
+    def requests(self, traj, idx: np.ndarray, rng: np.random.Generator,
+                 frames: np.ndarray | None = None) -> list[Request]:
+        """One Request per episode; `frames` [B, T, ...] the executed paths' (`self.frames`),
+        needed where the speaker reads pixels."""
         from phinav_jax.scoring.navclip import path_poses
 
         n_valid = np.maximum(traj.mask.sum(-1), 1)
         examples = rng.integers(len(self.train), size=len(idx))
         in_context = self.cfg.mode == "in_context"
         ex_pose = [path_poses(self.train, int(x)) for x in examples]  # tau*: [m, 3] each
-        frames = ex_frames = None
-        if self.needs_frames:
-            frames = self.frames(idx, traj.pose[:, : int(n_valid.max())])
-            if in_context:
-                m = max(len(p) for p in ex_pose)
-                stacked = np.stack([np.concatenate([p, np.repeat(p[-1:], m - len(p), 0)])
-                                    for p in ex_pose])
-                ex_frames = self.frames(examples, stacked)
+        ex_frames = None
+        if self.needs_frames and in_context:
+            m = max(len(p) for p in ex_pose)
+            stacked = np.stack([np.concatenate([p, np.repeat(p[-1:], m - len(p), 0)])
+                                for p in ex_pose])
+            ex_frames = self.frames(examples, stacked)
         out = []
         for i, (e, n) in enumerate(zip(idx, n_valid)):
             n = int(n)
@@ -219,7 +220,11 @@ class HindsightStage:
 
     def __call__(self, traj, idx: np.ndarray, rng: np.random.Generator):
         cfg = self.cfg
-        texts = speak(self.speaker, self.requests(traj, idx, rng), rng, self.stats,
+        # Rendered once, for the speaker and for a host scorer alike, up to the longest path.
+        t_max = int(max(traj.mask.sum(-1).max(), 1))
+        frames = (self.frames(idx, traj.pose[:, :t_max])
+                  if self.needs_frames or self.hf_clip is not None else None)
+        texts = speak(self.speaker, self.requests(traj, idx, rng, frames), rng, self.stats,
                       cfg.speaker_timeout_s or None)
         vocab = self.train.vocab
         tokens = np.zeros((len(idx), self.max_tokens), np.int32)
@@ -242,7 +247,7 @@ class HindsightStage:
         mask = traj.mask.copy()
         mask[:, 0] = True  # at least one frame
         if self.hf_clip is not None:  # frames rendered on the device, CLIP on the host
-            scored = self.hf_clip.score(self.frames(idx, traj.pose), mask,
+            scored = self.hf_clip.score(frames, mask[:, :t_max],
                                         [t or "" for t in texts], words, m)
             lam, coarse, fine = scored["lambda"], scored["coarse"], scored["fine"]
             stats["clip_truncated"] = int(scored["truncated"])  # past CLIP's text length
