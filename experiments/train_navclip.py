@@ -47,6 +47,9 @@ _EXTRA = flags.DEFINE_integer(
     "extra_houses", 150, "Extra procedural houses (own seed stream, none of the dataset's) whose "
     "frames join the frame<->phrase pool; 0: the train split's frames only.")
 _EXTRA_FRAMES = flags.DEFINE_integer("extra_frames_per_house", 64, "Frames per extra house.")
+_HARD = flags.DEFINE_float(
+    "hard_negative_rate", 0.0, "Landmark-swap hard negatives of the trajectory->instruction "
+    "loss: each category mention swapped with this probability (0: none).")
 _TINY = flags.DEFINE_bool("tiny_model", False, "Use NavCLIPConfig.tiny (for smoke tests).")
 flags.mark_flags_as_required(["data_dir", "out"])
 
@@ -64,6 +67,8 @@ def check_flags() -> None:
                         ("extra_frames_per_house", _EXTRA_FRAMES.value)):
         if value < 1:
             raise app.UsageError(f"--{name}={value}: must be >= 1")
+    if not 0.0 <= _HARD.value <= 1.0:
+        raise app.UsageError(f"--hard_negative_rate={_HARD.value}: must be in [0, 1]")
 
 
 def format_metrics(split: str, m: dict[str, float]) -> str:
@@ -113,20 +118,21 @@ def run() -> dict:
     config = (navclip.NavCLIPConfig.tiny(vocab_size) if _TINY.value
               else navclip.NavCLIPConfig(vocab_size=vocab_size))
     tc = navclip.TrainConfig(steps=_STEPS.value, batch_size=_BATCH.value,
-                             paths_per_batch=_PATHS.value, lr=_LR.value)
+                             paths_per_batch=_PATHS.value, lr=_LR.value,
+                             hard_negative_rate=_HARD.value)
     t1 = time.time()
     params, history = navclip.fit(fit_data, config, tc, seed=_SEED.value,
                                   log_every=max(_STEPS.value // 10, 1))
     train_s = time.time() - t1
     print(f"trained {tc.steps} steps in {train_s:.1f} s "
           f"({navclip.num_params(params)} parameters)")
+    out = Path(_OUT.value)
+    navclip.save(out, params, config)  # before the evaluation: a cut run keeps its model
     results = {}
     for name in ("train", *EVAL_SPLITS):
         results[name] = navclip.retrieval_metrics(params, config, data[name],
                                                   _CANDIDATES.value or None, seed=_SEED.value)
         print(format_metrics(name, results[name]))
-    out = Path(_OUT.value)
-    navclip.save(out, params, config)
     report = {
         "data_dir": _DATA.value, "seed": _SEED.value, "frame_size": [_HEIGHT.value, _WIDTH.value],
         "every": _EVERY.value, "min_pixels": _MIN_PIXELS.value, "extra_houses": _EXTRA.value,

@@ -42,6 +42,8 @@ _STEPS = flags.DEFINE_integer("steps", 300, "Training steps.")
 _BATCH = flags.DEFINE_integer("batch_size", 32, "Instructions per step.")
 _LR = flags.DEFINE_float("lr", 2e-3, "Peak learning rate (AdamW, warm-up then cosine).")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of the initial params, batches and sampling.")
+_WIDTH = flags.DEFINE_integer("width", None, "Frame width = height in pixels (default: the size "
+                              "preset's, which must match the env the speaker will serve).")
 _VIEWS = flags.DEFINE_enum("views", "mono", list(learned.VIEWS), "Frames of each step.")
 _EVAL = flags.DEFINE_list("eval_splits", ["val_seen", "val_unseen"], "Splits to describe.")
 _EXAMPLES = flags.DEFINE_integer("examples", 3, "Generations printed per evaluation split.")
@@ -58,6 +60,8 @@ def check_flags() -> Path:
     for name, value in (("steps", _STEPS.value), ("batch_size", _BATCH.value)):
         if value < 1:
             raise app.UsageError(f"--{name}={value}: must be >= 1")
+    if _WIDTH.value is not None and _WIDTH.value < 8:
+        raise app.UsageError(f"--width={_WIDTH.value}: must be >= 8")
     if _LR.value <= 0:
         raise app.UsageError(f"--lr={_LR.value}: must be > 0")
     if not _EVAL.value:
@@ -90,7 +94,7 @@ def run() -> dict:
     splits = {name: load_split(data_dir, name) for name in names}
     train = splits["train"]
     m = train.manifest
-    width = SIZES[_SIZE.value][1]
+    width = _WIDTH.value or SIZES[_SIZE.value][1]
     config = learned.SpeakerConfig.preset(_SIZE.value, len(train.vocab), views=_VIEWS.value,
                                           image_shape=(width, width))
     env = NavEnv(m.budget, EnvConfig(camera=CameraConfig(width, width), views=_VIEWS.value,

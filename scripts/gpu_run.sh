@@ -1,22 +1,33 @@
 #!/usr/bin/env bash
-# One device-machine call (see /work/.library/device): install the carried mujoco wheels, record
+# One device-machine call (see /work/.library/device): install what the GPU image lacks, record
 # versions, then run the parts named in PARTS (default: env,policy,tests) with outputs in $OUT:
 #   env     the env benchmarks (mono and pano) on the GPU
 #   policy  the rollout/train benchmarks with the full CMA policy
 #   dagger  CMA-DAgger on the carried data/r2r (sized by R2R_DAGGER, see below), evaluated
 #   ss      CMA with scheduled sampling on data/r2r (sized by R2R_SS), evaluated
+#   assets  the learned speaker and navclip trained on data/r2r at 64x64 (runs/*_r2r, and $OUT)
+#   phinav  CMA-DAgger + Phi-Nav on data/r2r (R2R_DAGGER's sizes), with runs/*_r2r, evaluated
 #   tests   the env/render/metric tests
-# Carry .whl (scripts/fetch_wheels.sh) and, for dagger/ss, data/r2r.
+# Carry .gpu (scripts/pack_gpu_site.sh: mujoco and spaCy, needed by phinav) or .whl
+# (scripts/fetch_wheels.sh: mujoco only) and, for dagger/ss/assets/phinav, data/r2r; for phinav
+# also runs/speaker_r2r and runs/navclip_r2r (from assets).
 set -uo pipefail
-ls .whl/*.whl >/dev/null || { echo "no .whl/ here: run scripts/fetch_wheels.sh and carry .whl"; exit 1; }
-python -m pip install --no-deps --no-index .whl/*.whl 2>&1 | tail -3
+if [[ -f .gpu/site.tar.xz ]]; then
+  mkdir -p /tmp/site && tar -xJf .gpu/site.tar.xz -C /tmp/site || { echo "bad .gpu/site.tar.xz"; exit 1; }
+  export PYTHONPATH=/tmp/site
+elif ls .whl/*.whl >/dev/null 2>&1; then
+  python -m pip install --no-deps --no-index .whl/*.whl 2>&1 | tail -3
+else
+  echo "neither .gpu/site.tar.xz nor .whl/ here: run scripts/pack_gpu_site.sh and carry .gpu"; exit 1
+fi
 python -c "import mujoco, mujoco.mjx" || { echo "mujoco did not install"; exit 1; }
-export PYTHONPATH=$PWD PYTHONUNBUFFERED=1
+export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python -c "import jax, flax, optax, orbax.checkpoint as oc, mujoco, scipy; print('jax', jax.__version__, 'flax', flax.__version__, 'optax', optax.__version__, 'mujoco', mujoco.__version__, 'scipy', scipy.__version__, jax.devices())"
-cp docs/benchmarks.md docs/benchmarks.json "$OUT"/
 PARTS=${PARTS:-env,policy,tests}
 has() { [[ ",$PARTS," == *",$1,"* ]]; }
+# $OUT brings back at most 8 files: the benchmark files only when benchmarking, a run as one tar.
+if has env || has policy; then cp docs/benchmarks.md docs/benchmarks.json "$OUT"/; fi
 bench() { python -m experiments.benchmark --device=gpu --preset=r2r \
   --out="$OUT"/benchmarks.md --json="$OUT"/benchmarks.json "$@" 2>&1 | grep -v "^I1\|^W1"; }
 if has env; then
@@ -28,9 +39,10 @@ if has policy; then
 fi
 train() {  # name config timeout overrides...
   local name=$1 config=$2 limit=$3; shift 3
-  timeout "$limit" python -m experiments.train --config="$config" --workdir="$OUT/$name" \
+  timeout "$limit" python -m experiments.train --config="$config" --workdir="/tmp/runs/$name" \
     --config.trainer.progress_bar=False "$@" 2>&1 | grep -v "^I1\|^W1" | tee "$OUT/$name.log"
-  rm -rf "$OUT/$name/checkpoints"  # too large to bring back; config, metrics, evals stay
+  # checkpoints are too large to bring back; config, metrics and evals come back as one tar
+  rm -rf "/tmp/runs/$name/checkpoints" && tar -cf "$OUT/$name.tar" -C /tmp/runs "$name"
 }
 # Sized for one 10-minute call (VLN-CE's own 10 x 5000 x 4 epochs at batch 5 is ~220k updates).
 if has dagger; then
@@ -40,6 +52,20 @@ fi
 if has ss; then
   train r2r_cma_ss experiments/configs/cma_scheduled_sampling.py:r2r ${SS_LIMIT:-420} \
     ${R2R_SS:---config.trainer.updates=200 --config.trainer.decay_every=50 --config.trainer.batch_size=32 --config.trainer.collect_batch=32 --config.trainer.rollout_steps=200 --config.eval.batch_size=1024 --config.trainer.log_every=25}
+fi
+if has assets; then
+  ( time timeout ${SPEAKER_LIMIT:-200} python -m experiments.train_speaker --data_dir=data/r2r \
+      --out=runs/speaker_r2r --width=64 ${R2R_SPEAKER:---steps=600} ) 2>&1 \
+    | grep -v "^I1\|^W1" | tee "$OUT"/r2r_speaker.log
+  ( time timeout ${NAVCLIP_LIMIT:-200} python -m experiments.train_navclip --data_dir=data/r2r \
+      --out=runs/navclip_r2r --width=64 --height=64 ${R2R_NAVCLIP:---extra_houses=40} ) 2>&1 \
+    | grep -v "^I1\|^W1" | tee "$OUT"/r2r_navclip.log
+  tar -cf "$OUT"/r2r_assets.tar runs/speaker_r2r runs/navclip_r2r
+fi
+if has phinav; then
+  train r2r_cma_dagger_phinav experiments/configs/cma_dagger_phinav.py:r2r ${PHINAV_LIMIT:-480} \
+    ${R2R_DAGGER:---config.trainer.iterations=3 --config.trainer.update_size=1000 --config.trainer.batch_size=32 --config.trainer.epochs=2 --config.trainer.collect_batch=500 --config.trainer.rollout_steps=200 --config.eval.batch_size=1024} \
+    --config.phinav.speaker_dir=runs/speaker_r2r --config.phinav.navclip_dir=runs/navclip_r2r
 fi
 if has tests; then
   python -m pytest -q -p no:cacheprovider tests/test_render.py tests/test_env.py tests/test_metrics.py 2>&1 | tail -5 | tee "$OUT"/gpu_tests.log

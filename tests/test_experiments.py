@@ -134,3 +134,14 @@ def test_a_missing_or_wrong_model_directory_is_refused(data, tmp_path, override,
     assert proc.returncode == 1, proc.stderr
     err = proc.stderr.strip().splitlines()[-1]
     assert err.startswith("error: ") and all(w in err for w in words), err
+
+
+@pytest.mark.parametrize("script, flag, words", [
+    ("experiments.train_speaker", "--width=4", ("--width=4", ">= 8")),
+    ("experiments.train_navclip", "--hard_negative_rate=1.5", ("--hard_negative_rate=1.5",
+                                                              "[0, 1]")),
+])
+def test_asset_scripts_refuse_bad_flags(data, tmp_path, script, flag, words):
+    proc = run(script, f"--data_dir={data}", f"--out={tmp_path / 'o'}", flag, check=False)
+    assert proc.returncode != 0 and not (tmp_path / "o").exists()
+    assert all(w in proc.stderr for w in words), proc.stderr

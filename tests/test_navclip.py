@@ -284,3 +284,45 @@ def test_extra_houses_are_new_houses_whose_frames_join_the_phrase_pool(kit):
     assert batch["path_frames"].shape[0] == TRAIN.paths_per_batch
     with pytest.raises(ValueError, match="num_houses"):
         navclip.extra_house_data(kit.split.vocab, preset.house, 0, 6, CameraConfig(SIZE, SIZE))
+
+
+def test_swap_landmarks_replaces_mentions_with_unseen_categories(kit):
+    ph = kit.data.phrases
+    vocab = kit.split.vocab
+    names = [ph.texts[c] for c in range(ph.num_categories)]
+    a, b = names[0], names[1]
+    tokens = np.asarray(vocab.encode(f"walk past the {a} and stop at the {b}", 24), np.int32)
+    mentions = navclip.category_mentions(tokens, ph)
+    assert [c for _, _, c in mentions] == [0, 1]
+    seen = np.zeros(ph.num_categories, bool)
+    seen[:2] = True  # both mentioned categories are in view: a swap must pick another one
+    rng = np.random.default_rng(0)
+    for rate in (0.0, 1.0):
+        neg, changed = navclip.swap_landmarks(tokens, ph, seen, rng, rate)
+        assert changed and neg.shape == tokens.shape
+        got = [c for _, _, c in navclip.category_mentions(neg, ph)]
+        assert len(got) == 2 and (sum(g >= 2 for g in got) == (2 if rate == 1.0 else 1))
+        assert vocab.decode(neg).startswith("walk past the ")  # the rest of the text stays
+    plain = np.asarray(vocab.encode("turn left and stop", 24), np.int32)
+    same, changed = navclip.swap_landmarks(plain, ph, seen, rng, 1.0)
+    assert not changed and np.array_equal(same, plain)
+    everything = np.ones(ph.num_categories, bool)  # nothing unseen to swap in
+    assert not navclip.swap_landmarks(tokens, ph, everything, rng, 1.0)[1]
+
+
+def test_hard_negatives_only_add_wrong_columns_to_the_sentence_loss(kit):
+    tc = dataclasses.replace(TRAIN, hard_negative_rate=0.5)
+    batch = navclip.sample_batch(kit.data, np.random.default_rng(7), tc)
+    assert batch["negative_tokens"].shape == batch["instruction_tokens"].shape
+    assert batch["negative_valid"].any()
+    _, plain = navclip.loss(kit.params, kit.config,
+                            {k: v for k, v in batch.items() if not k.startswith("negative")})
+    off = dict(batch, negative_valid=np.zeros_like(batch["negative_valid"]))
+    _, masked = navclip.loss(kit.params, kit.config, off)
+    _, hard = navclip.loss(kit.params, kit.config, batch)
+    np.testing.assert_allclose(float(masked["sentence_loss"]), float(plain["sentence_loss"]),
+                               rtol=1e-5)
+    assert float(hard["sentence_loss"]) > float(plain["sentence_loss"])
+    np.testing.assert_allclose(float(hard["phrase_loss"]), float(plain["phrase_loss"]), rtol=1e-6)
+    with pytest.raises(ValueError, match="hard_negative_rate"):
+        navclip.TrainConfig(hard_negative_rate=1.5)

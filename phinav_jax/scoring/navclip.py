@@ -634,6 +634,15 @@ class TrainConfig:
     warmup: int = 100
     weight_decay: float = 1e-4
     sentence_weight: float = 1.0  # of the trajectory-instruction loss
+    # Landmark-swap hard negatives of the trajectory->instruction loss: each instruction of the
+    # batch also appears with its category mentions swapped, each with this probability (at
+    # least one), for categories never in view on its path; 0 turns them off.
+    hard_negative_rate: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.hard_negative_rate <= 1.0:
+            raise ValueError("TrainConfig.hard_negative_rate must be in [0, 1], got "
+                             f"{self.hard_negative_rate}")
 
 
 def multi_positive_mask(visible: jax.Array, phrase_id: jax.Array) -> jax.Array:
@@ -690,7 +699,16 @@ def loss(params: Params, config: NavCLIPConfig, batch: dict[str, jax.Array],
     mean = _unit(jnp.sum(traj * m, 1) / jnp.maximum(jnp.sum(m, 1), 1.0))  # [K, D] (Eq. 2)
     sent = embed_text(params, config, batch["instruction_tokens"])  # [K, D]
     k = mean.shape[0]
-    sentence_loss = contrastive_loss(scale * mean @ sent.T, jnp.eye(k, dtype=bool))
+    logits_s = scale * mean @ sent.T  # [K, K]
+    if "negative_tokens" in batch:  # landmark-swapped copies: extra wrong columns of each row
+        neg = embed_text(params, config, batch["negative_tokens"])  # [K, D]
+        neg_logits = jnp.where(batch["negative_valid"][None, :], scale * mean @ neg.T, -1e9)
+        rows = jax.nn.logsumexp(jnp.concatenate([logits_s, neg_logits], 1), axis=1)
+        cols = jax.nn.logsumexp(logits_s, axis=0)
+        diag = jnp.diagonal(logits_s)
+        sentence_loss = 0.5 * ((rows - diag).mean() + (cols - diag).mean())
+    else:
+        sentence_loss = contrastive_loss(logits_s, jnp.eye(k, dtype=bool))
     total = phrase_loss + sentence_weight * sentence_loss
     return total, {"loss": total, "phrase_loss": phrase_loss, "sentence_loss": sentence_loss,
                    "phrase_acc": phrase_acc, "scale": scale}
@@ -742,7 +760,7 @@ def sample_batch(data: FramePhraseData, rng: np.random.Generator,
         frame_idx[r, len(pick):] = data.path_start[p]
         mask[r, : len(pick)] = True
         instr[r] = rng.choice(np.nonzero(data.episode_path == p)[0])
-    return {
+    batch = {
         "frames": data.rgb[idx],
         "phrase_tokens": data.phrases.tokens[phrase_id],
         "phrase_id": phrase_id,
@@ -751,6 +769,58 @@ def sample_batch(data: FramePhraseData, rng: np.random.Generator,
         "path_mask": mask,
         "instruction_tokens": data.instruction_tokens[instr],
     }
+    if tc.hard_negative_rate > 0:
+        neg = np.zeros_like(batch["instruction_tokens"])
+        valid = np.zeros(k, bool)
+        for r, p in enumerate(paths):
+            frames = slice(int(data.path_start[p]), int(data.path_start[p] + data.path_len[p]))
+            seen = data.visible[frames, : data.phrases.num_categories].any(0)  # [C]
+            neg[r], valid[r] = swap_landmarks(batch["instruction_tokens"][r], data.phrases,
+                                              seen, rng, tc.hard_negative_rate)
+        batch["negative_tokens"], batch["negative_valid"] = neg, valid
+    return batch
+
+
+def category_mentions(tokens: np.ndarray, phrases: Phrases) -> list[tuple[int, int, int]]:
+    """The category names in a token row, longest match first: (start, length, category) with
+    category an index into the first `phrases.num_categories` phrases."""
+    names = [tuple(int(t) for t in row if t != PAD)
+             for row in phrases.tokens[: phrases.num_categories]]
+    row = [int(t) for t in tokens if t != PAD]
+    out, i = [], 0
+    while i < len(row):
+        best = max((c for c, n in enumerate(names) if tuple(row[i: i + len(n)]) == n),
+                   key=lambda c: len(names[c]), default=None)
+        if best is None:
+            i += 1
+        else:
+            out.append((i, len(names[best]), best))
+            i += len(names[best])
+    return out
+
+
+def swap_landmarks(tokens: np.ndarray, phrases: Phrases, seen: np.ndarray,
+                   rng: np.random.Generator, rate: float) -> tuple[np.ndarray, bool]:
+    """A hard negative of an instruction [L]: each category mention swapped, with probability
+    `rate` (at least one), for a category not in `seen` [C] bool (those in view on its path),
+    as the narrator's `hallucination_rate` does to text. Returns (tokens [L], changed)."""
+    mentions = category_mentions(tokens, phrases)
+    unseen = np.nonzero(~np.asarray(seen, bool))[0]
+    if not mentions or unseen.size == 0:
+        return np.asarray(tokens).copy(), False
+    swap = rng.random(len(mentions)) < rate
+    swap[rng.integers(len(mentions))] = True
+    row = [int(t) for t in tokens if t != PAD]
+    out, last = [], 0
+    for (start, n, _), on in zip(mentions, swap):
+        if on:
+            new = rng.choice(unseen)
+            out += row[last:start] + [int(t) for t in phrases.tokens[new] if t != PAD]
+            last = start + n
+    out += row[last:]
+    res = np.full(len(tokens), PAD, np.asarray(tokens).dtype)
+    res[: min(len(out), len(tokens))] = out[: len(tokens)]
+    return res, True
 
 
 def fit(data: FramePhraseData, config: NavCLIPConfig, tc: TrainConfig = TrainConfig(),
