@@ -83,7 +83,7 @@ def test_compiles_once(world):
 
 
 def _agent_penetration(house, budget, positions) -> float:
-    """Deepest penetration (m) of the agent sphere into any scene geom, by MuJoCo's own collision."""
+    """Deepest penetration (m) of the agent sphere into any scene geom, by MuJoCo's collision."""
     m = mujoco.MjModel.from_xml_string(to_mjcf(house, budget))
     d = mujoco.MjData(m)
     agent = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "agent")
@@ -92,8 +92,8 @@ def _agent_penetration(house, budget, positions) -> float:
         d.qpos[:] = [x, y, 0.0]
         mujoco.mj_forward(m, d)
         for c in d.contact[: d.ncon]:
-            if agent in (c.geom1, c.geom2) and m.geom_rgba[c.geom1 if c.geom2 == agent else c.geom2][3] > 0:
-                other = c.geom1 if c.geom2 == agent else c.geom2
+            other = c.geom1 if c.geom2 == agent else c.geom2
+            if agent in (c.geom1, c.geom2) and m.geom_rgba[other][3] > 0:
                 if m.geom_bodyid[other] == 0 and c.dist < 0:
                     # The sphere rests on the floor and rolls over rugs (2 cm) by design.
                     if m.geom_pos[other][2] + m.geom_size[other][2] < 0.05:
@@ -231,3 +231,24 @@ def test_geodesic_lookup_falls_back_to_the_nearest_reachable_cell():
     # beyond the search radius: unreachable
     far = geodesic.lookup(jnp.asarray(field), origin, res, jnp.array([1.15, 0.55]))
     assert float(far) == geodesic.UNREACHABLE
+
+
+def test_fill_pockets_gives_a_pocket_the_nearest_reached_value_plus_the_way_there():
+    from phinav_jax.sim import geodesic
+
+    res = 0.1
+    nav = np.zeros((10, 10), bool)
+    nav[:4, :4] = True  # the goal's room
+    nav[4:8, 4:8] = True  # a pocket touching it only across the blocked corner (3,4)/(4,3)
+    field = np.full((1, 12, 12), geodesic.UNREACHABLE, np.float32)  # padded past the grid
+    field[0, :4, :4] = 1.0 + np.add.outer(np.arange(4), np.arange(4)) * res
+    out = geodesic.fill_pockets(field, nav, res)
+    np.testing.assert_array_equal(out[0, :4, :4], field[0, :4, :4])  # reached cells unchanged
+    np.testing.assert_allclose(out[0, 4, 4], field[0, 3, 3] + np.sqrt(2) * res, rtol=1e-6)
+    np.testing.assert_allclose(out[0, 7, 7], field[0, 3, 3] + np.sqrt(32) * res, rtol=1e-6)
+    assert (out[0][~np.pad(nav, ((0, 2), (0, 2)))] == geodesic.UNREACHABLE).all()  # walls stay
+    # a pocket 4+ cells deep, beyond lookup's own fallback radius, now has a finite distance
+    got = geodesic.lookup(jnp.asarray(out[0]), jnp.zeros(2), res, jnp.array([0.75, 0.75]))
+    np.testing.assert_allclose(float(got), out[0, 7, 7], rtol=1e-5)  # the centre of (7, 7)
+    raw = geodesic.lookup(jnp.asarray(field[0]), jnp.zeros(2), res, jnp.array([0.75, 0.75]))
+    assert float(raw) == geodesic.UNREACHABLE

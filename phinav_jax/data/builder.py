@@ -227,7 +227,9 @@ def _expert_paths(env: NavEnv, house: House, n: int, preset: Preset, rng, grid_s
     while len(out) < n:
         need = n - len(out)
         paths = _sample_paths(house, need, preset, rng)
-        fields = batch.goal_fields(house, np.array([p[1] for p in paths]), grid_shape)
+        # unfilled, as when the datasets were first built: the same seed gives the same paths
+        fields = batch.goal_fields(house, np.array([p[1] for p in paths]), grid_shape,
+                                   fill=False)
         eps = batch.stack([batch.make_episode(scene, s, quat_xyzw_to_yaw(q), g, f)
                            for (s, g, q), f in zip(paths, fields)])
         roll = expert_rollout(env, eps)

@@ -1,4 +1,4 @@
-"""Loading a built dataset split into env-ready arrays, with every episode checked against its house.
+"""Loading a built dataset split into env-ready arrays, each episode checked against its house.
 
 `load_split` reads `{split}.json.gz`, `{split}_gt.json.gz` and the scenes they name, computes each
 goal's geodesic field, and rejects starts inside obstacles and unreachable goals with an error
@@ -57,7 +57,8 @@ def load_house(data_dir: str | Path, scene_id: str, where: str = "") -> House:
     base = xml.with_suffix("")
     for f in (xml, base.with_suffix(".json"), base.with_suffix(".npz")):
         if not f.exists():
-            raise DatasetError(f"{where}field 'scene_id': unknown scene {scene_id!r} ({f} not found)")
+            raise DatasetError(
+                f"{where}field 'scene_id': unknown scene {scene_id!r} ({f} not found)")
     with np.load(base.with_suffix(".npz")) as arrays:
         return house_from_metadata(json.loads(base.with_suffix(".json").read_text()), dict(arrays))
 
@@ -105,7 +106,8 @@ def load_split(data_dir: str | Path, split: str) -> SplitData:
     try:
         vocab = Vocab.from_json(vocab_json)
     except ValueError as e:
-        raise DatasetError(f"{data_dir / (split + '.json.gz')}: field 'instruction_vocab': {e}") from e
+        raise DatasetError(
+            f"{data_dir / (split + '.json.gz')}: field 'instruction_vocab': {e}") from e
     gt = read_gt(data_dir, split)
     path = data_dir / f"{split}.json.gz"
     scene_ids = sorted({ep["scene_id"] for ep in episodes})
@@ -138,8 +140,8 @@ def load_split(data_dir: str | Path, split: str) -> SplitData:
                         f"{house.scene_id} (or outside the house)"
                     )
         uniq, inv = np.unique(goal[members, :2], axis=0, return_inverse=True)
-        part = batch.goal_fields(house, uniq, gs)
-        fields_parts.append(part)
+        part = batch.goal_fields(house, uniq, gs, fill=False)  # the graph's own reach, checked
+        fields_parts.append(geodesic.fill_pockets(part, grid.navigable, grid.resolution))
         field_index[members] = n_fields + inv.ravel()
         n_fields += len(uniq)
         for i, u in zip(members, inv.ravel()):
@@ -169,7 +171,8 @@ def load_split(data_dir: str | Path, split: str) -> SplitData:
         start_yaw=yaw, goal_position=goal, fields=np.concatenate(fields_parts),
         field_index=field_index, instruction_tokens=instruction_tokens,
         reference=reference, reference_len=np.array([len(r) for r in refs], np.int32),
-        geodesic_distance=np.array([ep["info"]["geodesic_distance"] for ep in episodes], np.float32),
+        geodesic_distance=np.array([ep["info"]["geodesic_distance"] for ep in episodes],
+                                   np.float32),
     )
 
 

@@ -3,7 +3,9 @@
 A field holds, for every navigable cell, the shortest-path length to one goal over a
 16-connected grid graph (straight, diagonal and knight moves, never cutting a blocked corner),
 which overestimates Euclidean length along a straight line by at most about 3%. Blocked cells hold
-`UNREACHABLE`. The fields drive the expert, NE, SPL's d_start and the progress target.
+`UNREACHABLE`; navigable cells that the graph does not join to the goal (pockets behind a
+blocked corner, which the agent's sliding sub-steps can still reach) get `fill_pockets`'s value.
+The fields drive the expert, NE, SPL's d_start and the progress target.
 """
 
 from __future__ import annotations
@@ -75,6 +77,30 @@ class GridGraph:
         dist = np.where(np.isfinite(dist), dist, UNREACHABLE).astype(np.float32)
         out[:, self.rows, self.cols] = dist
         return out
+
+
+def fill_pockets(fields: np.ndarray, navigable: np.ndarray, resolution: float) -> np.ndarray:
+    """Fields [K, H, W] with each navigable cell the graph left UNREACHABLE set to the value of
+    the nearest reached cell plus the straight-line distance to it (metres).
+
+    Such a pocket touches the reached space only across a blocked corner, which the graph never
+    cuts but the agent's sliding sub-steps can; without a value there, an agent that ends in one
+    scores the UNREACHABLE sentinel as its NE. `navigable` is [h, w] with h <= H, w <= W (the
+    fields may be padded); blocked cells stay UNREACHABLE.
+    """
+    from scipy import ndimage
+
+    out = np.array(fields, np.float32, copy=True)
+    nav = np.zeros(out.shape[1:], bool)
+    nav[: navigable.shape[0], : navigable.shape[1]] = navigable
+    for k in range(len(out)):
+        reached = out[k] < UNREACHABLE
+        pocket = nav & ~reached
+        if not pocket.any() or not reached.any():
+            continue
+        dist, (ri, ci) = ndimage.distance_transform_edt(~reached, return_indices=True)
+        out[k][pocket] = out[k][ri[pocket], ci[pocket]] + resolution * dist[pocket]
+    return out
 
 
 def lookup(field: jax.Array, origin: jax.Array, resolution: float, xy: jax.Array) -> jax.Array:
