@@ -50,6 +50,9 @@ _EXTRA_FRAMES = flags.DEFINE_integer("extra_frames_per_house", 64, "Frames per e
 _HARD = flags.DEFINE_float(
     "hard_negative_rate", 0.0, "Landmark-swap hard negatives of the trajectory->instruction "
     "loss: each category mention swapped with this probability (0: none).")
+_CALIB = flags.DEFINE_float(
+    "calibration_weight", 0.0, "Weight of the hinge that puts categories in view above 0.5 "
+    "cosine and the others below 0 (navclip.calibration_loss; 0: off).")
 _TINY = flags.DEFINE_bool("tiny_model", False, "Use NavCLIPConfig.tiny (for smoke tests).")
 flags.mark_flags_as_required(["data_dir", "out"])
 
@@ -67,6 +70,8 @@ def check_flags() -> None:
                         ("extra_frames_per_house", _EXTRA_FRAMES.value)):
         if value < 1:
             raise app.UsageError(f"--{name}={value}: must be >= 1")
+    if _CALIB.value < 0:
+        raise app.UsageError(f"--calibration_weight={_CALIB.value}: must be >= 0")
     if not 0.0 <= _HARD.value <= 1.0:
         raise app.UsageError(f"--hard_negative_rate={_HARD.value}: must be in [0, 1]")
 
@@ -119,7 +124,8 @@ def run() -> dict:
               else navclip.NavCLIPConfig(vocab_size=vocab_size))
     tc = navclip.TrainConfig(steps=_STEPS.value, batch_size=_BATCH.value,
                              paths_per_batch=_PATHS.value, lr=_LR.value,
-                             hard_negative_rate=_HARD.value)
+                             hard_negative_rate=_HARD.value,
+                             calibration_weight=_CALIB.value)
     t1 = time.time()
     params, history = navclip.fit(fit_data, config, tc, seed=_SEED.value,
                                   log_every=max(_STEPS.value // 10, 1))

@@ -326,3 +326,27 @@ def test_hard_negatives_only_add_wrong_columns_to_the_sentence_loss(kit):
     np.testing.assert_allclose(float(hard["phrase_loss"]), float(plain["phrase_loss"]), rtol=1e-6)
     with pytest.raises(ValueError, match="hard_negative_rate"):
         navclip.TrainConfig(hard_negative_rate=1.5)
+
+
+def test_calibration_loss_on_a_hand_example_and_in_the_training_loss(kit):
+    frames = jnp.array([[1.0, 0.0], [0.0, 1.0]])  # [B=2, D=2]
+    cats = jnp.array([[1.0, 0.0], [0.6, 0.8], [0.0, -1.0]])  # [C=3, D]
+    visible = jnp.array([[True, False, False], [False, True, False]])
+    # cosines [[1, .6, 0], [0, .8, -1]]: in view 1 and .8 (>= .5: no cost); out of view
+    # .6, 0, 0, -1 above 0 by .6, 0, 0, 0 -> mean .15
+    np.testing.assert_allclose(float(navclip.calibration_loss(frames, cats, visible)), 0.15,
+                               rtol=1e-6)
+    low = jnp.array([[True, True, False], [False, False, False]])  # .6 in view now: no cost
+    # in view: 1, .6 (both >= .5) -> 0; out of view: 0, 0, .8, -1 -> .8 / 4
+    np.testing.assert_allclose(float(navclip.calibration_loss(frames, cats, low)), 0.2, rtol=1e-6)
+    tc = dataclasses.replace(TRAIN, calibration_weight=2.0)
+    batch = navclip.sample_batch(kit.data, np.random.default_rng(7), tc)
+    assert batch["category_tokens"].shape[0] == kit.data.phrases.num_categories
+    total, m = navclip.loss(kit.params, kit.config, batch, 1.0, 2.0)
+    plain = {k: v for k, v in batch.items() if k != "category_tokens"}
+    base, _ = navclip.loss(kit.params, kit.config, plain, 1.0, 2.0)
+    np.testing.assert_allclose(float(total), float(base) + 2.0 * float(m["calibration_loss"]),
+                               rtol=1e-5)
+    assert float(m["calibration_loss"]) > 0
+    with pytest.raises(ValueError, match="calibration_weight"):
+        navclip.TrainConfig(calibration_weight=-1.0)

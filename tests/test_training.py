@@ -460,6 +460,23 @@ def test_updates_lower_the_loss_on_a_fixed_batch(learned):
     assert history[-1] < 0.7 * history[0], history
 
 
+def test_the_update_moves_nothing_between_host_and_device_and_donates_its_state(
+        kit, rollouts_expert, learned):
+    """The hot loop's update under `jax.transfer_guard("disallow")`: any implicit host<->device
+    copy (a numpy array or Python scalar slipping into the step) raises. Its state is donated:
+    the buffers it was given are gone after the call."""
+    traj, _ = rollouts_expert
+    one = lambda t: jax.tree.map(lambda x: x[None], t)  # noqa: E731
+    batch = one(kit.batch_of(traj, np.array([0, 2, 4])))
+    state = one(init_train_state(jax.tree.map(jnp.array, kit.params), kit.shared.optimizer))
+    given = jax.tree.leaves(state.params)
+    with jax.transfer_guard("disallow"):
+        new, metrics = kit.seeded_update(state, batch)
+        jax.block_until_ready((new, metrics))
+    assert all(x.is_deleted() for x in given)
+    assert np.isfinite(float(metrics["loss"][0]))
+
+
 # 5. COMPILING ONCE
 
 

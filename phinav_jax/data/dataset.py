@@ -1,8 +1,8 @@
 """Loading a built dataset split into env-ready arrays, each episode checked against its house.
 
 `load_split` reads `{split}.json.gz`, `{split}_gt.json.gz` and the scenes they name, computes each
-goal's geodesic field, and rejects starts inside obstacles and unreachable goals with an error
-that names the file, the episode and the field.
+goal's geodesic field (its pockets filled: `sim.geodesic.fill_pockets`), and rejects starts inside
+obstacles and unreachable goals with an error that names the file, the episode and the field.
 """
 
 from __future__ import annotations

@@ -638,11 +638,40 @@ class TrainConfig:
     # batch also appears with its category mentions swapped, each with this probability (at
     # least one), for categories never in view on its path; 0 turns them off.
     hard_negative_rate: float = 0.0
+    # Weight of the calibration hinge (`calibration_loss`): categories in view above
+    # CALIBRATION_MARGINS[0] cosine, the others below CALIBRATION_MARGINS[1]; 0 turns it off.
+    calibration_weight: float = 0.0
 
     def __post_init__(self):
         if not 0.0 <= self.hard_negative_rate <= 1.0:
             raise ValueError("TrainConfig.hard_negative_rate must be in [0, 1], got "
                              f"{self.hard_negative_rate}")
+        if self.calibration_weight < 0:
+            raise ValueError("TrainConfig.calibration_weight must be >= 0, got "
+                             f"{self.calibration_weight}")
+
+
+CALIBRATION_MARGINS = (0.5, 0.0)  # (in view: cosine at least, not in view: cosine at most)
+
+
+def calibration_loss(frames: jax.Array, categories: jax.Array, visible: jax.Array) -> jax.Array:
+    """A hinge on the absolute frame-category cosine; [] f32.
+
+    The InfoNCE terms only rank texts against each other; TIAW reads absolute cosines and clips
+    them at 0 (A+ of Eqs. 3-4), so a category that is not in view should score <= 0 and one that
+    is in view well above it. The mean hinge over the pairs in view plus the mean over the pairs
+    not in view (each kind weighted alike, as most categories are out of view).
+
+    Args:
+      frames: [B, D] unit frame embeddings; categories: [C, D] unit embeddings of the bare
+        category names; visible: [B, C] bool, category c in view in frame b.
+    """
+    hi, lo = CALIBRATION_MARGINS
+    cos = frames @ categories.T  # [B, C]
+    pos = visible.astype(cos.dtype)
+    below = jnp.sum(jax.nn.relu(hi - cos) * pos) / jnp.maximum(pos.sum(), 1.0)
+    above = jnp.sum(jax.nn.relu(cos - lo) * (1 - pos)) / jnp.maximum((1 - pos).sum(), 1.0)
+    return below + above
 
 
 def multi_positive_mask(visible: jax.Array, phrase_id: jax.Array) -> jax.Array:
@@ -678,7 +707,8 @@ def contrastive_loss(logits: jax.Array, pos: jax.Array) -> jax.Array:
 
 @functools.partial(jax.jit, static_argnums=(1,))
 def loss(params: Params, config: NavCLIPConfig, batch: dict[str, jax.Array],
-         sentence_weight: float = 1.0) -> tuple[jax.Array, dict[str, jax.Array]]:
+         sentence_weight: float = 1.0, calibration_weight: float = 0.0
+         ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The training loss of a batch from `sample_batch`: frame<->phrase + sentence_weight *
     trajectory<->instruction InfoNCE.
 
@@ -710,8 +740,14 @@ def loss(params: Params, config: NavCLIPConfig, batch: dict[str, jax.Array],
     else:
         sentence_loss = contrastive_loss(logits_s, jnp.eye(k, dtype=bool))
     total = phrase_loss + sentence_weight * sentence_loss
-    return total, {"loss": total, "phrase_loss": phrase_loss, "sentence_loss": sentence_loss,
-                   "phrase_acc": phrase_acc, "scale": scale}
+    metrics = {"phrase_loss": phrase_loss, "sentence_loss": sentence_loss,
+               "phrase_acc": phrase_acc, "scale": scale}
+    if "category_tokens" in batch:  # the calibration hinge (TrainConfig.calibration_weight)
+        cats = embed_text(params, config, batch["category_tokens"])  # [C, D]
+        c = cats.shape[0]
+        metrics["calibration_loss"] = calibration_loss(frames, cats, batch["visible"][:, :c])
+        total = total + calibration_weight * metrics["calibration_loss"]
+    return total, {"loss": total, **metrics}
 
 
 def optimizer(tc: TrainConfig) -> optax.GradientTransformation:
@@ -727,7 +763,7 @@ def train_step(params: Params, opt_state: optax.OptState, batch: dict[str, jax.A
                config: NavCLIPConfig, tc: TrainConfig):
     """One optimiser step: (params, opt_state, metrics). Compiled once per (config, tc, shapes)."""
     (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(
-        params, config, batch, tc.sentence_weight)
+        params, config, batch, tc.sentence_weight, tc.calibration_weight)
     updates, opt_state = optimizer(tc).update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, metrics
 
@@ -778,6 +814,8 @@ def sample_batch(data: FramePhraseData, rng: np.random.Generator,
             neg[r], valid[r] = swap_landmarks(batch["instruction_tokens"][r], data.phrases,
                                               seen, rng, tc.hard_negative_rate)
         batch["negative_tokens"], batch["negative_valid"] = neg, valid
+    if tc.calibration_weight > 0:
+        batch["category_tokens"] = data.phrases.tokens[: data.phrases.num_categories]
     return batch
 
 

@@ -184,12 +184,14 @@ class Trainer:
         return jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
 
     def device_batch(self, entries: list[dict]) -> Batch:
-        """A Batch [K, B, ...] of one buffer draw per seed (`Buffer.take` dicts)."""
+        """A Batch [K, B, ...] of one buffer draw per seed (`Buffer.take` dicts), put on the
+        device in one explicit transfer (the update then moves nothing implicitly: tested under
+        `jax.transfer_guard("disallow")`)."""
         e = {k: np.stack([d[k] for d in entries]) for k in entries[0]}
-        return Batch(
+        return jax.device_put(Batch(
             episodes=self.train.episode_batch(e["episode_index"]), tokens=e["tokens"],
             pose=e["pose"], action=e["action"], expert_action=e["expert_action"], mask=e["mask"],
-            progress=e["progress"], weight=e["weight"], kind=e["kind"])
+            progress=e["progress"], weight=e["weight"], kind=e["kind"]))
 
     def train_step(self, state, entries: list[dict], where: str):
         """One update of every seed; metrics as numpy arrays [K]."""
@@ -330,7 +332,8 @@ class Trainer:
                 phase = it * per_it + 1
                 self.save(phase, state, buffers)
             for epoch in range(phase - it * per_it - 1, cfg.epochs):
-                orders = [list(buf.batches(cfg.batch_size, np.random.default_rng([seed, it, epoch])))
+                orders = [list(buf.batches(cfg.batch_size,
+                                           np.random.default_rng([seed, it, epoch])))
                           for seed, buf in zip(cfg.seeds, buffers)]
                 sums, count = {}, 0
                 for b, rows in enumerate(zip(*orders)):
