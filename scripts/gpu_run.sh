@@ -58,10 +58,10 @@ if has ss; then
 fi
 if has assets; then
   ( time timeout ${SPEAKER_LIMIT:-200} python -m experiments.train_speaker --data_dir=data/r2r \
-      --out=runs/speaker_r2r --width=64 ${R2R_SPEAKER:---steps=600} ) 2>&1 \
+      --out=runs/speaker_r2r --width=64 ${R2R_SPEAKER:---steps=800 --batch_size=64 --examples=1} ) 2>&1 \
     | grep -v "^I1\|^W1" | tee "$OUT"/r2r_speaker.log
   ( time timeout ${NAVCLIP_LIMIT:-200} python -m experiments.train_navclip --data_dir=data/r2r \
-      --out=runs/navclip_r2r --width=64 --height=64 ${R2R_NAVCLIP:---extra_houses=40} ) 2>&1 \
+      --out=runs/navclip_r2r --width=64 --height=64 ${R2R_NAVCLIP:---extra_houses=0 --every=6} ) 2>&1 \
     | grep -v "^I1\|^W1" | tee "$OUT"/r2r_navclip.log
   tar -cf "$OUT"/r2r_assets.tar runs/speaker_r2r runs/navclip_r2r
 fi
