@@ -47,10 +47,12 @@ train() {  # name config timeout overrides...
   rm -rf "/tmp/runs/$name/checkpoints"
   tar -cf - -C /tmp/runs "$name" | xz -T0 -3 > "$OUT/$name.tar.xz"
 }
+# The r2r DAgger sizes, shared by the baseline (dagger) and Phi-Nav (phinav) runs.
+R2R_DAGGER=${R2R_DAGGER:---config.trainer.iterations=3 --config.trainer.update_size=1000 --config.trainer.batch_size=32 --config.trainer.epochs=2 --config.trainer.collect_batch=500 --config.trainer.rollout_steps=200 --config.eval.batch_size=1024}
 # Sized for one 10-minute call (VLN-CE's own 10 x 5000 x 4 epochs at batch 5 is ~220k updates).
 if has dagger; then
   train r2r_cma_dagger experiments/configs/cma_dagger.py:r2r ${DAGGER_LIMIT:-420} \
-    ${R2R_DAGGER:---config.trainer.iterations=3 --config.trainer.update_size=1000 --config.trainer.batch_size=32 --config.trainer.epochs=2 --config.trainer.collect_batch=500 --config.trainer.rollout_steps=200 --config.eval.batch_size=1024}
+    $R2R_DAGGER
 fi
 if has ss; then
   train r2r_cma_ss experiments/configs/cma_scheduled_sampling.py:r2r ${SS_LIMIT:-420} \
@@ -70,7 +72,7 @@ if has phinav || has pairs; then  # fail fast where a spaCy dependency did not t
 fi
 if has phinav; then
   train r2r_cma_dagger_phinav experiments/configs/cma_dagger_phinav.py:r2r ${PHINAV_LIMIT:-480} \
-    ${R2R_DAGGER:---config.trainer.iterations=3 --config.trainer.update_size=1000 --config.trainer.batch_size=32 --config.trainer.epochs=2 --config.trainer.collect_batch=500 --config.trainer.rollout_steps=200 --config.eval.batch_size=1024} \
+    $R2R_DAGGER \
     --config.phinav.speaker_dir=runs/speaker_r2r --config.phinav.navclip_dir=runs/navclip_r2r \
     ${PHINAV_EXTRA:-}
 fi

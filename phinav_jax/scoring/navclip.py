@@ -684,23 +684,28 @@ def multi_positive_mask(visible: jax.Array, phrase_id: jax.Array) -> jax.Array:
     return jnp.take(visible, phrase_id, axis=1)
 
 
-def contrastive_loss(logits: jax.Array, pos: jax.Array) -> jax.Array:
+def contrastive_loss(logits: jax.Array, pos: jax.Array,
+                     extra: jax.Array | None = None) -> jax.Array:
     """Symmetric InfoNCE of paired rows and columns (pair i = row i, column i) with extra
     positives left out of the negatives; [] f32.
 
     Args:
       logits: [B, B] similarities times the logit scale, row i a frame, column j a text.
       pos: [B, B] bool, text j is also true of frame i; the diagonal is taken as True.
+      extra: [B, E] logits of more wrong texts for each row (hard negatives; -1e9 where absent),
+        which join the rows' softmax only.
 
-    Row i's loss is -log softmax over {column i} and the columns that are not positives of row
-    i; column j's the same over {row j} and the rows that text j is not true of.
+    Row i's loss is -log softmax over {column i}, the columns that are not positives of row i
+    and row i of `extra`; column j's the same over {row j} and the rows that text j is not true
+    of.
     """
     b = logits.shape[0]
     eye = jnp.eye(b, dtype=bool)
     keep = eye | ~pos  # [B, B] the pair itself and the true negatives
     masked = jnp.where(keep, logits, -1e9)
     diag = jnp.diagonal(logits)  # [B]
-    rows = jax.nn.logsumexp(masked, axis=1) - diag  # [B] frame -> text
+    row_logits = masked if extra is None else jnp.concatenate([masked, extra], 1)
+    rows = jax.nn.logsumexp(row_logits, axis=1) - diag  # [B] frame -> text
     cols = jax.nn.logsumexp(masked, axis=0) - diag  # [B] text -> frame
     return 0.5 * (rows.mean() + cols.mean())
 
@@ -729,16 +734,11 @@ def loss(params: Params, config: NavCLIPConfig, batch: dict[str, jax.Array],
     mean = _unit(jnp.sum(traj * m, 1) / jnp.maximum(jnp.sum(m, 1), 1.0))  # [K, D] (Eq. 2)
     sent = embed_text(params, config, batch["instruction_tokens"])  # [K, D]
     k = mean.shape[0]
-    logits_s = scale * mean @ sent.T  # [K, K]
+    neg_logits = None
     if "negative_tokens" in batch:  # landmark-swapped copies: extra wrong columns of each row
         neg = embed_text(params, config, batch["negative_tokens"])  # [K, D]
         neg_logits = jnp.where(batch["negative_valid"][None, :], scale * mean @ neg.T, -1e9)
-        rows = jax.nn.logsumexp(jnp.concatenate([logits_s, neg_logits], 1), axis=1)
-        cols = jax.nn.logsumexp(logits_s, axis=0)
-        diag = jnp.diagonal(logits_s)
-        sentence_loss = 0.5 * ((rows - diag).mean() + (cols - diag).mean())
-    else:
-        sentence_loss = contrastive_loss(logits_s, jnp.eye(k, dtype=bool))
+    sentence_loss = contrastive_loss(scale * mean @ sent.T, jnp.eye(k, dtype=bool), neg_logits)
     total = phrase_loss + sentence_weight * sentence_loss
     metrics = {"phrase_loss": phrase_loss, "sentence_loss": sentence_loss,
                "phrase_acc": phrase_acc, "scale": scale}
