@@ -103,6 +103,8 @@ def run_metadata(cfg: BenchConfig, pool: bench.EpisodePool) -> dict:
         commit += "+dirty" if dirty else ""
     except (OSError, subprocess.CalledProcessError):
         commit = "unknown"
+    # A copied tree whose .git is stale (the device machine): gpu_run.sh names the commit.
+    commit = os.environ.get("PHINAV_COMMIT") or commit
     dev = jax.devices()[0]
     host = "unknown"
     if Path("/proc/cpuinfo").exists():

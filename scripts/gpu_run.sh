@@ -24,6 +24,9 @@ else
 fi
 python -c "import mujoco, mujoco.mjx" || { echo "mujoco did not install"; exit 1; }
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
+# The device's copy of the tree may keep a stale .git: the caller writes the commit it carries
+# (`git rev-parse --short HEAD > .gpu/commit`), which run.json and the benchmarks then record.
+if [[ -f .gpu/commit ]]; then export PHINAV_COMMIT=$(cat .gpu/commit); echo "commit $PHINAV_COMMIT"; fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python -c "import jax, flax, optax, orbax.checkpoint as oc, mujoco, scipy; print('jax', jax.__version__, 'flax', flax.__version__, 'optax', optax.__version__, 'mujoco', mujoco.__version__, 'scipy', scipy.__version__, jax.devices())"
 PARTS=${PARTS:-env,policy,tests}

@@ -3,6 +3,7 @@ of `experiments/train.py` and `experiments/evaluate.py`."""
 
 from __future__ import annotations
 
+import os
 import platform
 import subprocess
 import time
@@ -60,6 +61,10 @@ def training_pool(config: dict, log=print) -> SplitData:
 
 
 def commit() -> str:
+    """The checkout's short commit; $PHINAV_COMMIT overrides it (a copied tree whose .git is stale,
+    as on the device machine: scripts/gpu_run.sh sets it from .gpu/commit)."""
+    if os.environ.get("PHINAV_COMMIT"):
+        return os.environ["PHINAV_COMMIT"]
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
                               text=True, check=True, cwd=Path(__file__).parent).stdout.strip()
