@@ -8,7 +8,9 @@ and prints lambda, S_coarse and S_fine per source for both TIAW modes:
   zero-shot       the narrator without an example (the other instruction style)
   template        the narrator's fixed template
   mismatched      the reference instruction of another path (a negative control)
-with AUROCs: narrator h=0 against h=0.5, and reference against mismatched.
+with AUROCs: narrator h=0 against h=0.5 (all of its texts, and only those in which a landmark was
+swapped), reference against mismatched and against zero-shot; and the paired rate at which the
+faithful text outscores its corrupted twin on the same path.
 
   python -m experiments.train_navclip --data_dir=data/small --out=runs/navclip
   python -m experiments.tiaw_analysis --data_dir=data/small --navclip_dir=runs/navclip
@@ -135,12 +137,18 @@ def main(argv):
         # Paired: on the same path, does the faithful text outscore its corrupted twin? (over
         # the paths where the corruption changed the text; ties count a half)
         paired = float(np.mean((h0 > h5)[changed]) + 0.5 * np.mean((h0 == h5)[changed]))
-        summary[mode]["auroc"] = {"h0_vs_h0.5": a_h, "reference_vs_mismatched": a_m,
-                                  "reference_vs_zero_shot": a_z}
+        # h = 0.5 swaps each mention with probability 0.5, so a path with one or two mentions
+        # often keeps its faithful text: those "hallucinated" texts are faithful ones. Against
+        # the h = 0.5 texts that do hold a swapped landmark, the comparison is the one asked.
+        a_c = auroc(h0, h5[changed])
+        summary[mode]["auroc"] = {"h0_vs_h0.5": a_h, "h0_vs_h0.5_swapped": a_c,
+                                  "reference_vs_mismatched": a_m, "reference_vs_zero_shot": a_z}
         summary[mode]["paired_h0_over_h0.5"] = paired
         summary[mode]["paths_changed_by_h0.5"] = int(changed.sum())
         print(f"{'':<{len(mode) + 3}}AUROC narrator h=0 vs h=0.5: {a_h:.3f}; reference vs "
               f"mismatched: {a_m:.3f}; reference vs zero-shot: {a_z:.3f}")
+        print(f"{'':<{len(mode) + 3}}AUROC narrator h=0 vs the {int(changed.sum())} h=0.5 texts "
+              f"with a swapped landmark: {a_c:.3f}")
         print(f"{'':<{len(mode) + 3}}paired, same path: h=0 above h=0.5 on {paired:.3f} of the "
               f"{int(changed.sum())} paths whose text h=0.5 changed")
     out = _OUT.value or f"{_CLIP.value}/tiaw_analysis_{_SPLIT.value}.json"
