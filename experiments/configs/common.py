@@ -41,6 +41,7 @@ def base_config(size: str = "small") -> ml_collections.ConfigDict:
     c.policy = ml_collections.ConfigDict(dict(POLICY[policy], use_progress_monitor=False))
     c.trainer = ml_collections.ConfigDict(dict(
         algorithm="dagger", lr=2.5e-4, batch_size=batch, rollout_steps=steps, collect_batch=32,
+        overlap_host=True,  # Stage 2 of chunk c on the host while the device rolls out c + 1
         iterations=iterations, epochs=epochs, p=0.75, update_size=update_size,
         updates=200, decay_every=50, ratio_base=0.75, sample_policy=True,
         inflection_coef=3.2, progress_weight=0.0, render_chunk=16, log_every=10,

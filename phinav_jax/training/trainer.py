@@ -66,6 +66,9 @@ class TrainerConfig:
     batch_size: int = 5  # episodes per update (VLN-CE: 5)
     rollout_steps: int = 500  # longest training rollout (an episode is cut there)
     collect_batch: int = 32  # episodes rolled out at once
+    # Stage 2 of chunk c on the host while the device rolls out chunk c + 1 (off: one after the
+    # other, the same trajectories and buffers; experiments/profile_phinav.py compares the two)
+    overlap_host: bool = True
     # DAgger (VLN-CE defaults: 10 iterations, 4 epochs, p = 0.75, 5000 episodes per iteration)
     iterations: int = 10
     epochs: int = 4
@@ -161,7 +164,9 @@ class Trainer:
 
         The chunks of `collect_batch` episodes are dispatched one ahead: `on_chunk(rows, traj)`
         (the host's Stage 2 for chunk c, with its episode positions `rows` and its numpy
-        trajectories [K, len(rows), T]) runs while the device rolls out chunk c + 1.
+        trajectories [K, len(rows), T]) runs while the device rolls out chunk c + 1. With
+        `overlap_host` off, chunk c is waited for and its Stage 2 run before chunk c + 1 is
+        dispatched (the same results, the device idle during Stage 2).
         """
         parts, pending = [], None
 
@@ -180,7 +185,11 @@ class Trainer:
             if pending is not None:
                 finish(pending)  # on the host, while this chunk runs on the device
             pending = (pos, traj)
-        finish(pending)
+            if not self.cfg.overlap_host:
+                finish(pending)  # blocks on this chunk; the next is dispatched only after
+                pending = None
+        if pending is not None:
+            finish(pending)
         return jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
 
     def device_batch(self, entries: list[dict]) -> Batch:

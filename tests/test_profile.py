@@ -1,0 +1,158 @@
+"""The idle-fraction profile of Phi-Nav's collection: the trace parser
+(phinav_jax/evaluation/profile.py) on small synthetic traces, the order of `Trainer.collect` with
+the host overlap on and off, and `experiments/profile_phinav.py` end to end on the tiny preset
+with the narrator (both orders give the same trajectories and buffers)."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import types
+
+import jax
+import numpy as np
+import pytest
+
+from phinav_jax.evaluation import profile as pr
+from phinav_jax.training.trainer import Trainer, TrainerConfig
+
+
+def meta(pid, name, tid=None):
+    if tid is None:
+        return {"ph": "M", "pid": pid, "name": "process_name", "args": {"name": name}}
+    return {"ph": "M", "pid": pid, "tid": tid, "name": "thread_name", "args": {"name": name}}
+
+
+def ev(pid, tid, ts, dur, name="op", hlo=True):
+    return {"ph": "X", "pid": pid, "tid": tid, "ts": ts, "dur": dur, "name": name,
+            "args": {"hlo_op": name, "hlo_module": "jit_f"} if hlo else {}}
+
+
+def test_intervals_merge_clip_and_intersect():
+    assert pr.merge_intervals([(5, 7), (0, 2), (1, 3), (3, 4), (6, 6.5), (9, 9)]) == [
+        (0, 4), (5, 7)]
+    assert pr.total([(0, 10), (2, 3), (8, 12)]) == 12
+    assert pr.clip([(0, 4), (5, 7), (9, 12)], 3, 10) == [(3, 4), (5, 7), (9, 10)]
+    assert pr.intersection([(0, 4), (6, 10)], [(3, 7), (9, 20)]) == 1 + 1 + 1
+
+
+CPU_TRACE = [
+    meta(1, "/host:CPU"), meta(1, "python", 10), meta(1, "tf_XLAEigen/123", 11),
+    meta(1, "tf_XLAEigen/-456", 12), meta(1, "tf_XLAPjRtCpuClient/7", 13),
+    ev(1, 10, 100, 1000, "phinav/collect", hlo=False),  # the window: [100, 1100)
+    ev(1, 10, 300, 200, "phinav/stage2", hlo=False), ev(1, 10, 700, 300, "phinav/stage2",
+                                                         hlo=False),
+    ev(1, 11, 50, 150),  # [100, 200) inside the window
+    ev(1, 12, 150, 100), ev(1, 12, 160, 20),  # overlapping and nested: [150, 250)
+    ev(1, 13, 400, 100),  # [400, 500): half of the first Stage 2
+    ev(1, 11, 1000, 500),  # [1000, 1100) inside
+    ev(1, 13, 600, 50, "ThreadpoolListener::Record", hlo=False),  # not an XLA op
+    {"ph": "i", "pid": 1, "tid": 11, "ts": 800, "name": "marker"},
+    ev(1, 10, 2000, 100),  # outside the window
+]
+
+
+def test_cpu_idle_fraction_counts_the_threads_running_xla_ops():
+    p = pr.idle_profile(CPU_TRACE)
+    busy = (250 - 100) + (500 - 400) + (1100 - 1000)  # 350 us
+    assert p["wall_s"] == pytest.approx(1000e-6)
+    assert p["device_busy_s"] == pytest.approx(busy * 1e-6)
+    assert p["idle_fraction"] == pytest.approx(1 - busy / 1000)
+    assert p["host_s"] == pytest.approx(500e-6)
+    assert p["host_device_busy_s"] == pytest.approx(100e-6)
+    assert p["tracks"] == ["/host:CPU tf_XLAEigen x2", "/host:CPU tf_XLAPjRtCpuClient"]
+    with pytest.raises(ValueError, match="phinav/nothing"):
+        pr.idle_profile(CPU_TRACE, window="phinav/nothing")
+
+
+def test_gpu_idle_fraction_counts_the_stream_tracks_only():
+    trace = [
+        meta(1, "/host:CPU"), meta(1, "python", 10), meta(1, "tf_XLAPjRtCpuClient/1", 11),
+        meta(2, "/device:GPU:0"), meta(2, "Stream #14(Compute)", 20), meta(2, "XLA Modules", 21),
+        meta(2, "XLA Ops", 22), meta(2, "Stream #18(MemcpyD2H)", 23),
+        ev(1, 10, 0, 100, "phinav/collect", hlo=False),
+        ev(1, 11, 0, 100),  # host-side events naming an op: not the device
+        ev(2, 21, 0, 100, "jit_rollout"),  # the module's span, gaps included: not counted
+        ev(2, 20, 10, 20, "fusion.1"), ev(2, 20, 25, 15, "fusion.2"),  # [10, 40)
+        ev(2, 23, 60, 10, "memcpy", hlo=False),  # [60, 70)
+    ]
+    p = pr.idle_profile(trace)
+    assert p["device_busy_s"] == pytest.approx(40e-6)
+    assert p["idle_fraction"] == pytest.approx(0.6)
+    assert p["tracks"] == ["/device:GPU:0 Stream #14(Compute)",
+                           "/device:GPU:0 Stream #18(MemcpyD2H)"]
+
+
+def test_find_and_load_a_gzipped_trace(tmp_path):
+    with pytest.raises(FileNotFoundError, match="perfetto_trace.json.gz"):
+        pr.find_trace(tmp_path)
+    run = tmp_path / "plugins" / "profile" / "2026_01_01_00_00_00"
+    run.mkdir(parents=True)
+    with gzip.open(run / pr.TRACE_FILE, "wt") as f:
+        json.dump({"displayTimeUnit": "ns", "traceEvents": CPU_TRACE}, f)
+    assert pr.load_trace(pr.find_trace(tmp_path)) == CPU_TRACE
+
+
+@pytest.mark.parametrize("overlap, order", [
+    (True, ["rollout 0", "rollout 1", "stage2 0", "rollout 2", "stage2 1", "stage2 2"]),
+    (False, ["rollout 0", "stage2 0", "rollout 1", "stage2 1", "rollout 2", "stage2 2"]),
+])
+def test_collect_dispatches_ahead_only_with_the_overlap(overlap, order):
+    calls = []
+
+    def rollout(params, episodes, tokens, beta, keys):
+        calls.append(f"rollout {episodes[0, 0] // 2}")
+        return {"x": episodes.astype(np.float32)}, None
+
+    fake = types.SimpleNamespace(
+        cfg=TrainerConfig(collect_batch=2, overlap_host=overlap), rollout=rollout,
+        train=types.SimpleNamespace(episode_batch=lambda i: i, instruction_tokens=np.zeros((6, 3))))
+    idx = np.arange(6)[None]  # [K=1, 6]: three chunks of two
+    out = Trainer.collect(fake, {}, idx, 1.0, jax.random.key(0)[None],
+                          lambda rows, traj: calls.append(f"stage2 {rows[0] // 2}"))
+    assert calls == order
+    np.testing.assert_array_equal(out["x"], idx)
+
+
+@pytest.fixture(scope="module")
+def profiled(tmp_path_factory):
+    from experiments import profile_phinav
+    from phinav_jax.data.builder import build_dataset
+    from phinav_jax.data.presets import get_preset
+
+    root = tmp_path_factory.mktemp("profile")
+    build_dataset(get_preset("tiny"), root / "data", seed=0, log=lambda s: None)
+    cfg = profile_phinav.ProfileConfig(
+        data_dir=str(root / "data"), size="tiny", speaker="narrator",
+        navclip_dir=str(root / "no_navclip"), collect_batch=3, chunks=2, rollout_steps=24,
+        out_dir=str(root / "out"), out=str(root / "benchmarks.md"),
+        json=str(root / "benchmarks.json"), command="test")
+    return root, profile_phinav.run(cfg, log=lambda s: None)
+
+
+def test_the_script_profiles_both_orders_and_writes_its_section(profiled):
+    root, result = profiled
+    rows = {r["overlap"]: r for r in result["rows"]}
+    assert set(rows) == {"on", "off"}
+    for r in rows.values():
+        assert 0 < r["device_busy_s"] <= r["wall_s"] and 0 <= r["idle_fraction"] < 1
+        assert 0 < r["host_s"] < r["wall_s"] and r["device_events"] > 0
+    assert rows["off"]["host_device_busy_s"] < rows["off"]["host_s"]
+    assert result["meta"]["tracks"] and result["meta"]["identical"] is True
+    saved = json.loads((root / "out" / "profile.json").read_text())
+    assert [r["overlap"] for r in saved["rows"]] == ["on", "off"]
+    key = "cpu/profile/narrator"
+    assert json.loads((root / "benchmarks.json").read_text())[key]["rows"] == saved["rows"]
+    md = (root / "benchmarks.md").read_text()
+    assert f"<!-- benchmark: {key} -->" in md and "| on |" in md and "| off |" in md
+
+
+def test_both_orders_give_the_same_trajectories_and_buffers(profiled):
+    _, result = profiled
+    on, off = result["runs"]["on"], result["runs"]["off"]
+    for a, b in zip(jax.tree.leaves(on["traj"]), jax.tree.leaves(off["traj"])):
+        np.testing.assert_array_equal(a, b)
+    (buf_on,), (buf_off,) = on["buffers"], off["buffers"]
+    assert buf_on.size == buf_off.size == 2 * 6  # every rollout and its hindsight pair
+    for k, v in buf_on.state_dict().items():
+        np.testing.assert_array_equal(v, buf_off.state_dict()[k], err_msg=k)
