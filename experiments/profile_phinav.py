@@ -41,7 +41,7 @@ from absl import app, flags
 
 from experiments.benchmark import select_device, update_json, update_markdown
 from phinav_jax.data.dataset import load_split
-from phinav_jax.evaluation.profile import find_trace, idle_profile, load_trace
+from phinav_jax.evaluation.profile import find_trace, idle_profile, load_trace, track_summary
 from phinav_jax.sim.bench import OtherLoad
 from phinav_jax.training import run as run_lib
 from phinav_jax.training.buffer import Buffer
@@ -146,7 +146,9 @@ def collect_once(trainer, params, idx, keys, beta: float, overlap: bool,
     out = {"traj": traj, "buffers": buffers, "collect_s": seconds, "stage2_s": sum(stage2)}
     if log_dir is not None:
         out["trace"] = find_trace(log_dir)
-        out["profile"] = idle_profile(load_trace(out["trace"]), WINDOW, HOST)
+        events = load_trace(out["trace"])
+        out["profile"] = idle_profile(events, WINDOW, HOST)
+        out["trace_tracks"] = track_summary(events)
     return out
 
 
@@ -204,8 +206,9 @@ def run(cfg: ProfileConfig, log=print) -> dict:
              "steps": int(np.asarray(r["traj"].mask).sum()),
              "trace_mb": r["trace"].stat().st_size / 2**20} for name, r in runs.items()]
     meta = metadata(cfg, trainer, config, compile_s, other.cores())
-    meta.update(scorer=scorer, identical=identical,
-                tracks=next(iter(runs.values()))["profile"]["tracks"])
+    first = next(iter(runs.values()))
+    meta.update(scorer=scorer, identical=identical, tracks=first["profile"]["tracks"],
+                trace_tracks=first["trace_tracks"])  # all tracks of the trace, events each
     result = {"meta": meta, "rows": rows}
     write_json(out_dir / "profile.json", result)
     key = f"{meta['device']}/profile/{cfg.speaker}"

@@ -95,6 +95,17 @@ def track_labels(events: Sequence[dict], picked: Iterable[dict]) -> list[str]:
     return [f"{k} x{n}" if n > 1 else k for k, n in sorted(counts.items())]
 
 
+def track_summary(events: Sequence[dict]) -> dict[str, int]:
+    """Every track of the trace ("process thread", pools merged as in `track_labels`) with its
+    number of complete events: what a trace holds, to see which tracks are the device."""
+    procs, threads = track_names(events)
+    counts = Counter()
+    for e in _complete(events):
+        p, t = e.get("pid"), e.get("tid")
+        counts[f"{procs.get(p, p)} {re.sub(r'/-?[0-9]+$', '', str(threads.get((p, t), t)))}"] += 1
+    return dict(sorted(counts.items()))
+
+
 def merge_intervals(intervals: Iterable[tuple[float, float]]) -> list[tuple[float, float]]:
     """The union of [start, end) intervals as disjoint sorted intervals (empty ones dropped)."""
     out: list[list[float]] = []
