@@ -41,7 +41,7 @@ from absl import app, flags
 
 from experiments.benchmark import select_device, update_json, update_markdown
 from phinav_jax.data.dataset import load_split
-from phinav_jax.evaluation.profile import find_trace, idle_profile, load_trace, track_summary
+from phinav_jax.evaluation.profile import find_trace, idle_profile, load_events, track_summary
 from phinav_jax.sim.bench import OtherLoad
 from phinav_jax.training import run as run_lib
 from phinav_jax.training.buffer import Buffer
@@ -63,7 +63,7 @@ class ProfileConfig:
     chunks: int = 4
     rollout_steps: int = 0  # 0: the size's
     beta: float = 1.0  # DAgger's first iteration (p^0: the expert drives)
-    overlap: str = "both"  # both | on | off
+    overlap: str = "both"  # both (on, then off) | off_on (off first) | on | off
     seed: int = 0
     out_dir: str = "/tmp/phinav_profile"
     keep_trace: bool = False  # each perfetto trace (gzipped) to out_dir/perfetto_<mode>.json.gz
@@ -74,9 +74,11 @@ class ProfileConfig:
 
     @property
     def modes(self) -> tuple[bool, ...]:
-        if self.overlap not in ("both", "on", "off"):
-            raise ValueError(f"overlap: unknown value {self.overlap!r}; expected both, on or off")
-        return {"both": (True, False), "on": (True,), "off": (False,)}[self.overlap]
+        orders = {"both": (True, False), "off_on": (False, True), "on": (True,), "off": (False,)}
+        if self.overlap not in orders:
+            raise ValueError(f"overlap: unknown value {self.overlap!r}; expected one of "
+                             f"{sorted(orders)}")
+        return orders[self.overlap]
 
 
 def build_trainer(cfg: ProfileConfig, workdir: Path, log=print):
@@ -146,7 +148,7 @@ def collect_once(trainer, params, idx, keys, beta: float, overlap: bool,
     out = {"traj": traj, "buffers": buffers, "collect_s": seconds, "stage2_s": sum(stage2)}
     if log_dir is not None:
         out["trace"] = find_trace(log_dir)
-        events = load_trace(out["trace"])
+        events, out["source"] = load_events(log_dir)
         out["profile"] = idle_profile(events, WINDOW, HOST)
         out["trace_tracks"] = track_summary(events)
     return out
@@ -185,6 +187,9 @@ def run(cfg: ProfileConfig, log=print) -> dict:
                 runs[name] = collect_once(trainer, state.params, idx, keys, cfg.beta, overlap,
                                           out_dir / f"overlap_{name}", cfg.python_trace)
                 p = runs[name]["profile"]
+                if p["host_spans"] != cfg.chunks:  # an incomplete trace undercounts
+                    raise RuntimeError(f"{runs[name]['source']}: {p['host_spans']} {HOST} "
+                                       f"spans for {cfg.chunks} chunks: the trace is incomplete")
                 log(f"overlap {name}: wall {p['wall_s']:.2f} s, device busy "
                     f"{p['device_busy_s']:.2f} s, idle {p['idle_fraction']:.3f}, host Stage 2 "
                     f"{p['host_s']:.2f} s ({p['host_device_busy_s']:.2f} s of it with the "
@@ -204,7 +209,8 @@ def run(cfg: ProfileConfig, log=print) -> dict:
     rows = [{"overlap": name, **{k: v for k, v in r["profile"].items() if k != "tracks"},
              "collect_s": r["collect_s"], "stage2_timer_s": r["stage2_s"],
              "steps": int(np.asarray(r["traj"].mask).sum()),
-             "trace_mb": r["trace"].stat().st_size / 2**20} for name, r in runs.items()]
+             "trace_mb": r["trace"].stat().st_size / 2**20, "source": r["source"].name}
+            for name, r in runs.items()]
     meta = metadata(cfg, trainer, config, compile_s, other.cores())
     first = next(iter(runs.values()))
     meta.update(scorer=scorer, identical=identical, tracks=first["profile"]["tracks"],
@@ -303,7 +309,8 @@ def define_flags() -> None:
     flags.DEFINE_integer("chunks", 4, "Chunks in the profiled collect.")
     flags.DEFINE_integer("rollout_steps", 0, "Longest rollout (0: the config size's).")
     flags.DEFINE_float("beta", 1.0, "DAgger's expert mixing (1: the first iteration).")
-    flags.DEFINE_enum("overlap", "both", ["both", "on", "off"], "Orders to profile.")
+    flags.DEFINE_enum("overlap", "both", ["both", "off_on", "on", "off"],
+                      "Orders to profile: both (on, then off), off_on (off first), on, off.")
     flags.DEFINE_integer("seed", 0, "Seed of the policy, the episodes and the rollouts.")
     flags.DEFINE_string("out_dir", "/tmp/phinav_profile", "Traces and profile.json.")
     flags.DEFINE_bool("keep_trace", False, "Also copy each perfetto trace into --out_dir.")

@@ -156,3 +156,24 @@ def test_both_orders_give_the_same_trajectories_and_buffers(profiled):
     assert buf_on.size == buf_off.size == 2 * 6  # every rollout and its hindsight pair
     for k, v in buf_on.state_dict().items():
         np.testing.assert_array_equal(v, buf_off.state_dict()[k], err_msg=k)
+
+
+def test_a_real_capture_reads_the_same_from_the_xplane_and_the_perfetto_json(tmp_path):
+    f = jax.jit(lambda x: jax.numpy.tanh(x @ x).sum())
+    x = jax.numpy.ones((64, 64))
+    f(x).block_until_ready()
+    with jax.profiler.trace(str(tmp_path), create_perfetto_trace=True):
+        with jax.profiler.TraceAnnotation("phinav/collect"):
+            for _ in range(3):
+                with jax.profiler.TraceAnnotation("phinav/stage2"):
+                    f(x).block_until_ready()
+    events, source = pr.load_events(tmp_path)
+    assert source.name.endswith(".xplane.pb")
+    from_xplane = pr.idle_profile(events)
+    from_json = pr.idle_profile(pr.load_trace(pr.find_trace(tmp_path)))
+    assert from_xplane["host_spans"] == from_json["host_spans"] == 3
+    assert from_xplane["device_events"] == from_json["device_events"] > 0
+    assert from_xplane["tracks"] == from_json["tracks"] != []
+    for k in ("wall_s", "device_busy_s", "idle_fraction", "host_s", "host_device_busy_s"):
+        assert from_xplane[k] == pytest.approx(from_json[k], rel=1e-6, abs=1e-9), k
+    assert 0 < from_xplane["device_busy_s"] < from_xplane["wall_s"]

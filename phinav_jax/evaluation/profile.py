@@ -13,7 +13,8 @@ are the device (`device_tracks`):
     sometimes the calling thread), so the "device" is the events that name an XLA op
     (`args.hlo_op`) on whichever host thread ran them; the Eigen worker threads they fan out to
     carry only instant markers and are not counted.
-Times are in the trace's microseconds.
+Times are in the trace's microseconds. `load_events` reads a capture's `.xplane.pb` (every
+event) in preference to its perfetto JSON, which keeps only about the first million events.
 """
 
 from __future__ import annotations
@@ -26,16 +27,55 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 TRACE_FILE = "perfetto_trace.json.gz"
+XPLANE = "*.xplane.pb"
 ACCELERATOR_PREFIXES = ("/device:GPU", "/device:TPU")
 
 
-def find_trace(log_dir: str | Path) -> Path:
-    """The newest `plugins/profile/<run>/perfetto_trace.json.gz` under a trace's log dir."""
-    found = sorted(Path(log_dir).glob(f"plugins/profile/*/{TRACE_FILE}"))
+def find_trace(log_dir: str | Path, pattern: str = TRACE_FILE) -> Path:
+    """The newest `plugins/profile/<run>/<pattern>` under a trace's log dir (the perfetto JSON,
+    or `XPLANE` for the profiler's own record)."""
+    found = sorted(Path(log_dir).glob(f"plugins/profile/*/{pattern}"))
     if not found:
-        raise FileNotFoundError(f"{log_dir}: no plugins/profile/*/{TRACE_FILE} (was the trace "
-                                "captured with create_perfetto_trace=True?)")
+        raise FileNotFoundError(f"{log_dir}: no plugins/profile/*/{pattern} (was a trace "
+                                "captured there, with create_perfetto_trace=True for the JSON?)")
     return found[-1]
+
+
+def load_xplane(path: str | Path) -> list[dict]:
+    """The events of a profiler's `.xplane.pb` in the perfetto JSON's form: a process per plane,
+    a thread per line (their names as metadata events), a complete event per event with a
+    duration, its `hlo_op`/`hlo_module` stats as args. The perfetto JSON stops at about a
+    million events (a longer capture loses its end); this record holds them all."""
+    from jax.profiler import ProfileData
+
+    data = ProfileData.from_file(str(path))
+    events: list[dict] = []
+    for pid, plane in enumerate(data.planes):
+        events.append({"ph": "M", "pid": pid, "name": "process_name",
+                       "args": {"name": plane.name}})
+        for tid, line in enumerate(plane.lines):
+            events.append({"ph": "M", "pid": pid, "tid": tid, "name": "thread_name",
+                           "args": {"name": line.name}})
+            for e in line.events:
+                if e.duration_ns <= 0:
+                    continue
+                stats = dict(e.stats)
+                events.append({"ph": "X", "pid": pid, "tid": tid, "name": e.name,
+                               "ts": e.start_ns / 1e3, "dur": e.duration_ns / 1e3,
+                               "args": {k: stats[k] for k in ("hlo_op", "hlo_module")
+                                        if k in stats}})
+    return events
+
+
+def load_events(log_dir: str | Path) -> tuple[list[dict], Path]:
+    """A captured trace's events: from the `.xplane.pb` where there is one (complete), else from
+    the perfetto JSON; with the file read."""
+    try:
+        path = find_trace(log_dir, XPLANE)
+    except FileNotFoundError:
+        path = find_trace(log_dir)
+        return load_trace(path), path
+    return load_xplane(path), path
 
 
 def load_trace(path: str | Path) -> list[dict]:
@@ -155,7 +195,8 @@ def idle_profile(events: Sequence[dict], window: str = "phinav/collect",
 
     Returns wall_s, device_busy_s, idle_fraction (1 - busy / wall), host_s (the union of the
     `host` spans), host_device_busy_s (the part of it during which the device was busy),
-    device_events (how many within the window) and tracks (the tracks they ran on).
+    host_spans (how many `host` annotations), device_events (how many within the window) and
+    tracks (the tracks they ran on).
     """
     win = spans(events, window)
     if not win:
@@ -169,4 +210,5 @@ def idle_profile(events: Sequence[dict], window: str = "phinav/collect",
     return {"wall_s": wall / 1e6, "device_busy_s": busy_us / 1e6,
             "idle_fraction": 1.0 - busy_us / wall if wall > 0 else 0.0,
             "host_s": total(stage2) / 1e6, "host_device_busy_s": intersection(stage2, busy) / 1e6,
-            "device_events": len(inside), "tracks": track_labels(events, inside)}
+            "host_spans": len(stage2), "device_events": len(inside),
+            "tracks": track_labels(events, inside)}
