@@ -187,6 +187,9 @@ def run(cfg: ProfileConfig, log=print) -> dict:
                 runs[name] = collect_once(trainer, state.params, idx, keys, cfg.beta, overlap,
                                           out_dir / f"overlap_{name}", cfg.python_trace)
                 p = runs[name]["profile"]
+                if not p["device_events"]:  # device tracks named otherwise than expected
+                    raise RuntimeError(f"{runs[name]['source']}: no device compute event in the "
+                                       f"window; its tracks: {runs[name]['trace_tracks']}")
                 if p["host_spans"] != cfg.chunks:  # an incomplete trace undercounts
                     raise RuntimeError(f"{runs[name]['source']}: {p['host_spans']} {HOST} "
                                        f"spans for {cfg.chunks} chunks: the trace is incomplete")
