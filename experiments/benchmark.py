@@ -6,6 +6,7 @@ of the Stage 1 training rollout with the CMA policy (steps/s) and of the trainin
   python -m experiments.benchmark --what=env,render --device=cpu --batch_sizes=1,4,16,64
   python -m experiments.benchmark --what=env --device=gpu --batch_sizes=1,64,512,4096 --views=pano
   python -m experiments.benchmark --what=rollout,train --device=gpu --batch_sizes=5,32,128
+  python -m experiments.benchmark --what=rollout,train --device=gpu --batch_sizes=64 --devices=1,8
 
 Results replace this device's section in docs/benchmarks.md and its key in docs/benchmarks.json.
 """
@@ -41,7 +42,7 @@ RENDER_COLUMNS = ("stage", "views", "caster", "batch", "resolution", "Mrays/s (m
                   "Mrays/s/core", "vs C", "vs C per core", "geom ids = C", "compile s", "device",
                   "commit")
 POLICY_COLUMNS = ("stage", "views", "policy", "batch", "resolution", "steps", "rate (median)",
-                  "min", "samples/s", "compile s", "device", "commit")
+                  "min", "samples/s", "compile s", "devices", "scaling", "device", "commit")
 PAIRS_COLUMNS = ("stage", "views", "method", "chunk", "resolution", "rollout steps", "TPS",
                  "APS", "rollouts/s", "compile s", "device", "commit")
 MD_TITLE = ("# Benchmarks\n\nWritten by `python -m experiments.benchmark` (see its docstring); "
@@ -70,6 +71,7 @@ class BenchConfig:
     speaker_dir: str = "runs/speaker"  # the learned speaker (experiments/train_speaker.py)
     lvlm_model: str = ""  # the lvlm speaker's checkpoint (a local directory or hub id)
     train_steps: int = 64  # T of a training batch (time steps per episode) in the train stage
+    devices: tuple[int, ...] = (1,)  # rollout/train: device counts of the batch mesh (sharding.py)
     seed: int = 0
     out: str = "docs/benchmarks.md"
     json: str = "docs/benchmarks.json"
@@ -278,18 +280,53 @@ def _tokens(b: int, seed: int) -> np.ndarray:
     return tok
 
 
+def _over_devices(cfg: BenchConfig, stage: Callable) -> list[dict]:
+    """`stage(cfg, n, put_batch, put_rep)`'s rows for each device count n of `cfg.devices` (the
+    batch axis sharded over a mesh of n devices; batch sizes n does not divide are left out),
+    each with a `scaling` = rate_n / (n * rate_1) against the 1-device row of the same batch."""
+    from phinav_jax.training import sharding
+
+    rows = []
+    for n in cfg.devices:
+        mesh = sharding.make_mesh(sharding.MeshConfig(devices=n))
+        if mesh is None:
+            put_batch = put_rep = jax.device_put
+        else:
+            put_batch = lambda t, m=mesh: sharding.put(t, sharding.batch_sharding(m, 0))  # noqa
+            put_rep = lambda t, m=mesh: sharding.put(t, sharding.replicated(m))  # noqa: E731
+        sizes = tuple(b for b in cfg.batch_sizes if b % n == 0)
+        if len(sizes) < len(cfg.batch_sizes):
+            print(f"  {n} devices: batch sizes {sorted(set(cfg.batch_sizes) - set(sizes))} "
+                  "left out (not multiples of the device count)")
+        rows += [{**r, "devices": n} for r in stage(dataclasses.replace(cfg, batch_sizes=sizes),
+                                                    mesh, put_batch, put_rep)]
+    one = {r["batch"]: r["rate_median"] for r in rows
+           if r["devices"] == 1 and r["status"] == "ok"}
+    for r in rows:
+        if r["status"] == "ok" and r["batch"] in one:
+            r["scaling"] = r["rate_median"] / (r["devices"] * one[r["batch"]])
+    return rows
+
+
 def bench_rollout(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     """Steps/s of the jitted Stage 1 rollout (`training.rollout.make_rollout`, beta = 0.5): the
-    CMA policy, the expert, the env and the camera in one `lax.scan` of `cfg.steps` steps."""
+    CMA policy, the expert, the env and the camera in one `lax.scan` of `cfg.steps` steps; the
+    batch split over each of `cfg.devices` devices."""
+    return _over_devices(cfg, lambda c, mesh, put_batch, put_rep: _bench_rollout(
+        c, pool, mesh, put_batch, put_rep))
+
+
+def _bench_rollout(cfg, pool, mesh, put_batch, put_rep) -> list[dict]:
     from phinav_jax.training.rollout import make_rollout
 
     env, policy, params, n_params = _policy_kit(cfg, pool)
-    rollout = make_rollout(env, policy, cfg.steps)
+    rollout = make_rollout(env, policy, cfg.steps, mesh=mesh)
+    params = put_rep(params)
 
     def measure(b: int) -> dict:
         eps, _ = pool.episodes(b, cfg.seed)
-        args = (params, jax.device_put(eps), jax.device_put(_tokens(b, cfg.seed)),
-                np.float32(0.5), jax.random.key(cfg.seed))
+        args = (params, put_batch(eps), put_batch(_tokens(b, cfg.seed)),
+                np.float32(0.5), put_rep(jax.random.key(cfg.seed)))
         fn, compile_s = bench.compile_timed(rollout, *args)
         times = bench.time_runs(fn, args, cfg.repeats)
         r = bench.rates(b * cfg.steps, times)
@@ -306,26 +343,33 @@ def bench_rollout(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
 def bench_train(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     """Updates/s of the jitted training update (`training.update.make_update`) on batches of
     `batch` episodes x `train_steps` time steps: re-rendering every pose, the teacher-forced
-    replay, the loss of Eq. 1 (Eq. 7 with lambda = 0), its gradient and Adam."""
+    replay, the loss of Eq. 1 (Eq. 7 with lambda = 0), its gradient and Adam; the batch split
+    over each of `cfg.devices` devices (the gradients reduced by the compiler)."""
+    return _over_devices(cfg, lambda c, mesh, put_batch, put_rep: _bench_train(
+        c, pool, mesh, put_batch, put_rep))
+
+
+def _bench_train(cfg, pool, mesh, put_batch, put_rep) -> list[dict]:
     import optax
 
     from phinav_jax.training.rollout import make_rollout
     from phinav_jax.training.update import Batch, init_train_state, make_update
 
     env, policy, params, n_params = _policy_kit(cfg, pool)
-    collect = make_rollout(env, policy, cfg.train_steps)
+    collect = make_rollout(env, policy, cfg.train_steps, mesh=mesh)
     optimizer = optax.adam(2.5e-4)
-    update = make_update(env, policy, optimizer)
+    update = make_update(env, policy, optimizer, mesh=mesh)
 
     def measure(b: int) -> dict:
         eps, _ = pool.episodes(b, cfg.seed)
-        eps, tokens = jax.device_put(eps), jax.device_put(_tokens(b, cfg.seed))
-        traj, _ = collect(params, eps, tokens, np.float32(0.5), jax.random.key(cfg.seed))
-        batch = Batch(episodes=eps, tokens=tokens, pose=traj.pose, action=traj.action,
-                      expert_action=traj.expert_action, mask=np.ones(traj.mask.shape, bool),
-                      progress=traj.progress, weight=np.ones(b, np.float32),
-                      kind=np.zeros(b, np.int8))
-        state = init_train_state(jax.tree.map(jax.numpy.array, params), optimizer)
+        eps, tokens = put_batch(eps), put_batch(_tokens(b, cfg.seed))
+        traj, _ = collect(put_rep(params), eps, tokens, np.float32(0.5),
+                          put_rep(jax.random.key(cfg.seed)))
+        batch = put_batch(Batch(
+            episodes=eps, tokens=tokens, pose=traj.pose, action=traj.action,
+            expert_action=traj.expert_action, mask=np.ones(traj.mask.shape, bool),
+            progress=traj.progress, weight=np.ones(b, np.float32), kind=np.zeros(b, np.int8)))
+        state = put_rep(init_train_state(jax.tree.map(jax.numpy.array, params), optimizer))
         t0 = time.perf_counter()
         fn = update.lower(state, batch).compile()
         compile_s = time.perf_counter() - t0
@@ -457,7 +501,8 @@ def format_table(what: str, rows: list[dict], meta: dict) -> str:
         elif what in ("rollout", "train"):
             digits = 3 if what == "train" else 1
             mid = [f"{_num(r['rate_median'], digits)} {r['unit']}", _num(r["rate_min"], digits),
-                   _num(r["samples_per_s"]), _num(r["compile_s"])]
+                   _num(r["samples_per_s"]), _num(r["compile_s"]), str(r.get("devices", 1)),
+                   _num(r.get("scaling"), 2)]
         else:
             mega = lambda x: None if x is None else x / 1e6  # noqa: E731
             mid = [_num(mega(r["rays_per_s_median"]), 2), _num(mega(r["rays_per_s_min"]), 2),
@@ -605,6 +650,8 @@ def define_flags() -> None:
     flags.DEFINE_enum("policy", "full", ["tiny", "small", "full"],
                       "CMA size of the rollout and train stages (full: the r2r configs').")
     flags.DEFINE_integer("train_steps", 64, "Time steps per episode of a train-stage batch.")
+    flags.DEFINE_list("devices", ["1"], "Rollout/train: device counts of the batch mesh, e.g. "
+                      "1,8 (0: all); a scaling column rate_N / (N rate_1) where 1 is among them.")
     flags.DEFINE_string("data_dir", "data/small", "Dataset of the pairs stage.")
     flags.DEFINE_float("budget_s", 600.0, "Seconds of collection per method (pairs stage).")
     flags.DEFINE_string("navclip_dir", "runs/navclip", "navclip of the pairs stage.")
@@ -626,7 +673,8 @@ def main(argv):
         repeats=f.repeats, steps=f.steps, views=f.views, caster=f.caster,
         render_casters=tuple(f.render_casters),
         camera=CameraConfig(width=f.width, height=f.height), seed=f.seed, out=f.out, json=f.json,
-        policy=f.policy, train_steps=f.train_steps, data_dir=f.data_dir, budget_s=f.budget_s,
+        policy=f.policy, train_steps=f.train_steps, devices=tuple(int(d) for d in f.devices),
+        data_dir=f.data_dir, budget_s=f.budget_s,
         navclip_dir=f.navclip_dir, speakers=tuple(f.speakers), speaker_dir=f.speaker_dir,
         lvlm_model=f.lvlm_model,
         command=shlex.join(["python", "-m", "experiments.benchmark"] + sys.argv[1:]),

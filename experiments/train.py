@@ -4,6 +4,8 @@
   python -m experiments.train --workdir=runs/cma_d          # resume with the saved config
   python -m experiments.train --config=experiments/configs/cma_dagger.py:tiny --workdir=W \
       --config.trainer.iterations=1
+  python -m experiments.train --config=experiments/configs/cma_dagger.py --workdir=W \
+      --config.mesh.devices=0                                # all GPUs (docs/multi_gpu.md)
 
 Checkpoints (orbax) and config.json go into the workdir; metrics per iteration into
 metrics.jsonl and TensorBoard (tb/); evaluation into eval_<split>.json.
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import sys
 
+import jax
 import ml_collections
 from absl import app, flags, logging
 from ml_collections import config_flags
@@ -49,6 +52,10 @@ def main(argv):
         if saved is None:
             raise app.UsageError(f"--config is needed: {_WORKDIR.value}/config.json not found")
         config = ml_collections.ConfigDict(saved)
+    if config.get("mesh", {}).get("distributed", False):
+        # Several hosts: before any other JAX call, so that jax.devices() lists every host's
+        # devices (the coordinator and process ids come from the cluster's environment).
+        jax.distributed.initialize()
     try:
         train_and_evaluate(config.to_dict(), _WORKDIR.value)
     except (DatasetError, ConfigMismatch, NaNLoss, FileNotFoundError, ValueError) as e:

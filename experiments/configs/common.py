@@ -57,4 +57,8 @@ def base_config(size: str = "small") -> ml_collections.ConfigDict:
         lvlm_model="Qwen/Qwen2.5-VL-7B-Instruct", lvlm_max_new_tokens=160, hf_device="cpu",
         stop_at_end=True))
     c.eval = ml_collections.ConfigDict(dict(splits=("val_seen", "val_unseen"), batch_size=32))
+    # Data parallelism (phinav_jax/training/sharding.py, docs/multi_gpu.md): devices 1 is one
+    # device (no mesh), 0 all of them; trainer.collect_batch, trainer.batch_size and
+    # eval.batch_size must be multiples of it. distributed: jax.distributed.initialize() first.
+    c.mesh = ml_collections.ConfigDict(dict(devices=1, axis="batch", distributed=False))
     return c

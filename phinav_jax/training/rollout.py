@@ -15,8 +15,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 from flax import struct
+from jax.sharding import Mesh
 
 from phinav_jax.sim.env import Episode, NavEnv, State
+from phinav_jax.training import sharding
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,13 +47,15 @@ class Trajectory:
 
 
 def make_rollout(env: NavEnv, policy: PolicyFns, num_steps: int, greedy: bool = False,
-                 seeds: bool = False):
+                 seeds: bool = False, mesh: Mesh | None = None):
     """A jitted `rollout(params, episodes, tokens, beta, key) -> (Trajectory, final State)`.
 
     Args of the returned function: episodes (batched `Episode`, B), tokens [B, L] i32, beta []
     f32 (expert probability), key. Episodes that run past `num_steps` are cut there (done=False).
     With `seeds=True` every argument but beta has a leading seed axis S (params [S, ...],
     episodes [S, B, ...], tokens [S, B, L], key [S]): K independent runs in one program.
+    With a `mesh` (training/sharding.py) the episode axis B of the inputs and outputs is split
+    over its devices and the parameters are replicated.
     """
 
     def one(params, ep: Episode, tokens: jax.Array, beta: jax.Array, key: jax.Array):
@@ -79,9 +83,12 @@ def make_rollout(env: NavEnv, policy: PolicyFns, num_steps: int, greedy: bool = 
         beta = jnp.asarray(beta, jnp.float32)
         return jax.vmap(one, in_axes=(None, 0, 0, None, 0))(params, episodes, tokens, beta, keys)
 
-    if seeds:
-        return jax.jit(jax.vmap(rollout, in_axes=(0, 0, 0, None, 0)))
-    return jax.jit(rollout)
+    fn = jax.vmap(rollout, in_axes=(0, 0, 0, None, 0)) if seeds else rollout
+    if mesh is None:
+        return jax.jit(fn)
+    rep, per_episode = sharding.replicated(mesh), sharding.batch_sharding(mesh, int(seeds))
+    return jax.jit(fn, in_shardings=(rep, per_episode, per_episode, rep, rep),
+                   out_shardings=(per_episode, per_episode))
 
 
 def final_record(final: State) -> dict[str, jax.Array]:
@@ -90,9 +97,10 @@ def final_record(final: State) -> dict[str, jax.Array]:
                 geodesic_to_goal=final.geodesic_to_goal)
 
 
-def make_greedy_eval(env: NavEnv, policy: PolicyFns):
+def make_greedy_eval(env: NavEnv, policy: PolicyFns, mesh: Mesh | None = None):
     """A jitted `evaluate(params, episodes, tokens, key) -> final State` (batched): the policy's
-    argmax actions until every episode has stopped or reached the env's step limit."""
+    argmax actions until every episode has stopped or reached the env's step limit (with a
+    `mesh`, the episodes split over its devices)."""
 
     def run(params, episodes: Episode, tokens: jax.Array, key: jax.Array):
         b = tokens.shape[0]
@@ -114,4 +122,8 @@ def make_greedy_eval(env: NavEnv, policy: PolicyFns):
         final, _, _ = jax.lax.while_loop(cond, body, (state, carry, jnp.int32(0)))
         return final
 
-    return jax.jit(run)
+    if mesh is None:
+        return jax.jit(run)
+    rep, per_episode = sharding.replicated(mesh), sharding.batch_sharding(mesh, 0)
+    return jax.jit(run, in_shardings=(rep, per_episode, per_episode, rep),
+                   out_shardings=per_episode)

@@ -18,6 +18,7 @@ from phinav_jax.evaluation import metrics, rollouts
 from phinav_jax.policy import cma
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim.env import EnvConfig, NavEnv
+from phinav_jax.training import sharding
 from phinav_jax.training.checkpoint import Checkpointer, load_config, save_config
 from phinav_jax.training.hindsight import PhiNavConfig
 from phinav_jax.training.rollout import make_greedy_eval
@@ -39,7 +40,8 @@ def _configs(config: dict, vocab_size: int):
     env_cfg = EnvConfig(camera=CameraConfig(e["width"], e["height"]), views=e["views"],
                         caster=e["caster"], semantic=False)
     tc = TrainerConfig(seed=config["seed"], num_seeds=config.get("num_seeds", 1),
-                       phinav=PhiNavConfig(**config.get("phinav", {})), **config["trainer"])
+                       phinav=PhiNavConfig(**config.get("phinav", {})),
+                       mesh=sharding.MeshConfig(**config.get("mesh", {})), **config["trainer"])
     return pc, env_cfg, tc
 
 
@@ -84,6 +86,7 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     for split in config["eval"]["splits"]:
         results[split] = evaluate_params(config, state.params, split, workdir, log=log)
     write_json(workdir / "run.json", {"train_wall_s": wall, "device": jax.devices()[0].device_kind,
+                                      "mesh_devices": sharding.mesh_size(trainer.mesh),
                                       "platform": platform.platform(), "commit": commit(),
                                       "updates": int(state.step[0]), "seeds": tc.seeds})
     return results
@@ -101,7 +104,9 @@ def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=pr
     pc, env_cfg, tc = _configs(config, len(split.vocab))
     m = split.manifest
     env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
-    eval_fn = make_greedy_eval(env, cma_policy(pc))
+    mesh = sharding.make_mesh(tc.mesh)
+    sharding.check_divisible(mesh, **{"eval.batch_size": config["eval"]["batch_size"]})
+    eval_fn = make_greedy_eval(env, cma_policy(pc), mesh)
     per_seed, episodes = [], []
     for k in range(tc.num_seeds):
         agg, per, run = rollouts.evaluate_policy(env, split, eval_fn, seed_slice(params, k),

@@ -11,6 +11,10 @@ epoch) or (seed, update).
 leading seed axis [K, ...], each seed has its own buffer and episode draws, and the rollout and
 the update are `vmap`ped over that axis, so the K runs are one compiled program. K = 1 is the
 same code with an axis of one.
+
+`mesh.devices = N` (training/sharding.py) splits the episode axis of the rollouts and of the
+update batches over N devices, with the train state replicated; with several hosts each host's
+hindsight speaker writes I_H for its own rows of every chunk (`sharding.process_rows`).
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from phinav_jax.data.r2r_format import atomic_write_bytes
 from phinav_jax.policy import cma
 from phinav_jax.sim.batch import padded_chunks
 from phinav_jax.sim.env import EnvConfig, NavEnv
+from phinav_jax.training import sharding
 from phinav_jax.training.buffer import KIND_HINDSIGHT, Buffer
 from phinav_jax.training.checkpoint import Checkpointer
 from phinav_jax.training.hindsight import HindsightStage, PhiNavConfig, hindsight_targets
@@ -83,6 +88,7 @@ class TrainerConfig:
     num_seeds: int = 1  # K seeds trained in one program (vmap over a leading seed axis)
     progress_bar: bool = True
     phinav: PhiNavConfig = PhiNavConfig()  # the hindsight cycle (off: the plain baseline)
+    mesh: sharding.MeshConfig = sharding.MeshConfig()  # data parallelism (1 device: none)
 
     @property
     def seeds(self) -> list[int]:
@@ -102,12 +108,15 @@ class Trainer:
         self.optimizer = optax.adam(cfg.lr)
         if cfg.num_seeds < 1:
             raise ValueError(f"num_seeds must be >= 1, got {cfg.num_seeds}")
+        self.mesh = sharding.make_mesh(cfg.mesh)
+        sharding.check_divisible(self.mesh, **{"trainer.collect_batch": cfg.collect_batch,
+                                               "trainer.batch_size": cfg.batch_size})
         # Both with a leading seed axis [K] (see the module docstring).
         self.rollout = make_rollout(self.env, self.policy, cfg.rollout_steps,
-                                    greedy=not cfg.sample_policy, seeds=True)
+                                    greedy=not cfg.sample_policy, seeds=True, mesh=self.mesh)
         self.update = make_update(self.env, self.policy, self.optimizer,
                                   LossConfig(cfg.inflection_coef, cfg.progress_weight,
-                                             cfg.render_chunk), seeds=True)
+                                             cfg.render_chunk), seeds=True, mesh=self.mesh)
         self.ckpt = Checkpointer(self.workdir)
         self.log = log
         self.hindsight = None
@@ -125,7 +134,7 @@ class Trainer:
         params = [cma.init(self.policy_cfg, jax.random.key(seed), (cam.height, cam.width))
                   for seed in self.cfg.seeds]
         params = jax.tree.map(lambda *xs: jnp.stack(xs), *params)
-        state = jax.vmap(lambda p: init_train_state(p, self.optimizer))(params)
+        state = self.replicate(jax.vmap(lambda p: init_train_state(p, self.optimizer))(params))
         capacity = (self.cfg.iterations * self.cfg.update_size if self.cfg.algorithm == "dagger"
                     else self.cfg.batch_size)
         if self.hindsight is not None:
@@ -144,9 +153,19 @@ class Trainer:
                                         "buffers": [b.state_dict() for b in buffers],
                                         "loop": {"phase": np.int64(0)}})
         self.log(f"resumed from {self.ckpt.directory}/{step}")
-        state = jax.tree.map(jnp.asarray, tree["state"])
+        state = self.replicate(jax.tree.map(jnp.asarray, tree["state"]))
         buffers = [Buffer.from_state_dict(b) for b in tree["buffers"]]
         return state, buffers, {"phase": int(tree["loop"]["phase"])}
+
+    def replicate(self, tree):
+        """`tree` on every device of the mesh (unchanged without one)."""
+        return tree if self.mesh is None else sharding.put(tree, sharding.replicated(self.mesh))
+
+    def on_mesh(self, tree):
+        """A [K, B, ...] tree with its B axis split over the mesh (unchanged without one)."""
+        if self.mesh is None:
+            return tree
+        return sharding.put(tree, sharding.batch_sharding(self.mesh, 1))
 
     def save(self, phase: int, state, buffers: list[Buffer]) -> None:
         self.ckpt.save(phase, {"state": state, "buffers": [b.state_dict() for b in buffers],
@@ -167,16 +186,18 @@ class Trainer:
 
         def finish(job):
             rows, traj = job
-            traj = jax.tree.map(lambda x: np.asarray(x)[:, : len(rows)], traj)
+            traj = jax.tree.map(lambda x: sharding.to_host(x)[:, : len(rows)], traj)
             if on_chunk is not None:
                 on_chunk(rows, traj)
             parts.append(traj)
 
         for pos, padded_pos in padded_chunks(idx.shape[1], self.cfg.collect_batch):
             padded = idx[:, padded_pos]
-            chunk_keys = jax.vmap(lambda k: jax.random.fold_in(k, int(pos[0])))(keys)
-            traj, _ = self.rollout(params, self.train.episode_batch(padded),
-                                   self.train.instruction_tokens[padded], beta, chunk_keys)
+            chunk_keys = self.replicate(
+                jax.vmap(lambda k: jax.random.fold_in(k, int(pos[0])))(keys))
+            episodes, tokens = self.on_mesh((self.train.episode_batch(padded),
+                                             self.train.instruction_tokens[padded]))
+            traj, _ = self.rollout(params, episodes, tokens, beta, chunk_keys)
             if pending is not None:
                 finish(pending)  # on the host, while this chunk runs on the device
             pending = (pos, traj)
@@ -186,9 +207,10 @@ class Trainer:
     def device_batch(self, entries: list[dict]) -> Batch:
         """A Batch [K, B, ...] of one buffer draw per seed (`Buffer.take` dicts), put on the
         device in one explicit transfer (the update then moves nothing implicitly: tested under
-        `jax.transfer_guard("disallow")`)."""
+        `jax.transfer_guard("disallow")`); with a mesh, its B axis split over the devices."""
         e = {k: np.stack([d[k] for d in entries]) for k in entries[0]}
-        return jax.device_put(Batch(
+        put = jax.device_put if self.mesh is None else self.on_mesh
+        return put(Batch(
             episodes=self.train.episode_batch(e["episode_index"]), tokens=e["tokens"],
             pose=e["pose"], action=e["action"], expert_action=e["expert_action"], mask=e["mask"],
             progress=e["progress"], weight=e["weight"], kind=e["kind"]))
@@ -209,7 +231,13 @@ class Trainer:
                   *path: int) -> Callable:
         """An `on_chunk` for `collect`: each seed's trajectories of the chunk into its buffer,
         supervised by the expert; with Phi-Nav also Stage 2 (I_H, lambda) as hindsight entries
-        right after them, its stats summed into `totals` (see `hindsight_summary`)."""
+        right after them, its stats summed into `totals` (see `hindsight_summary`).
+
+        With several processes each one's speaker handles its `sharding.process_rows` of the
+        chunk; I_H and lambda are then gathered, so every host adds the same entries (the stats,
+        texts and hindsight.p<i>.jsonl are the host's own rows)."""
+        count = jax.process_count()
+        log_name = "hindsight.jsonl" if count == 1 else f"hindsight.p{jax.process_index()}.jsonl"
 
         def run(rows: np.ndarray, traj: Trajectory) -> None:
             for k, (seed, buf) in enumerate(zip(self.cfg.seeds, buffers)):
@@ -217,8 +245,13 @@ class Trainer:
                 buf.add(ep, self.train.instruction_tokens[ep], one)
                 if self.hindsight is None:
                     continue
-                tokens, weight, stats, texts = self.hindsight(
-                    one, ep, np.random.default_rng([seed, *path, int(rows[0]), 0x4D]))
+                own = sharding.process_rows(len(ep))  # all rows on one host
+                rng = np.random.default_rng([seed, *path, int(rows[0]), 0x4D]
+                                            + ([jax.process_index()] if count > 1 else []))
+                tokens, weight, stats, texts = self.hindsight_rows(one, ep, own, rng)
+                if count > 1:
+                    tokens = sharding.allgather_rows(tokens, len(ep))
+                    weight = sharding.allgather_rows(weight, len(ep))
                 # lambda = 0 (a failed speaker, a NaN or a clipped lambda) costs the episode its
                 # hindsight pass: no entry, so it neither dilutes the batches nor costs updates.
                 keep = weight > 0
@@ -227,17 +260,29 @@ class Trainer:
                     hind = hindsight_targets(one, self.cfg.phinav.stop_at_end)
                     buf.add(ep[keep], tokens[keep], jax.tree.map(lambda x: x[keep], hind),
                             weight=weight[keep], kind=KIND_HINDSIGHT)
-                with open(self.workdir / "hindsight.jsonl", "a") as f:  # what the speaker wrote
-                    for e, rec in zip(ep, self.hindsight.last):
+                with open(self.workdir / log_name, "a") as f:  # what the speaker wrote
+                    for e, rec in zip(ep[own], self.hindsight.last):
                         f.write(json.dumps({"seed": seed, "step": list(path),
                                             "episode_index": int(e), **rec}) + "\n")
-                n = len(ep)
+                n = len(own)
                 for key, v in stats.items():  # counts summed, means weighted by episodes
                     totals[key] = totals.get(key, 0) + v * (1 if key in COUNT_STATS else n)
                 totals["_n"] = totals.get("_n", 0) + n
                 totals.setdefault("example_text", next((t for t in texts if t), ""))
 
         return run
+
+    def hindsight_rows(self, traj: Trajectory, ep: np.ndarray, own: np.ndarray,
+                       rng: np.random.Generator):
+        """Stage 2 (`HindsightStage`) on rows `own` of one seed's chunk (`traj` [n, T], train
+        episodes `ep` [n]): (tokens [len(own), L], weight, stats, texts)."""
+        if len(own) == len(ep):
+            return self.hindsight(traj, ep, rng)
+        if len(own) == 0:  # a chunk with fewer rows than processes
+            self.hindsight.last = []
+            return (np.zeros((0, self.train.instruction_tokens.shape[1]), np.int32),
+                    np.zeros(0, np.float32), {}, [])
+        return self.hindsight(jax.tree.map(lambda x: x[own], traj), ep[own], rng)
 
     @staticmethod
     def hindsight_summary(totals: dict) -> dict:

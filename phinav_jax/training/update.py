@@ -13,9 +13,10 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.sharding import Mesh
 
 from phinav_jax.sim.env import Episode, NavEnv
-from phinav_jax.training import losses
+from phinav_jax.training import losses, sharding
 from phinav_jax.training.buffer import KIND_EXPERT, KIND_HINDSIGHT
 from phinav_jax.training.rollout import PolicyFns
 
@@ -98,10 +99,12 @@ def batch_loss(policy: PolicyFns, cfg: LossConfig, params, obs, batch: Batch):
 
 
 def make_update(env: NavEnv, policy: PolicyFns, optimizer: optax.GradientTransformation,
-                cfg: LossConfig = LossConfig(), seeds: bool = False):
+                cfg: LossConfig = LossConfig(), seeds: bool = False, mesh: Mesh | None = None):
     """A jitted `update(state, batch) -> (state, metrics)` with the state's buffers donated.
 
-    With `seeds=True` the state, the batch and the metrics have a leading seed axis S."""
+    With `seeds=True` the state, the batch and the metrics have a leading seed axis S. With a
+    `mesh` (training/sharding.py) the batch's entry axis B is split over its devices, the state
+    and the metrics are replicated, and the compiler reduces the gradients over the devices."""
 
     def update(state: TrainState, batch: Batch):
         obs = jax.lax.stop_gradient(render_batch(env, batch, cfg.render_chunk))
@@ -112,7 +115,12 @@ def make_update(env: NavEnv, policy: PolicyFns, optimizer: optax.GradientTransfo
         metrics["grad_norm"] = optax.tree_utils.tree_norm(grads)
         return TrainState(params=params, opt_state=opt_state, step=state.step + 1), metrics
 
-    return jax.jit(jax.vmap(update) if seeds else update, donate_argnums=(0,))
+    fn = jax.vmap(update) if seeds else update
+    if mesh is None:
+        return jax.jit(fn, donate_argnums=(0,))
+    rep = sharding.replicated(mesh)
+    return jax.jit(fn, in_shardings=(rep, sharding.batch_sharding(mesh, int(seeds))),
+                   out_shardings=(rep, rep), donate_argnums=(0,))
 
 
 def init_train_state(params, optimizer: optax.GradientTransformation) -> TrainState:
