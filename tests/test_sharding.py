@@ -72,6 +72,7 @@ def test_the_config_carries_the_mesh_to_the_trainer():
     assert run._configs(config, vocab_size=10)[2].mesh == sharding.MeshConfig()
 
 
+@pytest.mark.slow
 def test_four_devices_match_one(tmp_path):
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
                JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))

@@ -255,7 +255,7 @@ class Trainer:
                 # lambda = 0 (a failed speaker, a NaN or a clipped lambda) costs the episode its
                 # hindsight pass: no entry, so it neither dilutes the batches nor costs updates.
                 keep = weight > 0
-                stats = {**stats, "hindsight_kept": int(keep.sum())}
+                stats = {**stats, "hindsight_kept": int(keep[own].sum())}
                 if keep.any():
                     hind = hindsight_targets(one, self.cfg.phinav.stop_at_end)
                     buf.add(ep[keep], tokens[keep], jax.tree.map(lambda x: x[keep], hind),
