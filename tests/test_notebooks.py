@@ -26,9 +26,9 @@ CELL_TIMEOUT_S = 300
 
 
 def listed_notebooks() -> list[str]:
-    """The notebook names NOTEBOOKS.md links to (`notebooks/NAME.ipynb`), in order."""
+    """The notebooks NOTEBOOKS.md links to (`[...](notebooks/NAME.ipynb)`), in order."""
     text = (ROOT / "NOTEBOOKS.md").read_text()
-    return list(dict.fromkeys(re.findall(r"notebooks/([\w.-]+\.ipynb)", text)))
+    return list(dict.fromkeys(re.findall(r"\]\(notebooks/([\w.-]+\.ipynb)\)", text)))
 
 
 def kernel_env(work: Path) -> dict[str, str]:
