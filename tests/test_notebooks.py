@@ -22,7 +22,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOK_DIR = ROOT / "notebooks"
-CELL_TIMEOUT_S = 300
+CELL_TIMEOUT_S = 900  # a loaded 2-core CPU took 251 s for notebook 3's training cell
 
 
 def listed_notebooks() -> list[str]:
