@@ -106,7 +106,8 @@ def test_collect_dispatches_ahead_only_with_the_overlap(overlap, order):
 
     fake = types.SimpleNamespace(
         cfg=TrainerConfig(collect_batch=2, overlap_host=overlap), rollout=rollout,
-        train=types.SimpleNamespace(episode_batch=lambda i: i, instruction_tokens=np.zeros((6, 3))))
+        train=types.SimpleNamespace(episode_batch=lambda i: i, instruction_tokens=np.zeros((6, 3))),
+        replicate=lambda tree: tree, on_mesh=lambda tree: tree)  # one device: no mesh
     idx = np.arange(6)[None]  # [K=1, 6]: three chunks of two
     out = Trainer.collect(fake, {}, idx, 1.0, jax.random.key(0)[None],
                           lambda rows, traj: calls.append(f"stage2 {rows[0] // 2}"))
