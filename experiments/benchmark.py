@@ -34,7 +34,7 @@ from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim import bench
 from phinav_jax.sim.env import EnvConfig, NavEnv
 
-STAGES = ("env", "render", "rollout", "train", "pairs")
+STAGES = ("env", "render", "rollout", "train", "pairs", "speaker", "tiaw", "phinav")
 ENV_COLUMNS = ("stage", "views", "caster", "batch", "resolution", "env-steps/s (median)", "min",
                "compile s", "device", "commit")
 RENDER_COLUMNS = ("stage", "views", "caster", "batch", "resolution", "Mrays/s (median)", "min",
@@ -69,6 +69,8 @@ class BenchConfig:
     speakers: tuple[str, ...] = ("narrator", "learned")  # the pairs stage's Phi-Nav backends
     speaker_dir: str = "runs/speaker"  # the learned speaker (experiments/train_speaker.py)
     lvlm_model: str = ""  # the lvlm speaker's checkpoint (a local directory or hub id)
+    updates: int = 8  # the phinav stage: updates per DAgger iteration
+    iterations: int = 2  # the phinav stage: timed DAgger iterations (after a compiling one)
     train_steps: int = 64  # T of a training batch (time steps per episode) in the train stage
     seed: int = 0
     out: str = "docs/benchmarks.md"
@@ -422,8 +424,528 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     return rows
 
 
+# SPEAKER, TIAW, PHINAV: THE PHI-NAV STAGES ON A BUILT DATASET (cfg.data_dir)
+
+SPEAKER_COLUMNS = ("stage", "views", "speaker", "batch", "resolution", "instr/s generate (median)",
+                   "min", "render+context s", "generate s", "instr/s end to end", "failures",
+                   "compile s", "device", "commit")
+TIAW_COLUMNS = ("stage", "views", "scorer", "batch", "resolution", "frames", "items/s (median)",
+                "min", "render s", "spaCy s", "encode s", "tiaw s", "compile s", "device", "commit")
+PHINAV_COLUMNS = ("stage", "views", "method", "chunk", "resolution", "rollout steps",
+                  "env-steps/s", "updates/s", "TPS", "APS", "collect %", "host %", "update %",
+                  "vs target (GPU)", "compile s", "device", "commit")
+ROOFLINE_COLUMNS = ("caster", "batch", "geoms tested/ray", "FLOP/ray", "bytes/ray", "FLOP/byte",
+                    "GFLOP/s", "% peak FP32", "GB/s", "% peak BW", "device", "commit")
+# Issue 5's GPU targets: CMA-DAgger rollouts plus updates end to end; Phi-Nav with the learned
+# speaker, its pairs per second (TPS, APS).
+PHINAV_TARGETS = {"baseline": (("env-steps/s", "env_steps_per_s", 30_000),),
+                  "phinav/learned": (("APS", "aps", 35_000), ("TPS", "tps", 500))}
+
+
+def _split(cfg: BenchConfig):
+    """The train split of `cfg.data_dir` and an env of its geom budget at the bench's camera."""
+    from phinav_jax.data.dataset import load_split
+
+    train = load_split(cfg.data_dir, "train")
+    m = train.manifest
+    env = NavEnv(m.budget, EnvConfig(camera=cfg.camera, views=cfg.views, caster=cfg.caster,
+                                     semantic=False), agent_radius=m.agent_radius)
+    return train, env
+
+
+def recorded_trajectories(train, b: int, max_steps: int, seed: int):
+    """`b` recorded trajectories: ground-truth paths of the train split (episodes drawn without
+    repeats, cycled past the split's size), cut at `max_steps`, as the rollout records them:
+    episode ids [b] and pose [b, T, 3] f32, action [b, T] i32 (STOP at each path's end) and
+    mask [b, T] bool, padded with the last pose."""
+    import types
+
+    from phinav_jax.scoring.navclip import path_poses
+    from phinav_jax.sim.env import STOP
+
+    order = np.random.default_rng(seed).permutation(len(train))
+    idx = order[np.arange(b) % len(train)]
+    poses = [path_poses(train, int(i))[:max_steps] for i in idx]
+    t = max(len(p) for p in poses)
+    pose = np.zeros((b, t, 3), np.float32)
+    action = np.full((b, t), STOP, np.int32)
+    mask = np.zeros((b, t), bool)
+    for k, (i, p) in enumerate(zip(idx, poses)):
+        gt = train.gt[str(train.episodes[int(i)]["episode_id"])]["actions"]
+        n = len(p)
+        pose[k, :n], pose[k, n:] = p, p[-1]
+        action[k, : n - 1] = np.asarray(gt, np.int32)[: n - 1]
+        mask[k, :n] = True
+    return idx, types.SimpleNamespace(pose=pose, action=action, mask=mask)
+
+
+def _speaker_dir(cfg: BenchConfig, train, tmp: str) -> tuple[str, bool]:
+    """(`cfg.speaker_dir`, True) if it holds a trained speaker, else (a folder in `tmp` holding a
+    freshly initialised one of the preset's size at the bench's camera, False)."""
+    from phinav_jax.speakers import learned
+
+    if (Path(cfg.speaker_dir) / learned.PARAMS_FILE).exists():
+        return cfg.speaker_dir, True
+    size = cfg.preset if cfg.preset in ("tiny", "r2r") else "small"
+    config = learned.SpeakerConfig.preset(size, len(train.vocab), views=cfg.views,
+                                          image_shape=(cfg.camera.height, cfg.camera.width))
+    out = str(Path(tmp) / "untrained_speaker")
+    learned.save(out, learned.init(config, jax.random.key(cfg.seed)), config, train.vocab)
+    return out, False
+
+
+def _hindsight_stage(cfg: BenchConfig, train, env, speaker: str, speaker_dir: str,
+                     score: bool = False):
+    """The trainer's Stage 2 (`training.hindsight.HindsightStage`) with one speaker; TIAW with
+    `cfg.navclip_dir` where `score` (else the fixed lambda 1)."""
+    from phinav_jax.training.hindsight import HindsightStage, PhiNavConfig
+
+    pc = PhiNavConfig(enabled=True, speaker=speaker, speaker_dir=speaker_dir,
+                      navclip_dir=cfg.navclip_dir, lvlm_model=cfg.lvlm_model or "unused",
+                      **({} if score else {"scorer": "none", "lambda_mode": "fixed"}))
+    return HindsightStage(pc, train, env, train.instruction_tokens.shape[1], log=lambda s: None)
+
+
+def bench_speaker(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
+    """Instructions/s of each speaker backend of `cfg.speakers` (in context: each request with
+    one expert example) on `batch` recorded trajectories of `cfg.data_dir`'s train split, through
+    the trainer's own Stage 2 (`HindsightStage.requests`, `speakers.base.speak`). A backend that
+    reads pixels (learned, lvlm) gets both paths' frames re-rendered on the device first: that
+    time (with the building of the requests) is reported apart from the generation's."""
+    del pool
+    from phinav_jax.speakers.base import SpeakStats, speak
+
+    train, env = _split(cfg)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for speaker in cfg.speakers:
+            if speaker == "lvlm" and not cfg.lvlm_model:
+                print("  speaker lvlm: skipped (no --lvlm_model)", flush=True)
+                continue
+            label, directory = speaker, cfg.speaker_dir
+            if speaker == "learned":
+                directory, trained = _speaker_dir(cfg, train, tmp)
+                label = "learned" if trained else "learned (untrained)"
+            elif speaker == "lvlm":
+                label = f"lvlm ({Path(cfg.lvlm_model).name})"
+            stage = _hindsight_stage(cfg, train, env, speaker, directory)
+
+            def measure(b: int, stage=stage) -> dict:
+                idx, traj = recorded_trajectories(train, b, cfg.train_steps, cfg.seed)
+                stats = SpeakStats()
+
+                def once(k: int):
+                    rng = np.random.default_rng([cfg.seed, k])
+                    t0 = time.perf_counter()
+                    frames = stage.frames(idx, traj.pose) if stage.needs_frames else None
+                    requests = stage.requests(traj, idx, rng, frames)
+                    t1 = time.perf_counter()
+                    texts = speak(stage.speaker, requests, rng, stats)
+                    return t1 - t0, time.perf_counter() - t1, texts
+
+                t0 = time.perf_counter()
+                once(cfg.repeats)  # compiles the renderer and the sampling
+                compile_s = time.perf_counter() - t0
+                stats.requests = stats.failures = 0
+                runs = [once(k) for k in range(cfg.repeats)]
+                ctx, gen = [r[0] for r in runs], [r[1] for r in runs]
+                words = [len(t.split()) for r in runs for t in r[2] if t]
+                r = bench.rates(b, gen)
+                total = b / float(np.median(np.add(ctx, gen)))
+                print(f"  speaker {label:<22} batch {b:>5}: {r['median']:9.1f} instr/s "
+                      f"generating, {total:9.1f} end to end (render+context "
+                      f"{np.median(ctx):.3f} s, compile {compile_s:.1f} s)", flush=True)
+                return {"rate_median": r["median"], "rate_min": r["min"], "unit": "instr/s",
+                        "end_to_end_per_s": total, "render_s": float(np.median(ctx)),
+                        "generate_s": float(np.median(gen)), "failures": stats.failures,
+                        "requests": stats.requests, "words_mean": float(np.mean(words or [0])),
+                        "frames": int(traj.pose.shape[1]), "renders": stage.needs_frames,
+                        "compile_s": compile_s, "times_s": gen, "render_times_s": ctx}
+
+            rows += _sweep(cfg, lambda b, label=label: {
+                "stage": "speaker", "views": cfg.views, "speaker": label, "batch": b,
+                "resolution": cfg.resolution}, measure)
+    return rows
+
+
+def _navclip(cfg: BenchConfig, vocab_size: int):
+    """(params, config, label): `cfg.navclip_dir`'s navclip, else an untrained one of the
+    default architecture (`NavCLIPConfig`'s defaults)."""
+    from phinav_jax.scoring import navclip
+
+    if (Path(cfg.navclip_dir) / "navclip.msgpack").exists():
+        params, config = navclip.load(cfg.navclip_dir)
+        if config.vocab_size != vocab_size:
+            raise ValueError(f"{cfg.navclip_dir}: navclip vocab_size {config.vocab_size} != the "
+                             f"dataset's {vocab_size} ({cfg.data_dir})")
+        return params, config, f"navclip D={config.embed_dim}"
+    config = navclip.NavCLIPConfig(vocab_size=vocab_size)
+    params = navclip.init(config, jax.random.key(cfg.seed), (cfg.camera.height, cfg.camera.width))
+    return params, config, f"navclip (untrained) D={config.embed_dim}"
+
+
+def make_encoder(navclip_config, chunk: int) -> Callable:
+    """`encode(params, rgb [B,T,H,W,3] u8, sentence [B,L], marks [B,M,Lp]) -> (frame_emb
+    [B,T,D], sentence_emb [B,D], landmark_emb [B,M,D])`: navclip's f and g, `chunk` trajectories
+    at a time."""
+    from phinav_jax.scoring import navclip
+
+    def one(p, a):
+        rgb, sentence, marks = a
+        return (navclip.embed_frames(p, navclip_config, rgb),
+                navclip.embed_text(p, navclip_config, sentence),
+                navclip.embed_text(p, navclip_config, marks))
+
+    return lambda p, rgb, sentence, marks: jax.lax.map(lambda a: one(p, a),
+                                                       (rgb, sentence, marks), batch_size=chunk)
+
+
+def bench_tiaw(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
+    """Pairs/s of TIAW's scoring stage (Eqs. 2-5) on `batch` recorded trajectories of
+    `cfg.data_dir` with their instructions as I_H: spaCy's landmark nouns (parsed afresh each
+    run), navclip's embeddings of the frames, sentences and landmarks (`make_encoder`), then the
+    vmapped jnp `scoring.tiaw` (`tiaw_lambda`); the frames are re-rendered on the device first
+    (reported apart). A second row times the jitted `tiaw_lambda` alone on random embeddings."""
+    del pool
+    import jax.numpy as jnp
+
+    from phinav_jax.scoring.landmarks import LandmarkExtractor
+    from phinav_jax.scoring.tiaw import tiaw_lambda
+    from phinav_jax.training.hindsight import _round_up, encode_landmarks, make_path_renderer
+
+    train, env = _split(cfg)
+    params, config, label = _navclip(cfg, len(train.vocab))
+    extractor = LandmarkExtractor()
+    renderer = make_path_renderer(env, 16)
+    max_landmarks, landmark_tokens = 8, 6  # PhiNavConfig's defaults
+    lam_fn = tiaw_lambda("tiaw_landmark")
+
+    def measure(b: int) -> list[dict]:
+        idx, traj = recorded_trajectories(train, b, cfg.train_steps, cfg.seed)
+        t = _round_up(traj.pose.shape[1])
+        pose = np.concatenate([traj.pose, np.repeat(traj.pose[:, -1:], t - traj.pose.shape[1],
+                                                    1)], 1)  # [b, T, 3]
+        mask = np.zeros((b, t), bool)
+        mask[:, : traj.mask.shape[1]] = traj.mask
+        texts = [train.episodes[int(i)]["instruction"]["instruction_text"] for i in idx]
+        scenes = jax.device_put(jax.tree.map(lambda x: x[train.scene_index[idx]], train.scenes))
+        rnd, rnd_c = bench.compile_timed(renderer, scenes, jax.device_put(pose))
+        rgb = rnd(scenes, jax.device_put(pose))  # [b, T, H, W, 3] u8, on the device
+        render_t = bench.time_runs(rnd, (scenes, jax.device_put(pose)), cfg.repeats)
+
+        def landmarks():
+            extractor._cache.clear()  # parse afresh: no run reuses another's parses
+            words = extractor.batch(texts, "tiaw_landmark")
+            return encode_landmarks(train.vocab, words, max_landmarks, landmark_tokens)
+
+        spacy_t = []
+        marks, mark_mask = landmarks()  # warm-up
+        for _ in range(cfg.repeats):
+            t0 = time.perf_counter()
+            marks, mark_mask = landmarks()
+            spacy_t.append(time.perf_counter() - t0)
+        enc_args = (params, rgb, jax.device_put(train.instruction_tokens[idx]),
+                    jax.device_put(marks))
+        enc, enc_c = bench.compile_timed(make_encoder(config, min(b, 64)), *enc_args)
+        frame_emb, sent, lms = enc(*enc_args)
+        encode_t = bench.time_runs(enc, enc_args, cfg.repeats)
+        tiaw_args = (frame_emb, jax.device_put(mask), sent, lms, jax.device_put(mark_mask))
+        tiaw_c = time.perf_counter()
+        jax.block_until_ready(lam_fn(*tiaw_args))
+        tiaw_c = time.perf_counter() - tiaw_c
+        tiaw_t = bench.time_runs(lam_fn, tiaw_args, cfg.repeats)
+        per_run = np.add(np.add(spacy_t, encode_t), tiaw_t)  # the scoring stage, frames given
+        r = bench.rates(b, per_run)
+        med = lambda x: float(np.median(x))  # noqa: E731
+        base = {"stage": "tiaw", "views": cfg.views, "batch": b, "resolution": cfg.resolution,
+                "frames": t, "status": "ok", "unit": "pairs/s"}
+        pipeline = {**base, "scorer": f"{label} + spaCy", "rate_median": r["median"],
+                    "rate_min": r["min"], "render_s": med(render_t), "spacy_s": med(spacy_t),
+                    "encode_s": med(encode_t), "tiaw_s": med(tiaw_t),
+                    "with_render_per_s": b / (med(per_run) + med(render_t)),
+                    "landmarks_mean": float(mark_mask.sum(1).mean()),
+                    "compile_s": rnd_c + enc_c + tiaw_c, "times_s": per_run.tolist()}
+        # The pure jitted tiaw on random unit embeddings of the same shapes.
+        keys = jax.random.split(jax.random.key(cfg.seed), 3)
+        d = config.embed_dim
+        pure_args = (jax.random.normal(keys[0], (b, t, d)), jnp.asarray(mask),
+                     jax.random.normal(keys[1], (b, d)),
+                     jax.random.normal(keys[2], (b, max_landmarks, d)), jnp.asarray(mark_mask))
+        pure_fn, pure_c = bench.compile_timed(lam_fn, *pure_args)
+        pure_t = bench.time_runs(pure_fn, pure_args, cfg.repeats)
+        p = bench.rates(b, pure_t)
+        pure = {**base, "scorer": "jnp tiaw only", "rate_median": p["median"],
+                "rate_min": p["min"], "tiaw_s": med(pure_t), "compile_s": pure_c,
+                "times_s": pure_t}
+        for row in (pipeline, pure):
+            print(f"  tiaw {row['scorer']:<34} batch {b:>5}: {row['rate_median']:12.1f} pairs/s",
+                  flush=True)
+        return [pipeline, pure]
+
+    rows = []
+    for b in _batches(cfg):
+        try:
+            rows += measure(b)
+        except Exception as err:  # XLA raises RESOURCE_EXHAUSTED as a runtime error
+            if not bench.is_out_of_memory(err):
+                raise
+            rows.append(_oom_row({"stage": "tiaw", "views": cfg.views, "scorer": label,
+                                  "batch": b, "resolution": cfg.resolution}, err))
+            break
+    return rows
+
+
+def target_verdicts(method: str, row: dict) -> list[str]:
+    """Issue 5's GPU targets for this method next to the row's measurement: met or missed by x."""
+    out = []
+    for name, field, target in PHINAV_TARGETS.get(method, ()):
+        ratio = row[field] / target
+        verdict = f"met ({ratio:.2f}x)" if ratio >= 1 else f"missed by {1 / ratio:.1f}x"
+        out.append(f"{name} {_num(row[field])} vs >= {target:,}: {verdict}")
+    return out
+
+
+def bench_phinav(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
+    """Env-steps/s of whole DAgger iterations with the real `Trainer` on `cfg.data_dir`: the
+    rollout of two chunks of `batch` episodes (beta = 0.5; the host's Stage 2 of chunk 1 while
+    chunk 2 rolls out), each chunk's buffer entries (and, with Phi-Nav, its speaker, spaCy and
+    TIAW: `Trainer.add_chunk`), then `cfg.updates` updates of the config's batch size from the
+    buffer. One compiling iteration first, then `cfg.iterations` timed ones; for the baseline
+    and Phi-Nav with each speaker of `cfg.speakers` (one Trainer, so one compile of the rollout
+    and the update; the learned speaker freshly initialised where `cfg.speaker_dir` has none)."""
+    del pool
+    import itertools
+
+    from experiments.configs.cma_dagger import get_config
+    from experiments.configs.common import SIZES
+    from phinav_jax.training import run as run_lib
+
+    train, _ = _split(cfg)
+    have_clip = (Path(cfg.navclip_dir) / "navclip.msgpack").exists()
+    config = get_config(cfg.preset if cfg.preset in SIZES else "small").to_dict()
+    config["data_dir"] = cfg.data_dir
+    config["env"].update(width=cfg.camera.width, height=cfg.camera.height, views=cfg.views,
+                         caster=cfg.caster)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        speaker_dir, trained = _speaker_dir(cfg, train, tmp)
+        for b in _batches(cfg):
+            config["trainer"].update(collect_batch=b, update_size=2 * b, progress_bar=False,
+                                     iterations=cfg.iterations + 1)
+            pc, env_cfg, tc = run_lib._configs(config, len(train.vocab))
+            trainer = run_lib.Trainer(tc, pc, env_cfg, train, Path(tmp) / f"run{b}",
+                                      log=lambda s: None)
+            for speaker in (None, *cfg.speakers):
+                if speaker == "lvlm" and not cfg.lvlm_model:
+                    continue
+                method = "baseline" if speaker is None else f"phinav/{speaker}"
+                trainer.hindsight = None if speaker is None else _hindsight_stage(
+                    cfg, train, trainer.env, speaker, speaker_dir, score=have_clip)
+                try:
+                    row = _dagger_iterations(cfg, trainer, tc, b, itertools)
+                except Exception as err:  # XLA raises RESOURCE_EXHAUSTED as a runtime error
+                    if not bench.is_out_of_memory(err):
+                        raise
+                    rows.append(_oom_row({"stage": "phinav", "views": cfg.views,
+                                          "policy": method, "batch": b,
+                                          "resolution": cfg.resolution}, err))
+                    continue
+                label = method + ("" if speaker != "learned" or trained else " (untrained)")
+                row = {"stage": "phinav", "views": cfg.views, "policy": label, "batch": b,
+                       "resolution": cfg.resolution, "steps": tc.rollout_steps, "status": "ok",
+                       "update_batch": tc.batch_size,
+                       "scorer": "navclip" if have_clip and speaker else
+                       ("fixed" if speaker else "-"), **row}
+                row["targets"] = target_verdicts(method, row)
+                rows.append(row)
+                print(f"  phinav {label:<28} chunk {b:>4}: {row['env_steps_per_s']:9.1f} "
+                      f"env-steps/s, {row['updates_per_s']:6.2f} updates/s, TPS "
+                      f"{row['tps']:.2f}, APS {row['aps']:.1f}; collect/host/update "
+                      f"{row['collect_share']:.0%}/{row['host_share']:.0%}/"
+                      f"{row['update_share']:.0%}" + "".join(f"; {t}" for t in row["targets"]),
+                      flush=True)
+            trainer.ckpt.close()
+    return rows
+
+
+def _dagger_iterations(cfg: BenchConfig, trainer, tc, b: int, itertools) -> dict:
+    """One compiling then `cfg.iterations` timed DAgger iterations (see `bench_phinav`)."""
+    state, buffers, _ = trainer.initial()
+    sums = dict.fromkeys(("env_steps", "episodes", "pairs", "action_pairs", "updates", "collect_s",
+                          "host_s", "update_s"), 0.0)
+    compile_s = 0.0
+    for it in range(cfg.iterations + 1):
+        idx = np.random.default_rng([cfg.seed, it]).choice(len(trainer.train), (1, 2 * b))
+        totals: dict = {}
+        host = [0.0]
+        add = trainer.add_chunk(buffers, idx, totals, it)
+
+        def on_chunk(rows, traj, add=add, host=host):
+            t0 = time.perf_counter()
+            add(rows, traj)
+            host[0] += time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        traj = trainer.collect(state.params, idx, 0.5, trainer._keys(it), on_chunk)
+        t1 = time.perf_counter()
+        order = buffers[0].batches(tc.batch_size, np.random.default_rng([cfg.seed, it, 1]))
+        for rows in itertools.islice(itertools.cycle(list(order)), cfg.updates):
+            state, _ = trainer.train_step(state, [buffers[0].take(rows)], f"bench {it}")
+        jax.block_until_ready(state)
+        t2 = time.perf_counter()
+        if it == 0:  # compiles the rollout, the update and Stage 2's programs: not counted
+            compile_s = t2 - t0
+            continue
+        steps, n = int(traj.mask.sum()), idx.size
+        kept = totals.get("hindsight_kept", 0) if trainer.hindsight is not None else 0
+        sums["env_steps"] += steps
+        sums["episodes"] += n
+        sums["pairs"] += n + kept
+        sums["action_pairs"] += steps + steps * kept // n
+        sums["updates"] += cfg.updates
+        sums["collect_s"] += t1 - t0 - host[0]
+        sums["host_s"] += host[0]
+        sums["update_s"] += t2 - t1
+    wall = sums["collect_s"] + sums["host_s"] + sums["update_s"]
+    return {"env_steps_per_s": sums["env_steps"] / wall,
+            "updates_per_s": sums["updates"] / max(sums["update_s"], 1e-9),
+            "tps": sums["pairs"] / wall, "aps": sums["action_pairs"] / wall,
+            "collect_share": sums["collect_s"] / wall, "host_share": sums["host_s"] / wall,
+            "update_share": sums["update_s"] / wall, "seconds": wall, "compile_s": compile_s,
+            "iterations": cfg.iterations, "updates": cfg.updates,
+            **{k: int(v) for k, v in sums.items() if not k.endswith("_s")}}
+
+
+def bench_render_roofline(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
+    """The render stage's rows (`bench_render`), the `house` and `fast` casters' with their
+    roofline (`sim.roofline`): geoms tested, FLOPs and compulsory bytes per ray (means over the
+    batch's scenes), achieved GFLOP/s and GB/s and their fractions of the device's peaks."""
+    from phinav_jax.sim import roofline
+
+    rows = bench_render(cfg, pool)
+    dev = jax.devices()[0]
+    peaks = roofline.device_peaks(dev.device_kind, dev.platform)
+    counts = pool.budget.counts()
+    rays_per_view = cfg.camera.width * cfg.camera.height
+    for row in rows:
+        parts = row["caster"].split()
+        if row["status"] != "ok" or parts[0] != "jax" or parts[1] not in ("house", "fast"):
+            continue
+        which = np.arange(row["batch"]) % len(pool.houses)  # `EpisodePool.episodes`' houses
+        tested = np.stack([roofline.geoms_tested(np.asarray(pool.scenes[i].geom_semantic),
+                                                 counts, parts[1]) for i in which])
+        flops = float(np.mean([roofline.flops_per_ray(t, counts, parts[1], cfg.camera.height)
+                               for t in tested]))
+        nbytes = roofline.bytes_per_ray(pool.budget.total, rays_per_view)
+        row.update(geoms_tested_per_ray=float(tested.sum(1).mean()),
+                   geoms_tested_by_type=tested.mean(0).tolist(), flops_per_ray=flops,
+                   bytes_per_ray=nbytes, peak_flops=peaks["flops"], peak_bytes=peaks["bytes"],
+                   peak_source=peaks["source"],
+                   **roofline.roofline(row["rays_per_s_median"], flops, nbytes, peaks))
+    return rows
+
+
+def _pct(x) -> str:
+    return "n/a" if x is None else f"{100 * x:.2g}%"
+
+
+def format_stage_table(what: str, rows: list[dict], meta: dict) -> str:
+    """The Markdown table of a speaker, tiaw or phinav stage, or the render stage's roofline."""
+    columns = {"speaker": SPEAKER_COLUMNS, "tiaw": TIAW_COLUMNS, "phinav": PHINAV_COLUMNS,
+               "roofline": ROOFLINE_COLUMNS}[what]
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    tail = [meta["device"], meta["commit"]]
+    for r in rows:
+        if what == "roofline":
+            if "flops_per_ray" not in r:
+                continue
+            cells = [r["caster"], str(r["batch"]), _num(r["geoms_tested_per_ray"]),
+                     _num(r["flops_per_ray"]), _num(r["bytes_per_ray"]),
+                     _num(r["arith_intensity"]), _num(r["gflops"], 2), _pct(r["flops_frac"]),
+                     _num(r["gbs"], 2), _pct(r["bytes_frac"])]
+            lines.append("| " + " | ".join(cells + tail) + " |")
+            continue
+        label = r[{"speaker": "speaker", "tiaw": "scorer", "phinav": "policy"}[what]]
+        head = [r["stage"], r["views"], label, str(r["batch"]), r["resolution"]]
+        if what == "tiaw":
+            head.append(str(r.get("frames", "-")))
+        if what == "phinav":
+            head.append(str(r.get("steps", "-")))
+        if r["status"] != "ok":
+            mid = [r["status"]] + ["-"] * (len(columns) - len(head) - len(tail) - 1)
+        elif what == "speaker":
+            mid = [_num(r["rate_median"]), _num(r["rate_min"]), f"{r['render_s']:.3f}",
+                   f"{r['generate_s']:.3f}", _num(r["end_to_end_per_s"]), str(r["failures"]),
+                   _num(r["compile_s"])]
+        elif what == "tiaw":
+            sec = lambda k: "-" if k not in r else f"{r[k]:.4f}"  # noqa: E731
+            mid = [_num(r["rate_median"]), _num(r["rate_min"]), sec("render_s"),
+                   sec("spacy_s"), sec("encode_s"), sec("tiaw_s"), _num(r["compile_s"])]
+        else:
+            mid = [_num(r["env_steps_per_s"]), _num(r["updates_per_s"], 2), _num(r["tps"], 2),
+                   _num(r["aps"]), f"{100 * r['collect_share']:.0f}",
+                   f"{100 * r['host_share']:.0f}", f"{100 * r['update_share']:.0f}",
+                   "; ".join(r["targets"]) or "-", _num(r["compile_s"])]
+        lines.append("| " + " | ".join(head + mid + tail) + " |")
+    return "\n".join(lines)
+
+
+def stage_notes(what: str, rows: list[dict], meta: dict) -> list[str]:
+    """The text under a speaker, tiaw, phinav or render section's table (the render stage's
+    roofline table with its notes)."""
+    if what == "speaker":
+        return [f"instr/s = batch / seconds of `speakers.base.speak` on `batch` recorded "
+                f"trajectories (ground-truth paths of {meta['data_dir']}'s train split, up to "
+                f"{meta['train_steps']} steps) in context (one expert example each, through "
+                "`HindsightStage.requests`); `render+context s`: re-rendering both paths' "
+                "frames on the device (speakers that read pixels) and building the requests; "
+                "end to end = batch / (render+context + generate). `learned (untrained)`: a "
+                "freshly initialised speaker (no --speaker_dir), its jitted sampling of the "
+                "paper's settings generating to its max length; lvlm: the checkpoint named."]
+    if what == "tiaw":
+        return ["pairs/s of TIAW's scoring stage (Eqs. 2-5) on `batch` recorded trajectories "
+                f"(ground-truth paths of {meta['data_dir']}, `frames` steps padded) with their "
+                "instructions as I_H: spaCy's landmark nouns (parsed afresh each run, on the "
+                "host), navclip's embeddings of frames, sentence and up to 8 landmarks (one "
+                "jitted program, 64 trajectories at a time), and the vmapped jnp `tiaw` "
+                "(`tiaw_lambda`, jitted); the frames' re-rendering on the device is timed apart "
+                "(`render s`, not in the rate). `jnp tiaw only`: the jitted `tiaw_lambda` alone "
+                "on random embeddings of the same shapes. `(untrained)`: no --navclip_dir, a "
+                "freshly initialised navclip of the default architecture."]
+    if what == "phinav":
+        return ["Whole DAgger iterations with the real `Trainer` (beta = 0.5, the preset's "
+                f"CMA and update batch, data {meta['data_dir']}): each collects two chunks of "
+                "`chunk` episodes (Stage 1 on the device; the host's buffer entries and, with "
+                "Phi-Nav, Stage 2 (speaker, spaCy, TIAW with navclip, or lambda 1 without one) "
+                "of chunk 1 while chunk 2 rolls out), then "
+                f"{meta['updates']} updates from the buffer; {meta['iterations']} timed "
+                "iterations after a compiling one (shapes first met later compile within the "
+                "timing). env-steps/s = executed steps / wall of the iterations; TPS / APS as "
+                "in the pairs stage, over the same wall (updates included); collect % = "
+                "collection wall less the host stage, host % = inside `Trainer.add_chunk`, "
+                "update % = the updates. Targets (issue 5, for the GPU): CMA-DAgger rollouts "
+                "plus updates >= 30,000 env-steps/s; Phi-Nav with the learned speaker APS >= "
+                "35,000 and TPS >= 500. `(untrained)`: a freshly initialised learned speaker."]
+    if what == "render":
+        source = next((r["peak_source"] for r in rows if "peak_source" in r), None)
+        if source is None:
+            return []
+        peak = next(r for r in rows if "peak_source" in r)
+        fl = "n/a" if not peak["peak_flops"] else f"{peak['peak_flops'] / 1e12:.3g} TFLOP/s"
+        bw = "n/a" if not peak["peak_bytes"] else f"{peak['peak_bytes'] / 1e12:.3g} TB/s"
+        return ["", "Roofline of the `house` and `fast` casters (`phinav_jax/sim/roofline.py`: "
+                "FLOPs counted from the intersection tests' code per primitive, the geoms each "
+                "ray actually tests in the batch's scenes, and the compulsory bytes per ray: "
+                "direction in, hit out, the geom table per view; a lower bound of the traffic). "
+                f"Peaks: FP32 {fl}, memory {bw} ({source}).", "",
+                format_stage_table("roofline", rows, meta)]
+    return []
+
+
 STAGE_FNS = {"env": bench_env, "render": bench_render, "rollout": bench_rollout,
              "train": bench_train, "pairs": bench_pairs}
+STAGE_FNS.update(render=bench_render_roofline, speaker=bench_speaker, tiaw=bench_tiaw,
+                 phinav=bench_phinav)
 
 
 # OUTPUT
@@ -437,6 +959,8 @@ def _num(x, digits: int = 1) -> str:
 
 def format_table(what: str, rows: list[dict], meta: dict) -> str:
     """The Markdown table of one stage's rows."""
+    if what in ("speaker", "tiaw", "phinav"):
+        return format_stage_table(what, rows, meta)
     columns = {"env": ENV_COLUMNS, "render": RENDER_COLUMNS, "pairs": PAIRS_COLUMNS}.get(
         what, POLICY_COLUMNS)
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
@@ -497,7 +1021,9 @@ def format_section(what: str, rows: list[dict], meta: dict, key: str | None = No
         format_table(what, rows, meta),
         "",
     ]
-    if what == "pairs":
+    if what in ("speaker", "tiaw", "phinav"):
+        lines += stage_notes(what, rows, meta)
+    elif what == "pairs":
         lines.append(f"TPS / APS (paper Appendix C): trajectory-instruction and action-"
                      f"instruction pairs made per second by DAgger's collection (beta = 0.5, the "
                      f"`small` CMA, data {meta['data_dir']}) in {meta['budget_s']:.0f} s after "
@@ -527,6 +1053,7 @@ def format_section(what: str, rows: list[dict], meta: dict, key: str | None = No
                      "kinematics done beforehand, normals off). Per core: JAX's rate divided by "
                      f"os.cpu_count() = {meta['cpu_count']} (its thread count on CPU), the C "
                      "call on one thread. `geom ids = C`: pixels whose hit geom equals MuJoCo's.")
+        lines += stage_notes(what, rows, meta)
     return "\n".join(lines) + "\n"
 
 
@@ -575,7 +1102,8 @@ def run(cfg: BenchConfig) -> dict[str, dict]:
             key += f"/{cfg.policy}-{cfg.resolution}"
         stage_meta = {**meta, "other_cores": other.cores(), "caster": cfg.caster,
                       "policy": cfg.policy, "train_steps": cfg.train_steps,
-                      "data_dir": cfg.data_dir, "budget_s": cfg.budget_s}
+                      "data_dir": cfg.data_dir, "budget_s": cfg.budget_s,
+                      "updates": cfg.updates, "iterations": cfg.iterations}
         results[key] = {"meta": stage_meta, "rows": rows}
         update_markdown(cfg.out, key, format_section(w, rows, stage_meta, key))
         update_json(cfg.json, key, results[key])
@@ -612,6 +1140,8 @@ def define_flags() -> None:
                       "Phi-Nav speaker backends of the pairs stage (narrator, learned, lvlm).")
     flags.DEFINE_string("speaker_dir", "runs/speaker", "The learned speaker of the pairs stage.")
     flags.DEFINE_string("lvlm_model", "", "The lvlm speaker's checkpoint (pairs stage).")
+    flags.DEFINE_integer("updates", 8, "Updates per DAgger iteration (phinav stage).")
+    flags.DEFINE_integer("iterations", 2, "Timed DAgger iterations (phinav stage).")
     flags.DEFINE_string("out", "docs/benchmarks.md", "Markdown file to update.")
     flags.DEFINE_string("json", "docs/benchmarks.json", "JSON file of raw numbers to update.")
 
@@ -631,6 +1161,7 @@ def main(argv):
         lvlm_model=f.lvlm_model,
         command=shlex.join(["python", "-m", "experiments.benchmark"] + sys.argv[1:]),
     )
+    cfg = dataclasses.replace(cfg, updates=f.updates, iterations=f.iterations)
     run(cfg)
 
 
