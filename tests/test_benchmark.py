@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import jax
+import numpy as np
 import pytest
 
 from experiments import benchmark
@@ -78,6 +79,19 @@ def test_benchmark_writes_tables_and_json(tmp_path):
         if r["caster"] in ("jax house", "jax fast", "jax mjx"):
             assert r["geom_agreement"] >= 0.99  # the same rays as mj_multiRay's
 
+    # The roofline of the house and fast casters: positive counts, rates = rays/s x counts.
+    roof = {r["caster"]: r for r in data[f"{device}/render"]["rows"]
+            if "flops_per_ray" in r and r["batch"] == 2}
+    assert set(roof) == {"jax house", "jax house (scan)", "jax fast", "jax fast (scan)"}
+    for r in roof.values():
+        assert r["flops_per_ray"] > 0 and r["bytes_per_ray"] > 0 and r["geoms_tested_per_ray"] > 0
+        assert r["gflops"] == pytest.approx(r["rays_per_s_median"] * r["flops_per_ray"] / 1e9)
+        assert r["gbs"] == pytest.approx(r["rays_per_s_median"] * r["bytes_per_ray"] / 1e9)
+    # fast tests every slot, house only the used non-wall ones: fewer tests, fewer FLOPs
+    assert roof["jax fast"]["geoms_tested_per_ray"] > roof["jax house"]["geoms_tested_per_ray"]
+    assert roof["jax fast"]["flops_per_ray"] > roof["jax house"]["flops_per_ray"]
+    assert "| jax house (scan) | 2 |" in text and "Roofline of the `house`" in text
+
     # A second run of the same device replaces its section, leaving the others.
     benchmark.update_markdown(md, f"{device}/env",
                               f"{benchmark.SECTION_MARK} {device}/env -->\n## replaced\n")
@@ -115,16 +129,23 @@ def test_rollout_and_train_stages_with_the_policy(tmp_path):
     assert train["final_loss"] > 0
 
 
-@pytest.mark.slow
-def test_pairs_stage_counts_tps_and_aps_for_the_baseline_and_phinav(tmp_path):
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    """A built tiny dataset, shared by the stages that read one (pairs, speaker, tiaw, phinav)."""
     from phinav_jax.data.builder import build_dataset
     from phinav_jax.data.presets import get_preset
 
-    build_dataset(get_preset("tiny"), tmp_path / "data", seed=0, log=lambda s: None)
+    root = tmp_path_factory.mktemp("bench") / "data"
+    build_dataset(get_preset("tiny"), root, seed=0, log=lambda s: None)
+    return root
+
+
+@pytest.mark.slow
+def test_pairs_stage_counts_tps_and_aps_for_the_baseline_and_phinav(tmp_path, tiny_data):
     md, js = tmp_path / "benchmarks.md", tmp_path / "benchmarks.json"
     cfg = benchmark.BenchConfig(
         what=("pairs",), policy="tiny", batch_sizes=(2,), camera=TINY_CAMERA, budget_s=0.5,
-        data_dir=str(tmp_path / "data"), navclip_dir=str(tmp_path / "no_navclip"),
+        data_dir=str(tiny_data), navclip_dir=str(tmp_path / "no_navclip"),
         speakers=("narrator", "lvlm"), out=str(md), json=str(js), command="pytest")
     benchmark.run(cfg)
     (section,) = json.loads(js.read_text()).values()
@@ -138,3 +159,88 @@ def test_pairs_stage_counts_tps_and_aps_for_the_baseline_and_phinav(tmp_path):
         assert r["rate_min"] == pytest.approx(r["action_pairs"] / r["seconds"])
         assert r["action_pairs"] > r["pairs"] and r["scorer"] == "fixed"
     assert "phinav/narrator" in md.read_text()
+
+
+def test_roofline_counts_scale_with_the_geoms_tested():
+    from phinav_jax.scenes import catalogue as cat
+    from phinav_jax.sim import roofline
+
+    counts = (6, 4, 4, 4)  # box, sphere, capsule, ellipsoid slots
+    wall, other = cat.SEMANTIC_ID["wall"], cat.SEMANTIC_ID["wall"] + 1
+    parked = np.zeros(18, np.int64)
+    assert roofline.geoms_tested(parked, counts, "house").tolist() == [0, 0, 0, 0]
+    walls = parked.copy()
+    walls[:4] = wall  # walls cost the per-pixel wall rule, not a test each
+    assert roofline.geoms_tested(walls, counts, "house").tolist() == [0, 0, 0, 0]
+    one = walls.copy()
+    one[4] = other  # a used box: one sweep chunk of 4 slots
+    one[6] = other  # a used sphere
+    assert roofline.geoms_tested(one, counts, "house").tolist() == [4, 4, 0, 0]
+    base = roofline.flops_per_ray(roofline.geoms_tested(walls, counts, "house"), counts,
+                                  "house", 16)
+    more = roofline.flops_per_ray(roofline.geoms_tested(one, counts, "house"), counts,
+                                  "house", 16)
+    assert base > 0 and more - base == pytest.approx(4 * 11 + 4 * 29)
+    assert roofline.geoms_tested(one, counts, "fast").tolist() == list(counts)
+    fast = roofline.flops_per_ray(np.asarray(counts), counts, "fast", 16)
+    assert fast == pytest.approx(6 * 55 + 4 * 53 + 4 * 89 + 4 * 53 + 1) and fast > more
+    assert roofline.bytes_per_ray(18, 256) == pytest.approx(20 + 64 * 18 / 256)
+
+    h100 = roofline.device_peaks("NVIDIA H100 80GB HBM3", "gpu")
+    assert (h100["flops"], h100["bytes"]) == (67e12, 3.35e12)
+    assert roofline.device_peaks("NVIDIA H200", "gpu")["bytes"] == 4.8e12
+    assert roofline.device_peaks("Some GPU", "gpu")["flops"] is None
+    r = roofline.roofline(1e9, 100.0, 20.0, h100)
+    assert r["gflops"] == pytest.approx(100.0) and r["gbs"] == pytest.approx(20.0)
+    assert r["flops_frac"] == pytest.approx(100e9 / 67e12) and r["arith_intensity"] == 5.0
+    with pytest.raises(ValueError, match="caster 'mjx'"):
+        roofline.geoms_tested(one, counts, "mjx")
+
+
+@pytest.mark.slow
+def test_speaker_tiaw_and_phinav_stages(tmp_path, tiny_data):
+    md, js = tmp_path / "benchmarks.md", tmp_path / "benchmarks.json"
+    cfg = benchmark.BenchConfig(
+        what=("speaker", "tiaw", "phinav"), preset="tiny", houses=1, batch_sizes=(2,),
+        repeats=1, train_steps=8, camera=TINY_CAMERA, data_dir=str(tiny_data),
+        navclip_dir=str(tmp_path / "no_navclip"), speaker_dir=str(tmp_path / "no_speaker"),
+        speakers=("narrator",), updates=1, iterations=1, out=str(md), json=str(js),
+        command="pytest")
+    benchmark.run(cfg)
+    device = jax.devices()[0].device_kind
+    data = json.loads(js.read_text())
+    assert set(data) == {f"{device}/{w}" for w in cfg.what}
+    text = md.read_text()
+
+    (speaker,) = data[f"{device}/speaker"]["rows"]
+    assert speaker["speaker"] == "narrator" and speaker["status"] == "ok"
+    assert speaker["requests"] == 2 and speaker["failures"] == 0 and speaker["words_mean"] > 0
+    assert speaker["rate_median"] == pytest.approx(2 / speaker["generate_s"])
+    assert speaker["end_to_end_per_s"] <= speaker["rate_median"]
+    (row,) = _table_rows(text, benchmark.SPEAKER_COLUMNS)
+    assert row["speaker"] == "narrator" and _positive(row["instr/s generate (median)"])
+
+    pipeline, pure = data[f"{device}/tiaw"]["rows"]
+    assert "untrained" in pipeline["scorer"] and pure["scorer"] == "jnp tiaw only"
+    parts = pipeline["spacy_s"] + pipeline["encode_s"] + pipeline["tiaw_s"]
+    assert min(pipeline["spacy_s"], pipeline["encode_s"], pipeline["tiaw_s"]) > 0
+    assert pipeline["rate_median"] == pytest.approx(2 / parts)
+    assert pipeline["frames"] % 16 == 0 and pure["rate_median"] > 0
+    assert [r["scorer"] for r in _table_rows(text, benchmark.TIAW_COLUMNS)] == [
+        pipeline["scorer"], "jnp tiaw only"]
+
+    rows = {r["policy"]: r for r in data[f"{device}/phinav"]["rows"]}
+    assert set(rows) == {"baseline", "phinav/narrator"}
+    for r in rows.values():
+        assert r["status"] == "ok" and r["episodes"] == 4 and r["updates"] == 1
+        assert r["env_steps_per_s"] == pytest.approx(r["env_steps"] / r["seconds"])
+        assert r["collect_share"] + r["host_share"] + r["update_share"] == pytest.approx(1.0)
+        assert r["steps"] == 60 and r["compile_s"] > 0  # the tiny config's rollout_steps
+    base, phi = rows["baseline"], rows["phinav/narrator"]
+    assert base["pairs"] == 4 and phi["pairs"] == 8  # + a hindsight pair each (lambda 1)
+    assert base["host_share"] < phi["host_share"]
+    assert len(base["targets"]) == 1 and "30,000" in base["targets"][0]
+    assert phi["targets"] == []  # the targets name the baseline and the learned speaker
+    table = _table_rows(text, benchmark.PHINAV_COLUMNS)
+    assert [r["method"] for r in table] == ["baseline", "phinav/narrator"]
+    assert "missed by" in table[0]["vs target (GPU)"] or "met" in table[0]["vs target (GPU)"]
