@@ -6,6 +6,13 @@ of the Stage 1 training rollout with the CMA policy (steps/s) and of the trainin
   python -m experiments.benchmark --what=env,render --device=cpu --batch_sizes=1,4,16,64
   python -m experiments.benchmark --what=env --device=gpu --batch_sizes=1,64,512,4096 --views=pano
   python -m experiments.benchmark --what=rollout,train --device=gpu --batch_sizes=5,32,128
+  python -m experiments.benchmark --what=speaker,tiaw,phinav --device=cpu --preset=tiny \
+      --data_dir=data/tiny --batch_sizes=2,8 --width=16 --height=16 --speakers=narrator,learned
+
+The Phi-Nav stages read a built dataset (--data_dir): `speaker`, instructions/s of each speaker
+backend on recorded trajectories; `tiaw`, pairs/s of TIAW's scoring (spaCy, navclip, the jnp
+`tiaw`); `phinav`, env-steps/s of whole DAgger iterations with the real Trainer, against issue 5's
+GPU targets. The render stage adds the `house` and `fast` casters' roofline (`sim.roofline`).
 
 Results replace this device's section in docs/benchmarks.md and its key in docs/benchmarks.json.
 """
@@ -71,6 +78,7 @@ class BenchConfig:
     lvlm_model: str = ""  # the lvlm speaker's checkpoint (a local directory or hub id)
     updates: int = 8  # the phinav stage: updates per DAgger iteration
     iterations: int = 2  # the phinav stage: timed DAgger iterations (after a compiling one)
+    rollout_steps: int = 0  # the phinav stage: longest rollout (0: the preset config's)
     train_steps: int = 64  # T of a training batch (time steps per episode) in the train stage
     seed: int = 0
     out: str = "docs/benchmarks.md"
@@ -732,6 +740,8 @@ def bench_phinav(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
         for b in _batches(cfg):
             config["trainer"].update(collect_batch=b, update_size=2 * b, progress_bar=False,
                                      iterations=cfg.iterations + 1)
+            if cfg.rollout_steps:
+                config["trainer"]["rollout_steps"] = cfg.rollout_steps
             pc, env_cfg, tc = run_lib._configs(config, len(train.vocab))
             trainer = run_lib.Trainer(tc, pc, env_cfg, train, Path(tmp) / f"run{b}",
                                       log=lambda s: None)
@@ -1142,6 +1152,8 @@ def define_flags() -> None:
     flags.DEFINE_string("lvlm_model", "", "The lvlm speaker's checkpoint (pairs stage).")
     flags.DEFINE_integer("updates", 8, "Updates per DAgger iteration (phinav stage).")
     flags.DEFINE_integer("iterations", 2, "Timed DAgger iterations (phinav stage).")
+    flags.DEFINE_integer("rollout_steps", 0, "Longest rollout of the phinav stage (0: the "
+                         "preset config's).")
     flags.DEFINE_string("out", "docs/benchmarks.md", "Markdown file to update.")
     flags.DEFINE_string("json", "docs/benchmarks.json", "JSON file of raw numbers to update.")
 
@@ -1161,7 +1173,8 @@ def main(argv):
         lvlm_model=f.lvlm_model,
         command=shlex.join(["python", "-m", "experiments.benchmark"] + sys.argv[1:]),
     )
-    cfg = dataclasses.replace(cfg, updates=f.updates, iterations=f.iterations)
+    cfg = dataclasses.replace(cfg, updates=f.updates, iterations=f.iterations,
+                              rollout_steps=f.rollout_steps)
     run(cfg)
 
 
