@@ -10,9 +10,9 @@
 #   pairs   TPS/APS (paper Appendix C) of the baseline and Phi-Nav (narrator, learned) on data/r2r
 #           with runs/*_r2r, PAIRS_BUDGET seconds per method
 #   stages  the Phi-Nav stages and the render roofline (experiments/benchmark.py): render
-#           (house, fast) and tiaw up to batch 4096, the speakers (narrator, learned) up to 256,
-#           whole DAgger iterations (baseline, Phi-Nav narrator/learned) in chunks of 256, on
-#           data/r2r with runs/*_r2r (about 5 minutes)
+#           (house, fast) and tiaw up to batch 4096, the speakers (narrator, learned) and whole
+#           DAgger iterations (baseline, Phi-Nav narrator/learned) in chunks of 128, on data/r2r
+#           with runs/*_r2r (estimated 6 minutes on an H100)
 #   tests   the env/render/metric tests
 # Carry .gpu (scripts/pack_gpu_site.sh: mujoco and spaCy, needed by phinav) or .whl
 # (scripts/fetch_wheels.sh: mujoco only) and, for dagger/ss/assets/phinav, data/r2r; for phinav
@@ -85,17 +85,13 @@ if has pairs; then
     --navclip_dir=runs/navclip_r2r --speakers=narrator,learned --budget_s=${PAIRS_BUDGET:-90} \
     --batch_sizes=${PAIRS_BATCHES:-256} | tee "$OUT"/gpu_pairs.log
 fi
-if has stages; then
+if has stages; then  # two processes (each builds the bench houses once); about 6 minutes
   R2R_ASSETS="--data_dir=data/r2r --speaker_dir=runs/speaker_r2r --navclip_dir=runs/navclip_r2r"
-  bench --what=render --render_casters=house,fast --batch_sizes=${RENDER_BATCHES:-1,64,1024,4096} \
-    --repeats=3 | tee "$OUT"/gpu_render.log
-  bench --what=tiaw $R2R_ASSETS --batch_sizes=${TIAW_BATCHES:-1,64,512,4096} --repeats=3 \
-    | tee "$OUT"/gpu_tiaw.log
-  bench --what=speaker $R2R_ASSETS --speakers=narrator,learned \
-    --batch_sizes=${SPEAKER_BATCHES:-8,64,256} --repeats=3 | tee "$OUT"/gpu_speaker.log
-  bench --what=phinav $R2R_ASSETS --speakers=narrator,learned --rollout_steps=200 \
-    --batch_sizes=${PHINAV_BATCHES:-256} --iterations=2 --updates=${PHINAV_UPDATES:-8} \
-    | tee "$OUT"/gpu_phinav.log
+  bench --what=render,tiaw $R2R_ASSETS --render_casters=house,fast \
+    --batch_sizes=${STAGES_BATCHES:-64,1024,4096} --repeats=2 | tee "$OUT"/gpu_render_tiaw.log
+  bench --what=speaker,phinav $R2R_ASSETS --speakers=narrator,learned --rollout_steps=200 \
+    --batch_sizes=${PHINAV_BATCHES:-128} --repeats=2 --iterations=2 \
+    --updates=${PHINAV_UPDATES:-8} | tee "$OUT"/gpu_phinav.log
 fi
 if has tests; then
   python -m pytest -q -p no:cacheprovider tests/test_render.py tests/test_env.py tests/test_metrics.py 2>&1 | tail -5 | tee "$OUT"/gpu_tests.log
