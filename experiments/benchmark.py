@@ -411,8 +411,9 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     rollout: the expert's instruction) and with Phi-Nav for each of `cfg.speakers` (plus the
     hindsight pair: that speaker's I_H scored by TIAW with navclip, or a fixed lambda where no
     navclip is trained; a pair whose lambda is 0 is not counted). The `small`-size CMA and
-    config (`tiny` with `policy="tiny"`, for tests); beta = 0.5; `batch` episodes per chunk. Both methods put their pairs into
-    the DAgger buffer, so the host work per chunk is the trainer's own (`Trainer.add_chunk`)."""
+    config (`tiny` with `policy="tiny"`, for tests); beta = 0.5; `batch` episodes per chunk. Both
+    methods put their pairs into the DAgger buffer, so the host work per chunk is the trainer's
+    own (`Trainer.add_chunk`)."""
     del pool
     from experiments.configs.cma_dagger import get_config
     from phinav_jax.data.dataset import load_split
@@ -1051,7 +1052,8 @@ def format_table(what: str, rows: list[dict], meta: dict) -> str:
 
 
 def section_key(device: str, what: str, views: str = "mono", caster: str = "house") -> str:
-    """Sections and JSON keys: device/stage, plus the env's views and caster when not the default."""
+    """Sections and JSON keys: device/stage, plus the env's views and caster when not the
+    default."""
     variant = "" if what != "env" or (views, caster) == ("mono", "house") else f"/{views}-{caster}"
     return f"{device}/{what}{variant}"
 

@@ -45,7 +45,8 @@ def reference_rows(data_dir: str, split_name: str, seed: int = 0) -> dict[str, d
         "random": rollouts.random_policy(probs),
         "forward-only": rollouts.forward_only_policy(n_fwd),
     }
-    return {name: rollouts.evaluate(env, split, pol, seed=seed)[0] for name, pol in policies.items()}
+    return {name: rollouts.evaluate(env, split, pol, seed=seed)[0]
+            for name, pol in policies.items()}
 
 
 def train_rows(data_dir: str, workdir: str, split_name: str, seed: int) -> dict[str, dict]:

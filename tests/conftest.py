@@ -31,7 +31,8 @@ class World:
     free_cells: np.ndarray  # [K, 2] navigable cells of the main component
 
     def episode(self, start_xy, yaw, goal_xy):
-        field = batch.goal_fields(self.house, np.asarray(goal_xy, np.float64)[None], self.grid_shape)
+        field = batch.goal_fields(self.house, np.asarray(goal_xy, np.float64)[None],
+                                  self.grid_shape)
         return batch.make_episode(self.scene, start_xy, yaw, goal_xy, field[0])
 
     def random_pose(self, rng):

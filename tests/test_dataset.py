@@ -156,7 +156,8 @@ def test_bad_episode_fields(tiny, tmp_path):
 
     d = _copy(tiny, tmp_path / "d2")
     eid = _edit_episode(d, "val_unseen", lambda e: e.pop("goals"))
-    with pytest.raises(DatasetError, match=rf"val_unseen\.json\.gz: episode {eid}: missing field 'goals'"):
+    with pytest.raises(DatasetError,
+                       match=rf"val_unseen\.json\.gz: episode {eid}: missing field 'goals'"):
         load_split(d, "val_unseen")
 
     d = _copy(tiny, tmp_path / "d3")
@@ -169,7 +170,8 @@ def test_start_in_wall_and_unreachable_goal(tiny, tmp_path):
     d = _copy(tiny, tmp_path / "d")
     # A wall cell: the outer wall at the house's lower-left corner.
     eid = _edit_episode(d, "val_unseen", lambda e: e.update(start_position=[0.05, 0.05, 0.0]))
-    with pytest.raises(DatasetError, match=rf"episode {eid}: field 'start_position'.*inside a wall"):
+    with pytest.raises(DatasetError,
+                       match=rf"episode {eid}: field 'start_position'.*inside a wall"):
         load_split(d, "val_unseen")
 
     d = _copy(tiny, tmp_path / "d2")
@@ -197,7 +199,8 @@ def test_start_in_wall_and_unreachable_goal(tiny, tmp_path):
     eid = _edit_episode(
         d, "val_unseen",
         lambda e: e["goals"][0].update(position=[float(goal[0]), float(goal[1]), 0.0]))
-    with pytest.raises(DatasetError, match=rf"episode {eid}: field 'goals\[0\].position'.*unreachable"):
+    with pytest.raises(DatasetError,
+                       match=rf"episode {eid}: field 'goals\[0\].position'.*unreachable"):
         load_split(d, "val_unseen")
 
 

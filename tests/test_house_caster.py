@@ -51,7 +51,8 @@ def _casts(pool: bench.EpisodePool, camera: CameraConfig):
     eps, which = pool.episodes(POSES, seed=3)
     keys = jax.random.split(jax.random.key(0), POSES)
     states = jax.jit(jax.vmap(envs["house"].reset))(keys, jax.device_put(eps))
-    out = {c: tuple(np.asarray(x)[:, 0] for x in jax.jit(jax.vmap(env.cast))(eps.scene, states.data))
+    out = {c: tuple(np.asarray(x)[:, 0]
+                    for x in jax.jit(jax.vmap(env.cast))(eps.scene, states.data))
            for c, env in envs.items()}
     mj = bench.MujocoCaster(pool.houses, pool.budget, camera)
     origins, dirs = mj.prepare(which, np.asarray(states.data.qpos), 1)

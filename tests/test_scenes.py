@@ -69,7 +69,8 @@ def test_rooms_doors_and_landmarks(houses):
             assert o.category in cat.CATEGORY_BY_NAME and o.colour in cat.COLOURS
             assert o.colour in cat.CATEGORY_BY_NAME[o.category].colours
             x0, y0, x1, y1 = h.rooms[o.room].extent
-            assert x0 - 1e-6 <= o.position[0] <= x1 + 1e-6 and y0 - 1e-6 <= o.position[1] <= y1 + 1e-6
+            assert (x0 - 1e-6 <= o.position[0] <= x1 + 1e-6
+                    and y0 - 1e-6 <= o.position[1] <= y1 + 1e-6)
         for r in h.rooms:  # required furniture is present (it always fits in these rooms)
             present = {o.category for o in h.objects if o.room == r.index}
             assert set(cat.ROOM_TYPE_BY_NAME[r.type].required) <= present
@@ -130,5 +131,6 @@ def test_train_and_unseen_seeds_disjoint():
     from phinav_jax.data.presets import get_preset
 
     p = get_preset("r2r")
-    seeds = npr.SeedSequence([0, 0x5EED]).spawn(3)[0].generate_state(p.train_scenes + p.unseen_scenes)
+    seeds = npr.SeedSequence([0, 0x5EED]).spawn(3)[0].generate_state(
+        p.train_scenes + p.unseen_scenes)
     assert len(set(seeds.tolist())) == len(seeds)

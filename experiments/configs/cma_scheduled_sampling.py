@@ -1,7 +1,8 @@
 """CMA trained with scheduled sampling as ETPNav does: per-batch updates, the teacher ratio
 0.75^(k+1) with k stepping every `decay_every` updates.
 
-  python -m experiments.train --config=experiments/configs/cma_scheduled_sampling.py --workdir=runs/cma_ss
+  python -m experiments.train --config=experiments/configs/cma_scheduled_sampling.py \
+      --workdir=runs/cma_ss
 """
 
 from experiments.configs.common import base_config

@@ -1,4 +1,5 @@
-"""VLN-CE's R2R-CE file format: `{split}.json.gz` episodes and `{split}_gt.json.gz`, read and written.
+"""VLN-CE's R2R-CE file format: `{split}.json.gz` episodes and `{split}_gt.json.gz`, read and
+written.
 
 Writing is atomic (a temporary name, then rename) and byte-deterministic (sorted keys, gzip
 mtime 0). Reading validates every field and names the file, the episode and the field on error.
@@ -61,13 +62,15 @@ def read_json_gz(path: str | os.PathLike) -> Any:
     try:
         return json.loads(raw)
     except json.JSONDecodeError as e:
-        raise DatasetError(f"{path}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}") from e
+        raise DatasetError(
+            f"{path}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}") from e
 
 
 def _vec(path, eid, field, value, n) -> list[float]:
     if (not isinstance(value, list) or len(value) != n
             or not all(isinstance(v, (int, float)) and v == v for v in value)):
-        raise DatasetError(f"{path}: episode {eid}: field {field!r} must be {n} numbers, got {value!r}")
+        raise DatasetError(
+            f"{path}: episode {eid}: field {field!r} must be {n} numbers, got {value!r}")
     return [float(v) for v in value]
 
 
@@ -81,7 +84,8 @@ def validate_episode(path: Path, ep: Any, index: int) -> dict[str, Any]:
         if field not in ep:
             raise DatasetError(f"{path}: episode {eid}: missing field {field!r}")
     if not isinstance(ep["scene_id"], str) or not ep["scene_id"]:
-        raise DatasetError(f"{path}: episode {eid}: field 'scene_id' must be a path, got {ep['scene_id']!r}")
+        raise DatasetError(
+            f"{path}: episode {eid}: field 'scene_id' must be a path, got {ep['scene_id']!r}")
     _vec(path, eid, "start_position", ep["start_position"], 3)
     _vec(path, eid, "start_rotation", ep["start_rotation"], 4)
     goals = ep["goals"]
@@ -89,7 +93,8 @@ def validate_episode(path: Path, ep: Any, index: int) -> dict[str, Any]:
         raise DatasetError(f"{path}: episode {eid}: field 'goals' must be a non-empty list")
     _vec(path, eid, "goals[0].position", goals[0].get("position"), 3)
     if not isinstance(goals[0].get("radius"), (int, float)):
-        raise DatasetError(f"{path}: episode {eid}: field 'goals[0].radius' missing or not a number")
+        raise DatasetError(
+            f"{path}: episode {eid}: field 'goals[0].radius' missing or not a number")
     ins = ep["instruction"]
     if not isinstance(ins, dict) or not isinstance(ins.get("instruction_text"), str):
         raise DatasetError(f"{path}: episode {eid}: field 'instruction.instruction_text' missing")
@@ -97,11 +102,14 @@ def validate_episode(path: Path, ep: Any, index: int) -> dict[str, Any]:
         raise DatasetError(f"{path}: episode {eid}: field 'instruction.instruction_tokens' missing")
     ref = ep["reference_path"]
     if not isinstance(ref, list) or not ref:
-        raise DatasetError(f"{path}: episode {eid}: field 'reference_path' must be a non-empty list")
+        raise DatasetError(
+            f"{path}: episode {eid}: field 'reference_path' must be a non-empty list")
     for k, p in enumerate(ref):
         _vec(path, eid, f"reference_path[{k}]", p, 3)
-    if not isinstance(ep["info"], dict) or not isinstance(ep["info"].get("geodesic_distance"), (int, float)):
-        raise DatasetError(f"{path}: episode {eid}: field 'info.geodesic_distance' missing or not a number")
+    if (not isinstance(ep["info"], dict)
+            or not isinstance(ep["info"].get("geodesic_distance"), (int, float))):
+        raise DatasetError(
+            f"{path}: episode {eid}: field 'info.geodesic_distance' missing or not a number")
     return ep
 
 
@@ -144,6 +152,7 @@ def read_gt(data_dir: str | os.PathLike, split: str) -> dict[str, dict]:
                 f"{path}: episode {eid}: field 'actions' holds {bad[0]!r}, not one of 0..3 "
                 "(STOP, FORWARD, TURN_LEFT, TURN_RIGHT)"
             )
-        if len(g["locations"]) != len(g["actions"]) + 1 and len(g["locations"]) != len(g["actions"]):
+        if (len(g["locations"]) != len(g["actions"]) + 1
+                and len(g["locations"]) != len(g["actions"])):
             raise DatasetError(f"{path}: episode {eid}: 'locations' and 'actions' lengths disagree")
     return gt

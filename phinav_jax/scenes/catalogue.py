@@ -2,8 +2,9 @@
 
 Every landmark category has its own shape (a few MJCF primitives: boxes, spheres, capsules and
 ellipsoids, never cylinders, which `mjx.ray` does not see), its own size range and its own colour
-palette; every room type has its own wall and floor colours and its typical furniture. The words here
-are the ones the annotator and the speakers use, so a colour word always names a real RGB value.
+palette; every room type has its own wall and floor colours and its typical furniture. The words
+here are the ones the annotator and the speakers use, so a colour word always names a real RGB
+value.
 """
 
 from __future__ import annotations
@@ -91,9 +92,11 @@ CATEGORIES: tuple[Category, ...] = (
              (0.7, 0.7, 1.7), (0.9, 0.8, 1.9), ("silver", "white", "black")),
     Category("stove", (_box(0, 0, 0.5, 0.5, 0.5, 0.5),),
              (0.6, 0.6, 0.9), (0.8, 0.65, 0.95), ("black", "silver")),
-    Category("sink", (_box(0, 0, 0.42, 0.5, 0.5, 0.42), Part(ELLIPSOID, (0, 0, 0.86), (0.35, 0.35, 0.08))),
+    Category("sink", (_box(0, 0, 0.42, 0.5, 0.5, 0.42),
+                      Part(ELLIPSOID, (0, 0, 0.86), (0.35, 0.35, 0.08))),
              (0.6, 0.5, 0.85), (0.8, 0.55, 0.9), ("white", "silver")),
-    Category("toilet", (_box(0, -0.3, 0.5, 0.5, 0.2, 0.5), Part(ELLIPSOID, (0, 0.15, 0.4), (0.45, 0.35, 0.4))),
+    Category("toilet", (_box(0, -0.3, 0.5, 0.5, 0.2, 0.5),
+                        Part(ELLIPSOID, (0, 0.15, 0.4), (0.45, 0.35, 0.4))),
              (0.45, 0.7, 0.8), (0.5, 0.75, 0.85), ("white",)),
     Category("bathtub", (_box(0, 0, 0.5, 0.5, 0.5, 0.5),),
              (1.5, 0.7, 0.55), (1.7, 0.8, 0.6), ("white", "cream")),
@@ -102,9 +105,11 @@ CATEGORIES: tuple[Category, ...] = (
     Category("painting", (_box(0, 0, 0.5, 0.5, 0.5, 0.5),),
              (0.6, 0.04, 0.5), (1.0, 0.05, 0.8), ("red", "yellow", "blue", "green", "orange"),
              wall_mounted=True, obstacle=False),
-    Category("plant", (Part(CAPSULE, (0, 0, 0.25), (0.15, 0.15, 0.17)), Part(SPHERE, (0, 0, 0.7), (0.5, 0.5, 0.5))),
+    Category("plant", (Part(CAPSULE, (0, 0, 0.25), (0.15, 0.15, 0.17)),
+                       Part(SPHERE, (0, 0, 0.7), (0.5, 0.5, 0.5))),
              (0.5, 0.5, 1.0), (0.8, 0.8, 1.4), ("green", "olive")),
-    Category("lamp", (Part(CAPSULE, (0, 0, 0.42), (0.08, 0.08, 0.38)), Part(SPHERE, (0, 0, 0.88), (0.5, 0.5, 0.5))),
+    Category("lamp", (Part(CAPSULE, (0, 0, 0.42), (0.08, 0.08, 0.38)),
+                      Part(SPHERE, (0, 0, 0.88), (0.5, 0.5, 0.5))),
              (0.35, 0.35, 1.5), (0.45, 0.45, 1.8), ("yellow", "white", "cream")),
     Category("bookshelf", (_box(0, 0, 0.5, 0.5, 0.5, 0.5),),
              (0.9, 0.35, 1.7), (1.3, 0.4, 2.0), ("brown", "white", "black")),
@@ -118,15 +123,18 @@ CATEGORIES: tuple[Category, ...] = (
              (1.0, 0.6, 1.9), (1.6, 0.65, 2.2), ("brown", "white", "tan")),
     Category("dresser", (_box(0, 0, 0.5, 0.5, 0.5, 0.5),),
              (0.9, 0.5, 0.8), (1.3, 0.55, 1.0), ("brown", "white", "cream")),
-    Category("washing machine", (_box(0, 0, 0.5, 0.5, 0.5, 0.5), Part(SPHERE, (0, 0.5, 0.55), (0.3, 0.3, 0.3))),
+    Category("washing machine", (_box(0, 0, 0.5, 0.5, 0.5, 0.5),
+                                 Part(SPHERE, (0, 0.5, 0.55), (0.3, 0.3, 0.3))),
              (0.6, 0.6, 0.85), (0.65, 0.65, 0.9), ("white", "silver")),
     Category("cabinet", (_box(0, 0, 0.5, 0.5, 0.5, 0.5),),
              (0.8, 0.45, 1.0), (1.2, 0.5, 1.4), ("white", "grey", "brown")),
     Category("rug", (_box(0, 0, 0.5, 0.5, 0.5, 0.5),),
-             (1.4, 1.0, 0.02), (2.2, 1.6, 0.02), ("red", "blue", "purple", "beige"), obstacle=False),
+             (1.4, 1.0, 0.02), (2.2, 1.6, 0.02), ("red", "blue", "purple", "beige"),
+             obstacle=False),
     Category("piano", (_box(0, 0, 0.5, 0.5, 0.5, 0.5),),
              (1.4, 0.6, 1.2), (1.6, 0.7, 1.3), ("black", "brown")),
-    Category("treadmill", (_box(0, 0, 0.1, 0.5, 0.5, 0.1), Part(CAPSULE, (0.42, 0, 0.6), (0.05, 0.05, 0.4))),
+    Category("treadmill", (_box(0, 0, 0.1, 0.5, 0.5, 0.1),
+                           Part(CAPSULE, (0.42, 0, 0.6), (0.05, 0.05, 0.4))),
              (1.6, 0.7, 1.3), (1.9, 0.8, 1.4), ("black", "grey")),
     Category("exercise ball", (Part(SPHERE, (0, 0, 0.5), (0.5, 0.5, 0.5)),),
              (0.55, 0.55, 0.55), (0.7, 0.7, 0.7), ("blue", "red", "purple", "pink")),
@@ -149,7 +157,8 @@ class RoomType:
 
 ROOM_TYPES: tuple[RoomType, ...] = (
     RoomType("living room", ("beige", "cream"), "brown", ("sofa",),
-             ("armchair", "coffee table", "tv", "plant", "lamp", "bookshelf", "rug", "painting", "piano")),
+             ("armchair", "coffee table", "tv", "plant", "lamp", "bookshelf", "rug", "painting",
+              "piano")),
     RoomType("kitchen", ("yellow", "white"), "grey", ("counter", "fridge"),
              ("stove", "sink", "table", "chair", "plant", "cabinet")),
     RoomType("dining room", ("orange", "cream"), "tan", ("dining table",),

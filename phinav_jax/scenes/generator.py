@@ -145,7 +145,8 @@ def generate_house(scene_id: str, seed: int, config: HouseConfig = HouseConfig()
             lo, hi = xs[a[1]] + margin, xs[a[1] + 1] - margin
             centre = (float(rng.uniform(lo, hi)), float(ys[b[0]]))
             axis = "x"
-        doors.append(Door((ia, ib), (round(centre[0], 5), round(centre[1], 5)), config.door_width, axis))
+        doors.append(Door((ia, ib), (round(centre[0], 5), round(centre[1], 5)), config.door_width,
+                          axis))
 
     builder = _Builder()
     wall_rects: list[tuple[float, float, float, float, float]] = []
@@ -168,7 +169,8 @@ def generate_house(scene_id: str, seed: int, config: HouseConfig = HouseConfig()
             for d in doors:
                 if room.index not in d.rooms or d.axis != axis:
                     continue
-                along, across = (d.center[0], d.center[1]) if axis == "x" else (d.center[1], d.center[0])
+                along, across = ((d.center[0], d.center[1]) if axis == "x"
+                                 else (d.center[1], d.center[0]))
                 if abs(across - line) <= t:  # this door pierces this wall
                     gaps.append((along - d.width / 2, along + d.width / 2))
             cuts = [lo] + [v for g in sorted(gaps) for v in g] + [hi]
@@ -268,7 +270,8 @@ def _place_object(category, room, doors, placed, rng, index, builder, config):
         )
         # Wall-mounted objects only avoid other wall-mounted ones; floor ones avoid floor ones.
         overlap = any(
-            box[0] < b[2] + 0.15 and b[0] < box[2] + 0.15 and box[1] < b[3] + 0.15 and b[1] < box[3] + 0.15
+            box[0] < b[2] + 0.15 and b[0] < box[2] + 0.15
+            and box[1] < b[3] + 0.15 and b[1] < box[3] + 0.15
             for b in placed if b[4] == category.wall_mounted
         )
         if near_door or overlap:
@@ -289,7 +292,8 @@ def _place_object(category, room, doors, placed, rng, index, builder, config):
                 size = (part.size[0] * L, part.size[1] * D, part.size[2] * H)
             wx, wy = cx + c * px - s * py, cy + s * px + c * py
             geoms.append(builder.add(part.shape, (wx, wy, z0 + pz), size, yaw, colour,
-                                     cat.SEMANTIC_ID[category.name], instance=index, room=room.index))
+                                     cat.SEMANTIC_ID[category.name], instance=index,
+                                     room=room.index))
         return SceneObject(
             index=index, category=category.name, colour=colour, room=room.index,
             position=(round(cx, 5), round(cy, 5), round(z0, 5)), yaw=round(yaw, 6),

@@ -59,7 +59,8 @@ class Geom:
 
 @dataclasses.dataclass(frozen=True)
 class Grid:
-    """Occupancy grid of the floor: cell (i, j) covers x in origin_x + j*res, y in origin_y + i*res."""
+    """Occupancy grid of the floor: cell (i, j) covers x in origin_x + j*res, y in
+    origin_y + i*res."""
 
     origin: tuple[float, float]
     resolution: float
@@ -159,5 +160,6 @@ def house_from_metadata(meta: dict[str, Any], arrays: dict[str, np.ndarray]) -> 
 
 
 def dumps_metadata(house: House) -> str:
-    """Deterministic JSON text (sorted keys, fixed float repr) so the same seed gives the same bytes."""
+    """Deterministic JSON text (sorted keys, fixed float repr) so the same seed gives the same
+    bytes."""
     return json.dumps(house.metadata(), sort_keys=True, indent=1)

@@ -1,4 +1,5 @@
-"""Occupancy grid of a house: rasterised wall and obstacle footprints, and the agent's navigable set.
+"""Occupancy grid of a house: rasterised wall and obstacle footprints, and the agent's navigable
+set.
 
 A cell is occupied when its square overlaps a wall or an obstacle footprint; it is navigable when
 no occupied cell lies within the agent's radius plus one cell diagonal, so that an agent centred
@@ -60,7 +61,8 @@ def rasterise_rectangles(
 
 
 def navigable_from_occupied(occupied: np.ndarray, resolution: float, radius: float) -> np.ndarray:
-    """Cells where the agent's centre may be: farther than radius + a cell diagonal from occupancy."""
+    """Cells where the agent's centre may be: farther than radius + a cell diagonal from
+    occupancy."""
     dist = ndimage.distance_transform_edt(~occupied) * resolution  # to nearest occupied centre
     # The nearest occupied square is at most half a diagonal closer than its centre, and the agent
     # is at most half a diagonal from its own cell's centre.

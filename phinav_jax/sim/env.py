@@ -1,4 +1,5 @@
-"""The functional MJX navigation env: `reset(key, episode) -> State`, `step(state, action) -> State`.
+"""The functional MJX navigation env: `reset(key, episode) -> State`,
+`step(state, action) -> State`.
 
 VLN-CE's discrete action space (STOP, FORWARD 0.25 m, TURN_LEFT 15 deg, TURN_RIGHT 15 deg) on a
 sphere agent with slide-x, slide-y and yaw joints. As in Habitat, an action moves the agent
@@ -262,7 +263,8 @@ class NavEnv:
         return self._observe(scene, data, force=True)
 
     def render_pose(self, scene: Scene, pose: jax.Array) -> dict[str, jax.Array]:
-        """Observation at `pose` [3] = (x, y, yaw): what `step` shows there (buffer re-rendering)."""
+        """Observation at `pose` [3] = (x, y, yaw): what `step` shows there (buffer
+        re-rendering)."""
         data = mjx.make_data(self.model).replace(qpos=pose.astype(jnp.float32))
         return self._observe(scene, self._forward(scene, data), force=True)
 
@@ -276,7 +278,8 @@ class NavEnv:
             if self.config.caster == "fast":
                 dist, geom = render.cast_fast(origin, dirs, data.geom_xpos[: self.budget.total],
                                               data.geom_xmat[: self.budget.total],
-                                              m.geom_size[: self.budget.total], self.budget.counts())
+                                              m.geom_size[: self.budget.total],
+                                              self.budget.counts())
             elif self.config.caster == "house":
                 g, cam = self.budget.total, self.config.camera
                 dist, geom = house_caster.cast_house(

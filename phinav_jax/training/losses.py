@@ -22,7 +22,8 @@ def inflection_weights(actions: jax.Array, mask: jax.Array, coef: float = INFLEC
 
 
 def weighted_ce(logits: jax.Array, targets: jax.Array, weights: jax.Array) -> jax.Array:
-    """Per-episode weighted cross-entropy, normalised by the episode's weight: [..., T, A] -> [...]."""
+    """Per-episode weighted cross-entropy, normalised by the episode's weight:
+    [..., T, A] -> [...]."""
     logp = jax.nn.log_softmax(logits, axis=-1)
     ce = -jnp.take_along_axis(logp, targets[..., None], axis=-1)[..., 0]
     total = jnp.sum(weights, axis=-1)
