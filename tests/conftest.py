@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -58,3 +59,18 @@ def make_world(config: EnvConfig, seed: int = 7) -> World:
 def world() -> World:
     """Monocular 16x16 RGB-D-semantic env on a 1x2-room house."""
     return make_world(EnvConfig(camera=TINY_CAMERA))
+
+
+def init_once(init):
+    """`cma.init` with its result kept: it re-jits (and compiles, ~15 s here) at every call, and
+    `Trainer.initial` calls it at every run and every restore. Hands out copies, since an update
+    donates the parameters it is given."""
+    memo = {}
+
+    def cached(config, key, obs_shape=(64, 64)):
+        k = (config, np.asarray(jax.random.key_data(key)).tobytes(), tuple(obs_shape))
+        if k not in memo:
+            memo[k] = init(config, key, obs_shape)
+        return jax.tree.map(jnp.array, memo[k])
+
+    return cached

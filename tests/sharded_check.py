@@ -31,6 +31,7 @@ from phinav_jax.training.buffer import Buffer
 from phinav_jax.training.sharding import MeshConfig
 from phinav_jax.training.trainer import Trainer, TrainerConfig, seed_slice
 from phinav_jax.training.update import LossConfig, make_update
+from tests.conftest import init_once
 
 DEVICES = 4
 ENV_CONFIG = EnvConfig(camera=CameraConfig(width=16, height=16), semantic=False, max_steps=30)
@@ -76,20 +77,6 @@ def lap(name: str, t: list) -> None:
 
 def host(tree):
     return jax.tree.map(lambda x: np.array(x, copy=True), tree)
-
-
-def init_once(init):
-    """`cma.init` with its result kept (it compiles at every call; `Trainer.initial` calls it at
-    every run and restore); copies handed out, since an update donates its parameters."""
-    memo = {}
-
-    def cached(config, key, obs_shape=(64, 64)):
-        k = (config, np.asarray(jax.random.key_data(key)).tobytes(), tuple(obs_shape))
-        if k not in memo:
-            memo[k] = init(config, key, obs_shape)
-        return jax.tree.map(jnp.array, memo[k])
-
-    return cached
 
 
 def main(root: Path) -> dict:

@@ -37,6 +37,7 @@ from phinav_jax.training.update import (
     render_batch,
     replay,
 )
+from tests.conftest import init_once
 
 ENV_CONFIG = EnvConfig(camera=CameraConfig(width=16, height=16), semantic=False, max_steps=100)
 # The DAgger run of the resume test; every trainer here shares its compiled shapes.
@@ -156,21 +157,6 @@ class Kit:
         )
         buf.add(EPISODES, self.train.instruction_tokens[EPISODES], traj)
         return seed_slice(self.shared.device_batch([buf.take(rows)]), 0)
-
-
-def init_once(init):
-    """`cma.init` with its result kept: it re-jits (and compiles, ~15 s here) at every call, and
-    `Trainer.initial` calls it at every run and every restore. Hands out copies, since an update
-    donates the parameters it is given."""
-    memo = {}
-
-    def cached(config, key, obs_shape=(64, 64)):
-        k = (config, np.asarray(jax.random.key_data(key)).tobytes(), tuple(obs_shape))
-        if k not in memo:
-            memo[k] = init(config, key, obs_shape)
-        return jax.tree.map(jnp.array, memo[k])
-
-    return cached
 
 
 @pytest.fixture(scope="module")
