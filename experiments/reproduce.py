@@ -1,0 +1,654 @@
+"""Reproduces the paper's experiments (issue 7): runs or resumes every run of a suite, then writes
+OUT/RESULTS.md with the Findings, the tables in the paper's layout and the list of what is skipped.
+
+  python -m experiments.reproduce --suite=paper --preset=small --out_dir=repro/small
+  python -m experiments.reproduce --suite=paper --preset=r2r --out_dir=repro/r2r --device=gpu
+  python -m experiments.reproduce ... --only=assets,table1 --dry_run     # print the plan only
+
+Each run is a command line of an existing script (`experiments.train` with a config and its
+overrides, `train_speaker`, `train_navclip`, `tiaw_analysis`, `benchmark --what=pairs`), run as a
+subprocess in its own folder OUT/runs/<run name>; the same command runs it alone. A run that
+succeeds gets OUT/runs/<name>/done.json (device, wall time, commit, the exact command, the config
+hash), written atomically; a run whose done.json matches the command and commit is skipped; one
+whose folder holds an interrupted run (started.json, no done.json) of the same command is resumed
+by running the command again (the trainers resume from their checkpoints). A folder written by
+another commit or config is kept: the run warns and goes to a sibling folder `<name>.2` (`.3`...).
+
+Experiments (paper Sec. 4): `assets` (the dataset, navclip and the learned speaker), `table1`
+(CMA-D and CMA-D-P-A with and without Phi-Nav, Table 1), `table4` (TIAW per instruction source,
+Table 4), `table5` (the lambda of Eq. 7 on the scheduled-sampling agent, Table 5), `table7` (TPS and
+APS, Appendix C); the panoramic ETPNav rows, Tables 2, 3 and 6 and the figures are listed and
+skipped with what they lack.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime
+import hashlib
+import json
+import math
+import os
+import platform
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+from absl import app, flags
+
+from phinav_jax.data.r2r_format import atomic_write_bytes
+
+ROOT = Path(__file__).resolve().parents[1]
+SUITES = ("paper",)
+PRESETS = ("small", "r2r")
+DONE, STARTED = "done.json", "started.json"
+
+# scripts/gpu_run.sh's r2r sizes (R2R_DAGGER, R2R_SS, R2R_SPEAKER, R2R_NAVCLIP), sized for one
+# 10-minute device call per run.
+R2R_DAGGER = ("--config.trainer.iterations=3", "--config.trainer.update_size=1000",
+              "--config.trainer.batch_size=32", "--config.trainer.epochs=2",
+              "--config.trainer.collect_batch=500", "--config.trainer.rollout_steps=200",
+              "--config.eval.batch_size=1024")
+R2R_SS = ("--config.trainer.updates=200", "--config.trainer.decay_every=50",
+          "--config.trainer.batch_size=32", "--config.trainer.collect_batch=32",
+          "--config.trainer.rollout_steps=200", "--config.eval.batch_size=1024",
+          "--config.trainer.log_every=25")
+R2R_SPEAKER = ("--width=64", "--steps=800", "--batch_size=64", "--examples=1")
+R2R_NAVCLIP = ("--width=64", "--height=64", "--extra_houses=0", "--every=6")
+METRICS = ("tl", "ne", "osr", "sr", "spl")
+_HEAD = {"tl": "TL", "ne": "NE↓", "osr": "OSR↑", "sr": "SR↑", "spl": "SPL↑"}
+
+
+class SuiteError(ValueError):
+    """A suite, preset or experiment name that does not exist."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Run:
+    """One command of an existing script. `args` follow `python -m` (or `python` where the first
+    starts with "-", as `-c CODE` in the tests); in them `{workdir}` is this
+    run's folder and `{NAME}` for NAME in `refs` the folder of the earlier run `refs[NAME]`."""
+    name: str  # e.g. "table1/cma_d/seed0"; its folder is OUT/runs/<name>
+    args: tuple[str, ...]
+    refs: tuple[tuple[str, str], ...] = ()
+    parse: Callable[[Path], dict] | None = None  # the run's result files -> a record
+
+    def config_hash(self) -> str:
+        text = json.dumps({"args": self.args, "refs": self.refs})
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+@dataclasses.dataclass(frozen=True)
+class Experiment:
+    name: str
+    title: str
+    runs: tuple[Run, ...] = ()
+    # {run name: record or None} -> the Markdown table and the findings
+    render: Callable[[dict], str] | None = None
+    findings: Callable[[dict], list[str]] | None = None
+    skipped: str = ""  # non-empty: not run, and why
+
+
+# --- result parsers ------------------------------------------------------------------------------
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def parse_train(workdir: Path) -> dict | None:
+    """`experiments.train`'s eval_<split>.json -> {split: {metric: value}} (fractions, metres)."""
+    out = {}
+    for split in ("val_seen", "val_unseen"):
+        rec = _read_json(workdir / f"eval_{split}.json")
+        if rec is not None:
+            out[split] = {k: float(rec["aggregate"][k]) for k in METRICS}
+    return out or None
+
+
+def parse_tiaw(workdir: Path) -> dict | None:
+    """tiaw_analysis's JSON -> {mode: {source: (mean, std) of lambda over the paths}}."""
+    rec = _read_json(workdir / "tiaw.json")
+    if rec is None:
+        return None
+    return {mode: {src: _mean_std(r["lambda"]) for src, r in per.items()}
+            for mode, per in rec["per_episode"].items()}
+
+
+def parse_pairs(workdir: Path) -> dict | None:
+    """benchmark --what=pairs's JSON -> {method: {"tps": ..., "aps": ...}}."""
+    rec = _read_json(workdir / "benchmarks.json")
+    if rec is None:
+        return None
+    out = {}
+    for section in rec.values():
+        for row in section.get("rows", []):
+            if row.get("stage") == "pairs" and row.get("status") == "ok":
+                out[row["policy"]] = {"tps": row["rate_median"], "aps": row["rate_min"]}
+    return out or None
+
+
+def _mean_std(xs: Sequence[float]) -> tuple[float, float]:
+    n = len(xs)
+    if n == 0:
+        return math.nan, math.nan
+    m = sum(xs) / n
+    return m, math.sqrt(sum((x - m) ** 2 for x in xs) / n)  # ddof 0, as the trainer's
+
+
+# --- findings ------------------------------------------------------------------------------------
+
+def compare(ours: tuple[float, float], theirs: tuple[float, float],
+            higher_is_better: bool = True) -> str:
+    """'held' when `ours` beats `theirs` with the mean ± std intervals apart, 'did not hold' when
+    it loses with them apart, 'inconclusive (spreads overlap)' otherwise."""
+    (a, sa), (b, sb) = ours, theirs
+    if any(math.isnan(x) for x in (a, sa, b, sb)):
+        return "not run"
+    if abs(a - b) <= sa + sb:
+        return "inconclusive (spreads overlap)"
+    return "held" if (a > b) == higher_is_better else "did not hold"
+
+
+def _fmt(ms: tuple[float, float], scale: float = 1.0, digits: int = 2) -> str:
+    m, s = ms
+    if math.isnan(m):
+        return "-"
+    return f"{scale * m:.{digits}f} ± {scale * s:.{digits}f}"
+
+
+def seed_stats(records: Sequence[dict | None], split: str, key: str) -> tuple[float, float]:
+    vals = [r[split][key] for r in records if r and split in r]
+    return _mean_std(vals)
+
+
+def claim(text: str, ours: tuple[float, float], theirs: tuple[float, float], what: str,
+          scale: float = 1.0, digits: int = 2, higher_is_better: bool = True,
+          runs: tuple[int, int] | None = None) -> str:
+    """A finding's line. `runs`: the seeds behind each side; with fewer than two on a side there
+    is no spread to compare, and the verdict is inconclusive."""
+    verdict = compare(ours, theirs, higher_is_better)
+    if runs is not None and verdict != "not run" and min(runs) < 2:
+        verdict = f"inconclusive ({min(runs)} seed(s) on a side: no spread)"
+    return (f"**{verdict}**: {text} ({what} {_fmt(ours, scale, digits)} against "
+            f"{_fmt(theirs, scale, digits)})")
+
+
+# --- the paper suite -----------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    preset: str
+    seeds: tuple[int, ...] = (0, 1, 2)
+    data_dir: str = ""  # empty: the suite builds it (the run assets/data)
+    device: str = "cpu"  # benchmark's --device
+
+
+TABLE1_METHODS = (  # (row, config, Phi-Nav overrides)
+    ("CMA-D", "cma_dagger", False),
+    ("CMA-D w/ Φ-Nav", "cma_dagger_phinav", True),
+    ("CMA-D-P-A", "cma_pm_dagger_aug", False),
+    ("CMA-D-P-A w/ Φ-Nav", "cma_pm_dagger_aug", True),
+)
+TABLE5_LAMBDAS = (  # (row, overrides); the last is cma_scheduled_sampling_phinav's default
+    ("λ = 0.1", ("--config.phinav.lambda_mode=fixed", "--config.phinav.fixed_lambda=0.1")),
+    ("λ = 1.0", ("--config.phinav.lambda_mode=fixed", "--config.phinav.fixed_lambda=1.0")),
+    ("TIAW", ("--config.phinav.lambda_mode=tiaw",)),
+    ("TIAW†", ("--config.phinav.lambda_mode=tiaw_landmark",)),
+)
+ASSET_REFS = (("speaker", "assets/speaker"), ("navclip", "assets/navclip"))
+
+
+def _data_refs(s: Setup) -> tuple[tuple[str, str], ...]:
+    return () if s.data_dir else (("data", "assets/data"),)
+
+
+def _data(s: Setup) -> str:
+    return s.data_dir or "{data}/data"
+
+
+def _train_args(s: Setup, config: str, phinav: bool, seed: int, extra: Sequence[str] = (),
+                sizes: Sequence[str] = ()) -> tuple[str, ...]:
+    args = ["experiments.train", f"--config=experiments/configs/{config}.py:{s.preset}",
+            "--workdir={workdir}", f"--config.data_dir={_data(s)}", f"--config.seed={seed}",
+            "--config.trainer.progress_bar=False", *sizes]
+    if phinav:
+        args += ["--config.phinav.enabled=True", "--config.phinav.speaker=learned",
+                 "--config.phinav.speaker_dir={speaker}", "--config.phinav.navclip_dir={navclip}"]
+    return tuple(args) + tuple(extra)
+
+
+def _slug(row: str) -> str:
+    return (row.lower().replace(" w/ φ-nav", "_phinav").replace("λ = ", "lambda")
+            .replace("†", "_dagger").replace("-", "_").replace(" ", "_"))
+
+
+def paper_suite(s: Setup) -> list[Experiment]:
+    if s.preset not in PRESETS:
+        raise SuiteError(f"unknown preset {s.preset!r}; known: {', '.join(PRESETS)}")
+    r2r = s.preset == "r2r"
+    width = "64" if r2r else "32"
+    assets = []
+    if not s.data_dir:
+        assets.append(Run("assets/data", ("experiments.build_dataset", f"--preset={s.preset}",
+                                          "--out_dir={workdir}/data", "--overwrite")))
+    assets += [
+        Run("assets/speaker", ("experiments.train_speaker", f"--data_dir={_data(s)}",
+                               "--out={workdir}", *(R2R_SPEAKER if r2r else ())), _data_refs(s)),
+        Run("assets/navclip", ("experiments.train_navclip", f"--data_dir={_data(s)}",
+                               "--out={workdir}", *(R2R_NAVCLIP if r2r else ())), _data_refs(s)),
+    ]
+    refs = _data_refs(s) + ASSET_REFS
+    t1 = tuple(Run(f"table1/{_slug(row)}/seed{seed}",
+                   _train_args(s, config, phinav, seed, sizes=R2R_DAGGER if r2r else ()),
+                   refs if phinav else _data_refs(s), parse_train)
+               for row, config, phinav in TABLE1_METHODS for seed in s.seeds)
+    t4 = (Run("table4/tiaw", ("experiments.tiaw_analysis", f"--data_dir={_data(s)}",
+                              "--navclip_dir={navclip}", f"--width={width}",
+                              "--out={workdir}/tiaw.json"),
+              _data_refs(s) + (("navclip", "assets/navclip"),), parse_tiaw),)
+    t5 = tuple(Run(f"table5/{_slug(row)}/seed{seed}",
+                   _train_args(s, "cma_scheduled_sampling_phinav", True, seed, extra,
+                               R2R_SS if r2r else ()), refs, parse_train)
+               for row, extra in TABLE5_LAMBDAS for seed in s.seeds)
+    t7 = (Run("table7/pairs", ("experiments.benchmark", "--what=pairs", f"--device={s.device}",
+                               f"--preset={s.preset}", f"--data_dir={_data(s)}",
+                               "--speaker_dir={speaker}", "--navclip_dir={navclip}",
+                               "--speakers=learned", "--budget_s=600",
+                               f"--batch_sizes={256 if r2r else 32}", f"--width={width}",
+                               f"--height={width}", "--out={workdir}/benchmarks.md",
+                               "--json={workdir}/benchmarks.json"), refs, parse_pairs),)
+    etp = "the panoramic topological agent (ETPNav-style, issue 6) is not built yet"
+    return [
+        Experiment("assets", "The dataset, navclip and the learned speaker (prerequisites)",
+                   tuple(assets)),
+        Experiment("table1", "Table 1: R2R-CE, DAgger (monocular CMA)", t1,
+                   lambda r: render_table1(r, s.seeds), lambda r: findings_table1(r, s.seeds)),
+        Experiment("table1_etp", "Table 1: R2R-CE, scheduled sampling (ETPNav w/ Φ-Nav)",
+                   skipped=etp),
+        Experiment("table2", "Table 2: RxR-CE", skipped=etp + "; and no RxR-style suite "
+                   "(build_dataset --style=rxr) is wired in"),
+        Experiment("table3", "Table 3: distributional alignment of generated instructions",
+                   skipped="no script computes the ground-truth vs generated instruction "
+                   "distributions yet"),
+        Experiment("table4", "Table 4: mean TIAW with standard deviation", t4, render_table4,
+                   findings_table4),
+        Experiment("table5", "Table 5: the weighting of the hindsight loss (val_unseen)", t5,
+                   lambda r: render_table5(r, s.seeds), lambda r: findings_table5(r, s.seeds)),
+        Experiment("table6", "Table 6: LVLM backbones of different sizes",
+                   skipped="no LVLM checkpoints can be fetched here (the lvlm speaker needs "
+                   "--config.phinav.lvlm_model=DIR of local weights)"),
+        Experiment("table7", "Table 7: computational analysis (TPS, APS in 600 s)", t7,
+                   render_table7, findings_table7),
+        Experiment("figure_sample_a", "Figure: sample efficiency (a), SR vs training iteration",
+                   skipped="the trainer evaluates only at the end of training (metrics.jsonl "
+                   "holds losses per iteration, no SR), so there is no SR per iteration to plot"),
+        Experiment("figure_sample_b", "Figure: sample efficiency (b), SR vs share of expert data",
+                   skipped="no option trains on a fraction of the expert episodes yet"),
+        Experiment("figure_tiaw", "Figure: distribution of the alignment weights",
+                   skipped="not wired in yet (tiaw_analysis's per-episode lambdas hold the data)"),
+    ]
+
+
+SUITE_BUILDERS: dict[str, Callable[[Setup], list[Experiment]]] = {"paper": paper_suite}
+
+
+def build_suite(suite: str, setup: Setup) -> list[Experiment]:
+    if suite not in SUITE_BUILDERS:
+        raise SuiteError(f"unknown suite {suite!r}; known: {', '.join(sorted(SUITE_BUILDERS))}")
+    return SUITE_BUILDERS[suite](setup)
+
+
+def select(experiments: list[Experiment], only: Sequence[str]) -> list[Experiment]:
+    """The experiments named in `only` (all when empty), with the runs they reference kept."""
+    known = [e.name for e in experiments]
+    bad = [n for n in only if n not in known]
+    if bad:
+        raise SuiteError(f"unknown experiment(s) {', '.join(bad)}; known: {', '.join(known)}")
+    return [e for e in experiments if not only or e.name in only]
+
+
+# --- rendering -----------------------------------------------------------------------------------
+
+def _metric_cells(records: list, split: str, keys=METRICS) -> list[str]:
+    return [_fmt(seed_stats(records, split, k), 1.0 if k in ("tl", "ne") else 100.0)
+            for k in keys]
+
+
+def _count(records: list, split: str) -> int:
+    return sum(1 for r in records if r and split in r)
+
+
+def _runs_of(results: dict, prefix: str) -> list:
+    return [v for k, v in sorted(results.items()) if k.startswith(prefix + "/")]
+
+
+def render_table1(results: dict, seeds) -> str:
+    head = "| Methods | " + " | ".join(f"{_HEAD[k]} (seen)" for k in METRICS) + " | " + \
+        " | ".join(f"{_HEAD[k]} (unseen)" for k in METRICS) + " |"
+    lines = [head, "|" + " --- |" * (1 + 2 * len(METRICS))]
+    for row, _, _ in TABLE1_METHODS:
+        recs = _runs_of(results, f"table1/{_slug(row)}")
+        n = sum(r is not None for r in recs)
+        lines.append(f"| {row} ({n}/{len(seeds)} seeds) | "
+                     + " | ".join(_metric_cells(recs, "val_seen") + _metric_cells(recs,
+                                                                                "val_unseen"))
+                     + " |")
+    return "\n".join(lines) + "\n\nMean ± std over seeds (ddof 0); TL and NE in metres."
+
+
+def findings_table1(results: dict, seeds) -> list[str]:
+    out = []
+    for base, ours in (("CMA-D", "CMA-D w/ Φ-Nav"), ("CMA-D-P-A", "CMA-D-P-A w/ Φ-Nav")):
+        rb = _runs_of(results, f"table1/{_slug(base)}")
+        ro = _runs_of(results, f"table1/{_slug(ours)}")
+        for split in ("val_unseen", "val_seen"):
+            out.append(claim(f"Φ-Nav raises {base}'s {split} SR (Table 1)",
+                             seed_stats(ro, split, "sr"), seed_stats(rb, split, "sr"),
+                             "SR", 100.0, runs=(_count(ro, split), _count(rb, split))))
+    return out
+
+
+TABLE4_SOURCES = (("Expert Reference", "reference"), ("Zero-Shot", "zero-shot"),
+                  ("Expert-In-Context", "narrator h=0"))
+TABLE4_MODES = (("TIAW", "tiaw"), ("TIAW†", "tiaw_landmark"))
+
+
+def _tiaw(rec: dict | None, mode: str, src: str) -> tuple[float, float]:
+    try:
+        return tuple(rec[mode][src])
+    except (TypeError, KeyError):
+        return math.nan, math.nan
+
+
+def render_table4(results: dict) -> str:
+    rec = results.get("table4/tiaw")
+    lines = ["| | " + " | ".join(h for h, _ in TABLE4_SOURCES) + " |",
+             "|" + " --- |" * (1 + len(TABLE4_SOURCES))]
+    for row, mode in TABLE4_MODES:
+        lines.append(f"| {row} | " + " | ".join(_fmt(_tiaw(rec, mode, src), digits=3)
+                                                for _, src in TABLE4_SOURCES) + " |")
+    return ("\n".join(lines) + "\n\nMean lambda ± std over the val_unseen paths; Expert-In-Context"
+            " is the narrator in context (h = 0). TIAW† takes the landmark nouns.")
+
+
+def findings_table4(results: dict) -> list[str]:
+    rec = results.get("table4/tiaw")
+    out = []
+    for row, mode in TABLE4_MODES:
+        out.append(claim(f"{row}: expert-in-context text scores above zero-shot text (Table 4)",
+                         _tiaw(rec, mode, "narrator h=0"), _tiaw(rec, mode, "zero-shot"),
+                         "lambda", digits=3))
+        out.append(claim(f"{row}: expert references score above expert-in-context text "
+                         "(Table 4)", _tiaw(rec, mode, "reference"),
+                         _tiaw(rec, mode, "narrator h=0"), "lambda", digits=3))
+    return out
+
+
+def render_table5(results: dict, seeds) -> str:
+    keys = ("tl", "ne", "sr", "spl")
+    lines = ["| Method | " + " | ".join(_HEAD[k] for k in keys) + " |",
+             "|" + " --- |" * (1 + len(keys))]
+    for row, _ in TABLE5_LAMBDAS:
+        recs = _runs_of(results, f"table5/{_slug(row)}")
+        n = sum(r is not None for r in recs)
+        lines.append(f"| {row} ({n}/{len(seeds)} seeds) | "
+                     + " | ".join(_metric_cells(recs, "val_unseen", keys)) + " |")
+    return ("\n".join(lines) + "\n\nCMA with scheduled sampling + Φ-Nav (the learned speaker), "
+            "val_unseen, mean ± std over seeds. The paper's rows are ETPNav's.")
+
+
+def findings_table5(results: dict, seeds) -> list[str]:
+    recs = {row: _runs_of(results, f"table5/{_slug(row)}") for row, _ in TABLE5_LAMBDAS}
+    ours = recs.pop("TIAW†")
+    return [claim(f"TIAW† gives a higher val_unseen SR than {row} (Table 5)",
+                  seed_stats(ours, "val_unseen", "sr"), seed_stats(other, "val_unseen", "sr"),
+                  "SR", 100.0, runs=(_count(ours, "val_unseen"), _count(other, "val_unseen")))
+            for row, other in recs.items()]
+
+
+def render_table7(results: dict) -> str:
+    rec = results.get("table7/pairs") or {}
+    lines = ["| Method | TPS↑ | APS↑ |", "| --- | --- | --- |"]
+    for row, key in (("CMA-D", "baseline"), ("w/ Φ-Nav (learned speaker)", "phinav/learned")):
+        r = rec.get(key)
+        lines.append(f"| {row} | " + (f"{r['tps']:.2f} | {r['aps']:.2f}" if r else "- | -")
+                     + " |")
+    return "\n".join(lines) + "\n\nPairs made per second of DAgger's collection in 600 s."
+
+
+def findings_table7(results: dict) -> list[str]:
+    rec = results.get("table7/pairs") or {}
+    out = []
+    for key, name in (("tps", "TPS"), ("aps", "APS")):
+        ours = (rec["phinav/learned"][key], 0.0) if "phinav/learned" in rec else (math.nan,) * 2
+        base = (rec["baseline"][key], 0.0) if "baseline" in rec else (math.nan,) * 2
+        out.append(claim("Φ-Nav makes more pairs per second than the baseline (Table 7, one "
+                         "timing each)", ours, base, name))
+    return out
+
+
+def render_results(experiments: list[Experiment], results: dict, header: str = "") -> str:
+    """RESULTS.md: Findings, then the tables, then what is skipped and why."""
+    parts = ["# Reproducing Φ-Nav", ""]
+    if header:
+        parts += [header, ""]
+    parts += ["## Findings", ""]
+    for e in experiments:
+        if e.findings and not e.skipped:
+            parts += [f"- {f}" for f in e.findings(results)]
+    parts += ["", "A claim *held* when the means differ in the paper's direction with the mean ± "
+              "std intervals apart, *did not hold* when they differ the other way with the "
+              "intervals apart, and is *inconclusive* when the intervals overlap.", ""]
+    for e in experiments:
+        if e.render and not e.skipped:
+            parts += [f"## {e.title}", "", e.render(results), ""]
+    skipped = [e for e in experiments if e.skipped]
+    if skipped:
+        parts += ["## Skipped", ""] + [f"- **{e.title}** ({e.name}): {e.skipped}" for e in skipped]
+    return "\n".join(parts) + "\n"
+
+
+# --- the runner ----------------------------------------------------------------------------------
+
+def commit() -> str:
+    """The checkout's short commit ($PHINAV_COMMIT overrides it, as in training/run.py)."""
+    if os.environ.get("PHINAV_COMMIT"):
+        return os.environ["PHINAV_COMMIT"]
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True, cwd=ROOT).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def device_name(workdir: Path) -> str:
+    """The device the run used: the trainer's run.json where it wrote one, else the GPU that
+    nvidia-smi names, else the CPU. (Not jax.devices(): the runner must not take the GPU.)"""
+    rec = _read_json(workdir / "run.json")
+    if rec and rec.get("device"):
+        return str(rec["device"])
+    if shutil.which("nvidia-smi"):
+        q = subprocess.run(["nvidia-smi", "--query-gpu=name", "--format=csv,noheader"],
+                           capture_output=True, text=True)
+        if q.returncode == 0 and q.stdout.strip():
+            return q.stdout.strip().splitlines()[0]
+    return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
+
+
+def write_json(path: Path, obj: dict) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
+
+
+@dataclasses.dataclass
+class Located:
+    folder: Path
+    state: str  # "done" (skip), "resume" (interrupted: run again), "new"
+    warnings: list[str]
+
+
+def locate(run: Run, runs_dir: Path, this_commit: str) -> Located:
+    """The folder of `run`: its own, or the first sibling `<name>.N` not written by another commit
+    or config."""
+    base = runs_dir / run.name
+    want = {"config_hash": run.config_hash(), "commit": this_commit}
+    warnings = []
+    for n in range(1, 1000):
+        folder = base if n == 1 else base.with_name(f"{base.name}.{n}")
+        for marker, state in ((DONE, "done"), (STARTED, "resume")):
+            rec = _read_json(folder / marker)
+            if rec is None:
+                continue
+            got = {k: rec.get(k) for k in want}
+            if got == want:
+                return Located(folder, state, warnings)
+            diff = ", ".join(f"{k} {got[k]} (here {want[k]})" for k in want if got[k] != want[k])
+            warnings.append(f"warning: {folder / marker} is of another {diff}: kept; this run "
+                            f"goes to a sibling folder")
+            break
+        else:
+            return Located(folder, "new", warnings)
+    raise RuntimeError(f"over 999 folders of {base}")
+
+
+def resolve_args(run: Run, folder: Path, folders: dict[str, Path]) -> list[str]:
+    names = {"workdir": str(folder)}
+    for key, ref in run.refs:
+        if ref not in folders:
+            raise SuiteError(f"run {run.name} needs {ref}, which is not in the selected suite "
+                             f"(add its experiment to --only)")
+        names[key] = str(folders[ref])
+    out = []
+    for a in run.args:  # plain replacement, not str.format: a `-c CODE` may hold braces
+        for key, value in names.items():
+            a = a.replace("{" + key + "}", value)
+        out.append(a)
+    return out
+
+
+def _all_runs(experiments: list[Experiment], full: list[Experiment] | None) -> list[Run]:
+    """The selected runs, preceded by the runs of other experiments that they reference."""
+    selected = [r for e in experiments for r in e.runs]
+    pool = {r.name: r for e in (full or experiments) for r in e.runs}
+    needed: list[Run] = []
+    seen: set[str] = set()
+
+    def add(r: Run) -> None:
+        if r.name in seen:
+            return
+        for _, ref in r.refs:
+            if ref in pool:
+                add(pool[ref])
+        seen.add(r.name)
+        needed.append(r)
+
+    for r in selected:
+        add(r)
+    return needed
+
+
+def run_suite(experiments: list[Experiment], out_dir: str | Path, *, dry_run: bool = False,
+              full: list[Experiment] | None = None, log=print, header: str = "") -> dict:
+    """Runs (or resumes, or skips) every run of `experiments`, then writes OUT/RESULTS.md.
+    `full`: the whole suite, so that runs referenced from other experiments (the assets) are
+    found. Returns {run name: record or None}."""
+    out_dir = Path(out_dir)
+    runs_dir = out_dir / "runs"
+    this_commit = commit()
+    folders: dict[str, Path] = {}
+    results: dict = {}
+    failed = None
+    for run in _all_runs(experiments, full):
+        loc = locate(run, runs_dir, this_commit)
+        folders[run.name] = loc.folder
+        for w in loc.warnings:
+            log(w)
+        args = resolve_args(run, loc.folder, folders)
+        # `python -m MODULE ...`; args that start with an option (`-c CODE`) are passed as they are
+        cmd = [sys.executable, *([] if args[0].startswith("-") else ["-m"]), *args]
+        shown = shlex.join(["python", *cmd[1:]])
+        if dry_run:
+            log(f"[{loc.state}] {run.name}: {shown}")
+            continue
+        if failed is None and loc.state != "done":
+            log(f"[{'resume' if loc.state == 'resume' else 'run'}] {run.name}: {shown}")
+            rc, wall = _execute(run, loc.folder, cmd, this_commit)
+            if rc != 0:
+                failed = f"{run.name} failed (exit {rc}); see {loc.folder / 'log.txt'}"
+                log(f"error: {failed}; the runs after it are not started")
+        elif loc.state == "done":
+            log(f"[done] {run.name}: skipped ({loc.folder / DONE})")
+        results[run.name] = run.parse(loc.folder) if run.parse else None
+    if dry_run:
+        for e in experiments:
+            if e.skipped:
+                log(f"[skipped] {e.name}: {e.skipped}")
+    else:
+        header = header or (f"Written by commit {this_commit} on "
+                            f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC"
+                            + (f"; {failed}" if failed else "") + ".")
+        path = out_dir / "RESULTS.md"
+        atomic_write_bytes(path, render_results(experiments, results, header).encode())
+        log(f"wrote {path}")
+    if failed:
+        raise RuntimeError(failed)
+    return results
+
+
+def _execute(run: Run, folder: Path, cmd: list[str], this_commit: str) -> tuple[int, float]:
+    folder.mkdir(parents=True, exist_ok=True)
+    rec = {"name": run.name, "command": shlex.join(cmd), "argv": cmd, "cwd": str(ROOT),
+           "config_hash": run.config_hash(), "commit": this_commit}
+    if (folder / DONE).exists():  # a done.json of another run cannot be here (locate)
+        raise RuntimeError(f"{folder / DONE} exists")
+    write_json(folder / STARTED, rec | {"started": time.time()})
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        [str(ROOT)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])))
+    t0 = time.time()
+    with open(folder / "log.txt", "a") as f:
+        f.write(f"\n=== {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M:%S} UTC: "
+                f"{rec['command']}\n")
+        f.flush()
+        rc = subprocess.run(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
+    wall = time.time() - t0
+    if rc == 0:
+        write_json(folder / DONE, rec | {"wall_s": wall, "device": device_name(folder),
+                                         "finished": time.time()})
+    return rc, wall
+
+
+# --- command line --------------------------------------------------------------------------------
+
+_SUITE = flags.DEFINE_string("suite", "paper", f"Suite to run, of {', '.join(SUITES)}.")
+_PRESET = flags.DEFINE_string("preset", "small", f"Size, of {', '.join(PRESETS)}.")
+_OUT = flags.DEFINE_string("out_dir", None, "Folder of the runs and RESULTS.md.")
+_ONLY = flags.DEFINE_list("only", [], "Experiments to run (default: all).")
+_DRY = flags.DEFINE_bool("dry_run", False, "Print the plan (each run's state and command) only.")
+_DATA = flags.DEFINE_string("data_dir", "", "A built dataset to use (default: build one into "
+                            "OUT/runs/assets/data/data, as the run assets/data).")
+_SEEDS = flags.DEFINE_list("seeds", ["0", "1", "2"], "Seeds of the training runs.")
+_DEVICE = flags.DEFINE_enum("device", "cpu", ["cpu", "gpu"], "benchmark's --device (Table 7).")
+flags.mark_flag_as_required("out_dir")
+
+
+def main(argv):
+    del argv
+    try:
+        setup = Setup(_PRESET.value, tuple(int(s) for s in _SEEDS.value),
+                      os.path.abspath(_DATA.value) if _DATA.value else "", _DEVICE.value)
+        full = build_suite(_SUITE.value, setup)
+        chosen = select(full, _ONLY.value)
+        run_suite(chosen, os.path.abspath(_OUT.value), dry_run=_DRY.value, full=full)
+    except (SuiteError, RuntimeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    app.run(main)

@@ -1,0 +1,158 @@
+"""experiments/reproduce.py, the suite orchestrator (issue 7): the paper suite's plan for both
+presets, the clear errors for an unknown suite or experiment, and the runner's bookkeeping (skip a
+done run, keep another commit's folder and run into a sibling, resume an interrupted run) on a fake
+experiment whose run is a `python -c` that writes a small result file, not real training; and
+RESULTS.md's Findings from synthetic rows (held, did not hold, inconclusive)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from experiments import reproduce as rp
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_paper_plan_both_presets(tmp_path):
+    for preset in ("small", "r2r"):
+        suite = rp.build_suite("paper", rp.Setup(preset))
+        names = [e.name for e in suite]
+        assert {"assets", "table1", "table4", "table5", "table7"} <= set(names)
+        by = {e.name: e for e in suite}
+        assert len(by["table1"].runs) == 4 * 3 and len(by["table5"].runs) == 4 * 3
+        assert all(e.skipped for e in suite if e.name.startswith(("table2", "figure_")))
+        log: list[str] = []
+        rp.run_suite(suite, tmp_path / preset, dry_run=True, log=log.append)
+        assert not (tmp_path / preset / "RESULTS.md").exists()  # a dry run writes nothing
+        text = "\n".join(log)
+        assert f"experiments/configs/cma_dagger.py:{preset}" in text
+        assert ("--config.trainer.update_size=1000" in text) == (preset == "r2r")
+        assert "--config.phinav.fixed_lambda=0.1" in text and "--what=pairs" in text
+        assert "[skipped] table2" in text
+        assert text.index("assets/speaker") < text.index("table1/cma_d_phinav/seed0")
+    # --only keeps the assets that a selected experiment's runs reference
+    suite = rp.build_suite("paper", rp.Setup("small", seeds=(0,)))
+    log = []
+    rp.run_suite(rp.select(suite, ["table4"]), tmp_path / "o", dry_run=True, full=suite,
+                 log=log.append)
+    assert [s.split(":")[0] for s in log if s.startswith("[new]")] == \
+        ["[new] assets/data", "[new] assets/navclip", "[new] table4/tiaw"]
+
+
+def test_unknown_names():
+    with pytest.raises(rp.SuiteError, match="unknown suite 'nope'; known: paper"):
+        rp.build_suite("nope", rp.Setup("small"))
+    with pytest.raises(rp.SuiteError, match="unknown preset"):
+        rp.build_suite("paper", rp.Setup("huge"))
+    suite = rp.build_suite("paper", rp.Setup("small"))
+    with pytest.raises(rp.SuiteError, match=r"unknown experiment\(s\) table9; known: assets"):
+        rp.select(suite, ["table1", "table9"])
+    proc = subprocess.run([sys.executable, "-m", "experiments.reproduce", "--only=table9",
+                           "--out_dir=/nonexistent/x"], cwd=ROOT, capture_output=True, text=True,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert proc.returncode == 2 and "unknown experiment(s) table9" in proc.stderr
+
+
+# The fake run: appends to calls.txt; fails once when FAIL_ONCE names a file not yet there (an
+# interrupted run), else writes result.json with the value it is given.
+FAKE = ("import json, os, sys; w = sys.argv[1]; open(os.path.join(w, 'calls.txt'), 'a')"
+        ".write('x'); f = os.environ.get('FAIL_ONCE'); "
+        "(f and not os.path.exists(f)) and (open(f, 'w').close(), sys.exit(3)); "
+        "json.dump({'value': float(sys.argv[2])}, open(os.path.join(w, 'result.json'), 'w'))")
+
+
+def fake_suite(value: str = "1.5") -> list[rp.Experiment]:
+    parse = lambda w: rp._read_json(w / "result.json")  # noqa: E731
+    run = rp.Run("fake/a", ("-c", FAKE, "{workdir}", value), parse=parse)
+    render = lambda r: f"value {r['fake/a']['value'] if r.get('fake/a') else '-'}"  # noqa: E731
+    return [rp.Experiment("fake", "Fake", (run,), render, lambda r: []),
+            rp.Experiment("missing", "Missing thing", skipped="not built")]
+
+
+def calls(folder: Path) -> int:
+    return len((folder / "calls.txt").read_text())
+
+
+def test_skip_other_commit_and_resume(tmp_path, monkeypatch):
+    monkeypatch.setenv("PHINAV_COMMIT", "aaaa111")
+    monkeypatch.delenv("FAIL_ONCE", raising=False)
+    out, a = tmp_path / "out", tmp_path / "out" / "runs" / "fake" / "a"
+    res = rp.run_suite(fake_suite(), out, log=lambda s: None)
+    assert res["fake/a"] == {"value": 1.5}
+    done = json.loads((a / "done.json").read_text())
+    assert done["commit"] == "aaaa111" and done["wall_s"] >= 0 and done["device"]
+    assert done["config_hash"] == fake_suite()[0].runs[0].config_hash() and "-c" in done["argv"]
+    md = (out / "RESULTS.md").read_text()
+    assert "value 1.5" in md and "**Missing thing** (missing): not built" in md
+    # done with the same command and commit: skipped
+    log: list[str] = []
+    rp.run_suite(fake_suite(), out, log=log.append)
+    assert calls(a) == 1 and any(s.startswith("[done] fake/a") for s in log)
+    # another commit: a warning, a sibling folder, both kept
+    monkeypatch.setenv("PHINAV_COMMIT", "bbbb222")
+    log = []
+    rp.run_suite(fake_suite(), out, log=log.append)
+    assert any("another commit aaaa111 (here bbbb222)" in s for s in log)
+    a2 = a.with_name("a.2")
+    assert json.loads((a2 / "done.json").read_text())["commit"] == "bbbb222"
+    assert json.loads((a / "done.json").read_text())["commit"] == "aaaa111" and calls(a) == 1
+    # another config (the command's value): a third folder, the others kept
+    res = rp.run_suite(fake_suite("2.5"), out, log=log.append)
+    assert res["fake/a"] == {"value": 2.5} and (a.with_name("a.3") / "done.json").exists()
+    assert calls(a2) == 1
+    # interrupted: started.json but no done.json; the next suite reruns the same folder
+    monkeypatch.setenv("FAIL_ONCE", str(tmp_path / "failed_once"))
+    with pytest.raises(RuntimeError, match="fake/a failed \\(exit 3\\)"):
+        rp.run_suite(fake_suite("7"), out, log=lambda s: None)
+    a4 = a.with_name("a.4")
+    assert (a4 / "started.json").exists() and not (a4 / "done.json").exists()
+    assert "failed (exit 3)" in (out / "RESULTS.md").read_text()
+    log = []
+    res = rp.run_suite(fake_suite("7"), out, log=log.append)
+    assert any(s.startswith("[resume] fake/a") for s in log)
+    assert res["fake/a"] == {"value": 7.0} and calls(a4) == 2 and (a4 / "done.json").exists()
+    assert not a.with_name("a.5").exists()
+
+
+def _train_rec(sr_seen, sr_unseen):
+    base = {"tl": 9.0, "ne": 5.0, "osr": 0.5, "spl": 0.2}
+    return {"val_seen": base | {"sr": sr_seen}, "val_unseen": base | {"sr": sr_unseen}}
+
+
+def test_results_findings():
+    suite = rp.build_suite("paper", rp.Setup("small"))
+    res = {}
+    for s, (b, p, ba, pa) in enumerate([(0.20, 0.30, 0.30, 0.31), (0.21, 0.31, 0.30, 0.33),
+                                        (0.22, 0.32, 0.30, 0.29)]):
+        res[f"table1/cma_d/seed{s}"] = _train_rec(0.30, b)
+        res[f"table1/cma_d_phinav/seed{s}"] = _train_rec(0.10, p)  # val_seen: lower, apart
+        res[f"table1/cma_d_p_a/seed{s}"] = _train_rec(0.30, ba)
+        res[f"table1/cma_d_p_a_phinav/seed{s}"] = _train_rec(0.30, pa)
+    res["table7/pairs"] = {"baseline": {"tps": 1.0, "aps": 30.0},
+                           "phinav/learned": {"tps": 1.8, "aps": 50.0}}
+    md = rp.render_results(suite, res)
+    findings = md.split("## Findings")[1].split("\n## ")[0]
+    assert "**held**: Φ-Nav raises CMA-D's val_unseen SR (Table 1) (SR 31.00 ± 0.82 against " \
+        "21.00 ± 0.82)" in findings
+    assert "**did not hold**: Φ-Nav raises CMA-D's val_seen SR" in findings
+    assert "**inconclusive (spreads overlap)**: Φ-Nav raises CMA-D-P-A's val_unseen SR" in findings
+    assert "**held**: Φ-Nav makes more pairs per second than the baseline (Table 7, one " \
+        "timing each) (TPS 1.80" in findings
+    assert "**not run**: TIAW† gives a higher val_unseen SR than λ = 0.1" in findings
+    assert "| CMA-D w/ Φ-Nav (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | 50.00 ± 0.00 | " \
+        "10.00 ± 0.00 | 20.00 ± 0.00 |" in md
+    assert md.index("## Findings") < md.index("## Table 1") < md.index("## Skipped")
+    assert "(figure_sample_a): the trainer evaluates only at the end" in md
+    one = {"table1/cma_d/seed0": _train_rec(0.3, 0.2), "table1/cma_d_phinav/seed0":
+           _train_rec(0.3, 0.4)}
+    assert "**inconclusive (1 seed(s) on a side: no spread)**: Φ-Nav raises CMA-D's val_unseen" \
+        in rp.render_results(suite, one)
+    assert rp.compare((0.5, 0.1), (0.2, 0.1)) == "held"
+    assert rp.compare((4.0, 0.1), (5.0, 0.1), higher_is_better=False) == "held"
+    assert rp.compare((0.5, 0.2), (0.2, 0.1)) == "inconclusive (spreads overlap)"
