@@ -640,6 +640,8 @@ flags.mark_flag_as_required("out_dir")
 def main(argv):
     del argv
     try:
+        if not _SEEDS.value or not all(s.lstrip("-").isdigit() for s in _SEEDS.value):
+            raise SuiteError(f"--seeds must be integers, got {','.join(_SEEDS.value)!r}")
         setup = Setup(_PRESET.value, tuple(int(s) for s in _SEEDS.value),
                       os.path.abspath(_DATA.value) if _DATA.value else "", _DEVICE.value)
         full = build_suite(_SUITE.value, setup)
