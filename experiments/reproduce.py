@@ -625,32 +625,37 @@ def _execute(run: Run, folder: Path, cmd: list[str], this_commit: str) -> tuple[
 
 # --- command line --------------------------------------------------------------------------------
 
-_SUITE = flags.DEFINE_string("suite", "paper", f"Suite to run, of {', '.join(SUITES)}.")
-_PRESET = flags.DEFINE_string("preset", "small", f"Size, of {', '.join(PRESETS)}.")
-_OUT = flags.DEFINE_string("out_dir", None, "Folder of the runs and RESULTS.md.")
-_ONLY = flags.DEFINE_list("only", [], "Experiments to run (default: all).")
-_DRY = flags.DEFINE_bool("dry_run", False, "Print the plan (each run's state and command) only.")
-_DATA = flags.DEFINE_string("data_dir", "", "A built dataset to use (default: build one into "
-                            "OUT/runs/assets/data/data, as the run assets/data).")
-_SEEDS = flags.DEFINE_list("seeds", ["0", "1", "2"], "Seeds of the training runs.")
-_DEVICE = flags.DEFINE_enum("device", "cpu", ["cpu", "gpu"], "benchmark's --device (Table 7).")
-flags.mark_flag_as_required("out_dir")
+def define_flags() -> None:
+    """The flags, defined only when this runs as a script: the tests import several experiment
+    modules into one process, and absl refuses a flag name defined twice."""
+    flags.DEFINE_string("suite", "paper", f"Suite to run, of {', '.join(SUITES)}.")
+    flags.DEFINE_string("preset", "small", f"Size, of {', '.join(PRESETS)}.")
+    flags.DEFINE_string("out_dir", None, "Folder of the runs and RESULTS.md.")
+    flags.DEFINE_list("only", [], "Experiments to run (default: all).")
+    flags.DEFINE_bool("dry_run", False, "Print the plan (each run's state and command) only.")
+    flags.DEFINE_string("data_dir", "", "A built dataset to use (default: build one into "
+                        "OUT/runs/assets/data/data, as the run assets/data).")
+    flags.DEFINE_list("seeds", ["0", "1", "2"], "Seeds of the training runs.")
+    flags.DEFINE_enum("device", "cpu", ["cpu", "gpu"], "benchmark's --device (Table 7).")
+    flags.mark_flag_as_required("out_dir")
 
 
 def main(argv):
     del argv
+    f = flags.FLAGS
     try:
-        if not _SEEDS.value or not all(s.lstrip("-").isdigit() for s in _SEEDS.value):
-            raise SuiteError(f"--seeds must be integers, got {','.join(_SEEDS.value)!r}")
-        setup = Setup(_PRESET.value, tuple(int(s) for s in _SEEDS.value),
-                      os.path.abspath(_DATA.value) if _DATA.value else "", _DEVICE.value)
-        full = build_suite(_SUITE.value, setup)
-        chosen = select(full, _ONLY.value)
-        run_suite(chosen, os.path.abspath(_OUT.value), dry_run=_DRY.value, full=full)
+        if not f.seeds or not all(s.lstrip("-").isdigit() for s in f.seeds):
+            raise SuiteError(f"--seeds must be integers, got {','.join(f.seeds)!r}")
+        setup = Setup(f.preset, tuple(int(s) for s in f.seeds),
+                      os.path.abspath(f.data_dir) if f.data_dir else "", f.device)
+        full = build_suite(f.suite, setup)
+        chosen = select(full, f.only)
+        run_suite(chosen, os.path.abspath(f.out_dir), dry_run=f.dry_run, full=full)
     except (SuiteError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)
