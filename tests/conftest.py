@@ -1,13 +1,8 @@
-"""Shared fixtures: one tiny house, its env and the compiled reset/step, built once per session;
-and one XLA compilation cache for the session."""
+"""Shared fixtures: one tiny house, its env and the compiled reset/step, built once per session."""
 
 from __future__ import annotations
 
-import atexit
 import dataclasses
-import os
-import shutil
-import tempfile
 
 import jax
 import jax.numpy as jnp
@@ -19,19 +14,6 @@ from phinav_jax.scenes.mjcf import CameraConfig, GeomBudget
 from phinav_jax.scenes.occupancy import largest_component
 from phinav_jax.sim import batch
 from phinav_jax.sim.env import EnvConfig, NavEnv
-
-# Many tests build their own Trainer, env or scorer and so compile programs that another test
-# compiled already (a new closure is a new jit). A persistent compilation cache in a fresh folder
-# per session lets XLA reuse them without making any run depend on an earlier one; the scripts
-# run as subprocesses (and the 4-device check) share it through the environment.
-if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
-    _cache = tempfile.mkdtemp(prefix="phinav-jax-xla-cache-")
-    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
-jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-jax.config.update("jax_persistent_cache_min_compile_time_secs",
-                  float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")))
 
 TINY_HOUSE = HouseConfig(rows=(1, 1), cols=(2, 2), room_size=(3.6, 4.0), objects_per_room=(2, 3))
 TINY_CAMERA = CameraConfig(width=16, height=16)
