@@ -39,7 +39,7 @@ import jax
 import numpy as np
 from absl import app, flags
 
-from experiments.benchmark import select_device, update_json, update_markdown
+from experiments.benchmark import SECTION_MARK, select_device, update_json, update_markdown
 from phinav_jax.data.dataset import load_split
 from phinav_jax.evaluation.profile import find_trace, idle_profile, load_events, track_summary
 from phinav_jax.sim.bench import OtherLoad
@@ -49,7 +49,6 @@ from phinav_jax.training.trainer import write_json
 
 WINDOW = "phinav/collect"  # the annotation around one collect: the measured window
 HOST = "phinav/stage2"  # the annotation around each chunk's Stage 2 on the host
-SECTION_MARK = "<!-- benchmark:"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -334,7 +333,6 @@ def main(argv):
         json=f.json,
         command=shlex.join(["python", "-m", "experiments.profile_phinav"] + sys.argv[1:]))
     try:
-        cfg.modes
         run(cfg)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
