@@ -47,7 +47,7 @@ if has env || has policy || has pairs || has profile || has stages; then
   cp docs/benchmarks.md docs/benchmarks.json "$OUT"/
 fi
 bench() { python -m experiments.benchmark --device=gpu --preset=r2r \
-  --out="$OUT"/benchmarks.md --json="$OUT"/benchmarks.json "$@" 2>&1 | grep -v "^I1\|^W1"; }
+  --out="$OUT"/benchmarks.md --json="$OUT"/benchmarks.json "$@" 2>&1 | grep --line-buffered -v "^I1\|^W1"; }
 if has env; then
   bench --what=env --batch_sizes=${BATCHES:-1,64,512,2048,4096,8192,16384} | tee "$OUT"/gpu_env.log
   bench --what=env --views=pano --batch_sizes=${PANO_BATCHES:-1,64,512,2048,4096} | tee "$OUT"/gpu_pano.log
@@ -58,7 +58,7 @@ fi
 train() {  # name config timeout overrides...
   local name=$1 config=$2 limit=$3; shift 3
   timeout "$limit" python -m experiments.train --config="$config" --workdir="/tmp/runs/$name" \
-    --config.trainer.progress_bar=False "$@" 2>&1 | grep -v "^I1\|^W1" | tee "$OUT/$name.log"
+    --config.trainer.progress_bar=False "$@" 2>&1 | grep --line-buffered -v "^I1\|^W1" | tee "$OUT/$name.log"
   # checkpoints are too large to bring back; config, metrics and evals come back as one .tar.xz
   rm -rf "/tmp/runs/$name/checkpoints"
   tar -cf - -C /tmp/runs "$name" | xz -T0 -3 > "$OUT/$name.tar.xz"
@@ -77,10 +77,10 @@ fi
 if has assets; then
   ( time timeout ${SPEAKER_LIMIT:-200} python -m experiments.train_speaker --data_dir=data/r2r \
       --out=runs/speaker_r2r --width=64 ${R2R_SPEAKER:---steps=800 --batch_size=64 --examples=1} ) 2>&1 \
-    | grep -v "^I1\|^W1" | tee "$OUT"/r2r_speaker.log
+    | grep --line-buffered -v "^I1\|^W1" | tee "$OUT"/r2r_speaker.log
   ( time timeout ${NAVCLIP_LIMIT:-200} python -m experiments.train_navclip --data_dir=data/r2r \
       --out=runs/navclip_r2r --width=64 --height=64 ${R2R_NAVCLIP:---extra_houses=0 --every=6} ) 2>&1 \
-    | grep -v "^I1\|^W1" | tee "$OUT"/r2r_navclip.log
+    | grep --line-buffered -v "^I1\|^W1" | tee "$OUT"/r2r_navclip.log
   tar -cf "$OUT"/r2r_assets.tar runs/speaker_r2r runs/navclip_r2r
 fi
 if has phinav || has pairs || has seeds || has profile || has stages; then  # fail fast: spaCy must travel
@@ -117,7 +117,7 @@ if has profile; then  # traces in /tmp (hundreds of MB); the learned speaker's p
       --data_dir=data/r2r --speaker=$sp --speaker_dir=runs/speaker_r2r \
       --navclip_dir=runs/navclip_r2r --collect_batch=${PROFILE_BATCH:-500} \
       --chunks=${PROFILE_CHUNKS:-4} --rollout_steps=200 --out_dir=/tmp/profile_$sp --keep_trace \
-      --out="$OUT"/benchmarks.md --json="$OUT"/benchmarks.json 2>&1 | grep -v "^I1\|^W1" \
+      --out="$OUT"/benchmarks.md --json="$OUT"/benchmarks.json 2>&1 | grep --line-buffered -v "^I1\|^W1" \
       | tee "$OUT"/gpu_profile_$sp.log
     if [[ $sp == learned ]]; then
       for m in on off; do
