@@ -876,3 +876,13 @@ def test_one_phinav_iteration_with_each_speaker_backend(kit, tmp_path, backend):
             assert len(main) == len(range(0, steps, 2)) + (steps % 2 == 0)  # every 2nd + last
             assert len(example) == len(lvlm.parse_video(req.example_frames, "mono"))
             assert all(im.size == (300, 300) for im in example + main)
+
+
+def test_a_workdir_of_another_config_is_refused_naming_only_the_real_differences(tmp_path):
+    from phinav_jax.training.checkpoint import ConfigMismatch, save_config
+
+    config = {"seed": 0, "policy": {"rgb_channels": (8, 16)}, "eval": {"splits": ("val",)}}
+    save_config(tmp_path, config)
+    save_config(tmp_path, config)  # the same config again (tuples read back as lists): accepted
+    with pytest.raises(ConfigMismatch, match=r"differs in: seed\)"):
+        save_config(tmp_path, {**config, "seed": 1})

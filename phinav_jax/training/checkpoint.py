@@ -25,10 +25,9 @@ def save_config(workdir: str | Path, config: dict) -> None:
     path = Path(workdir) / CONFIG_FILE
     text = json.dumps(config, sort_keys=True, indent=1)
     if path.exists():
-        old = json.loads(path.read_text())
-        if old != json.loads(text):
-            diff = sorted(k for k in set(_flat(old)) | set(_flat(config))
-                          if _flat(old).get(k) != _flat(config).get(k))
+        old, new = _flat(json.loads(path.read_text())), _flat(json.loads(text))
+        if old != new:  # both through JSON, so a tuple and its list compare equal
+            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
             raise ConfigMismatch(
                 f"{path}: the workdir holds a run of another config (differs in: "
                 f"{', '.join(diff[:8])}); use a new --workdir or delete it")
