@@ -439,6 +439,7 @@ class PosePool:
     features: jax.Array  # [N, 120, F] f32, panorama_features
     free: jax.Array  # [N, 120] f32, free_distances (the truth)
     depth_free: jax.Array  # [N, 120] f32, depth_free_distances (the baseline)
+    depth: jax.Array | None = None  # [N, 4, H, W] f32, the panoramas (`keep_depth` only)
 
 
 def sample_poses(split: SplitData, n: int, rng: np.random.Generator
@@ -459,9 +460,29 @@ def sample_poses(split: SplitData, n: int, rng: np.random.Generator
     return pick[:, 0].astype(np.int32), np.stack([x, y, yaw], -1).astype(np.float32)
 
 
-def render_pool(split: SplitData, env, n: int, key: jax.Array, chunk: int = 64) -> PosePool:
+@functools.lru_cache(maxsize=8)
+def _render_program(env):
+    """The jitted chunk renderer of `render_pool`, one per env (so pools of every split share
+    the compile)."""
+    res = float(env.config.grid_resolution)
+    cam_h = float(env.config.camera.camera_height)
+
+    @jax.jit
+    def one_chunk(scene, poses):  # scene leaves [c, ...], poses [c, 3] f32
+        depth = jax.vmap(env.render_pose)(scene, poses)["depth"]  # [c, 4, H, W]
+        free = jax.vmap(lambda nav, org, p: free_distances(nav, org, res, p[:2], p[2]))(
+            scene.navigable, scene.origin, poses)
+        return (panorama_features(depth), free,
+                jax.vmap(lambda d: depth_free_distances(d, cam_h))(depth), depth)
+
+    return one_chunk
+
+
+def render_pool(split: SplitData, env, n: int, key: jax.Array, chunk: int = 64,
+                keep_depth: bool = False) -> PosePool:
     """Renders `n` random navigable poses of `split` with `env` (a pano `NavEnv`; rendering is
-    jitted and vmapped in chunks of `chunk` poses) into a PosePool."""
+    jitted and vmapped in chunks of `chunk` poses) into a PosePool (with the depth images too
+    when `keep_depth`)."""
     if env.config.views != "pano":
         raise ValueError(f"waypoints need a panoramic env: EnvConfig.views='pano', got "
                          f"{env.config.views!r}")
@@ -469,18 +490,8 @@ def render_pool(split: SplitData, env, n: int, key: jax.Array, chunk: int = 64) 
         raise ValueError(f"render_pool: n and chunk must be >= 1, got {n} and {chunk}")
     seed = int(jax.random.randint(key, (), 0, 2 ** 31 - 1))
     scene_index, pose = sample_poses(split, n, np.random.default_rng(seed))
-    res = float(env.config.grid_resolution)
-    cam_h = float(env.config.camera.camera_height)
-
-    @jax.jit
-    def one_chunk(scenes, idx, poses):
-        scene = jax.tree.map(lambda x: x[idx], scenes)
-        depth = jax.vmap(env.render_pose)(scene, poses)["depth"]  # [c, 4, H, W]
-        free = jax.vmap(lambda nav, org, p: free_distances(nav, org, res, p[:2], p[2]))(
-            scene.navigable, scene.origin, poses)
-        return (panorama_features(depth), free,
-                jax.vmap(lambda d: depth_free_distances(d, cam_h))(depth))
-
+    one_chunk = _render_program(env)
+    scenes = jax.tree.map(np.asarray, split.scenes)
     outs = []
     for s in range(0, n, chunk):
         idx, p = scene_index[s: s + chunk], pose[s: s + chunk]
@@ -488,10 +499,12 @@ def render_pool(split: SplitData, env, n: int, key: jax.Array, chunk: int = 64) 
         if m < chunk:  # pad to one program
             idx = np.concatenate([idx, np.repeat(idx[:1], chunk - m)])
             p = np.concatenate([p, np.repeat(p[:1], chunk - m, 0)])
-        outs.append([np.asarray(o)[:m] for o in one_chunk(split.scenes, idx, p)])
+        res = one_chunk(jax.tree.map(lambda x: x[idx], scenes), p)
+        outs.append([np.asarray(o)[:m] for o in res[: 4 if keep_depth else 3]])
     feats, free, depth_free = (np.concatenate([o[i] for o in outs]) for i in range(3))
+    depth = np.concatenate([o[3] for o in outs]) if keep_depth else None
     return PosePool(scene_index=scene_index, pose=pose, features=feats, free=free,
-                    depth_free=depth_free)
+                    depth_free=depth_free, depth=depth)
 
 
 # TRAINING
