@@ -203,6 +203,21 @@ class NavEnv:
         )
         return jax.tree.map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
 
+    def teleport(self, state: State, xy: jax.Array, yaw: jax.Array) -> State:
+        """Puts the agent at `xy` [2] facing `yaw` as one step, without the motion model: ETPNav's
+        training-time "teleport" between graph nodes (its `back_algo`). For training rollouts
+        only; evaluation walks with `step`. A finished episode is left as it is."""
+        xy = jnp.asarray(xy, jnp.float32)
+        data = state.data.replace(qpos=jnp.stack([xy[0], xy[1], jnp.asarray(yaw, jnp.float32)]))
+        data = self._forward(state.episode.scene, data)
+        n, i = state.step + 1, state.path_len
+        new = state.replace(
+            data=data, obs=self._observe(state.episode.scene, data), step=n,
+            done=n >= self.config.max_steps, path=state.path.at[i].set(self._position(data)),
+            path_len=i + 1,
+            geodesic_to_goal=state.geodesic_to_goal.at[i].set(self._geodesic(state.episode, xy)))
+        return jax.tree.map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
+
     def expert_action(self, state: State) -> jax.Array:
         """The oracle's action (VLN-CE's ShortestPathFollower role) at the current pose.
 

@@ -95,11 +95,15 @@ def encode_landmarks(vocab, words: list[tuple[str, ...]], max_landmarks: int,
 
 def make_scorer(env: NavEnv, navclip_module, config, chunk: int) -> Callable:
     """jit `(params, scenes [B], pose [B,T,3], mask [B,T], sentence [B,L], marks [B,M,Lp],
-    mark_mask [B,M]) -> (lambda, coarse, fine) [B]`: frames re-rendered on the device."""
+    mark_mask [B,M]) -> (lambda, coarse, fine) [B]`: frames re-rendered on the device (with a
+    panoramic env, the 4 views of each pose are 4 frames of the path's video)."""
 
     def one(p, scene, pose, mask, sentence, marks, mark_mask):
-        rgb = jax.vmap(lambda q: env.render_pose(scene, q)["rgb"])(pose)  # [T, H, W, 3]
-        frames = navclip_module.embed_frames(p, config, rgb)  # [T, D]
+        rgb = jax.vmap(lambda q: env.render_pose(scene, q)["rgb"])(pose)  # [T, (4,) H, W, 3]
+        if env.config.views == "pano":  # every view of every step is a frame of the video
+            rgb = rgb.reshape((-1,) + rgb.shape[2:])  # [T * 4, H, W, 3]
+            mask = jnp.repeat(mask, 4)
+        frames = navclip_module.embed_frames(p, config, rgb)  # [T(*4), D]
         sent = navclip_module.embed_text(p, config, sentence)  # [D]
         lms = navclip_module.embed_text(p, config, marks)  # [M, D]
         lam, coarse, fine = tiaw(frames, mask, sent, lms, mark_mask)

@@ -16,11 +16,14 @@ from phinav_jax.data.builder import build_augmentation
 from phinav_jax.data.dataset import SplitData, load_split, merge_splits
 from phinav_jax.data.r2r_format import AUG_SPLIT
 from phinav_jax.evaluation import metrics, rollouts
-from phinav_jax.policy import cma
+from phinav_jax.policy import cma, etp
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training import sharding
 from phinav_jax.training.checkpoint import Checkpointer, load_config, save_config
+from phinav_jax.training.etp_rollout import ETPAgent, ETPAgentConfig
+from phinav_jax.training.etp_trainer import ETPTrainer, load_waypoints
+from phinav_jax.training.etp_trainer import make_greedy_eval as etp_greedy_eval
 from phinav_jax.training.hindsight import PhiNavConfig
 from phinav_jax.training.rollout import make_greedy_eval
 from phinav_jax.training.trainer import (
@@ -32,18 +35,51 @@ from phinav_jax.training.trainer import (
 )
 
 
-def _configs(config: dict, vocab_size: int):
+def is_etp(config: dict) -> bool:
+    """The config trains the panoramic topological agent (`agent = "etp"`), not CMA."""
+    agent = config.get("agent", "cma")
+    if agent not in ("cma", "etp"):
+        raise ValueError(f"agent: unknown value {agent!r}; expected 'cma' or 'etp'")
+    return agent == "etp"
+
+
+def _configs(config: dict, vocab_size: int, max_tokens: int = 200):
+    """(policy config, env config, TrainerConfig); the ETP agent's policy is an `ETPConfig` (its
+    learned positions cover the dataset's `max_tokens`) and its env the panoramic one."""
     policy = dict(config["policy"])
-    for k in ("rgb_channels", "depth_channels"):
-        policy[k] = tuple(policy[k])
-    pc = cma.CMAConfig(vocab_size=vocab_size, **policy)
+    for k in ("rgb_channels", "depth_channels", "kernel_sizes", "strides"):
+        if k in policy:
+            policy[k] = tuple(policy[k])
     e = config["env"]
-    env_cfg = EnvConfig(camera=CameraConfig(e["width"], e["height"]), views=e["views"],
-                        caster=e["caster"], semantic=False)
+    if is_etp(config):
+        policy.setdefault("max_instruction_len", max_tokens)
+        pc = etp.ETPConfig(vocab_size=vocab_size, **policy)
+        env_cfg = EnvConfig(camera=CameraConfig(e["width"], e["height"]), views="pano",
+                            caster=e["caster"], semantic=False, render=False)
+    else:
+        pc = cma.CMAConfig(vocab_size=vocab_size, **policy)
+        env_cfg = EnvConfig(camera=CameraConfig(e["width"], e["height"]), views=e["views"],
+                            caster=e["caster"], semantic=False)
     tc = TrainerConfig(seed=config["seed"], num_seeds=config.get("num_seeds", 1),
                        phinav=PhiNavConfig(**config.get("phinav", {})),
                        mesh=sharding.MeshConfig(**config.get("mesh", {})), **config["trainer"])
     return pc, env_cfg, tc
+
+
+def agent_config(config: dict) -> tuple[ETPAgentConfig, str]:
+    """The ETP agent's decision loop and its waypoint predictor's directory (`config.etp`)."""
+    fields = dict(config["etp"])
+    return ETPAgentConfig(**{k: v for k, v in fields.items() if k != "waypoint_dir"}), \
+        fields.get("waypoint_dir", "")
+
+
+def make_trainer(config: dict, train: SplitData, workdir: Path, log=print):
+    """The CMA `Trainer` or the `ETPTrainer`, as the config's `agent` says."""
+    pc, env_cfg, tc = _configs(config, len(train.vocab), train.instruction_tokens.shape[1])
+    if is_etp(config):
+        agent_cfg, waypoint_dir = agent_config(config)
+        return ETPTrainer(tc, pc, agent_cfg, env_cfg, train, workdir, waypoint_dir, log=log)
+    return Trainer(tc, pc, env_cfg, train, workdir, log=log)
 
 
 def training_pool(config: dict, log=print) -> SplitData:
@@ -80,9 +116,9 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     workdir.mkdir(parents=True, exist_ok=True)
     save_config(workdir, config)
     train = training_pool(config, log)
-    pc, env_cfg, tc = _configs(config, len(train.vocab))
     t0 = time.time()
-    trainer = Trainer(tc, pc, env_cfg, train, workdir, log=log)
+    trainer = make_trainer(config, train, workdir, log)
+    tc = trainer.cfg
     state = trainer.run()
     wall = time.time() - t0
     log(f"trained in {wall:.1f} s ({int(state.step[0])} updates"
@@ -91,7 +127,8 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     for split in config["eval"]["splits"]:
         results[split] = evaluate_params(config, state.params, split, workdir, log=log)
     write_json(workdir / "run.json", {"train_wall_s": wall, "device": jax.devices()[0].device_kind,
-                                      "mesh_devices": sharding.mesh_size(trainer.mesh),
+                                      "mesh_devices": sharding.mesh_size(
+                                          getattr(trainer, "mesh", None)),
                                       "platform": platform.platform(), "commit": commit(),
                                       "updates": int(state.step[0]), "seeds": tc.seeds})
     return results
@@ -106,12 +143,17 @@ def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=pr
     Returns that dict.
     """
     split = load_split(config["data_dir"], split_name)
-    pc, env_cfg, tc = _configs(config, len(split.vocab))
+    pc, env_cfg, tc = _configs(config, len(split.vocab), split.instruction_tokens.shape[1])
     m = split.manifest
     env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
-    mesh = sharding.make_mesh(tc.mesh)
-    sharding.check_divisible(mesh, **{"eval.batch_size": config["eval"]["batch_size"]})
-    eval_fn = make_greedy_eval(env, cma_policy(pc), mesh)
+    if is_etp(config):  # the decision loop walks between nodes with the env's actions
+        agent_cfg, waypoint_dir = agent_config(config)
+        eval_fn = etp_greedy_eval(ETPAgent(env, pc, agent_cfg,
+                                           *load_waypoints(agent_cfg, waypoint_dir)))
+    else:
+        mesh = sharding.make_mesh(tc.mesh)
+        sharding.check_divisible(mesh, **{"eval.batch_size": config["eval"]["batch_size"]})
+        eval_fn = make_greedy_eval(env, cma_policy(pc), mesh)
     per_seed, episodes = [], []
     for k in range(tc.num_seeds):
         agg, per, run = rollouts.evaluate_policy(env, split, eval_fn, seed_slice(params, k),
@@ -142,9 +184,8 @@ def evaluate_workdir(workdir: str | Path, split_name: str, log=print) -> dict:
     if config is None:
         raise FileNotFoundError(f"{workdir}/config.json not found: not a training workdir")
     train = training_pool(config, log)
-    pc, env_cfg, tc = _configs(config, len(train.vocab))
-    trainer = Trainer(tc, pc, env_cfg, train, workdir, log=log)
+    trainer = make_trainer(config, train, workdir, log)
     if Checkpointer(workdir).latest_step() is None:
         raise FileNotFoundError(f"{workdir}/checkpoints holds no checkpoint")
-    state, _, _ = trainer.restore()
+    state = trainer.restore()[0]
     return evaluate_params(config, state.params, split_name, workdir, log=log)
