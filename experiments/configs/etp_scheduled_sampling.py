@@ -32,7 +32,7 @@ AGENT = {
 }
 TRAINER = {  # updates, batch_size (episodes per update), decay_every
     "tiny": (4, 4, 2),
-    "small": (300, 16, 50),
+    "small": (150, 16, 25),
     "r2r": (1000, 32, 150),
 }
 
