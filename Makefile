@@ -19,8 +19,10 @@ $(VENV)/.installed: pyproject.toml
 main: install
 	$(BIN)/python -m experiments.main --data_dir=$(DATA)
 
+# Two pytest workers, each file on one (its module fixtures built once): most of the suite's time
+# is single-threaded XLA compilation, so two workers use both cores.
 test: install
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=25 tests
 
 wheels:
 	bash scripts/fetch_wheels.sh
