@@ -14,11 +14,14 @@ whose folder holds an interrupted run (started.json, no done.json) of the same c
 by running the command again (the trainers resume from their checkpoints). A folder written by
 another commit or config is kept: the run warns and goes to a sibling folder `<name>.2` (`.3`...).
 
-Experiments (paper Sec. 4): `assets` (the dataset, navclip and the learned speaker), `table1`
-(CMA-D and CMA-D-P-A with and without Phi-Nav, Table 1), `table4` (TIAW per instruction source,
-Table 4), `table5` (the lambda of Eq. 7 on the scheduled-sampling agent, Table 5), `table7` (TPS and
-APS, Appendix C); the panoramic ETPNav rows, Tables 2, 3 and 6 and the figures are listed and
-skipped with what they lack.
+Experiments (paper Sec. 4): `assets` (the dataset, navclip, the learned speaker and the waypoint
+predictor of the panoramic agent), `table1` (CMA-D and CMA-D-P-A with and without Phi-Nav, Table 1),
+`table1_etp` (the panoramic topological agent with scheduled sampling, ETP-SS, with and without
+Phi-Nav; its Phi-Nav speaker is the narrator, since the learned speaker is trained on monocular
+frames and this agent's hindsight video is the 4-view panorama; Table 1's ETPNav rows), `table4`
+(TIAW per instruction source, Table 4), `table5` (the lambda of Eq. 7 on ETP-SS + Phi-Nav, the
+agent of the paper's ablations, Table 5), `table7` (TPS and APS, Appendix C); Tables 2 (RxR-CE: no
+RxR-style suite is wired in), 3 and 6 and the figures are listed and skipped with what they lack.
 """
 
 from __future__ import annotations
@@ -47,18 +50,20 @@ SUITES = ("paper",)
 PRESETS = ("small", "r2r")
 DONE, STARTED = "done.json", "started.json"
 
-# scripts/gpu_run.sh's r2r sizes (R2R_DAGGER, R2R_SS, R2R_SPEAKER, R2R_NAVCLIP), sized for one
-# 10-minute device call per run.
+# scripts/gpu_run.sh's r2r sizes (R2R_DAGGER, R2R_SPEAKER, R2R_NAVCLIP), sized for one 10-minute
+# device call per run.
 R2R_DAGGER = ("--config.trainer.iterations=3", "--config.trainer.update_size=1000",
               "--config.trainer.batch_size=32", "--config.trainer.epochs=2",
               "--config.trainer.collect_batch=500", "--config.trainer.rollout_steps=200",
               "--config.eval.batch_size=1024")
-R2R_SS = ("--config.trainer.updates=200", "--config.trainer.decay_every=50",
-          "--config.trainer.batch_size=32", "--config.trainer.collect_batch=32",
-          "--config.trainer.rollout_steps=200", "--config.eval.batch_size=1024",
-          "--config.trainer.log_every=25")
 R2R_SPEAKER = ("--width=64", "--steps=800", "--batch_size=64", "--examples=1")
 R2R_NAVCLIP = ("--width=64", "--height=64", "--extra_houses=0", "--every=6")
+# The r2r sizes of the ETP scheduled-sampling runs (Table 1's ETP rows, Table 5), not in
+# gpu_run.sh and not timed yet: the 200 updates of gpu_run.sh's R2R_SS (CMA with scheduled
+# sampling) with the config's 32 episodes each, the teacher ratio stepping every 30 updates so that
+# it ends near where the config's 1000 updates stepping every 150 end (0.75^7 against 0.75^7.7).
+R2R_ETP_SS = ("--config.trainer.updates=200", "--config.trainer.decay_every=30",
+              "--config.trainer.log_every=25", "--config.eval.batch_size=256")
 METRICS = ("tl", "ne", "osr", "sr", "spl")
 _HEAD = {"tl": "TL", "ne": "NE↓", "osr": "OSR↑", "sr": "SR↑", "spl": "SPL↑"}
 
@@ -196,13 +201,18 @@ TABLE1_METHODS = (  # (row, config, Phi-Nav overrides)
     ("CMA-D-P-A", "cma_pm_dagger_aug", False),
     ("CMA-D-P-A w/ Φ-Nav", "cma_pm_dagger_aug", True),
 )
-TABLE5_LAMBDAS = (  # (row, overrides); the last is cma_scheduled_sampling_phinav's default
+TABLE1_ETP_METHODS = (  # (row, config, Phi-Nav); Phi-Nav: the narrator speaker, navclip's TIAW
+    ("ETP-SS", "etp_scheduled_sampling", False),
+    ("ETP-SS w/ Φ-Nav", "etp_scheduled_sampling_phinav", True),
+)
+TABLE5_LAMBDAS = (  # (row, overrides); the last is etp_scheduled_sampling_phinav's default
     ("λ = 0.1", ("--config.phinav.lambda_mode=fixed", "--config.phinav.fixed_lambda=0.1")),
     ("λ = 1.0", ("--config.phinav.lambda_mode=fixed", "--config.phinav.fixed_lambda=1.0")),
     ("TIAW", ("--config.phinav.lambda_mode=tiaw",)),
     ("TIAW†", ("--config.phinav.lambda_mode=tiaw_landmark",)),
 )
 ASSET_REFS = (("speaker", "assets/speaker"), ("navclip", "assets/navclip"))
+WAYPOINTS_REF = ("waypoints", "assets/waypoints")
 
 
 def _data_refs(s: Setup) -> tuple[tuple[str, str], ...]:
@@ -224,6 +234,23 @@ def _train_args(s: Setup, config: str, phinav: bool, seed: int, extra: Sequence[
     return tuple(args) + tuple(extra)
 
 
+def _etp_args(s: Setup, config: str, phinav: bool, seed: int, extra: Sequence[str] = (),
+              sizes: Sequence[str] = ()) -> tuple[str, ...]:
+    """A training run of the panoramic topological agent: the waypoint predictor of the run
+    assets/waypoints; with Phi-Nav the narrator speaker (the learned one is trained on monocular
+    frames and refuses the panoramic video) and navclip's TIAW."""
+    args = [*_train_args(s, config, False, seed, sizes=sizes),
+            "--config.etp.waypoint_dir={waypoints}"]
+    if phinav:
+        args += ["--config.phinav.enabled=True", "--config.phinav.speaker=narrator",
+                 "--config.phinav.navclip_dir={navclip}"]
+    return tuple(args) + tuple(extra)
+
+
+def _etp_refs(s: Setup, phinav: bool) -> tuple[tuple[str, str], ...]:
+    return _data_refs(s) + (WAYPOINTS_REF,) + ((("navclip", "assets/navclip"),) if phinav else ())
+
+
 def _slug(row: str) -> str:
     return (row.lower().replace(" w/ φ-nav", "_phinav").replace("λ = ", "lambda")
             .replace("†", "_dagger").replace("-", "_").replace(" ", "_"))
@@ -243,19 +270,27 @@ def paper_suite(s: Setup) -> list[Experiment]:
                                "--out={workdir}", *(R2R_SPEAKER if r2r else ())), _data_refs(s)),
         Run("assets/navclip", ("experiments.train_navclip", f"--data_dir={_data(s)}",
                                "--out={workdir}", *(R2R_NAVCLIP if r2r else ())), _data_refs(s)),
+        Run("assets/waypoints", ("experiments.train_waypoints", f"--data_dir={_data(s)}",
+                                 "--out={workdir}", f"--width={width}", f"--height={width}"),
+            _data_refs(s)),
     ]
     refs = _data_refs(s) + ASSET_REFS
     t1 = tuple(Run(f"table1/{_slug(row)}/seed{seed}",
                    _train_args(s, config, phinav, seed, sizes=R2R_DAGGER if r2r else ()),
                    refs if phinav else _data_refs(s), parse_train)
                for row, config, phinav in TABLE1_METHODS for seed in s.seeds)
+    etp_sizes = R2R_ETP_SS if r2r else ()
+    t1_etp = tuple(Run(f"table1_etp/{_slug(row)}/seed{seed}",
+                       _etp_args(s, config, phinav, seed, sizes=etp_sizes), _etp_refs(s, phinav),
+                       parse_train)
+                   for row, config, phinav in TABLE1_ETP_METHODS for seed in s.seeds)
     t4 = (Run("table4/tiaw", ("experiments.tiaw_analysis", f"--data_dir={_data(s)}",
                               "--navclip_dir={navclip}", f"--width={width}",
                               "--out={workdir}/tiaw.json"),
               _data_refs(s) + (("navclip", "assets/navclip"),), parse_tiaw),)
     t5 = tuple(Run(f"table5/{_slug(row)}/seed{seed}",
-                   _train_args(s, "cma_scheduled_sampling_phinav", True, seed, extra,
-                               R2R_SS if r2r else ()), refs, parse_train)
+                   _etp_args(s, "etp_scheduled_sampling_phinav", True, seed, extra, etp_sizes),
+                   _etp_refs(s, True), parse_train)
                for row, extra in TABLE5_LAMBDAS for seed in s.seeds)
     t7 = (Run("table7/pairs", ("experiments.benchmark", "--what=pairs", f"--device={s.device}",
                                f"--preset={s.preset}", f"--data_dir={_data(s)}",
@@ -264,16 +299,20 @@ def paper_suite(s: Setup) -> list[Experiment]:
                                f"--batch_sizes={256 if r2r else 32}", f"--width={width}",
                                f"--height={width}", "--out={workdir}/benchmarks.md",
                                "--json={workdir}/benchmarks.json"), refs, parse_pairs),)
-    etp = "the panoramic topological agent (ETPNav-style, issue 6) is not built yet"
     return [
-        Experiment("assets", "The dataset, navclip and the learned speaker (prerequisites)",
-                   tuple(assets)),
+        Experiment("assets", "The dataset, navclip, the learned speaker and the waypoint "
+                   "predictor (prerequisites)", tuple(assets)),
         Experiment("table1", "Table 1: R2R-CE, DAgger (monocular CMA)", t1,
                    lambda r: render_table1(r, s.seeds), lambda r: findings_table1(r, s.seeds)),
-        Experiment("table1_etp", "Table 1: R2R-CE, scheduled sampling (ETPNav w/ Φ-Nav)",
-                   skipped=etp),
-        Experiment("table2", "Table 2: RxR-CE", skipped=etp + "; and no RxR-style suite "
-                   "(build_dataset --style=rxr) is wired in"),
+        Experiment("table1_etp", "Table 1: R2R-CE, scheduled sampling (panoramic topological "
+                   "agent, ETPNav-style)", t1_etp, lambda r: render_table1_etp(r, s.seeds),
+                   lambda r: findings_table1_etp(r, s.seeds)),
+        Experiment("table2", "Table 2: RxR-CE", skipped="the panoramic agent exists, but no "
+                   "RxR-style suite is wired in: its runs would need a dataset of "
+                   "`build_dataset --style=rxr`, a waypoint predictor and navclip trained on it, "
+                   "the ETP runs with the nDTW teacher (`--config.etp.teacher=ndtw`), and a "
+                   "parser and table of nDTW and SDTW (parse_train reads TL, NE, OSR, SR, SPL "
+                   "only)"),
         Experiment("table3", "Table 3: distributional alignment of generated instructions",
                    skipped="no script computes the ground-truth vs generated instruction "
                    "distributions yet"),
@@ -329,18 +368,32 @@ def _runs_of(results: dict, prefix: str) -> list:
     return [v for k, v in sorted(results.items()) if k.startswith(prefix + "/")]
 
 
-def render_table1(results: dict, seeds) -> str:
+def _table1_lines(results: dict, seeds, experiment: str, methods) -> list[str]:
+    """Table 1's layout (every metric on val_seen, then on val_unseen), a row per method."""
     head = "| Methods | " + " | ".join(f"{_HEAD[k]} (seen)" for k in METRICS) + " | " + \
         " | ".join(f"{_HEAD[k]} (unseen)" for k in METRICS) + " |"
     lines = [head, "|" + " --- |" * (1 + 2 * len(METRICS))]
-    for row, _, _ in TABLE1_METHODS:
-        recs = _runs_of(results, f"table1/{_slug(row)}")
+    for row, _, _ in methods:
+        recs = _runs_of(results, f"{experiment}/{_slug(row)}")
         n = sum(r is not None for r in recs)
         lines.append(f"| {row} ({n}/{len(seeds)} seeds) | "
                      + " | ".join(_metric_cells(recs, "val_seen") + _metric_cells(recs,
                                                                                 "val_unseen"))
                      + " |")
-    return "\n".join(lines) + "\n\nMean ± std over seeds (ddof 0); TL and NE in metres."
+    return lines
+
+
+def render_table1(results: dict, seeds) -> str:
+    return ("\n".join(_table1_lines(results, seeds, "table1", TABLE1_METHODS))
+            + "\n\nMean ± std over seeds (ddof 0); TL and NE in metres.")
+
+
+def render_table1_etp(results: dict, seeds) -> str:
+    return ("\n".join(_table1_lines(results, seeds, "table1_etp", TABLE1_ETP_METHODS))
+            + "\n\nThe panoramic topological agent (4-view RGB-D panoramas, learned waypoints, a "
+            "topological map) trained with scheduled sampling; Φ-Nav with the narrator speaker "
+            "on the panoramic hindsight video and navclip's TIAW. Mean ± std over seeds (ddof 0); "
+            "TL and NE in metres.")
 
 
 def findings_table1(results: dict, seeds) -> list[str]:
@@ -352,6 +405,21 @@ def findings_table1(results: dict, seeds) -> list[str]:
             out.append(claim(f"Φ-Nav raises {base}'s {split} SR (Table 1)",
                              seed_stats(ro, split, "sr"), seed_stats(rb, split, "sr"),
                              "SR", 100.0, runs=(_count(ro, split), _count(rb, split))))
+    return out
+
+
+def findings_table1_etp(results: dict, seeds) -> list[str]:
+    base = _runs_of(results, f"table1_etp/{_slug('ETP-SS')}")
+    ours = _runs_of(results, f"table1_etp/{_slug('ETP-SS w/ Φ-Nav')}")
+    out = [claim(f"Φ-Nav raises ETP-SS's {split} SR (Table 1)", seed_stats(ours, split, "sr"),
+                 seed_stats(base, split, "sr"), "SR", 100.0,
+                 runs=(_count(ours, split), _count(base, split)))
+           for split in ("val_unseen", "val_seen")]
+    cma = _runs_of(results, f"table1/{_slug('CMA-D')}")  # "not run" unless table1 ran too
+    out.append(claim("the scheduled-sampling topological agent beats CMA-D on val_unseen SR "
+                     "(ETPNav vs CMA in Table 1)", seed_stats(base, "val_unseen", "sr"),
+                     seed_stats(cma, "val_unseen", "sr"), "SR", 100.0,
+                     runs=(_count(base, "val_unseen"), _count(cma, "val_unseen"))))
     return out
 
 
@@ -400,8 +468,9 @@ def render_table5(results: dict, seeds) -> str:
         n = sum(r is not None for r in recs)
         lines.append(f"| {row} ({n}/{len(seeds)} seeds) | "
                      + " | ".join(_metric_cells(recs, "val_unseen", keys)) + " |")
-    return ("\n".join(lines) + "\n\nCMA with scheduled sampling + Φ-Nav (the learned speaker), "
-            "val_unseen, mean ± std over seeds. The paper's rows are ETPNav's.")
+    return ("\n".join(lines) + "\n\nETP-SS + Φ-Nav (narrator speaker on the panoramic hindsight "
+            "video, navclip's TIAW), the panoramic topological agent of the paper's ablations; "
+            "val_unseen, mean ± std over seeds.")
 
 
 def findings_table5(results: dict, seeds) -> list[str]:

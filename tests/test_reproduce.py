@@ -23,10 +23,18 @@ def test_paper_plan_both_presets(tmp_path):
     for preset in ("small", "r2r"):
         suite = rp.build_suite("paper", rp.Setup(preset))
         names = [e.name for e in suite]
-        assert {"assets", "table1", "table4", "table5", "table7"} <= set(names)
+        assert {"assets", "table1", "table1_etp", "table4", "table5", "table7"} <= set(names)
         by = {e.name: e for e in suite}
         assert len(by["table1"].runs) == 4 * 3 and len(by["table5"].runs) == 4 * 3
+        assert len(by["table1_etp"].runs) == 2 * 3 and not by["table1_etp"].skipped
         assert all(e.skipped for e in suite if e.name.startswith(("table2", "figure_")))
+        assert "--style=rxr" in by["table2"].skipped and "teacher=ndtw" in by["table2"].skipped
+        assert "not built" not in by["table2"].skipped
+        refs = {r.name: dict(r.refs) for e in suite for r in e.runs}
+        assert refs["table1_etp/etp_ss/seed0"] == {"data": "assets/data",
+                                                   "waypoints": "assets/waypoints"}
+        assert refs["table1_etp/etp_ss_phinav/seed2"] == refs["table5/tiaw/seed1"] == {
+            "data": "assets/data", "waypoints": "assets/waypoints", "navclip": "assets/navclip"}
         log: list[str] = []
         rp.run_suite(suite, tmp_path / preset, dry_run=True, log=log.append)
         assert not (tmp_path / preset / "RESULTS.md").exists()  # a dry run writes nothing
@@ -34,8 +42,35 @@ def test_paper_plan_both_presets(tmp_path):
         assert f"experiments/configs/cma_dagger.py:{preset}" in text
         assert ("--config.trainer.update_size=1000" in text) == (preset == "r2r")
         assert "--config.phinav.fixed_lambda=0.1" in text and "--what=pairs" in text
-        assert "[skipped] table2" in text
+        assert "[skipped] table2" in text and "[skipped] table1_etp" not in text
         assert text.index("assets/speaker") < text.index("table1/cma_d_phinav/seed0")
+        plan = {s.split(":")[0].split("] ")[1]: s.split(": ", 1)[1] for s in log
+                if s.startswith("[new]")}
+        runs = tmp_path / preset / "runs"
+        width = "64" if preset == "r2r" else "32"
+        assert plan["assets/waypoints"] == (
+            f"python -m experiments.train_waypoints --data_dir={runs}/assets/data/data "
+            f"--out={runs}/assets/waypoints --width={width} --height={width}")
+        assert text.index("[new] assets/waypoints") < text.index("table1_etp/etp_ss/seed0")
+        etp, etp_p = plan["table1_etp/etp_ss/seed1"], plan["table1_etp/etp_ss_phinav/seed1"]
+        assert etp.startswith(
+            f"python -m experiments.train --config=experiments/configs/etp_scheduled_sampling.py:"
+            f"{preset} --workdir={runs}/table1_etp/etp_ss/seed1 ")
+        assert f"experiments/configs/etp_scheduled_sampling_phinav.py:{preset} " in etp_p
+        for cmd in (etp, etp_p):
+            assert f"--config.etp.waypoint_dir={runs}/assets/waypoints" in cmd
+            assert "--config.seed=1" in cmd
+            assert ("--config.trainer.decay_every=30" in cmd) == (preset == "r2r")
+            assert "update_size" not in cmd and "speaker_dir" not in cmd
+        assert "phinav" not in etp
+        assert "--config.phinav.speaker=narrator" in etp_p and "speaker=learned" not in etp_p
+        assert f"--config.phinav.navclip_dir={runs}/assets/navclip" in etp_p
+        t5 = plan["table5/lambda0.1/seed0"]
+        assert f"experiments/configs/etp_scheduled_sampling_phinav.py:{preset} " in t5
+        assert "cma_scheduled_sampling" not in text
+        assert f"--config.etp.waypoint_dir={runs}/assets/waypoints" in t5
+        assert "--config.phinav.speaker=narrator" in t5 and t5.endswith(
+            "--config.phinav.lambda_mode=fixed --config.phinav.fixed_lambda=0.1")
     # --only keeps the assets that a selected experiment's runs reference
     suite = rp.build_suite("paper", rp.Setup("small", seeds=(0,)))
     log = []
@@ -43,6 +78,12 @@ def test_paper_plan_both_presets(tmp_path):
                  log=log.append)
     assert [s.split(":")[0] for s in log if s.startswith("[new]")] == \
         ["[new] assets/data", "[new] assets/navclip", "[new] table4/tiaw"]
+    log = []
+    rp.run_suite(rp.select(suite, ["table1_etp"]), tmp_path / "e", dry_run=True, full=suite,
+                 log=log.append)
+    assert [s.split(":")[0] for s in log if s.startswith("[new]")] == \
+        ["[new] assets/data", "[new] assets/waypoints", "[new] table1_etp/etp_ss/seed0",
+         "[new] assets/navclip", "[new] table1_etp/etp_ss_phinav/seed0"]
 
 
 def test_unknown_names():
@@ -134,6 +175,8 @@ def test_results_findings():
         res[f"table1/cma_d_phinav/seed{s}"] = _train_rec(0.10, p)  # val_seen: lower, apart
         res[f"table1/cma_d_p_a/seed{s}"] = _train_rec(0.30, ba)
         res[f"table1/cma_d_p_a_phinav/seed{s}"] = _train_rec(0.30, pa)
+        res[f"table1_etp/etp_ss/seed{s}"] = _train_rec(0.40, 0.30 + b)  # above CMA-D, apart
+        res[f"table1_etp/etp_ss_phinav/seed{s}"] = _train_rec(0.42, 0.40 + b)
     res["table7/pairs"] = {"baseline": {"tps": 1.0, "aps": 30.0},
                            "phinav/learned": {"tps": 1.8, "aps": 50.0}}
     md = rp.render_results(suite, res)
@@ -145,6 +188,20 @@ def test_results_findings():
     assert "**held**: Φ-Nav makes more pairs per second than the baseline (Table 7, one " \
         "timing each) (TPS 1.80" in findings
     assert "**not run**: TIAW† gives a higher val_unseen SR than λ = 0.1" in findings
+    assert "**held**: Φ-Nav raises ETP-SS's val_unseen SR (Table 1) (SR 61.00 ± 0.82 against " \
+        "51.00 ± 0.82)" in findings
+    assert "**held**: Φ-Nav raises ETP-SS's val_seen SR (Table 1) (SR 42.00 ± 0.00 against " \
+        "40.00 ± 0.00)" in findings
+    assert "**held**: the scheduled-sampling topological agent beats CMA-D on val_unseen SR " \
+        "(ETPNav vs CMA in Table 1) (SR 51.00 ± 0.82 against 21.00 ± 0.82)" in findings
+    etp_table = md.split("## Table 1: R2R-CE, scheduled sampling")[1].split("\n## ")[0]
+    assert "| ETP-SS w/ Φ-Nav (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | 50.00 ± 0.00 | " \
+        "42.00 ± 0.00 | 20.00 ± 0.00 | 9.00 ± 0.00 | 5.00 ± 0.00 | 50.00 ± 0.00 | " \
+        "61.00 ± 0.82 | 20.00 ± 0.00 |" in etp_table
+    assert "| ETP-SS (3/3 seeds) |" in etp_table and "CMA-D" not in etp_table
+    assert "| SR↑ (seen) |" in etp_table and "| SR↑ (unseen) |" in etp_table
+    assert "ETP-SS + Φ-Nav (narrator" in md.split("## Table 5")[1]
+    assert "(table1_etp)" not in md.split("## Skipped")[1]
     assert "| CMA-D w/ Φ-Nav (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | 50.00 ± 0.00 | " \
         "10.00 ± 0.00 | 20.00 ± 0.00 |" in md
     assert md.index("## Findings") < md.index("## Table 1") < md.index("## Skipped")
@@ -153,6 +210,12 @@ def test_results_findings():
            _train_rec(0.3, 0.4)}
     assert "**inconclusive (1 seed(s) on a side: no spread)**: Φ-Nav raises CMA-D's val_unseen" \
         in rp.render_results(suite, one)
+    # ETP-SS without the table1 runs: no CMA-D to compare with
+    etp_only = {f"table1_etp/etp_ss/seed{s}": _train_rec(0.4, 0.3 + s / 100) for s in range(3)}
+    etp = next(e for e in suite if e.name == "table1_etp")
+    assert etp.findings(etp_only)[2].startswith("**not run**: the scheduled-sampling topological")
+    assert etp.findings(etp_only)[0].startswith("**not run**: Φ-Nav raises ETP-SS's val_unseen")
+    assert "| ETP-SS w/ Φ-Nav (0/3 seeds) | - | - |" in etp.render(etp_only)
     assert rp.compare((0.5, 0.1), (0.2, 0.1)) == "held"
     assert rp.compare((4.0, 0.1), (5.0, 0.1), higher_is_better=False) == "held"
     assert rp.compare((0.5, 0.2), (0.2, 0.1)) == "inconclusive (spreads overlap)"
