@@ -221,13 +221,24 @@ def test_qualitative_figure(tiny_split, tmp_path):
         assert [s[2] for s in p["landmark_spans"]] == ["hallway", "sofa"]
         a, b, _ = p["landmark_spans"][1]
         assert p["hindsight_instruction"][a:b] == "Sofa"
-    assert "not stored in hindsight.jsonl" in written["note"]
+    assert "'path' field" in written["note"]
+    assert all(p["executed_points"] == 0 for p in written["panels"])  # no "path": not drawn
     fmt, (w, h) = _png_size(out_png)
     assert fmt == "PNG" and w == 3 * 400 + 2 * 12 and 300 <= h <= 2000
     one = figures.qualitative(run, tiny_split, tmp_path / "one.png", episodes=[recs[2]
                               ["episode_index"]], column_px=300)
     assert [p["tiaw"] for p in one["panels"]] == [0.61]
     assert _png_size(tmp_path / "one.png")[1][0] == 300
+    # a record with its executed path: drawn (blue), counted, and the map differs
+    walked = {**recs[2], "path": [[1.0, 1.0], [1.5, 1.2], [2.0, 1.6]]}
+    run2 = _write(tmp_path / "run2" / "hindsight.jsonl", [walked]).parent
+    drawn = figures.qualitative(run2, tiny_split, tmp_path / "drawn.png",
+                                episodes=[walked["episode_index"]], column_px=300)
+    assert drawn["panels"][0]["executed_points"] == 3
+    assert (tmp_path / "drawn.png").read_bytes() != (tmp_path / "one.png").read_bytes()
+    bad = _write(tmp_path / "bad" / "hindsight.jsonl", [{**recs[0], "path": [[1.0]]}])
+    with pytest.raises(figures.FigureError, match=r":1: field 'path' must be a list of"):
+        figures.read_hindsight(bad)
     far = _write(tmp_path / "far" / "hindsight.jsonl", [_record(1, n + 5, 0.3)])
     with pytest.raises(figures.FigureError, match=r"hindsight.jsonl:1: field 'episode_index'"):
         figures.qualitative(far.parent, tiny_split, tmp_path / "far.png")

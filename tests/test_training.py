@@ -785,6 +785,8 @@ def test_phinav_tiaw_lambda_is_eqs_2_to_5_on_the_executed_frames(kit, tmp_path):
         frames = jax.vmap(lambda p: kit.env.render_pose(scene, p)["rgb"])(
             jnp.asarray(expert["pose"][i, :steps]))
         text = written[i]["text"]
+        # the executed path I_H describes, as hindsight.jsonl records it (rounded to 1 cm)
+        np.testing.assert_allclose(written[i]["path"], expert["pose"][i, :steps, :2], atol=6e-3)
         marks = extractor.landmarks(text)[: phinav.max_landmarks]
         assert list(marks) == written[i]["landmarks"]
         mark_tokens = np.array([vocab.encode(m, phinav.landmark_tokens) for m in marks]

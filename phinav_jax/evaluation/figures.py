@@ -52,12 +52,16 @@ _FIELDS = {
     "fine": (False, lambda v: isinstance(v, _NUMBER) and not isinstance(v, bool), "a number"),
     "landmarks": (False, lambda v: isinstance(v, list) and all(isinstance(s, str) for s in v),
                   "a list of strings"),
+    "path": (False, lambda v: isinstance(v, list) and all(
+        isinstance(q, list) and len(q) == 2 and all(isinstance(c, _NUMBER) for c in q)
+        for q in v), "a list of [x, y] positions"),
 }
 EXECUTED_PATH_NOTE = (
-    "The executed on-policy path is not stored in hindsight.jsonl (only its episode index, the "
-    "hindsight text and its scores are), so the maps show the episode's expert reference path, "
-    "start and goal; the eval json's per-episode positions are val episodes, not these train "
-    "episodes, and are not used.")
+    "Runs written before hindsight.jsonl recorded the executed path (its 'path' field) hold only "
+    "the episode index, the hindsight text and its scores: their maps show the episode's expert "
+    "reference path, start and goal (the eval json's per-episode positions are val episodes, "
+    "not these train episodes, and are not used). Where 'path' is present, the executed path "
+    "that I_H describes is drawn beside the reference.")
 
 
 class FigureError(DatasetError):
@@ -488,12 +492,15 @@ def qualitative(run: str | os.PathLike, split, out_png: str | os.PathLike,
         goal = ep["goals"][0]
         step = ",".join(str(s) for s in rec.get("step", []))
         label = chr(ord("a") + k)
+        executed = np.asarray(rec["path"], np.float64) if rec.get("path") else None
         map_image = top_down_map(
-            split.houses[int(split.scene_index[i])], reference=reference,
+            split.houses[int(split.scene_index[i])], reference=reference, agent_path=executed,
             goal=goal["position"], start=ep["start_position"],
             start_yaw=float(split.start_yaw[i]),
             success_radius=float(goal.get("radius", SUCCESS_RADIUS)),
-            title=f"({label}) {Path(str(ep['scene_id'])).stem}, expert path",
+            title=(f"({label}) {Path(str(ep['scene_id'])).stem}, "
+                   + ("executed (blue) and expert path" if executed is not None
+                      else "expert path")),
             width_px=column_px)
         header = (f"({label}) seed {rec['seed']}, step [{step}], train episode index {i} "
                   f"(id {ep['episode_id']}), {float(split.geodesic_distance[i]):.1f} m")
@@ -510,6 +517,7 @@ def qualitative(run: str | os.PathLike, split, out_png: str | os.PathLike,
             "tiaw": record_value(rec), "lambda": float(rec["lambda"]),
             "coarse": rec.get("coarse"), "fine": rec.get("fine"),
             "reference_points": int(len(reference)),
+            "executed_points": 0 if executed is None else int(len(executed)),
             "geodesic_distance": float(split.geodesic_distance[i])})
     map_h = max(m.shape[0] for m, _ in columns)
     text_h = max(t.shape[0] for _, t in columns)

@@ -142,6 +142,14 @@ def make_path_renderer(env: NavEnv, chunk: int) -> Callable:
     return jax.jit(run)
 
 
+def _paths(traj) -> list[list[list[float]]]:
+    """Each row's executed path as rounded (x, y) positions (the path I_H describes), for
+    hindsight.jsonl and the qualitative figure (`evaluation/figures.py`)."""
+    n = np.maximum(np.asarray(traj.mask).sum(-1), 1)
+    return [np.round(np.asarray(p[:k, :2], np.float64), 2).tolist()
+            for p, k in zip(np.asarray(traj.pose), n)]
+
+
 def _round_up(n: int, step: int = 16) -> int:
     return max(step, -(-n // step) * step)
 
@@ -244,7 +252,8 @@ class HindsightStage:
         if cfg.lambda_mode == "fixed":
             weight = np.where(ok, cfg.fixed_lambda, 0.0).astype(np.float32)
             stats["lambda_mean"] = float(weight[ok].mean()) if ok.any() else 0.0
-            self.last = [{"text": t, "lambda": float(w)} for t, w in zip(texts, weight)]
+            self.last = [{"text": t, "lambda": float(w), "path": p}
+                         for t, w, p in zip(texts, weight, _paths(traj))]
             return tokens, weight, stats, texts
         words = self.landmarks.batch([t or "" for t in texts], cfg.lambda_mode)
         m = cfg.max_landmarks
@@ -265,8 +274,9 @@ class HindsightStage:
         # lambda < 0 (a negative coarse cosine) would push the executed actions away: clip at 0.
         weight = np.where(ok & ~bad, np.maximum(lam, 0.0), 0.0).astype(np.float32)
         self.last = [{"text": t, "lambda": float(w), "tiaw": float(la), "coarse": float(c),
-                      "fine": float(f), "landmarks": list(ws[:m])}
-                     for t, w, la, c, f, ws in zip(texts, weight, lam, coarse, fine, words)]
+                      "fine": float(f), "landmarks": list(ws[:m]), "path": p}
+                     for t, w, la, c, f, ws, p in zip(texts, weight, lam, coarse, fine, words,
+                                                      _paths(traj))]
         stats.update(lambda_nan=int(bad.sum()),
                      lambda_mean=float(weight[ok].mean()) if ok.any() else 0.0,
                      coarse_mean=float(np.nanmean(coarse)), fine_mean=float(np.nanmean(fine)),
