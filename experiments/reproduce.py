@@ -6,7 +6,8 @@ OUT/RESULTS.md with the Findings, the tables in the paper's layout and the list 
   python -m experiments.reproduce ... --only=assets,table1 --dry_run     # print the plan only
 
 Each run is a command line of an existing script (`experiments.train` with a config and its
-overrides, `train_speaker`, `train_navclip`, `tiaw_analysis`, `benchmark --what=pairs`), run as a
+overrides, `train_speaker`, `train_navclip`, `tiaw_analysis`, `instruction_alignment`,
+`benchmark --what=pairs`), run as a
 subprocess in its own folder OUT/runs/<run name>; the same command runs it alone. A run that
 succeeds gets OUT/runs/<name>/done.json (device, wall time, commit, the exact command, the config
 hash), written atomically; a run whose done.json matches the command and commit is skipped; one
@@ -18,10 +19,12 @@ Experiments (paper Sec. 4): `assets` (the dataset, navclip, the learned speaker 
 predictor of the panoramic agent), `table1` (CMA-D and CMA-D-P-A with and without Phi-Nav, Table 1),
 `table1_etp` (the panoramic topological agent with scheduled sampling, ETP-SS, with and without
 Phi-Nav; its Phi-Nav speaker is the narrator, since the learned speaker is trained on monocular
-frames and this agent's hindsight video is the 4-view panorama; Table 1's ETPNav rows), `table4`
+frames and this agent's hindsight video is the 4-view panorama; Table 1's ETPNav rows), `table3`
+(distributional alignment of the narrator's and the learned speaker's instructions on the
+val_unseen expert paths, zero-shot / template / in-context, `instruction_alignment`), `table4`
 (TIAW per instruction source, Table 4), `table5` (the lambda of Eq. 7 on ETP-SS + Phi-Nav, the
 agent of the paper's ablations, Table 5), `table7` (TPS and APS, Appendix C); Tables 2 (RxR-CE: no
-RxR-style suite is wired in), 3 and 6 and the figures are listed and skipped with what they lack.
+RxR-style suite is wired in) and 6 and the figures are listed and skipped with what they lack.
 """
 
 from __future__ import annotations
@@ -124,6 +127,18 @@ def parse_tiaw(workdir: Path) -> dict | None:
         return None
     return {mode: {src: _mean_std(r["lambda"]) for src, r in per.items()}
             for mode, per in rec["per_episode"].items()}
+
+
+def parse_alignment(workdir: Path) -> dict | None:
+    """instruction_alignment's JSON -> {split: {"<speaker>/<mode>/<lexical|structural>_<metric>":
+    value (0-100)}, "failures": {"<speaker>/<mode>": count}}."""
+    rec = _read_json(workdir / "alignment.json")
+    if rec is None:
+        return None
+    cells = {f"{row}/{group}_{k}": float(v) for row, m in rec["metrics"].items()
+             for group in ("lexical", "structural") for k, v in m[group].items()}
+    return {rec["split"]: cells, "paths": rec["paths"],
+            "failures": {row: m["failures"] for row, m in rec["metrics"].items()}}
 
 
 def parse_pairs(workdir: Path) -> dict | None:
@@ -284,6 +299,13 @@ def paper_suite(s: Setup) -> list[Experiment]:
                        _etp_args(s, config, phinav, seed, sizes=etp_sizes), _etp_refs(s, phinav),
                        parse_train)
                    for row, config, phinav in TABLE1_ETP_METHODS for seed in s.seeds)
+    t3 = tuple(Run(f"table3/alignment/seed{seed}",
+                   ("experiments.instruction_alignment", f"--data_dir={_data(s)}",
+                    "--split=val_unseen", "--speakers=narrator,learned", "--speaker_dir={speaker}",
+                    f"--width={width}", f"--height={width}", f"--seed={seed}",
+                    "--out={workdir}/alignment.json"),
+                   _data_refs(s) + (("speaker", "assets/speaker"),), parse_alignment)
+               for seed in s.seeds)
     t4 = (Run("table4/tiaw", ("experiments.tiaw_analysis", f"--data_dir={_data(s)}",
                               "--navclip_dir={navclip}", f"--width={width}",
                               "--out={workdir}/tiaw.json"),
@@ -314,8 +336,7 @@ def paper_suite(s: Setup) -> list[Experiment]:
                    "parser and table of nDTW and SDTW (parse_train reads TL, NE, OSR, SR, SPL "
                    "only)"),
         Experiment("table3", "Table 3: distributional alignment of generated instructions",
-                   skipped="no script computes the ground-truth vs generated instruction "
-                   "distributions yet"),
+                   t3, lambda r: render_table3(r, s.seeds), lambda r: findings_table3(r, s.seeds)),
         Experiment("table4", "Table 4: mean TIAW with standard deviation", t4, render_table4,
                    findings_table4),
         Experiment("table5", "Table 5: the weighting of the hindsight loss (val_unseen)", t5,
@@ -420,6 +441,51 @@ def findings_table1_etp(results: dict, seeds) -> list[str]:
                      "(ETPNav vs CMA in Table 1)", seed_stats(base, "val_unseen", "sr"),
                      seed_stats(cma, "val_unseen", "sr"), "SR", 100.0,
                      runs=(_count(base, "val_unseen"), _count(cma, "val_unseen"))))
+    return out
+
+
+TABLE3_SPEAKERS = (("Narrator", "narrator"), ("Learned", "learned"))
+TABLE3_MODES = (("Zero-shot", "zero_shot"), ("Template", "template"),
+                ("Expert-In-Context", "in_context"))
+TABLE3_CELLS = tuple(f"{g}_{k}" for g in ("lexical", "structural")
+                     for k in ("bleu1", "bleu4", "rouge_l"))
+
+
+def render_table3(results: dict, seeds) -> str:
+    recs = _runs_of(results, "table3/alignment")
+    n = sum(r is not None for r in recs)
+    lines = ["| Speaker | Methods | BLEU-1↑ (lex.) | BLEU-4↑ (lex.) | ROUGE-L↑ (lex.) | "
+             "BLEU-1↑ (struct.) | BLEU-4↑ (struct.) | ROUGE-L↑ (struct.) |",
+             "|" + " --- |" * (2 + len(TABLE3_CELLS))]
+    for name, speaker in TABLE3_SPEAKERS:
+        for row, mode in TABLE3_MODES:
+            if (speaker, mode) == ("learned", "template"):
+                cells = ["n/a"] * len(TABLE3_CELLS)
+            else:
+                cells = [_fmt(seed_stats(recs, "val_unseen", f"{speaker}/{mode}/{c}"))
+                         for c in TABLE3_CELLS]
+            lines.append(f"| {name} | {row} | " + " | ".join(cells) + " |")
+    return ("\n".join(lines) + f"\n\nval_unseen expert paths, one generated instruction per "
+            "path scored against all of the path's instructions; lexical on the words, "
+            "structural on spaCy POS-tag sequences; 0-100 (the paper prints 0-1); the in-context "
+            "example is a train instruction of another path. Mean ± std over "
+            f"{n}/{len(seeds)} seeds (examples and sampling). The learned speaker has no template "
+            "mode. The paper's Nav. SPL column (training with each mode) is not run.")
+
+
+def findings_table3(results: dict, seeds) -> list[str]:
+    recs = _runs_of(results, "table3/alignment")
+    out = []
+    for name, speaker in TABLE3_SPEAKERS:
+        for group, label in (("lexical", "lexical"), ("structural", "structural (POS)")):
+            key = f"{group}_bleu4"
+            ours = f"{speaker}/in_context/{key}"
+            base = f"{speaker}/zero_shot/{key}"
+            out.append(claim(f"{name} speaker: expert-in-context instructions are closer to the "
+                             f"ground-truth distribution than zero-shot ones, {label} BLEU-4 "
+                             "(Table 3)", seed_stats(recs, "val_unseen", ours),
+                             seed_stats(recs, "val_unseen", base), "BLEU-4",
+                             runs=(_count(recs, "val_unseen"),) * 2))
     return out
 
 

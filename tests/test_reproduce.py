@@ -219,3 +219,71 @@ def test_results_findings():
     assert rp.compare((0.5, 0.1), (0.2, 0.1)) == "held"
     assert rp.compare((4.0, 0.1), (5.0, 0.1), higher_is_better=False) == "held"
     assert rp.compare((0.5, 0.2), (0.2, 0.1)) == "inconclusive (spreads overlap)"
+
+
+def _alignment_json(folder: Path, shift: float) -> None:
+    """An instruction_alignment report with the fields parse_alignment reads."""
+    def m(lex, struct):
+        return {"lexical": {"bleu1": lex + 30, "bleu4": lex, "rouge_l": lex + 20},
+                "structural": {"bleu1": struct + 20, "bleu4": struct, "rouge_l": struct + 10},
+                "failures": 0}
+    metrics = {"narrator/zero_shot": m(10 + shift, 26), "narrator/template": m(18, 47),
+               "narrator/in_context": m(43 + shift, 70 + shift),
+               "learned/zero_shot": m(23 + shift, 61.5), "learned/in_context": m(19, 61 + shift)}
+    folder.mkdir(parents=True)
+    (folder / "alignment.json").write_text(json.dumps({"split": "val_unseen", "paths": 60,
+                                                       "metrics": metrics}))
+
+
+def test_table3_plan_parse_render_findings(tmp_path):
+    for preset, width in (("small", "32"), ("r2r", "64")):
+        suite = rp.build_suite("paper", rp.Setup(preset))
+        t3 = next(e for e in suite if e.name == "table3")
+        assert not t3.skipped and [r.name for r in t3.runs] == [
+            f"table3/alignment/seed{s}" for s in (0, 1, 2)]
+        assert all(dict(r.refs) == {"data": "assets/data", "speaker": "assets/speaker"}
+                   for r in t3.runs)
+        log: list[str] = []
+        rp.run_suite(rp.select(suite, ["table3"]), tmp_path / preset, dry_run=True, full=suite,
+                     log=log.append)
+        assert [s.split(":")[0] for s in log if s.startswith("[new]")] == [
+            "[new] assets/data", "[new] assets/speaker", "[new] table3/alignment/seed0",
+            "[new] table3/alignment/seed1", "[new] table3/alignment/seed2"]
+        runs = tmp_path / preset / "runs"
+        plan = {s.split(":")[0].split("] ")[1]: s.split(": ", 1)[1] for s in log
+                if s.startswith("[new]")}
+        assert plan["table3/alignment/seed1"] == (
+            f"python -m experiments.instruction_alignment --data_dir={runs}/assets/data/data "
+            f"--split=val_unseen --speakers=narrator,learned --speaker_dir={runs}/assets/speaker "
+            f"--width={width} --height={width} --seed=1 "
+            f"--out={runs}/table3/alignment/seed1/alignment.json")
+    # parse: the script's JSON -> seed records
+    res = {}
+    for seed in range(3):
+        _alignment_json(tmp_path / f"s{seed}", seed / 2)
+        res[f"table3/alignment/seed{seed}"] = rp.parse_alignment(tmp_path / f"s{seed}")
+    assert rp.parse_alignment(tmp_path / "nothing") is None
+    rec = res["table3/alignment/seed0"]
+    assert rec["val_unseen"]["narrator/in_context/lexical_bleu4"] == 43.0
+    assert rec["val_unseen"]["learned/zero_shot/structural_rouge_l"] == 71.5
+    assert rec["failures"]["learned/in_context"] == 0 and rec["paths"] == 60
+    suite = rp.build_suite("paper", rp.Setup("small"))
+    md = rp.render_results(suite, res)
+    table = md.split("## Table 3: distributional alignment")[1].split("\n## ")[0]
+    assert "| Narrator | Expert-In-Context | 73.50 ± 0.41 | 43.50 ± 0.41 | 63.50 ± 0.41 | " \
+        "90.50 ± 0.41 | 70.50 ± 0.41 | 80.50 ± 0.41 |" in table
+    assert "| Learned | Template | n/a | n/a | n/a | n/a | n/a | n/a |" in table
+    assert "3/3 seeds" in table and "Nav. SPL" in table
+    findings = md.split("## Findings")[1].split("\n## ")[0]
+    assert "**held**: Narrator speaker: expert-in-context instructions are closer to the " \
+        "ground-truth distribution than zero-shot ones, lexical BLEU-4 (Table 3) (BLEU-4 " \
+        "43.50 ± 0.41 against 10.50 ± 0.41)" in findings
+    assert "**did not hold**: Learned speaker: expert-in-context instructions are closer to the " \
+        "ground-truth distribution than zero-shot ones, lexical BLEU-4" in findings
+    assert "**inconclusive (spreads overlap)**: Learned speaker: expert-in-context instructions " \
+        "are closer to the ground-truth distribution than zero-shot ones, structural (POS) " \
+        "BLEU-4" in findings
+    assert "(table3)" not in md.split("## Skipped")[1]
+    t3 = next(e for e in suite if e.name == "table3")
+    assert all(f.startswith("**not run**") for f in t3.findings({}))
+    assert "| Narrator | Zero-shot | - |" in t3.render({})
