@@ -588,11 +588,12 @@ def test_phinav_batch_scores_tiaw_on_the_panoramas(kit, trained, tmp_path):
     width = batch.tokens.shape[-1]
     np.testing.assert_array_equal(batch.tokens[:, B:].reshape(-1, width),
                                   [vocab.encode(w["text"], width) for w in written])
-    # lambda is TIAW of the 4 views of every decision pose and the end pose (the video)
+    # lambda is TIAW of the 4 views of every decision pose and the end pose (the video); one
+    # episode re-checked (each path length compiles its own eager render)
     cp, ccfg = navclip.load(tmp_path / "clip")
     extractor = LandmarkExtractor()
     path = hindsight_path(seed_slice(dec, 0))
-    for b in range(2):
+    for b in range(1):
         n = int(path.mask[b].sum())
         scene = jax.tree.map(lambda x: jnp.asarray(x[kit.train.scene_index[idx[0, b]]]),
                              kit.train.scenes)
