@@ -520,6 +520,10 @@ def test_trainer_evaluates_and_records_the_run(kit, trained):
         steps = np.linalg.norm(np.diff(np.asarray(e["positions"])[:, :2], axis=0), axis=-1)
         assert steps.max(initial=0) <= FORWARD_STEP + 1e-3  # evaluation walks (no teleport)
     assert 0 <= ev["aggregate"]["sr"] <= 1
+    # which STOPs the decision limit forced: per episode, and the share per seed
+    forced = [[e["forced_stop"] for e in eps] for eps in ev["seed_episodes"]]
+    assert ev["forced_stop_rate"] == pytest.approx([np.mean(f) for f in forced])
+    assert all(isinstance(f, bool) for eps in forced for f in eps)
     info = json.loads((root / "run.json").read_text())
     assert info["updates"] == UPDATES and info["seeds"] == [0, 1] and "train_wall_s" in info
     assert (root / "config.json").exists()

@@ -109,6 +109,8 @@ def evaluate_policy(env: NavEnv, split: SplitData, eval_fn, params, batch_size: 
                         jax.random.fold_in(jax.random.key(seed), int(idx[0])))
         res = dict(path=final.path, path_len=final.path_len, stop_called=final.stop_called,
                    geodesic_to_goal=final.geodesic_to_goal, collisions=final.collisions)
+        if "forced_stop" in final.info:  # the ETP agent's STOP at its decision limit
+            res["forced_stop"] = final.info["forced_stop"]
         outs.append({k: np.asarray(v)[: len(idx)] for k, v in res.items()})
     run = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
     per = split_metrics(split, run)
@@ -126,6 +128,7 @@ def episode_records(split: SplitData, run: dict, per: dict) -> list[dict]:
             "stop_called": bool(run["stop_called"][i]),
             "final_geodesic_distance": float(run["geodesic_to_goal"][i, n - 1]),
             "start_geodesic_distance": float(run["geodesic_to_goal"][i, 0]),
+            **({"forced_stop": bool(run["forced_stop"][i])} if "forced_stop" in run else {}),
             **{k: float(v[i]) for k, v in per.items()},
         })
     return out

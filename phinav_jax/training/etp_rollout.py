@@ -265,6 +265,8 @@ class ETPAgent:
         forced = ~final.done
         if cfg.force_stop:
             final = self.env.step(final, jnp.int32(STOP))
+        # the evaluation's per-episode records say which STOPs were forced (rollouts.py)
+        final = final.replace(info={**final.info, "forced_stop": forced & cfg.force_stop})
         return Decisions(pose=rec["pose"], map=rec["map"], teacher=rec["teacher"],
                          action=rec["action"], mask=rec["mask"],
                          no_candidates=rec["no_candidates"], end_pose=final.data.qpos,

@@ -154,18 +154,24 @@ def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=pr
         mesh = sharding.make_mesh(tc.mesh)
         sharding.check_divisible(mesh, **{"eval.batch_size": config["eval"]["batch_size"]})
         eval_fn = make_greedy_eval(env, cma_policy(pc), mesh)
-    per_seed, episodes = [], []
+    per_seed, episodes, forced = [], [], []
     for k in range(tc.num_seeds):
         agg, per, run = rollouts.evaluate_policy(env, split, eval_fn, seed_slice(params, k),
                                                  batch_size=config["eval"]["batch_size"])
         per_seed.append(agg)
         episodes.append(rollouts.episode_records(split, run, per))
+        if "forced_stop" in run:
+            forced.append(float(np.mean(run["forced_stop"])))
     mean = {k: float(np.mean([a[k] for a in per_seed])) for k in per_seed[0]}
     std = {k: float(np.std([a[k] for a in per_seed])) for k in per_seed[0]}
     out = {"split": split_name, "aggregate": mean, "aggregate_std": std, "seeds": tc.seeds,
            "seed_aggregates": per_seed, "episodes": episodes[0]}
     if tc.num_seeds > 1:
         out["seed_episodes"] = episodes
+    if forced:  # the ETP agent: the share of episodes whose STOP its decision limit forced
+        out["forced_stop_rate"] = forced
+        log(f"{split_name}: STOP forced at the decision limit in "
+            + ", ".join(f"{100 * f:.1f}%" for f in forced) + " of the episodes")
     write_json(workdir / f"eval_{split_name}.json", out)
     name = config.get("name", "policy")
     if tc.num_seeds > 1:
