@@ -24,15 +24,20 @@ from phinav_jax.evaluation import figures
 
 WHAT = ("tiaw_distribution", "qualitative")
 
-_WHAT = flags.DEFINE_list("what", ["tiaw_distribution"], f"Figures to draw, of {WHAT}.")
-_RUNS = flags.DEFINE_list("runs", None, "Run folders (or hindsight.jsonl files).")
-_DATA = flags.DEFINE_string("data_dir", None, "The runs' dataset (qualitative; default: the "
-                            "run's config.json data_dir).")
-_OUT = flags.DEFINE_string("out_dir", "docs/results/figures", "Folder to write the figures.")
-_BINS = flags.DEFINE_integer("bins", figures.DEFAULT_BINS, "Histogram bins (paper: 500).")
-_EPISODES = flags.DEFINE_list("episodes", None, "Train episode indices for the qualitative "
-                              "figure (default: the lowest, median and highest TIAW).")
-_TAG = flags.DEFINE_string("tag", None, "Suffix of the file names (default: the dataset name).")
+
+def define_flags() -> None:
+    """The flags, defined only when this runs as a script: the tests import it beside
+    other scripts that define flags of the same names (data_dir, out_dir, ...)."""
+    global _WHAT, _RUNS, _DATA, _OUT, _BINS, _EPISODES, _TAG
+    _WHAT = flags.DEFINE_list("what", ["tiaw_distribution"], f"Figures to draw, of {WHAT}.")
+    _RUNS = flags.DEFINE_list("runs", None, "Run folders (or hindsight.jsonl files).")
+    _DATA = flags.DEFINE_string("data_dir", None, "The runs' dataset (qualitative; default: the "
+                                "run's config.json data_dir).")
+    _OUT = flags.DEFINE_string("out_dir", "docs/results/figures", "Folder to write the figures.")
+    _BINS = flags.DEFINE_integer("bins", figures.DEFAULT_BINS, "Histogram bins (paper: 500).")
+    _EPISODES = flags.DEFINE_list("episodes", None, "Train episode indices for the qualitative "
+                                  "figure (default: the lowest, median and highest TIAW).")
+    _TAG = flags.DEFINE_string("tag", None, "Suffix of the file names (default: the dataset name).")
 
 
 def _config_data_dir(run: str) -> str | None:
@@ -132,4 +137,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)

@@ -58,22 +58,29 @@ METRICS = ("bleu1", "bleu4", "rouge_l")
 METRIC_LABELS = {"bleu1": "BLEU-1", "bleu4": "BLEU-4", "rouge_l": "ROUGE-L"}
 NOT_APPLICABLE = {("learned", "template"): "the learned speaker has no template mode"}
 
-_DATA = flags.DEFINE_string("data_dir", "data/small", "A dataset of experiments.build_dataset.")
-_SPLIT = flags.DEFINE_enum("split", "val_unseen", list(SPLITS), "Split whose paths are described.")
-_SPEAKERS = flags.DEFINE_list("speakers", ["narrator", "learned"],
-                              f"Speakers to compare, of {', '.join(SPEAKERS)}.")
-_SPEAKER_DIR = flags.DEFINE_string("speaker_dir", None, "The learned speaker "
-                                   "(experiments.train_speaker's --out); needed by 'learned'.")
-_LVLM = flags.DEFINE_string("lvlm_model", "", "The lvlm speaker's local checkpoint directory "
-                            "(lvlm is skipped without one).")
-_MODES = flags.DEFINE_list("modes", list(MODES), f"Prompting modes, of {', '.join(MODES)}.")
-_LIMIT = flags.DEFINE_integer("limit", 0, "Paths described (0: all of the split's).")
-_SEED = flags.DEFINE_integer("seed", 0, "Seed of the examples and the speakers' sampling.")
-_OUT = flags.DEFINE_string("out", None, "JSON file for the table (written atomically).")
-_WIDTH = flags.DEFINE_integer("width", None, "Frame width for speakers that read pixels "
-                              "(default: the learned speaker's, else 32).")
-_HEIGHT = flags.DEFINE_integer("height", None, "Frame height (default: as --width's).")
-_EXAMPLES = flags.DEFINE_integer("examples", 2, "Generations kept per row in the JSON.")
+
+def define_flags() -> None:
+    """The flags, defined only when this runs as a script: the tests import it beside
+    other scripts that define flags of the same names (data_dir, out_dir, ...)."""
+    global _DATA, _SPLIT, _SPEAKERS, _SPEAKER_DIR, _LVLM, _MODES, _LIMIT, _SEED, _OUT
+    global _WIDTH, _HEIGHT, _EXAMPLES
+    _DATA = flags.DEFINE_string("data_dir", "data/small", "A dataset of experiments.build_dataset.")
+    _SPLIT = flags.DEFINE_enum("split", "val_unseen", list(SPLITS),
+                               "Split whose paths are described.")
+    _SPEAKERS = flags.DEFINE_list("speakers", ["narrator", "learned"],
+                                  f"Speakers to compare, of {', '.join(SPEAKERS)}.")
+    _SPEAKER_DIR = flags.DEFINE_string("speaker_dir", None, "The learned speaker "
+                                       "(experiments.train_speaker's --out); needed by 'learned'.")
+    _LVLM = flags.DEFINE_string("lvlm_model", "", "The lvlm speaker's local checkpoint directory "
+                                "(lvlm is skipped without one).")
+    _MODES = flags.DEFINE_list("modes", list(MODES), f"Prompting modes, of {', '.join(MODES)}.")
+    _LIMIT = flags.DEFINE_integer("limit", 0, "Paths described (0: all of the split's).")
+    _SEED = flags.DEFINE_integer("seed", 0, "Seed of the examples and the speakers' sampling.")
+    _OUT = flags.DEFINE_string("out", None, "JSON file for the table (written atomically).")
+    _WIDTH = flags.DEFINE_integer("width", None, "Frame width for speakers that read pixels "
+                                  "(default: the learned speaker's, else 32).")
+    _HEIGHT = flags.DEFINE_integer("height", None, "Frame height (default: as --width's).")
+    _EXAMPLES = flags.DEFINE_integer("examples", 2, "Generations kept per row in the JSON.")
 
 
 class AlignmentError(ValueError):
@@ -414,4 +421,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)
