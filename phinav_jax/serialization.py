@@ -5,6 +5,8 @@ name the file, the field or the parameter."""
 from __future__ import annotations
 
 import dataclasses
+import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +15,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax.traverse_util import flatten_dict
+
+from phinav_jax.data.r2r_format import atomic_write_bytes
 
 
 def config_to_json(config: Any) -> dict[str, Any]:
@@ -82,3 +86,34 @@ def restore_params(params_path: Path, template: Any, config_path: Path, error: t
                         f"needs {tuple(expected[name].shape)}")
     params = flax.serialization.from_state_dict(template, restored)
     return jax.tree.map(lambda e, g: jnp.asarray(g, e.dtype), template, params)
+
+
+def save_model(directory: str | Path, params_file: str, config_file: str, params: Any,
+               config: Any) -> None:
+    """Writes a model's msgpack params and its config's `to_json()` into `directory`, each
+    atomically (navclip and the waypoint predictor)."""
+    directory = Path(directory)
+    params = jax.tree.map(np.asarray, params)
+    atomic_write_bytes(directory / params_file, flax.serialization.to_bytes(params))
+    text = json.dumps(config.to_json(), indent=1, sort_keys=True) + "\n"
+    atomic_write_bytes(directory / config_file, text.encode())
+
+
+def load_model(directory: str | Path, params_file: str, config_file: str, config_cls: type,
+               init: Callable[[Any, jax.Array], Any], error: type[Exception], what: str,
+               writer: str) -> tuple[Any, Any]:
+    """Inverse of `save_model`: (params, config), the params checked against `init`'s shapes for
+    that config. Raises FileNotFoundError naming a missing file (and `writer`, what writes the
+    folder), or `error` naming a malformed config (`what`: the model's name) or parameter."""
+    directory = Path(directory)
+    config_path, params_path = directory / config_file, directory / params_file
+    for path in (config_path, params_path):
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: not found; is {directory} a folder written by "
+                                    f"{writer}?")
+    try:
+        config = config_cls.from_json(json.loads(config_path.read_text()))
+    except (json.JSONDecodeError, UnicodeDecodeError, ValueError, TypeError) as e:
+        raise error(f"{config_path}: malformed {what} config: {e}") from e
+    template = jax.eval_shape(lambda: init(config, jax.random.key(0)))
+    return restore_params(params_path, template, config_path, error), config

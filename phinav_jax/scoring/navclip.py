@@ -21,23 +21,26 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 import flax.linen as nn
-import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
 from phinav_jax.data.dataset import SplitData
-from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
+from phinav_jax.data.r2r_format import DatasetError
 from phinav_jax.data.vocab import Vocab
 from phinav_jax.scenes.catalogue import CATEGORIES, COLOURS, SEMANTIC_CLASSES, SEMANTIC_ID
-from phinav_jax.serialization import config_from_json, config_to_json, restore_params
+from phinav_jax.serialization import (
+    config_from_json,
+    config_to_json,
+    load_model,
+    save_model,
+)
 from phinav_jax.sim.env import TURN_LEFT, TURN_RIGHT, EnvConfig, NavEnv
 
 PAD = 0  # token id of padding (`phinav_jax.data.vocab.Vocab.PAD`)
@@ -266,11 +269,7 @@ def _chunked(fn, x: np.ndarray, chunk: int) -> np.ndarray:
 def save(directory: str | Path, params: Params, config: NavCLIPConfig) -> None:
     """Writes `navclip.msgpack` (the params) and `navclip_config.json` into `directory`, each
     atomically."""
-    directory = Path(directory)
-    params = jax.tree.map(np.asarray, params)
-    atomic_write_bytes(directory / PARAMS_FILE, flax.serialization.to_bytes(params))
-    text = json.dumps(config.to_json(), indent=1, sort_keys=True) + "\n"
-    atomic_write_bytes(directory / CONFIG_FILE, text.encode())
+    save_model(directory, PARAMS_FILE, CONFIG_FILE, params, config)
 
 
 def load(directory: str | Path) -> tuple[Params, NavCLIPConfig]:
@@ -281,19 +280,9 @@ def load(directory: str | Path) -> tuple[Params, NavCLIPConfig]:
       NavCLIPFileError (a ValueError): naming the file that is malformed, or the parameter that
         does not match the config's architecture.
     """
-    directory = Path(directory)
-    config_path, params_path = directory / CONFIG_FILE, directory / PARAMS_FILE
-    for path in (config_path, params_path):
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: not found; is {directory} a folder written by "
-                                    "`navclip.save` (python -m experiments.train_navclip)?")
-    try:
-        config = NavCLIPConfig.from_json(json.loads(config_path.read_text()))
-    except (json.JSONDecodeError, UnicodeDecodeError, ValueError, TypeError) as e:
-        raise NavCLIPFileError(f"{config_path}: malformed NavCLIP config: {e}") from e
-    template = jax.eval_shape(lambda: init(config, jax.random.key(0)))
-    params = restore_params(params_path, template, config_path, NavCLIPFileError)
-    return params, config
+    return load_model(directory, PARAMS_FILE, CONFIG_FILE, NavCLIPConfig, init,
+                      NavCLIPFileError, "NavCLIP",
+                      "`navclip.save` (python -m experiments.train_navclip)")
 
 
 # TRAINING DATA

@@ -24,13 +24,11 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
 from pathlib import Path
 from typing import Any, Callable
 
 import flax.linen as nn
-import flax.serialization
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -38,8 +36,12 @@ import optax
 from flax import struct
 
 from phinav_jax.data.dataset import SplitData
-from phinav_jax.data.r2r_format import atomic_write_bytes
-from phinav_jax.serialization import config_from_json, config_to_json, restore_params
+from phinav_jax.serialization import (
+    config_from_json,
+    config_to_json,
+    load_model,
+    save_model,
+)
 
 NUM_ANGLES = 120
 NUM_DISTANCES = 12
@@ -614,11 +616,7 @@ def evaluate(params: Params | None, config: WaypointConfig, pool: PosePool,
 def save(directory: str | Path, params: Params, config: WaypointConfig) -> None:
     """Writes `waypoints.msgpack` (the params) and `waypoints_config.json` into `directory`,
     each atomically."""
-    directory = Path(directory)
-    params = jax.tree.map(np.asarray, params)
-    atomic_write_bytes(directory / PARAMS_FILE, flax.serialization.to_bytes(params))
-    text = json.dumps(config.to_json(), indent=1, sort_keys=True) + "\n"
-    atomic_write_bytes(directory / CONFIG_FILE, text.encode())
+    save_model(directory, PARAMS_FILE, CONFIG_FILE, params, config)
 
 
 def load(directory: str | Path) -> tuple[Params, WaypointConfig]:
@@ -629,16 +627,6 @@ def load(directory: str | Path) -> tuple[Params, WaypointConfig]:
       WaypointFileError (a ValueError): naming the malformed file and its bad field, or the
         parameter that does not match the config's architecture.
     """
-    directory = Path(directory)
-    config_path, params_path = directory / CONFIG_FILE, directory / PARAMS_FILE
-    for path in (config_path, params_path):
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: not found; is {directory} a folder written by "
-                                    "`waypoints.save` (python -m experiments.train_waypoints)?")
-    try:
-        config = WaypointConfig.from_json(json.loads(config_path.read_text()))
-    except (json.JSONDecodeError, UnicodeDecodeError, ValueError, TypeError) as e:
-        raise WaypointFileError(f"{config_path}: malformed waypoint config: {e}") from e
-    template = jax.eval_shape(lambda: init(config, jax.random.key(0)))
-    params = restore_params(params_path, template, config_path, WaypointFileError)
-    return params, config
+    return load_model(directory, PARAMS_FILE, CONFIG_FILE, WaypointConfig, init,
+                      WaypointFileError, "waypoint",
+                      "`waypoints.save` (python -m experiments.train_waypoints)")
