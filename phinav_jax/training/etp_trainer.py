@@ -43,13 +43,7 @@ from phinav_jax.training.etp_rollout import (
     make_update,
 )
 from phinav_jax.training.hindsight import HindsightStage
-from phinav_jax.training.trainer import (
-    COUNT_STATS,
-    NaNLoss,
-    Trainer,
-    TrainerConfig,
-    seed_slice,
-)
+from phinav_jax.training.trainer import NaNLoss, RunLog, TrainerConfig, seed_slice
 from phinav_jax.training.update import init_train_state
 
 
@@ -92,7 +86,7 @@ def load_waypoints(agent_cfg: ETPAgentConfig, directory: str):
     return waypoints.load(directory)
 
 
-class ETPTrainer:
+class ETPTrainer(RunLog):
     """Scheduled sampling of the ETP agent (and its Phi-Nav cycle); `run()` trains or resumes."""
 
     def __init__(self, cfg: TrainerConfig, policy_cfg: etp.ETPConfig, agent_cfg: ETPAgentConfig,
@@ -120,11 +114,7 @@ class ETPTrainer:
             self.hindsight = HindsightStage(cfg.phinav, train, self.env,
                                             train.instruction_tokens.shape[1], log)
         self.metrics_path = self.workdir / "metrics.jsonl"
-        # The metrics writer (metrics.jsonl, TensorBoard when installed) is the CMA trainer's.
         self._tb = None
-
-    write_metrics = Trainer.write_metrics
-    summarise = Trainer.summarise
 
     def initial(self):
         cam = self.env.config.camera
@@ -172,11 +162,8 @@ class ETPTrainer:
                     for e, rec in zip(ep, self.hindsight.last):
                         f.write(json.dumps({"seed": seed, "step": [u], "episode_index": int(e),
                                             **rec}) + "\n")
-                n = len(ep)
-                stats = {**stats, "hindsight_kept": int((weight > 0).sum())}
-                for key, v in stats.items():
-                    totals[key] = totals.get(key, 0) + v * (1 if key in COUNT_STATS else n)
-                totals["_n"] = totals.get("_n", 0) + n
+                self.add_stats(totals, {**stats, "hindsight_kept": int((weight > 0).sum())},
+                               len(ep))
             reps = len(tokens)
             dec_rep = jax.tree.map(lambda x: np.concatenate([x] * reps), one)
             parts.append(dict(episodes=np.concatenate([ep] * reps), tokens=np.concatenate(tokens),
@@ -209,7 +196,7 @@ class ETPTrainer:
             totals: dict = {}
             batch = self.batch(dec, idx, u, totals)
             if self.hindsight is not None:
-                h = Trainer.hindsight_summary(totals)
+                h = self.hindsight_summary(totals)
                 for key, v in h.items():
                     sums[key] = sums.get(key, 0.0) + np.full(cfg.num_seeds, v, np.float64)
             state, m = self.update(state, batch)

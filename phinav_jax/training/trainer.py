@@ -98,7 +98,56 @@ class TrainerConfig:
         return [self.seed + k for k in range(self.num_seeds)]
 
 
-class Trainer:
+class RunLog:
+    """What both trainers (CMA's `Trainer`, `etp_trainer.ETPTrainer`) log: metrics.jsonl and
+    TensorBoard, the means over updates and seeds, and the Stage 2 stats of a collection.
+    Needs `cfg` (num_seeds), `log`, `workdir`, `metrics_path` and `_tb` (None at first)."""
+
+    @staticmethod
+    def add_stats(totals: dict, stats: dict, n: int) -> None:
+        """Adds one Stage 2 call's `stats` over `n` episodes into `totals`: counts summed, means
+        weighted by episodes (`hindsight_summary` turns them back into means)."""
+        for key, v in stats.items():
+            totals[key] = totals.get(key, 0) + v * (1 if key in COUNT_STATS else n)
+        totals["_n"] = totals.get("_n", 0) + n
+
+    @staticmethod
+    def hindsight_summary(totals: dict) -> dict:
+        n = max(totals.pop("_n", 1), 1)
+        return {k: (v if k in COUNT_STATS or k == "example_text" else v / n)
+                for k, v in totals.items()}
+
+    def summarise(self, sums: dict, count: int) -> dict:
+        """Means over updates and seeds, with the std over seeds where there are several."""
+        rec = {}
+        for k, v in sums.items():
+            per_seed = v / count
+            rec[k] = float(per_seed.mean())
+            if self.cfg.num_seeds > 1:
+                rec[f"{k}_std"] = float(per_seed.std())
+        return rec
+
+    def write_metrics(self, record: dict) -> None:
+        with open(self.metrics_path, "a") as f:
+            f.write(json.dumps(record, sort_keys=True) + "\n")
+        if self._tb is None:
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:  # metrics.jsonl has it all; TensorBoard is a convenience
+                self.log("tensorboardX is not installed: no TensorBoard events (metrics.jsonl "
+                         "is written)")
+                self._tb = False
+            else:
+                self._tb = SummaryWriter(str(self.workdir / "tb"))
+        if self._tb is False:
+            return
+        for k, v in record.items():
+            if isinstance(v, (int, float)) and k != "step":
+                self._tb.add_scalar(k, v, record.get("step", 0))
+        self._tb.flush()
+
+
+class Trainer(RunLog):
     """Holds the static parts of a run (env, policy, compiled functions) and runs its loop."""
 
     def __init__(self, cfg: TrainerConfig, policy_cfg: cma.CMAConfig, env_cfg: EnvConfig,
@@ -273,10 +322,7 @@ class Trainer:
                     for e, rec in zip(ep[own], self.hindsight.last):
                         f.write(json.dumps({"seed": seed, "step": list(path),
                                             "episode_index": int(e), **rec}) + "\n")
-                n = len(own)
-                for key, v in stats.items():  # counts summed, means weighted by episodes
-                    totals[key] = totals.get(key, 0) + v * (1 if key in COUNT_STATS else n)
-                totals["_n"] = totals.get("_n", 0) + n
+                self.add_stats(totals, stats, len(own))
                 totals.setdefault("example_text", next((t for t in texts if t), ""))
 
         return run
@@ -292,41 +338,6 @@ class Trainer:
             return (np.zeros((0, self.train.instruction_tokens.shape[1]), np.int32),
                     np.zeros(0, np.float32), {}, [])
         return self.hindsight(jax.tree.map(lambda x: x[own], traj), ep[own], rng)
-
-    @staticmethod
-    def hindsight_summary(totals: dict) -> dict:
-        n = max(totals.pop("_n", 1), 1)
-        return {k: (v if k in COUNT_STATS or k == "example_text" else v / n)
-                for k, v in totals.items()}
-
-    def summarise(self, sums: dict, count: int) -> dict:
-        """Means over updates and seeds, with the std over seeds where there are several."""
-        rec = {}
-        for k, v in sums.items():
-            per_seed = v / count
-            rec[k] = float(per_seed.mean())
-            if self.cfg.num_seeds > 1:
-                rec[f"{k}_std"] = float(per_seed.std())
-        return rec
-
-    def write_metrics(self, record: dict) -> None:
-        with open(self.metrics_path, "a") as f:
-            f.write(json.dumps(record, sort_keys=True) + "\n")
-        if self._tb is None:
-            try:
-                from tensorboardX import SummaryWriter
-            except ImportError:  # metrics.jsonl has it all; TensorBoard is a convenience
-                self.log("tensorboardX is not installed: no TensorBoard events (metrics.jsonl "
-                         "is written)")
-                self._tb = False
-            else:
-                self._tb = SummaryWriter(str(self.workdir / "tb"))
-        if self._tb is False:
-            return
-        for k, v in record.items():
-            if isinstance(v, (int, float)) and k != "step":
-                self._tb.add_scalar(k, v, record.get("step", 0))
-        self._tb.flush()
 
     # --- loops --------------------------------------------------------------------------
 
