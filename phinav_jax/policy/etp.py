@@ -358,10 +358,12 @@ def choosable(m: TopoMap) -> jax.Array:
     return jnp.concatenate([jnp.ones(m.valid.shape[:-1] + (1,), bool), topo_map.ghost_mask(m)], -1)
 
 
-def current_graph_dist(m: TopoMap) -> jax.Array:
+def current_graph_dist(m: TopoMap, dist: jax.Array | None = None) -> jax.Array:
     """[N] f32 shortest-path length from the current node to each node (+inf: unreachable,
-    or every node while there is no current node)."""
-    dist, _ = topo_map.shortest_paths(m)
+    or every node while there is no current node); `dist` [N, N]: `topo_map.shortest_paths`'
+    distances of `m` where the caller has them already."""
+    if dist is None:
+        dist, _ = topo_map.shortest_paths(m)
     return jnp.where(m.current >= 0, dist[jnp.maximum(m.current, 0)], jnp.inf)
 
 

@@ -166,12 +166,12 @@ class ETPAgent:
 
     # --- low-level control ------------------------------------------------------------------
 
-    def walk(self, state: State, m: TopoMap, target: jax.Array, turn_only: jax.Array,
-             teleport: bool) -> State:
-        """Reaches node `target` (a slot index) along the map's shortest path with FORWARD/TURN
-        actions (at most `low_level_steps`), or turns in place when `turn_only`."""
+    def walk(self, state: State, m: TopoMap, next_hop: jax.Array, target: jax.Array,
+             turn_only: jax.Array, teleport: bool) -> State:
+        """Reaches node `target` (a slot index) along the map's shortest path (`next_hop` [N, N]
+        of `topo_map.shortest_paths(m)`) with FORWARD/TURN actions (at most
+        `low_level_steps`), or turns in place when `turn_only`."""
         cfg = self.cfg
-        _, next_hop = topo_map.shortest_paths(m)
         src = jnp.maximum(m.current, 0)
         nodes, length = topo_map.path_to(next_hop, src, target, cfg.max_hops)  # [H], []
         length = jnp.where(length < 0, 0, length)
@@ -240,8 +240,9 @@ class ETPAgent:
             m_new = topo_map.add_ghosts(m_new, cand_xy, cand_mask, d, heading)
             m = jax.tree.map(lambda a, b: jnp.where(active, b, a), m, m_new)
             visited = c["visited"].at[d].set(pose[:2])
+            dist, next_hop = topo_map.shortest_paths(m)  # once per decision: policy and walk
             logits = etp.logits(params, pc, instruction, c_pano, c_ang, c_yaw, m, pose,
-                                etp.current_graph_dist(m))
+                                etp.current_graph_dist(m, dist))
             teach = self.teacher(ep, m, pose[:2], visited, d + 1, reference, reference_len)
             k_sample, k_mix = jax.random.split(k)
             own = (jnp.argmax(logits) if greedy
@@ -251,7 +252,7 @@ class ETPAgent:
             choice = jnp.where(no_ghost, 0, choice)  # recorded as STOP, executed as a turn
             stop = (choice == 0) & ~no_ghost
             stopped = self.env.step(st, jnp.int32(STOP))
-            walked = self.walk(st, m, jnp.maximum(choice - 1, 0), no_ghost, teleport)
+            walked = self.walk(st, m, next_hop, jnp.maximum(choice - 1, 0), no_ghost, teleport)
             nxt = jax.tree.map(lambda a, b: jnp.where(stop, a, b), stopped, walked)
             nxt = jax.tree.map(lambda a, b: jnp.where(active, b, a), st, nxt)
             rec = dict(pose=pose, map=m, teacher=teach, action=choice,
