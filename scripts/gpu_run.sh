@@ -22,7 +22,8 @@
 #   etp     the panoramic topological agent with scheduled sampling on data/r2r, without and with
 #           Phi-Nav (narrator, navclip_r2r), with the waypoint predictor runs/waypoints_r2r
 #           (experiments/train_waypoints.py at 64x64, trained on the CPU and carried); sized by
-#           R2R_ETP, ETP_LIMIT seconds each
+#           R2R_ETP, ETP_SEEDS seeds per program, the two programs side by side, each training
+#           at most ETP_BUDGET s and killed at ETP_LIMIT s
 #   tests   the env/render/metric tests
 # Carry .gpu (scripts/pack_gpu_site.sh: mujoco and spaCy, needed by phinav) or .whl
 # (scripts/fetch_wheels.sh: mujoco only) and, for dagger/ss/assets/phinav/seeds/profile/stages,
@@ -111,12 +112,19 @@ if has seeds; then
   tail -n 25 "$OUT"/r2r_cma_dagger_seeds.log "$OUT"/r2r_cma_dagger_phinav_seeds.log
 fi
 if has etp; then
-  R2R_ETP=${R2R_ETP:---config.trainer.updates=200 --config.trainer.decay_every=30 --config.trainer.log_every=25 --config.eval.batch_size=256}
-  train r2r_etp_ss experiments/configs/etp_scheduled_sampling.py:r2r ${ETP_LIMIT:-270} \
-    $R2R_ETP --config.etp.waypoint_dir=runs/waypoints_r2r ${ETP_EXTRA:-}
+  # Both programs side by side on the one GPU (as in seeds), ETP_SEEDS seeds vmapped in each;
+  # trainer.time_budget_s stops a program's training early (checkpointed; run.json says so) so
+  # that its evaluation still fits the call.
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  R2R_ETP=${R2R_ETP:---config.trainer.updates=200 --config.trainer.decay_every=30 --config.trainer.log_every=10 --config.eval.batch_size=256}
+  ETP_COMMON="$R2R_ETP --config.etp.waypoint_dir=runs/waypoints_r2r --config.num_seeds=${ETP_SEEDS:-3} --config.trainer.time_budget_s=${ETP_BUDGET:-300} --config.eval.splits=${ETP_SPLITS:-(val_unseen,)}"
+  train r2r_etp_ss experiments/configs/etp_scheduled_sampling.py:r2r ${ETP_LIMIT:-575} \
+    $ETP_COMMON ${ETP_EXTRA:-} > /dev/null &
   train r2r_etp_ss_phinav experiments/configs/etp_scheduled_sampling_phinav.py:r2r \
-    ${ETP_LIMIT:-270} $R2R_ETP --config.etp.waypoint_dir=runs/waypoints_r2r \
-    --config.phinav.navclip_dir=runs/navclip_r2r ${ETP_EXTRA:-}
+    ${ETP_LIMIT:-575} $ETP_COMMON --config.phinav.navclip_dir=runs/navclip_r2r ${ETP_EXTRA:-} \
+    > /dev/null &
+  wait
+  tail -n 30 "$OUT"/r2r_etp_ss.log "$OUT"/r2r_etp_ss_phinav.log
 fi
 if has pairs; then
   bench --what=pairs --data_dir=data/r2r --speaker_dir=runs/speaker_r2r \

@@ -35,6 +35,7 @@ from phinav_jax.policy import etp, topo_map
 from phinav_jax.sim import geodesic
 from phinav_jax.sim.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EnvConfig, NavEnv
 from phinav_jax.training import etp_trainer, run
+from phinav_jax.training.checkpoint import Checkpointer
 from phinav_jax.training.etp_rollout import Decisions, ETPAgent, ETPAgentConfig, ETPBatch
 from phinav_jax.training.etp_trainer import hindsight_path, load_waypoints
 from phinav_jax.training.trainer import seed_slice
@@ -468,13 +469,19 @@ def trained(kit):
     tr = run.make_trainer(config, kit.train, root / "full", log=lambda s: None)
     full = host(tr.run())
     sizes = (tr.rollout._cache_size(), tr.update._cache_size())
-    killed = run.make_trainer(config, kit.train, root / "resumed", log=lambda s: None)
+    budget = {**config, "trainer": {**config["trainer"], "time_budget_s": 1e-9}}
+    budget_log: list[str] = []
+    killed = run.make_trainer(budget, kit.train, root / "resumed", log=budget_log.append)
+    killed.run()  # the time budget stops it after update 1, checkpointed
+    budget_stop = (killed.stopped_by_time_budget, killed.ckpt.latest_step(), budget_log)
+    killed.cfg = dataclasses.replace(killed.cfg, time_budget_s=0.0)
+    killed.ckpt = Checkpointer(root / "resumed")
 
     def kill(it, epoch, u):
         if u == 1:
             raise Killed
 
-    with pytest.raises(Killed):
+    with pytest.raises(Killed):  # resumes at update 2 and is killed before its checkpoint
         killed.run(progress=kill)
     killed_at = killed.ckpt.latest_step()
     killed.ckpt.close()
@@ -484,7 +491,8 @@ def trained(kit):
     resumed, phase = again.restore()
     again.ckpt.close()
     return {"trainer": tr, "full": full, "resumed": host(resumed), "phase": phase,
-            "killed_at": killed_at, "log": log, "results": results, "sizes": sizes,
+            "killed_at": killed_at, "budget_stop": budget_stop, "log": log, "results": results,
+            "sizes": sizes,
             "sizes_after": (tr.rollout._cache_size(), tr.update._cache_size()),
             "metrics": read_jsonl(root / "full" / "metrics.jsonl"),
             "resumed_metrics": read_jsonl(root / "resumed" / "metrics.jsonl")}
@@ -530,6 +538,9 @@ def test_trainer_evaluates_and_records_the_run(kit, trained):
 
 
 def test_a_killed_run_resumes_to_the_uninterrupted_parameters(trained):
+    stopped, step, budget_log = trained["budget_stop"]  # first stopped by trainer.time_budget_s
+    assert stopped and step == 1
+    assert any(f"spent after update 1 of {UPDATES}" in line for line in budget_log)
     assert trained["killed_at"] == 1 and trained["phase"] == UPDATES
     assert any("resumed from" in line for line in trained["log"])
     full, resumed = trained["full"], trained["resumed"]

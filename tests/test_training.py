@@ -539,6 +539,20 @@ def test_scheduled_sampling_teacher_ratio_decays(kit):
     np.testing.assert_allclose(betas, expected, rtol=1e-12)  # what the rollouts were given
 
 
+def test_scheduled_sampling_stops_on_its_time_budget_then_resumes(kit):
+    log: list[str] = []
+    tr = kit.trainer("budget", log=log.append, algorithm="scheduled_sampling", updates=3,
+                     decay_every=2, time_budget_s=1e-9)
+    assert int(tr.run().step[0]) == 1 and tr.stopped_by_time_budget  # spent after update 1
+    assert any("time_budget_s=1e-09 spent after update 1 of 3" in line for line in log)
+    assert kit.restore("budget")[2]["phase"] == 1  # checkpointed where it stopped
+    again = kit.trainer("budget", algorithm="scheduled_sampling", updates=3, decay_every=2)
+    assert int(again.run().step[0]) == 3 and not again.stopped_by_time_budget
+    assert [r["update"] for r in read_metrics(kit.root / "budget")] == [0, 1, 2]
+    with pytest.raises(ValueError, match="time_budget_s=5.*'dagger'"):
+        kit.trainer("budget_dagger", time_budget_s=5.0).run()
+
+
 # 8. NAN LOSS
 
 

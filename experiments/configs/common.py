@@ -45,6 +45,7 @@ def base_config(size: str = "small") -> ml_collections.ConfigDict:
         iterations=iterations, epochs=epochs, p=0.75, update_size=update_size,
         updates=200, decay_every=50, ratio_base=0.75, sample_policy=True,
         inflection_coef=3.2, progress_weight=0.0, render_chunk=16, log_every=10,
+        time_budget_s=0.0,  # scheduled sampling: stop (checkpointed, resumable) after this long
         progress_bar=True))
     # The "-Aug" pairs (builder.build_augmentation): sampled with the train episodes when enabled.
     c.augment = ml_collections.ConfigDict(dict(enabled=False, paths_per_train_path=2.0, seed=1,

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -183,6 +184,7 @@ class ETPTrainer(RunLog):
         sums, count, counts = {}, 0, {}
         bar = tqdm(total=cfg.updates, initial=phase, desc="etp scheduled sampling",
                    disable=not cfg.progress_bar, leave=False)
+        t0 = time.time()
         for u in range(phase, cfg.updates):
             ratio = cfg.ratio_base ** (u // cfg.decay_every + 1)
             idx = np.stack([np.random.default_rng([seed, u]).choice(
@@ -211,7 +213,8 @@ class ETPTrainer(RunLog):
             bar.update(1)
             if progress:
                 progress(0, 0, u)
-            if (u + 1) % cfg.log_every == 0 or u + 1 == cfg.updates:
+            stop = self.out_of_time(t0, u)
+            if (u + 1) % cfg.log_every == 0 or u + 1 == cfg.updates or stop:
                 rec = self.summarise(sums, count)
                 rec.update(counts, update=u, teacher_ratio=ratio, step=int(state.step[0]))
                 self.write_metrics(rec)
@@ -222,6 +225,8 @@ class ETPTrainer(RunLog):
                 bar.set_postfix(loss=f"{rec['loss']:.3f}", ratio=f"{ratio:.3f}")
                 sums, count, counts = {}, 0, {}
                 self.ckpt.save(u + 1, {"state": state, "loop": {"phase": np.int64(u + 1)}})
+            if stop:
+                break
         bar.close()
         self.ckpt.close()
         if self._tb:

@@ -130,7 +130,8 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
                                       "mesh_devices": sharding.mesh_size(
                                           getattr(trainer, "mesh", None)),
                                       "platform": platform.platform(), "commit": commit(),
-                                      "updates": int(state.step[0]), "seeds": tc.seeds})
+                                      "updates": int(state.step[0]), "seeds": tc.seeds,
+                                      "stopped_by_time_budget": trainer.stopped_by_time_budget})
     return results
 
 

@@ -88,6 +88,10 @@ class TrainerConfig:
     progress_weight: float = 0.0
     render_chunk: int = 16
     log_every: int = 10
+    # Scheduled sampling only: wall-clock seconds of training in this process after which the
+    # loop checkpoints and returns early (0: none); a later run resumes it to `updates`.
+    # run.json records the updates made and `stopped_by_time_budget`.
+    time_budget_s: float = 0.0
     num_seeds: int = 1  # K seeds trained in one program (vmap over a leading seed axis)
     progress_bar: bool = True
     phinav: PhiNavConfig = PhiNavConfig()  # the hindsight cycle (off: the plain baseline)
@@ -102,6 +106,19 @@ class RunLog:
     """What both trainers (CMA's `Trainer`, `etp_trainer.ETPTrainer`) log: metrics.jsonl and
     TensorBoard, the means over updates and seeds, and the Stage 2 stats of a collection.
     Needs `cfg` (num_seeds), `log`, `workdir`, `metrics_path` and `_tb` (None at first)."""
+
+    stopped_by_time_budget: bool = False
+
+    def out_of_time(self, t0: float, u: int) -> bool:
+        """After update `u` (0-based) of a scheduled-sampling loop started at `t0`: whether
+        `time_budget_s` is spent with updates left (then logged, and the run stops there)."""
+        budget = self.cfg.time_budget_s
+        if budget <= 0 or u + 1 >= self.cfg.updates or time.time() - t0 < budget:
+            return False
+        self.stopped_by_time_budget = True
+        self.log(f"trainer.time_budget_s={budget:g} spent after update {u + 1} of "
+                 f"{self.cfg.updates}: checkpointed; running again resumes there")
+        return True
 
     @staticmethod
     def add_stats(totals: dict, stats: dict, n: int) -> None:
@@ -347,6 +364,10 @@ class Trainer(RunLog):
         `progress(iteration, epoch, batch)` is called after every update (tests kill runs there).
         """
         state, buffers, loop = self.restore()
+        if self.cfg.time_budget_s > 0 and self.cfg.algorithm != "scheduled_sampling":
+            raise ValueError(f"trainer.time_budget_s={self.cfg.time_budget_s}: only the "
+                             "scheduled-sampling loop stops on a time budget (set it to 0 for "
+                             f"trainer.algorithm={self.cfg.algorithm!r})")
         if self.cfg.algorithm == "dagger":
             state = self._dagger(state, buffers, loop["phase"], progress)
         elif self.cfg.algorithm == "scheduled_sampling":
@@ -438,6 +459,7 @@ class Trainer(RunLog):
         sums, count = {}, 0
         bar = tqdm(total=cfg.updates, initial=phase, desc="scheduled sampling",
                    disable=not cfg.progress_bar, leave=False)
+        t0 = time.time()
         for u in range(phase, cfg.updates):
             ratio = cfg.ratio_base ** (u // cfg.decay_every + 1)
             idx = np.stack([np.random.default_rng([seed, u]).choice(
@@ -460,7 +482,8 @@ class Trainer(RunLog):
             bar.update(1)
             if progress:
                 progress(0, 0, u)
-            if (u + 1) % cfg.log_every == 0 or u + 1 == cfg.updates:
+            stop = self.out_of_time(t0, u)
+            if (u + 1) % cfg.log_every == 0 or u + 1 == cfg.updates or stop:
                 rec = self.summarise(sums, count)
                 rec.update(update=u, teacher_ratio=ratio, step=int(state.step[0]))
                 self.write_metrics(rec)
@@ -469,6 +492,8 @@ class Trainer(RunLog):
                 bar.set_postfix(loss=f"{rec['loss']:.3f}", ratio=f"{ratio:.3f}")
                 sums, count = {}, 0
                 self.save(u + 1, state, buffers)
+            if stop:
+                break
         bar.close()
         return state
 
