@@ -116,12 +116,14 @@ if has etp; then
   # trainer.time_budget_s stops a program's training early (checkpointed; run.json says so) so
   # that its evaluation still fits the call.
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
-  R2R_ETP=${R2R_ETP:---config.trainer.updates=200 --config.trainer.decay_every=30 --config.trainer.log_every=10 --config.eval.batch_size=256}
-  ETP_COMMON="$R2R_ETP --config.etp.waypoint_dir=runs/waypoints_r2r --config.num_seeds=${ETP_SEEDS:-3} --config.trainer.time_budget_s=${ETP_BUDGET:-300} --config.eval.splits=${ETP_SPLITS:-(val_unseen,)}"
+  R2R_ETP=${R2R_ETP:---config.trainer.updates=120 --config.trainer.decay_every=18 --config.trainer.log_every=10 --config.eval.batch_size=256}
+  SPLITS_ARG="--config.eval.splits=${ETP_SPLITS:-('val_unseen',)}"  # a Python tuple literal
+  ETP_COMMON="$R2R_ETP --config.etp.waypoint_dir=runs/waypoints_r2r --config.num_seeds=${ETP_SEEDS:-3} --config.trainer.time_budget_s=${ETP_BUDGET:-300} $SPLITS_ARG"
   train r2r_etp_ss experiments/configs/etp_scheduled_sampling.py:r2r ${ETP_LIMIT:-575} \
     $ETP_COMMON ${ETP_EXTRA:-} > /dev/null &
   train r2r_etp_ss_phinav experiments/configs/etp_scheduled_sampling_phinav.py:r2r \
-    ${ETP_LIMIT:-575} $ETP_COMMON --config.phinav.navclip_dir=runs/navclip_r2r ${ETP_EXTRA:-} \
+    ${ETP_LIMIT:-575} $ETP_COMMON --config.phinav.navclip_dir=runs/navclip_r2r \
+    --config.phinav.speaker_workers=${ETP_SPEAKER_WORKERS:-12} ${ETP_EXTRA:-} \
     > /dev/null &
   wait
   tail -n 30 "$OUT"/r2r_etp_ss.log "$OUT"/r2r_etp_ss_phinav.log

@@ -87,3 +87,19 @@ def test_narrate_trajectory_and_errors(paths):
         NarratorConfig(hallucination_rate=1.5)
     with pytest.raises(ValueError, match="expert example"):
         narrate_trajectory(house, pose, acts, n, np.random.default_rng(0), NarratorConfig())
+
+
+def test_backend_in_worker_processes_writes_the_same_texts(paths):
+    from phinav_jax.speakers import make_speaker
+    from phinav_jax.speakers.base import Request
+
+    reqs = []
+    for house, loc, yaw, actions, ep in paths[:6]:
+        pose = np.concatenate([loc[:, :2], np.asarray(yaw)[:, None]], 1).astype(np.float32)
+        reqs.append(Request(house=house, pose=pose, actions=np.asarray(actions[: len(pose)]),
+                            example=ep["instruction"]["instruction_text"]))
+    here = make_speaker("narrator", "in_context")(reqs, np.random.default_rng(3))
+    pooled = make_speaker("narrator", "in_context", workers=2)(reqs, np.random.default_rng(3))
+    assert here == pooled and len(set(here)) > 1  # per-request generators: any split agrees
+    with pytest.raises(ValueError, match="speaker_workers must be >= 0"):
+        make_speaker("narrator", workers=-1)

@@ -2,7 +2,7 @@
 
 `make_speaker(name, mode, style, **options)` builds a backend of `speakers.base.Backend`:
   narrator  privileged, reads the simulator's truth (`speakers.narrator`); options
-            hallucination_rate, omission_rate
+            hallucination_rate, omission_rate, workers (processes; 0: in this one)
   learned   a Speaker-Follower encoder-decoder trained in-project (`speakers.learned`,
             `python -m experiments.train_speaker`); option directory
   lvlm      Qwen2.5-VL / Qwen3-VL through transformers with the paper's prompt (`speakers.lvlm`);
@@ -18,7 +18,8 @@ def make_speaker(name: str, mode: str = "in_context", style: str = "r2r", **opti
     if name == "narrator":
         from phinav_jax.speakers.narrator import NarratorConfig, narrator_backend
 
-        return narrator_backend(NarratorConfig(mode=mode, style=style, **options))
+        workers = options.pop("workers", 0)
+        return narrator_backend(NarratorConfig(mode=mode, style=style, **options), workers)
     if name == "learned":
         from phinav_jax.speakers.learned import learned_backend
 

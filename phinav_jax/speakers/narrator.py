@@ -12,7 +12,10 @@ Modes, matching the LVLM speaker's (paper Sec. 3.3 and Table 4):
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import functools
+import multiprocessing
 from collections.abc import Callable
 
 import numpy as np
@@ -121,12 +124,41 @@ def narrate_trajectory(house: House, pose: np.ndarray, actions: np.ndarray, n: i
     return narrate(desc, rng, config, example)
 
 
-def narrator_backend(config: NarratorConfig) -> Callable:
-    """The narrator as a `speakers.base.Backend`."""
+def _narrate_job(config: NarratorConfig, job: tuple) -> str:
+    """One request's text in a fresh generator (`job`: house, pose, actions, seed, example)."""
+    house, pose, actions, seed, example = job
+    return narrate_trajectory(house, pose, actions, len(pose), np.random.default_rng(seed),
+                              config, example)
+
+
+_POOLS: dict[int, concurrent.futures.ProcessPoolExecutor] = {}
+
+
+def _pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
+    """A process pool of `workers` (spawned, not forked: the parent runs JAX), made once."""
+    if workers not in _POOLS:
+        _POOLS[workers] = concurrent.futures.ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("spawn"))
+    return _POOLS[workers]
+
+
+def narrator_backend(config: NarratorConfig, workers: int = 0) -> Callable:
+    """The narrator as a `speakers.base.Backend`. Each request draws its text from a generator
+    of its own, seeded by one draw of the call's `rng` per request, so that `workers` > 1 (that
+    many processes, the requests split between them: the narrator is pure Python, held back by
+    the GIL in threads) gives the same texts as `workers` = 0 (in this process)."""
+    if workers < 0:
+        raise ValueError(f"phinav.speaker_workers must be >= 0, got {workers}")
 
     def backend(requests, rng):
-        return [narrate_trajectory(r.house, r.pose, r.actions, len(r.pose), rng, config,
-                                   r.example if config.mode == "in_context" else None)
-                for r in requests]
+        seeds = rng.integers(2**63, size=len(requests))
+        jobs = [(r.house, r.pose, r.actions, int(s),
+                 r.example if config.mode == "in_context" else None)
+                for r, s in zip(requests, seeds)]
+        if workers <= 1 or len(jobs) < 2:
+            return [_narrate_job(config, j) for j in jobs]
+        chunk = -(-len(jobs) // workers)
+        return list(_pool(workers).map(functools.partial(_narrate_job, config), jobs,
+                                       chunksize=chunk))
 
     return backend

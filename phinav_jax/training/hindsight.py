@@ -50,6 +50,7 @@ class PhiNavConfig:
     hallucination_rate: float = 0.0  # narrator only
     omission_rate: float = 0.0  # narrator only
     speaker_timeout_s: float = 0.0  # > 0: a speaker call slower than this counts as failed
+    speaker_workers: int = 0  # speaker narrator: processes writing the texts (0: this one)
     score_chunk: int = 16  # trajectories re-rendered and embedded at once
     # The path I_H describes ends at the last visited pose, so a hindsight entry's target there
     # is STOP, also where the rollout was cut at `rollout_steps` before the agent stopped (else
@@ -74,7 +75,7 @@ class PhiNavConfig:
         """The keyword arguments of `make_speaker` for this speaker (`views`: the env's)."""
         if self.speaker == "narrator":
             return dict(hallucination_rate=self.hallucination_rate,
-                        omission_rate=self.omission_rate)
+                        omission_rate=self.omission_rate, workers=self.speaker_workers)
         if self.speaker == "learned":
             return dict(directory=self.speaker_dir, views=views)
         return dict(model=self.lvlm_model, max_new_tokens=self.lvlm_max_new_tokens,
