@@ -263,3 +263,31 @@ def test_rxr_style_is_fine_grained(tmp_path):
                           log=lambda s: None)
     assert stats["style"] == "rxr"
     assert stats["splits"]["train"]["instruction_words_mean"] > 70  # tiny paths are short
+
+
+def test_a_share_of_the_expert_episodes_is_a_seeded_subset(tiny):
+    import jax
+
+    from phinav_jax.data.dataset import subset_split
+    from phinav_jax.training.run import expert_subset
+
+    train = load_split(tiny, "train")
+    assert expert_subset(train, 1.0, 0) is train
+    half = expert_subset(train, 0.5, 0)
+    assert len(half) == round(len(train) / 2) and half.split.startswith("train[")
+    again, other = expert_subset(train, 0.5, 0), expert_subset(train, 0.5, 1)
+    ids = [e["episode_id"] for e in half.episodes]
+    assert ids == [e["episode_id"] for e in again.episodes]  # the same for every training seed
+    assert ids != [e["episode_id"] for e in other.episodes]
+    idx = np.array([e["episode_id"] for e in train.episodes]).tolist()
+    rows = np.array([idx.index(i) for i in ids])
+    for x, y in zip(jax.tree.leaves(half.episode_batch(np.arange(len(half)))),
+                    jax.tree.leaves(train.episode_batch(rows))):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(half.instruction_tokens, train.instruction_tokens[rows])
+    np.testing.assert_array_equal(half.reference_len, train.reference_len[rows])
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match=f"expert.fraction must be in \\(0, 1\\], got {bad}"):
+            expert_subset(train, bad, 0)
+    with pytest.raises(ValueError, match="indices must be in"):
+        subset_split(train, np.array([len(train)]), "x")

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from phinav_jax.data.builder import build_dataset
+from phinav_jax.data.dataset import load_split
 from phinav_jax.data.presets import get_preset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,7 +46,8 @@ def trained(data, tmp_path_factory):
                f"--config.data_dir={data}", "--config.num_seeds=2",
                "--config.trainer.iterations=1", "--config.trainer.epochs=1",
                "--config.trainer.update_size=6", "--config.trainer.rollout_steps=30",
-               "--config.trainer.progress_bar=False", "--config.eval.batch_size=8")
+               "--config.trainer.progress_bar=False", "--config.eval.batch_size=8",
+               "--config.eval.every=1", "--config.expert.fraction=0.5")
     return workdir, proc
 
 
@@ -71,6 +73,20 @@ def test_train_writes_checkpoints_metrics_and_evaluations(data, trained):
         assert f"{split} (2 seeds)" in proc.stdout and "cma_pm_dagger_aug std" in proc.stdout
     run_info = json.loads((workdir / "run.json").read_text())
     assert run_info["seeds"] == [0, 1] and run_info["updates"] > 0
+
+
+def test_train_records_the_learning_curve_on_its_share_of_the_expert_data(data, trained):
+    from phinav_jax.training.run import read_curve
+
+    workdir, proc = trained
+    n = len(load_split(data, "train"))
+    assert f"training on {round(n / 2)} expert episodes (50% of the train split)" in proc.stdout
+    (point,) = read_curve(workdir)  # one DAgger iteration: one point, the final policy
+    ev = json.loads((workdir / "eval_val_unseen.json").read_text())
+    assert point["step"] == 1 and point["split"] == "val_unseen"
+    assert point["updates"] == json.loads((workdir / "run.json").read_text())["updates"]
+    for key in ("sr", "spl", "ne"):
+        assert point[key] == pytest.approx([a[key] for a in ev["seed_aggregates"]])
 
 
 def test_evaluate_prints_the_table_and_writes_the_json(trained):

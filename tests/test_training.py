@@ -902,3 +902,9 @@ def test_a_workdir_of_another_config_is_refused_naming_only_the_real_differences
     save_config(tmp_path, config)  # the same config again (tuples read back as lists): accepted
     with pytest.raises(ConfigMismatch, match=r"differs in: seed\)"):
         save_config(tmp_path, {**config, "seed": 1})
+    # how a run is carried out may change on a resume; a key added since, at its default, is
+    # what the saved run used; at another value it is a different run
+    save_config(tmp_path, {**config, "trainer": {"time_budget_s": 600.0, "progress_bar": False}})
+    save_config(tmp_path, {**config, "expert": {"fraction": 1.0, "subset_seed": 0}})
+    with pytest.raises(ConfigMismatch, match=r"differs in: expert.fraction\)"):
+        save_config(tmp_path, {**config, "expert": {"fraction": 0.5, "subset_seed": 0}})

@@ -59,7 +59,13 @@ def base_config(size: str = "small") -> ml_collections.ConfigDict:
         speaker_dir="runs/speaker",
         lvlm_model="Qwen/Qwen2.5-VL-7B-Instruct", lvlm_max_new_tokens=160, hf_device="cpu",
         stop_at_end=True))
-    c.eval = ml_collections.ConfigDict(dict(splits=("val_seen", "val_unseen"), batch_size=32))
+    # every > 0: the learning curve, SR on curve_split every `every` DAgger iterations or
+    # scheduled-sampling updates, into the workdir's curve.jsonl (the sample-efficiency figure)
+    c.eval = ml_collections.ConfigDict(dict(splits=("val_seen", "val_unseen"), batch_size=32,
+                                            every=0, curve_split="val_unseen"))
+    # The share of the train split's expert episodes used (a seeded subset, the same for every
+    # training seed; paper Sec. 4.4's sample efficiency: 0.5, 0.7, 0.9, 1.0).
+    c.expert = ml_collections.ConfigDict(dict(fraction=1.0, subset_seed=0))
     # Data parallelism (phinav_jax/training/sharding.py, docs/multi_gpu.md): devices 1 is one
     # device (no mesh), 0 all of them; trainer.collect_batch, trainer.batch_size and
     # eval.batch_size must be multiples of it. distributed: jax.distributed.initialize() first.

@@ -176,6 +176,19 @@ def load_split(data_dir: str | Path, split: str) -> SplitData:
     )
 
 
+def subset_split(split: SplitData, idx: np.ndarray, name: str) -> SplitData:
+    """Episodes `idx` [n] of `split` (scenes, houses and geodesic fields kept whole, so that the
+    episodes' indices into them stay valid), named `name`."""
+    idx = np.asarray(idx, np.int64)
+    if idx.ndim != 1 or (idx.size and (idx.min() < 0 or idx.max() >= len(split))):
+        raise ValueError(f"subset of {split.split}: indices must be in [0, {len(split)})")
+    per_episode = ("scene_index", "start_position", "start_yaw", "goal_position", "field_index",
+                   "instruction_tokens", "reference", "reference_len", "geodesic_distance")
+    return dataclasses.replace(split, split=name,
+                               episodes=[split.episodes[int(i)] for i in idx],
+                               **{f: getattr(split, f)[idx] for f in per_episode})
+
+
 def merge_splits(a: SplitData, b: SplitData) -> SplitData:
     """One training pool of two splits of the same dataset (e.g. train and train_aug): episode
     i < len(a) is a's, the rest b's. The vocabularies must be the same; b's ground-truth keys

@@ -20,14 +20,29 @@ class ConfigMismatch(ValueError):
     """The workdir holds a checkpoint of another configuration."""
 
 
+# Keys that say how a run is carried out, not what it computes: a resumed run may change them
+# (a longer time budget, more speaker processes, no progress bar).
+RUNTIME_KEYS = frozenset({"trainer.time_budget_s", "trainer.progress_bar",
+                          "phinav.speaker_workers"})
+# Keys added to the configs after runs were made: a saved config without one ran with this value.
+ADDED_DEFAULTS = {"trainer.time_budget_s": 0.0, "phinav.speaker_workers": 0,
+                  "eval.every": 0, "eval.curve_split": "val_unseen", "expert.fraction": 1.0,
+                  "expert.subset_seed": 0}
+
+
 def save_config(workdir: str | Path, config: dict) -> None:
-    """Writes the config beside the checkpoints, or checks it matches the one already there."""
+    """Writes the config beside the checkpoints, or checks it matches the one already there
+    (but for `RUNTIME_KEYS`; a key of `ADDED_DEFAULTS` missing there counts as its default)."""
     path = Path(workdir) / CONFIG_FILE
     text = json.dumps(config, sort_keys=True, indent=1)
     if path.exists():
         old, new = _flat(json.loads(path.read_text())), _flat(json.loads(text))
-        if old != new:  # both through JSON, so a tuple and its list compare equal
-            diff = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        for k, v in ADDED_DEFAULTS.items():
+            if k in new and k not in old:
+                old[k] = v
+        diff = sorted(k for k in set(old) | set(new)
+                      if old.get(k) != new.get(k) and k not in RUNTIME_KEYS)
+        if diff:  # both through JSON, so a tuple and its list compare equal
             raise ConfigMismatch(
                 f"{path}: the workdir holds a run of another config (differs in: "
                 f"{', '.join(diff[:8])}); use a new --workdir or delete it")

@@ -214,6 +214,7 @@ class ETPTrainer(RunLog):
             if progress:
                 progress(0, 0, u)
             stop = self.out_of_time(t0, u)
+            self.curve_point(u + 1, state)
             if (u + 1) % cfg.log_every == 0 or u + 1 == cfg.updates or stop:
                 rec = self.summarise(sums, count)
                 rec.update(counts, update=u, teacher_ratio=ratio, step=int(state.step[0]))

@@ -3,6 +3,7 @@ of `experiments/train.py` and `experiments/evaluate.py`."""
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import subprocess
@@ -13,7 +14,7 @@ import jax
 import numpy as np
 
 from phinav_jax.data.builder import build_augmentation
-from phinav_jax.data.dataset import SplitData, load_split, merge_splits
+from phinav_jax.data.dataset import SplitData, load_split, merge_splits, subset_split
 from phinav_jax.data.r2r_format import AUG_SPLIT
 from phinav_jax.evaluation import metrics, rollouts
 from phinav_jax.policy import cma, etp
@@ -82,10 +83,28 @@ def make_trainer(config: dict, train: SplitData, workdir: Path, log=print):
     return Trainer(tc, pc, env_cfg, train, workdir, log=log)
 
 
+def expert_subset(train: SplitData, fraction: float, seed: int) -> SplitData:
+    """The share `fraction` of the train split's expert episodes (a seeded draw without
+    replacement, the same for every training seed): the sample-efficiency study of the paper's
+    Sec. 4.4 (best SR against the fraction of expert demonstrations used)."""
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"expert.fraction must be in (0, 1], got {fraction}")
+    if fraction == 1.0:
+        return train
+    n = max(1, round(fraction * len(train)))
+    idx = np.sort(np.random.default_rng([seed, 0x5EED]).choice(len(train), n, replace=False))
+    return subset_split(train, idx, f"{train.split}[{n} of {len(train)}]")
+
+
 def training_pool(config: dict, log=print) -> SplitData:
-    """The train split, with the augmentation pairs appended when `augment.enabled` (built into
-    the dataset folder first if absent)."""
+    """The train split (its `expert.fraction`), with the augmentation pairs appended when
+    `augment.enabled` (built into the dataset folder first if absent)."""
     train = load_split(config["data_dir"], "train")
+    expert = config.get("expert", {})
+    fraction = float(expert.get("fraction", 1.0))
+    train = expert_subset(train, fraction, int(expert.get("subset_seed", 0)))
+    if fraction < 1.0:
+        log(f"training on {len(train)} expert episodes ({100 * fraction:g}% of the train split)")
     aug = config.get("augment", {})
     if not aug.get("enabled", False):
         return train
@@ -119,6 +138,9 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     t0 = time.time()
     trainer = make_trainer(config, train, workdir, log)
     tc = trainer.cfg
+    every = int(config["eval"].get("every", 0))
+    if every > 0:
+        trainer.curve, trainer.curve_every = learning_curve(config, workdir, log), every
     state = trainer.run()
     wall = time.time() - t0
     log(f"trained in {wall:.1f} s ({int(state.step[0])} updates"
@@ -135,14 +157,44 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     return results
 
 
-def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=print) -> dict:
-    """Greedy evaluation of every seed of `params` [K, ...] on one split.
+CURVE_FILE = "curve.jsonl"
 
-    Writes `workdir/eval_<split>.json`: `aggregate` (the mean over seeds, fractions; the metrics
-    of the one seed when K = 1), `aggregate_std` (std over seeds), `seeds` (each seed's
-    aggregate) and `episodes` (per episode of the first seed; `seed_episodes` has all of them).
-    Returns that dict.
-    """
+
+def learning_curve(config: dict, workdir: Path, log=print):
+    """`curve(step, state)`: the greedy SR, SPL and NE of every seed on `eval.curve_split`, one
+    line of `workdir/curve.jsonl` per point (the environment and the evaluation compile once)."""
+    split_name = config["eval"].get("curve_split", "val_unseen")
+    evaluate = make_evaluator(config, split_name)
+
+    def curve(step: int, state) -> None:
+        per_seed = [agg for agg, _, _ in evaluate(state.params)]
+        rec = {"step": step, "split": split_name, "updates": int(state.step[0]),
+               **{k: [float(a[k]) for a in per_seed] for k in ("sr", "spl", "ne")}}
+        with open(workdir / CURVE_FILE, "a") as f:
+            f.write(json.dumps(rec) + "\n")
+        log(f"curve at {step}: {split_name} SR "
+            + ", ".join(f"{100 * v:.1f}" for v in rec["sr"]))
+
+    return curve
+
+
+def read_curve(workdir: str | Path) -> list[dict]:
+    """curve.jsonl's points in step order, the last record of a repeated step kept (a resumed
+    run may evaluate a point twice)."""
+    path = Path(workdir) / CURVE_FILE
+    if not path.exists():
+        return []
+    points = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            rec = json.loads(line)
+            points[rec["step"]] = rec
+    return [points[k] for k in sorted(points)]
+
+
+def make_evaluator(config: dict, split_name: str):
+    """`evaluate(params [K, ...]) -> [(aggregate, per-episode, raw rollout)] per seed`: the
+    greedy evaluation on one split, its env and compiled rollout built once."""
     split = load_split(config["data_dir"], split_name)
     pc, env_cfg, tc = _configs(config, len(split.vocab), split.instruction_tokens.shape[1])
     m = split.manifest
@@ -155,19 +207,37 @@ def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=pr
         mesh = sharding.make_mesh(tc.mesh)
         sharding.check_divisible(mesh, **{"eval.batch_size": config["eval"]["batch_size"]})
         eval_fn = make_greedy_eval(env, cma_policy(pc), mesh)
+
+    def evaluate(params):
+        return [rollouts.evaluate_policy(env, split, eval_fn, seed_slice(params, k),
+                                         batch_size=config["eval"]["batch_size"])
+                for k in range(tc.num_seeds)]
+
+    evaluate.split, evaluate.seeds = split, tc.seeds
+    return evaluate
+
+
+def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=print) -> dict:
+    """Greedy evaluation of every seed of `params` [K, ...] on one split.
+
+    Writes `workdir/eval_<split>.json`: `aggregate` (the mean over seeds, fractions; the metrics
+    of the one seed when K = 1), `aggregate_std` (std over seeds), `seeds` (each seed's
+    aggregate) and `episodes` (per episode of the first seed; `seed_episodes` has all of them).
+    Returns that dict.
+    """
+    evaluate = make_evaluator(config, split_name)
+    split, seeds = evaluate.split, evaluate.seeds
     per_seed, episodes, forced = [], [], []
-    for k in range(tc.num_seeds):
-        agg, per, run = rollouts.evaluate_policy(env, split, eval_fn, seed_slice(params, k),
-                                                 batch_size=config["eval"]["batch_size"])
+    for agg, per, run in evaluate(params):
         per_seed.append(agg)
         episodes.append(rollouts.episode_records(split, run, per))
         if "forced_stop" in run:
             forced.append(float(np.mean(run["forced_stop"])))
     mean = {k: float(np.mean([a[k] for a in per_seed])) for k in per_seed[0]}
     std = {k: float(np.std([a[k] for a in per_seed])) for k in per_seed[0]}
-    out = {"split": split_name, "aggregate": mean, "aggregate_std": std, "seeds": tc.seeds,
+    out = {"split": split_name, "aggregate": mean, "aggregate_std": std, "seeds": seeds,
            "seed_aggregates": per_seed, "episodes": episodes[0]}
-    if tc.num_seeds > 1:
+    if len(seeds) > 1:
         out["seed_episodes"] = episodes
     if forced:  # the ETP agent: the share of episodes whose STOP its decision limit forced
         out["forced_stop_rate"] = forced
@@ -175,10 +245,10 @@ def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=pr
             + ", ".join(f"{100 * f:.1f}%" for f in forced) + " of the episodes")
     write_json(workdir / f"eval_{split_name}.json", out)
     name = config.get("name", "policy")
-    if tc.num_seeds > 1:
-        rows = {f"{name} seed {s}": a for s, a in zip(tc.seeds, per_seed)}
+    if len(seeds) > 1:
+        rows = {f"{name} seed {s}": a for s, a in zip(seeds, per_seed)}
         table = metrics.format_table(rows | {f"{name} mean": mean, f"{name} std": std})
-        log(f"{split_name} ({tc.num_seeds} seeds):\n{table}")
+        log(f"{split_name} ({len(seeds)} seeds):\n{table}")
     else:
         log(f"{split_name}:\n" + metrics.format_table({name: mean}))
     return out

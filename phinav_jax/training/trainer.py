@@ -108,6 +108,16 @@ class RunLog:
     Needs `cfg` (num_seeds), `log`, `workdir`, `metrics_path` and `_tb` (None at first)."""
 
     stopped_by_time_budget: bool = False
+    # The learning curve (the sample-efficiency figure, paper Sec. 4.4): `curve(step, state)` is
+    # called every `curve_every` DAgger iterations or scheduled-sampling updates, before that
+    # point's checkpoint (so a resumed run may repeat a point: readers keep the last).
+    curve: Callable | None = None
+    curve_every: int = 0
+
+    def curve_point(self, done: int, state) -> None:
+        """After `done` iterations (DAgger) or updates (scheduled sampling)."""
+        if self.curve is not None and self.curve_every > 0 and done % self.curve_every == 0:
+            self.curve(done, state)
 
     def out_of_time(self, t0: float, u: int) -> bool:
         """After update `u` (0-based) of a scheduled-sampling loop started at `t0`: whether
@@ -439,6 +449,8 @@ class Trainer(RunLog):
                 bar.update(1)
                 bar.set_postfix(loss=f"{rec['loss']:.3f}", acc=f"{rec['accuracy']:.3f}")
                 phase = it * per_it + epoch + 2
+                if epoch == cfg.epochs - 1:
+                    self.curve_point(it + 1, state)
                 self.save(phase, state, buffers)
         bar.close()
         return state
@@ -483,6 +495,7 @@ class Trainer(RunLog):
             if progress:
                 progress(0, 0, u)
             stop = self.out_of_time(t0, u)
+            self.curve_point(u + 1, state)
             if (u + 1) % cfg.log_every == 0 or u + 1 == cfg.updates or stop:
                 rec = self.summarise(sums, count)
                 rec.update(update=u, teacher_ratio=ratio, step=int(state.step[0]))
