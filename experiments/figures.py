@@ -1,13 +1,16 @@
 """Draws paper figures from finished training runs (no training): Appendix B's TIAW distribution
-and Figure 3's qualitative trajectory-instruction alignment, from each run's hindsight.jsonl.
+and Figure 3's qualitative trajectory-instruction alignment, from each run's hindsight.jsonl, and
+Sec. 4.4's sample efficiency from the runs' curve.jsonl (trained with --config.eval.every=N).
 
   python -m experiments.figures --what=tiaw_distribution \
       --runs=runs/gpu/r2r_cma_dagger_phinav_seed1,runs/gpu/r2r_cma_dagger_phinav_seed2 \
       --out_dir=docs/results/figures [--bins=500] [--tag=r2r]
   python -m experiments.figures --what=qualitative --runs=runs/gpu/r2r_cma_dagger_phinav_seed1 \
       --data_dir=data/r2r --out_dir=docs/results/figures [--episodes=6631,9522,7777]
+  python -m experiments.figures --what=sample_efficiency --runs=W_base,W_phinav,W_phinav_f0.9 \
+      --out_dir=docs/results/figures --tag=small
 
-Writes <out_dir>/tiaw_distribution_<tag>.png|.json and <out_dir>/qualitative_<tag>.png|.json;
+Writes <out_dir>/<figure>_<tag>.png|.json for each figure;
 <tag> defaults to the name of the runs' dataset folder (config.json's data_dir).
 """
 
@@ -22,7 +25,7 @@ from absl import app, flags
 from phinav_jax.data.r2r_format import DatasetError
 from phinav_jax.evaluation import figures
 
-WHAT = ("tiaw_distribution", "qualitative")
+WHAT = ("tiaw_distribution", "qualitative", "sample_efficiency")
 
 
 def define_flags() -> None:
@@ -88,6 +91,10 @@ def make_figures(what: list[str], runs: list[str], out_dir: str, data_dir: str |
     tag = tag or default_tag(runs)
     out = Path(out_dir)
     results = {}
+    if "sample_efficiency" in what:
+        from phinav_jax.evaluation.sample_efficiency import sample_efficiency
+
+        results["sample_efficiency"] = sample_efficiency(runs, out / f"sample_efficiency_{tag}.png")
     if "tiaw_distribution" in what:
         results["tiaw_distribution"] = figures.tiaw_distribution(
             runs, out / f"tiaw_distribution_{tag}.png", bins=bins)
@@ -111,7 +118,19 @@ def make_figures(what: list[str], runs: list[str], out_dir: str, data_dir: str |
 
 def _report(name: str, result: dict) -> None:
     print(f"wrote {name}: {result['png']} (+ .json)")
-    if name == "tiaw_distribution":
+    if name == "sample_efficiency":
+        for method, c in result["curves"].items():
+            print(f"  (a) {method}: SR " + ", ".join(
+                f"{t}: {m:.1f} ± {s:.1f}" for t, m, s in zip(c["steps"], c["mean"], c["std"])))
+        for method, rows in result["best"].items():
+            print(f"  (b) {method}: best SR " + ", ".join(
+                f"{k}: {r['mean']:.1f} ± {r['std']:.1f}" for k, r in rows.items()))
+        q = result["phinav_90_vs_baseline_100"]
+        if q:
+            print(f"  Phi-Nav at 90% {'reaches' if q['reaches'] else 'does not reach'} the "
+                  f"baseline's best at 100% ({q['phinav_90_mean']:.1f} vs "
+                  f"{q['baseline_100_mean']:.1f})")
+    elif name == "tiaw_distribution":
         for s in result["series"] + [{"label": "pooled", **result["pooled"]}]:
             st, c = s["stats"], s["counts"]
             print(f"  {s['label']:>10}: n={st['count']} mean={st['mean']:.4f} std={st['std']:.4f}"

@@ -242,3 +242,46 @@ def test_qualitative_figure(tiny_split, tmp_path):
     far = _write(tmp_path / "far" / "hindsight.jsonl", [_record(1, n + 5, 0.3)])
     with pytest.raises(figures.FigureError, match=r"hindsight.jsonl:1: field 'episode_index'"):
         figures.qualitative(far.parent, tiny_split, tmp_path / "far.png")
+
+
+def _curve_run(root, name: str, phinav: bool, fraction: float, sr: list[list[float]]):
+    """A run folder as `experiments.train --config.eval.every=1` leaves it: config.json and
+    curve.jsonl (sr [points][seeds], fractions)."""
+    run = root / name
+    run.mkdir()
+    config = {"seed": 0, "num_seeds": len(sr[0]), "phinav": {"enabled": phinav},
+              "expert": {"fraction": fraction, "subset_seed": 0}, "data_dir": "data/small"}
+    (run / "config.json").write_text(json.dumps(config))
+    lines = [{"step": t + 1, "split": "val_unseen", "updates": 10 * (t + 1), "sr": row,
+              "spl": row, "ne": [1.0] * len(row)} for t, row in enumerate(sr)]
+    lines.insert(1, {**lines[0], "sr": [0.0] * len(sr[0])})  # repeated point: the last counts
+    lines[0], lines[1] = lines[1], lines[0]
+    (run / "curve.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    return run
+
+
+def test_sample_efficiency_curves_best_sr_and_the_90_percent_question(tmp_path):
+    from phinav_jax.evaluation.sample_efficiency import sample_efficiency
+
+    runs = [_curve_run(tmp_path, "base", False, 1.0, [[0.1, 0.2], [0.3, 0.5], [0.2, 0.4]]),
+            _curve_run(tmp_path, "phi", True, 1.0, [[0.2, 0.2], [0.4, 0.6], [0.6, 0.6]]),
+            _curve_run(tmp_path, "phi90", True, 0.9, [[0.3, 0.1], [0.5, 0.3], [0.4, 0.5]])]
+    res = sample_efficiency(runs, tmp_path / "fig" / "se.png")
+    base = res["curves"]["baseline"]
+    assert base["steps"] == [1, 2, 3] and base["seeds"] == [0, 1]
+    np.testing.assert_allclose(base["mean"], [15.0, 40.0, 30.0])
+    np.testing.assert_allclose(base["std"], [5.0, 10.0, 10.0])
+    assert res["best"]["baseline"]["1"]["best_sr"] == pytest.approx([30.0, 50.0])
+    assert res["best"]["Φ-Nav"]["0.9"]["best_sr"] == pytest.approx([50.0, 50.0])
+    q = res["phinav_90_vs_baseline_100"]
+    assert q["reaches"] and q["phinav_90_mean"] == pytest.approx(50.0)
+    assert q["baseline_100_mean"] == pytest.approx(40.0) and q["spreads_overlap"]
+    assert (tmp_path / "fig" / "se.png").stat().st_size > 1000
+    assert json.loads((tmp_path / "fig" / "se.json").read_text())["best"] == res["best"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "config.json").write_text("{}")
+    with pytest.raises(figures.FigureError, match="curve.jsonl: no learning curve"):
+        sample_efficiency([empty], tmp_path / "x.png")
+    with pytest.raises(figures.FigureError, match="expert.fraction 1.0"):
+        sample_efficiency([runs[2]], tmp_path / "x.png")
