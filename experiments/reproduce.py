@@ -23,8 +23,12 @@ frames and this agent's hindsight video is the 4-view panorama; Table 1's ETPNav
 (distributional alignment of the narrator's and the learned speaker's instructions on the
 val_unseen expert paths, zero-shot / template / in-context, `instruction_alignment`), `table4`
 (TIAW per instruction source, Table 4), `table5` (the lambda of Eq. 7 on ETP-SS + Phi-Nav, the
-agent of the paper's ablations, Table 5), `table7` (TPS and APS, Appendix C); Tables 2 (RxR-CE: no
-RxR-style suite is wired in) and 6 and the figures are listed and skipped with what they lack.
+agent of the paper's ablations, Table 5), `table7` (TPS and APS, Appendix C), `figure_sample`
+(Sec. 4.4: CMA-D's learning curves with and without Phi-Nav, `--config.eval.every=1`, and
+runs on 50/70/90% of the expert episodes, `--config.expert.fraction`), `figure_tiaw`
+(Appendix B) and `figure_qualitative` (Figure 3), drawn by `experiments.figures` from the
+Phi-Nav runs; Tables 2 (RxR-CE: no RxR-style suite is wired in) and 6 are listed and skipped
+with what they lack.
 """
 
 from __future__ import annotations
@@ -67,6 +71,9 @@ R2R_NAVCLIP = ("--width=64", "--height=64", "--extra_houses=0", "--every=6")
 # it ends near where the config's 1000 updates stepping every 150 end (0.75^7 against 0.75^7.7).
 R2R_ETP_SS = ("--config.trainer.updates=200", "--config.trainer.decay_every=30",
               "--config.trainer.log_every=25", "--config.eval.batch_size=256")
+# The learning curve of the sample-efficiency figure: greedy val_unseen SR every DAgger iteration.
+CURVE = ("--config.eval.every=1",)
+EXPERT_FRACTIONS = (0.5, 0.7, 0.9)  # and 1.0, Table 1's runs (paper Sec. 4.4)
 METRICS = ("tl", "ne", "osr", "sr", "spl")
 _HEAD = {"tl": "TL", "ne": "NE↓", "osr": "OSR↑", "sr": "SR↑", "spl": "SPL↑"}
 
@@ -152,6 +159,19 @@ def parse_pairs(workdir: Path) -> dict | None:
             if row.get("stage") == "pairs" and row.get("status") == "ok":
                 out[row["policy"]] = {"tps": row["rate_median"], "aps": row["rate_min"]}
     return out or None
+
+
+def parse_figure(name: str) -> Callable[[Path], dict | None]:
+    """experiments.figures's JSON `<name>_*.json` in the run folder -> that JSON and the PNG's
+    path."""
+    def parse(workdir: Path) -> dict | None:
+        found = sorted(workdir.glob(f"{name}_*.json"))
+        rec = _read_json(found[0]) if found else None
+        if rec is None:
+            return None
+        return rec | {"png_path": str(found[0].with_suffix(".png"))}
+
+    return parse
 
 
 def _mean_std(xs: Sequence[float]) -> tuple[float, float]:
@@ -290,10 +310,37 @@ def paper_suite(s: Setup) -> list[Experiment]:
             _data_refs(s)),
     ]
     refs = _data_refs(s) + ASSET_REFS
+    # CMA-D with and without Phi-Nav record their learning curves (every DAgger iteration) for
+    # the sample-efficiency figure; its panel (b) adds runs on a share of the expert episodes.
+    curve_rows = TABLE1_METHODS[:2]
     t1 = tuple(Run(f"table1/{_slug(row)}/seed{seed}",
-                   _train_args(s, config, phinav, seed, sizes=R2R_DAGGER if r2r else ()),
+                   _train_args(s, config, phinav, seed, CURVE if (row, config, phinav)
+                               in curve_rows else (), sizes=R2R_DAGGER if r2r else ()),
                    refs if phinav else _data_refs(s), parse_train)
                for row, config, phinav in TABLE1_METHODS for seed in s.seeds)
+    fractions = tuple(Run(f"figure_sample/{_slug(row)}/f{round(100 * f)}/seed{seed}",
+                          _train_args(s, config, phinav, seed,
+                                      CURVE + (f"--config.expert.fraction={f}",),
+                                      sizes=R2R_DAGGER if r2r else ()),
+                          refs if phinav else _data_refs(s), parse_train)
+                      for row, config, phinav in curve_rows for f in EXPERT_FRACTIONS
+                      for seed in s.seeds)
+    curve_runs = [r.name for r in t1 if r.name.split("/")[1] in ("cma_d", "cma_d_phinav")]
+    curve_runs += [r.name for r in fractions]
+    fig_sample = Run("figure_sample/figure", (
+        "experiments.figures", "--what=sample_efficiency",
+        "--runs=" + ",".join("{c%d}" % i for i in range(len(curve_runs))), "--out_dir={workdir}",
+        f"--tag={s.preset}"), tuple((f"c{i}", n) for i, n in enumerate(curve_runs)),
+        parse_figure("sample_efficiency"))
+    phinav_runs = [r.name for r in t1 if r.name.split("/")[1] == "cma_d_phinav"]
+    fig_tiaw = Run("figure_tiaw/figure", (
+        "experiments.figures", "--what=tiaw_distribution",
+        "--runs=" + ",".join("{p%d}" % i for i in range(len(phinav_runs))),
+        "--out_dir={workdir}", f"--tag={s.preset}"),
+        tuple((f"p{i}", n) for i, n in enumerate(phinav_runs)), parse_figure("tiaw_distribution"))
+    fig_qual = Run("figure_qualitative/figure", (
+        "experiments.figures", "--what=qualitative", "--runs={p0}", "--out_dir={workdir}",
+        f"--tag={s.preset}"), (("p0", phinav_runs[0]),), parse_figure("qualitative"))
     etp_sizes = R2R_ETP_SS if r2r else ()
     t1_etp = tuple(Run(f"table1_etp/{_slug(row)}/seed{seed}",
                        _etp_args(s, config, phinav, seed, sizes=etp_sizes), _etp_refs(s, phinav),
@@ -346,13 +393,14 @@ def paper_suite(s: Setup) -> list[Experiment]:
                    "--config.phinav.lvlm_model=DIR of local weights)"),
         Experiment("table7", "Table 7: computational analysis (TPS, APS in 600 s)", t7,
                    render_table7, findings_table7),
-        Experiment("figure_sample_a", "Figure: sample efficiency (a), SR vs training iteration",
-                   skipped="the trainer evaluates only at the end of training (metrics.jsonl "
-                   "holds losses per iteration, no SR), so there is no SR per iteration to plot"),
-        Experiment("figure_sample_b", "Figure: sample efficiency (b), SR vs share of expert data",
-                   skipped="no option trains on a fraction of the expert episodes yet"),
-        Experiment("figure_tiaw", "Figure: distribution of the alignment weights",
-                   skipped="not wired in yet (tiaw_analysis's per-episode lambdas hold the data)"),
+        Experiment("figure_sample", "Figure: sample efficiency (CMA-D, val_unseen SR)",
+                   fractions + (fig_sample,), render_sample, findings_sample),
+        Experiment("figure_tiaw", "Figure: distribution of the alignment weights (CMA-D w/ "
+                   "Φ-Nav's on-policy trajectories, Appendix B)", (fig_tiaw,),
+                   lambda r: render_figure(r, "figure_tiaw/figure", "TIAW distribution")),
+        Experiment("figure_qualitative", "Figure 3: trajectory-instruction alignment "
+                   "(qualitative)", (fig_qual,),
+                   lambda r: render_figure(r, "figure_qualitative/figure", "qualitative")),
     ]
 
 
@@ -567,6 +615,50 @@ def findings_table7(results: dict) -> list[str]:
         out.append(claim("Φ-Nav makes more pairs per second than the baseline (Table 7, one "
                          "timing each)", ours, base, name))
     return out
+
+
+def _png(rec: dict, title: str) -> str:
+    """The figure as Markdown, its path relative to RESULTS.md (OUT/runs/... -> runs/...)."""
+    path = Path(rec["png_path"])
+    rel = Path(*path.parts[path.parts.index("runs"):]) if "runs" in path.parts else path
+    return f"![{title}]({rel.as_posix()})"
+
+
+def render_figure(results: dict, run_name: str, title: str) -> str:
+    rec = results.get(run_name)
+    return _png(rec, title) if rec else "(not run yet)"
+
+
+def render_sample(results: dict) -> str:
+    rec = results.get("figure_sample/figure")
+    if not rec:
+        return "(not run yet)"
+    lines = [_png(rec, "sample efficiency"), "", "| method | " + " | ".join(
+        f"SR at iteration {t}" for t in next(iter(rec["curves"].values()))["steps"]) + " |",
+        "|---" * (1 + len(next(iter(rec["curves"].values()))["steps"])) + "|"]
+    for method, c in rec["curves"].items():
+        lines.append(f"| {method} ({len(c['seeds'])} seeds) | " + " | ".join(
+            f"{m:.2f} ± {sd:.2f}" for m, sd in zip(c["mean"], c["std"])) + " |")
+    fracs = sorted({k for rows in rec["best"].values() for k in rows}, key=float)
+    lines += ["", "| method | " + " | ".join(f"best SR, {100 * float(k):g}% expert data"
+                                              for k in fracs) + " |", "|---" * (1 + len(fracs))
+              + "|"]
+    for method, rows in rec["best"].items():
+        lines.append(f"| {method} | " + " | ".join(
+            f"{rows[k]['mean']:.2f} ± {rows[k]['std']:.2f}" if k in rows else "-"
+            for k in fracs) + " |")
+    return "\n".join(lines)
+
+
+def findings_sample(results: dict) -> list[str]:
+    q = (results.get("figure_sample/figure") or {}).get("phinav_90_vs_baseline_100")
+    if not q:
+        return ["**not run**: Φ-Nav with 90% of the expert data reaches the baseline's best SR "
+                "with 100% (Sec. 4.4)"]
+    return [claim("Φ-Nav with 90% of the expert data reaches the baseline's best SR with 100% "
+                  "(Sec. 4.4; best val_unseen SR over the learning curve)",
+                  (q["phinav_90_mean"], q["phinav_90_std"]),
+                  (q["baseline_100_mean"], q["baseline_100_std"]), "best SR")]
 
 
 def render_results(experiments: list[Experiment], results: dict, header: str = "") -> str:

@@ -27,7 +27,19 @@ def test_paper_plan_both_presets(tmp_path):
         by = {e.name: e for e in suite}
         assert len(by["table1"].runs) == 4 * 3 and len(by["table5"].runs) == 4 * 3
         assert len(by["table1_etp"].runs) == 2 * 3 and not by["table1_etp"].skipped
-        assert all(e.skipped for e in suite if e.name.startswith(("table2", "figure_")))
+        assert by["table2"].skipped and not any(e.skipped for e in suite
+                                                if e.name.startswith("figure_"))
+        assert len(by["figure_sample"].runs) == 2 * 3 * 3 + 1  # 50/70/90%, then the figure
+        fig = by["figure_sample"].runs[-1]
+        curves = sorted(ref for _, ref in fig.refs)
+        assert len(curves) == 2 * 4 * 3 and "table1/cma_d_phinav/seed2" in curves
+        assert "figure_sample/cma_d/f90/seed1" in curves and not any("p_a" in c for c in curves)
+        every = {r.name: "--config.eval.every=1" in r.args for e in suite for r in e.runs}
+        assert every["table1/cma_d/seed0"] and not every["table1/cma_d_p_a/seed0"]
+        args = {r.name: r.args for r in by["figure_sample"].runs}
+        assert "--config.expert.fraction=0.7" in args["figure_sample/cma_d_phinav/f70/seed0"]
+        assert dict(by["figure_tiaw"].runs[0].refs) == {
+            f"p{k}": f"table1/cma_d_phinav/seed{k}" for k in range(3)}
         assert "--style=rxr" in by["table2"].skipped and "teacher=ndtw" in by["table2"].skipped
         assert "not built" not in by["table2"].skipped
         refs = {r.name: dict(r.refs) for e in suite for r in e.runs}
@@ -205,7 +217,21 @@ def test_results_findings():
     assert "| CMA-D w/ Φ-Nav (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | 50.00 ± 0.00 | " \
         "10.00 ± 0.00 | 20.00 ± 0.00 |" in md
     assert md.index("## Findings") < md.index("## Table 1") < md.index("## Skipped")
-    assert "(figure_sample_a): the trainer evaluates only at the end" in md
+    assert "**not run**: Φ-Nav with 90% of the expert data reaches" in findings
+    assert "(not run yet)" in md.split("## Figure: sample efficiency")[1].split("\n## ")[0]
+    png = Path("/x/out/runs/figure_sample/figure/sample_efficiency_small.png")
+    res["figure_sample/figure"] = {
+        "png_path": str(png), "curves": {"baseline": {"steps": [1, 2], "seeds": [0, 1, 2],
+                                                      "mean": [10.0, 20.0], "std": [1.0, 1.0]}},
+        "best": {"baseline": {"1": {"mean": 20.0, "std": 1.0}},
+                 "Φ-Nav": {"0.9": {"mean": 25.0, "std": 1.0}}},
+        "phinav_90_vs_baseline_100": {"phinav_90_mean": 25.0, "phinav_90_std": 1.0,
+                                      "baseline_100_mean": 20.0, "baseline_100_std": 1.0}}
+    md = rp.render_results(suite, res)
+    assert "![sample efficiency](runs/figure_sample/figure/sample_efficiency_small.png)" in md
+    assert "| baseline (3 seeds) | 10.00 ± 1.00 | 20.00 ± 1.00 |" in md
+    assert "| Φ-Nav | 25.00 ± 1.00 | - |" in md and "best SR, 90% expert data" in md
+    assert "**held**: Φ-Nav with 90% of the expert data reaches the baseline's best SR" in md
     one = {"table1/cma_d/seed0": _train_rec(0.3, 0.2), "table1/cma_d_phinav/seed0":
            _train_rec(0.3, 0.4)}
     assert "**inconclusive (1 seed(s) on a side: no spread)**: Φ-Nav raises CMA-D's val_unseen" \
