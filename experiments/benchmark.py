@@ -77,6 +77,7 @@ class BenchConfig:
     speakers: tuple[str, ...] = ("narrator", "learned")  # the pairs stage's Phi-Nav backends
     speaker_dir: str = "runs/speaker"  # the learned speaker (experiments/train_speaker.py)
     lvlm_model: str = ""  # the lvlm speaker's checkpoint (a local directory or hub id)
+    speaker_workers: int = 0  # the narrator's processes (phinav.speaker_workers)
     updates: int = 8  # the phinav stage: updates per DAgger iteration
     iterations: int = 2  # the phinav stage: timed DAgger iterations (after a compiling one)
     rollout_steps: int = 0  # the phinav stage: longest rollout (0: the preset config's)
@@ -433,6 +434,7 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
         config["phinav"].update(enabled=speaker is not None, speaker=speaker or "narrator",
                                 navclip_dir=cfg.navclip_dir, speaker_dir=cfg.speaker_dir,
                                 lvlm_model=cfg.lvlm_model or "unused",
+                                speaker_workers=cfg.speaker_workers,
                                 **({} if have_clip else {"scorer": "none",
                                                          "lambda_mode": "fixed"}))
         for b in _batches(cfg):
@@ -557,6 +559,7 @@ def _hindsight_stage(cfg: BenchConfig, train, env, speaker: str, speaker_dir: st
 
     pc = PhiNavConfig(enabled=True, speaker=speaker, speaker_dir=speaker_dir,
                       navclip_dir=cfg.navclip_dir, lvlm_model=cfg.lvlm_model or "unused",
+                      speaker_workers=cfg.speaker_workers,
                       **({} if score else {"scorer": "none", "lambda_mode": "fixed"}))
     return HindsightStage(pc, train, env, train.instruction_tokens.shape[1], log=lambda s: None)
 
@@ -583,6 +586,8 @@ def bench_speaker(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                 label = "learned" if trained else "learned (untrained)"
             elif speaker == "lvlm":
                 label = f"lvlm ({Path(cfg.lvlm_model).name})"
+            elif speaker == "narrator" and cfg.speaker_workers > 1:
+                label = f"narrator ({cfg.speaker_workers} processes)"
             stage = _hindsight_stage(cfg, train, env, speaker, directory)
 
             def measure(b: int, stage=stage) -> dict:
@@ -1201,6 +1206,7 @@ def define_flags() -> None:
                       "Phi-Nav speaker backends of the pairs stage (narrator, learned, lvlm).")
     flags.DEFINE_string("speaker_dir", "runs/speaker", "The learned speaker of the pairs stage.")
     flags.DEFINE_string("lvlm_model", "", "The lvlm speaker's checkpoint (pairs stage).")
+    flags.DEFINE_integer("speaker_workers", 0, "The narrator's processes (0: in this one).")
     flags.DEFINE_integer("updates", 8, "Updates per DAgger iteration (phinav stage).")
     flags.DEFINE_integer("iterations", 2, "Timed DAgger iterations (phinav stage).")
     flags.DEFINE_integer("rollout_steps", 0, "Longest rollout of the phinav stage (0: the "
@@ -1222,7 +1228,7 @@ def main(argv):
         policy=f.policy, train_steps=f.train_steps, devices=tuple(int(d) for d in f.devices),
         data_dir=f.data_dir, budget_s=f.budget_s,
         navclip_dir=f.navclip_dir, speakers=tuple(f.speakers), speaker_dir=f.speaker_dir,
-        lvlm_model=f.lvlm_model,
+        lvlm_model=f.lvlm_model, speaker_workers=f.speaker_workers,
         command=shlex.join(["python", "-m", "experiments.benchmark"] + sys.argv[1:]),
     )
     cfg = dataclasses.replace(cfg, updates=f.updates, iterations=f.iterations,
