@@ -1014,9 +1014,15 @@ STAGE_FNS.update(render=bench_render_roofline, speaker=bench_speaker, tiaw=bench
 
 
 def _num(x, digits: int = 1) -> str:
+    """A table cell: thousands grouped, `digits` decimals, and two significant digits for a
+    nonzero value that those decimals would show as 0 (a slow caster's Mrays/s per core)."""
     if x is None:
         return "-"
-    return f"{x:,.0f}" if abs(x) >= 1000 else f"{x:.{digits}f}"
+    if abs(x) >= 1000:
+        return f"{x:,.0f}"
+    if x != 0 and abs(x) < 0.5 * 10.0 ** -digits:
+        return f"{x:.2g}"
+    return f"{x:.{digits}f}"
 
 
 def format_table(what: str, rows: list[dict], meta: dict) -> str:

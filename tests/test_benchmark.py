@@ -244,3 +244,10 @@ def test_speaker_tiaw_and_phinav_stages(tmp_path, tiny_data):
     table = _table_rows(text, benchmark.PHINAV_COLUMNS)
     assert [r["method"] for r in table] == ["baseline", "phinav/narrator"]
     assert "missed by" in table[0]["vs target (GPU)"] or "met" in table[0]["vs target (GPU)"]
+
+
+def test_table_cells_keep_small_rates_visible():
+    # a slow caster's Mrays/s per core must not print as 0.00 (and then read as zero)
+    assert benchmark._num(0.0046, 2) == "0.0046" and _positive(benchmark._num(0.0046, 2))
+    assert benchmark._num(0.0, 2) == "0.00" and benchmark._num(None) == "-"
+    assert benchmark._num(12345.6) == "12,346" and benchmark._num(3.14159, 2) == "3.14"
