@@ -138,16 +138,26 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     t0 = time.time()
     trainer = make_trainer(config, train, workdir, log)
     tc = trainer.cfg
+    evaluators: dict = {}  # split -> make_evaluator's, built once for the curve and the end
+
+    def evaluator(split_name: str):
+        if split_name not in evaluators:
+            evaluators[split_name] = make_evaluator(config, split_name)
+        return evaluators[split_name]
+
     every = int(config["eval"].get("every", 0))
     if every > 0:
-        trainer.curve, trainer.curve_every = learning_curve(config, workdir, log), every
+        trainer.curve_every = every
+        trainer.curve = learning_curve(
+            evaluator(config["eval"].get("curve_split", "val_unseen")), workdir, log)
     state = trainer.run()
     wall = time.time() - t0
     log(f"trained in {wall:.1f} s ({int(state.step[0])} updates"
         + (f" of each of {tc.num_seeds} seeds)" if tc.num_seeds > 1 else ")"))
     results = {}
     for split in config["eval"]["splits"]:
-        results[split] = evaluate_params(config, state.params, split, workdir, log=log)
+        results[split] = evaluate_params(config, state.params, split, workdir, log=log,
+                                         evaluate=evaluator(split))
     write_json(workdir / "run.json", {"train_wall_s": wall, "device": jax.devices()[0].device_kind,
                                       "mesh_devices": sharding.mesh_size(
                                           getattr(trainer, "mesh", None)),
@@ -160,11 +170,10 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
 CURVE_FILE = "curve.jsonl"
 
 
-def learning_curve(config: dict, workdir: Path, log=print):
-    """`curve(step, state)`: the greedy SR, SPL and NE of every seed on `eval.curve_split`, one
-    line of `workdir/curve.jsonl` per point (the environment and the evaluation compile once)."""
-    split_name = config["eval"].get("curve_split", "val_unseen")
-    evaluate = make_evaluator(config, split_name)
+def learning_curve(evaluate, workdir: Path, log=print):
+    """`curve(step, state)`: the greedy SR, SPL and NE of every seed on the split of `evaluate`
+    (`make_evaluator`'s, compiled once), one line of `workdir/curve.jsonl` per point."""
+    split_name = evaluate.split.split
 
     def curve(step: int, state) -> None:
         per_seed = [agg for agg, _, _ in evaluate(state.params)]
@@ -217,15 +226,16 @@ def make_evaluator(config: dict, split_name: str):
     return evaluate
 
 
-def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=print) -> dict:
+def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=print,
+                    evaluate=None) -> dict:
     """Greedy evaluation of every seed of `params` [K, ...] on one split.
 
     Writes `workdir/eval_<split>.json`: `aggregate` (the mean over seeds, fractions; the metrics
     of the one seed when K = 1), `aggregate_std` (std over seeds), `seeds` (each seed's
     aggregate) and `episodes` (per episode of the first seed; `seed_episodes` has all of them).
-    Returns that dict.
+    Returns that dict. `evaluate`: `make_evaluator(config, split_name)`'s, where one exists.
     """
-    evaluate = make_evaluator(config, split_name)
+    evaluate = evaluate or make_evaluator(config, split_name)
     split, seeds = evaluate.split, evaluate.seeds
     per_seed, episodes, forced = [], [], []
     for agg, per, run in evaluate(params):
