@@ -619,9 +619,10 @@ def findings_table7(results: dict) -> list[str]:
 
 def _png(rec: dict, title: str) -> str:
     """The figure as Markdown, its path relative to RESULTS.md (OUT/runs/... -> runs/...)."""
-    path = Path(rec["png_path"])
-    rel = Path(*path.parts[path.parts.index("runs"):]) if "runs" in path.parts else path
-    return f"![{title}]({rel.as_posix()})"
+    parts = Path(rec["png_path"]).parts
+    # OUT's own "runs" is the last one (OUT itself may lie under a folder of that name)
+    last = len(parts) - 1 - parts[::-1].index("runs") if "runs" in parts else 0
+    return f"![{title}]({Path(*parts[last:]).as_posix()})"
 
 
 def render_figure(results: dict, run_name: str, title: str) -> str:
@@ -633,9 +634,10 @@ def render_sample(results: dict) -> str:
     rec = results.get("figure_sample/figure")
     if not rec:
         return "(not run yet)"
-    lines = [_png(rec, "sample efficiency"), "", "| method | " + " | ".join(
-        f"SR at iteration {t}" for t in next(iter(rec["curves"].values()))["steps"]) + " |",
-        "|---" * (1 + len(next(iter(rec["curves"].values()))["steps"])) + "|"]
+    steps = next(iter(rec["curves"].values()))["steps"]
+    lines = [_png(rec, "sample efficiency"), "",
+             "| method | " + " | ".join(f"SR at iteration {t}" for t in steps) + " |",
+             "|---" * (1 + len(steps)) + "|"]
     for method, c in rec["curves"].items():
         lines.append(f"| {method} ({len(c['seeds'])} seeds) | " + " | ".join(
             f"{m:.2f} ± {sd:.2f}" for m, sd in zip(c["mean"], c["std"])) + " |")

@@ -229,6 +229,8 @@ def test_results_findings():
                                       "baseline_100_mean": 20.0, "baseline_100_std": 1.0}}
     md = rp.render_results(suite, res)
     assert "![sample efficiency](runs/figure_sample/figure/sample_efficiency_small.png)" in md
+    assert rp._png({"png_path": "/work/runs/repro/runs/figure_tiaw/figure/t.png"}, "t") == \
+        "![t](runs/figure_tiaw/figure/t.png)"  # OUT under a folder named runs
     assert "| baseline (3 seeds) | 10.00 ± 1.00 | 20.00 ± 1.00 |" in md
     assert "| Φ-Nav | 25.00 ± 1.00 | - |" in md and "best SR, 90% expert data" in md
     assert "**held**: Φ-Nav with 90% of the expert data reaches the baseline's best SR" in md

@@ -48,10 +48,10 @@ def run_series(run: str | os.PathLike) -> list[dict]:
     seeds = [config.get("seed", 0) + k for k in range(config.get("num_seeds", 1))]
     method = "Φ-Nav" if config.get("phinav", {}).get("enabled", False) else "baseline"
     fraction = float(config.get("expert", {}).get("fraction", 1.0))
+    if any(len(p["sr"]) != len(seeds) for p in points):
+        raise FigureError(f"{run}/curve.jsonl: a point without {len(seeds)} seeds' SR")
     out = []
     for k, seed in enumerate(seeds):
-        if any(len(p["sr"]) != len(seeds) for p in points):
-            raise FigureError(f"{run}/curve.jsonl: a point without {len(seeds)} seeds' SR")
         out.append({"run": str(run), "method": method, "fraction": fraction, "seed": seed,
                     "split": points[0]["split"], "steps": [p["step"] for p in points],
                     "sr": [100.0 * p["sr"][k] for p in points]})
