@@ -23,7 +23,8 @@
 #           Phi-Nav (narrator, navclip_r2r), with the waypoint predictor runs/waypoints_r2r
 #           (experiments/train_waypoints.py at 64x64, trained on the CPU and carried); sized by
 #           R2R_ETP, ETP_SEEDS seeds per program, the two programs side by side, each training
-#           at most ETP_BUDGET s and killed at ETP_LIMIT s
+#           at most ETP_BUDGET s (Phi-Nav: ETP_PHINAV_BUDGET, default ETP_BUDGET) and killed at
+#           ETP_LIMIT s
 #   tests   the env/render/metric tests
 # Carry .gpu (scripts/pack_gpu_site.sh: mujoco and spaCy, needed by phinav) or .whl
 # (scripts/fetch_wheels.sh: mujoco only) and, for dagger/ss/assets/phinav/seeds/profile/stages,
@@ -123,7 +124,8 @@ if has etp; then
     $ETP_COMMON ${ETP_EXTRA:-} > /dev/null &
   train r2r_etp_ss_phinav experiments/configs/etp_scheduled_sampling_phinav.py:r2r \
     ${ETP_LIMIT:-575} $ETP_COMMON --config.phinav.navclip_dir=runs/navclip_r2r \
-    --config.phinav.speaker_workers=${ETP_SPEAKER_WORKERS:-12} ${ETP_EXTRA:-} \
+    --config.phinav.speaker_workers=${ETP_SPEAKER_WORKERS:-12} \
+    --config.trainer.time_budget_s=${ETP_PHINAV_BUDGET:-${ETP_BUDGET:-300}} ${ETP_EXTRA:-} \
     > /dev/null &
   wait
   tail -n 30 "$OUT"/r2r_etp_ss.log "$OUT"/r2r_etp_ss_phinav.log
