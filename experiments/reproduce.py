@@ -27,8 +27,9 @@ agent of the paper's ablations, Table 5), `table7` (TPS and APS, Appendix C), `f
 (Sec. 4.4: CMA-D's learning curves with and without Phi-Nav, `--config.eval.every=1`, and
 runs on 50/70/90% of the expert episodes, `--config.expert.fraction`), `figure_tiaw`
 (Appendix B) and `figure_qualitative` (Figure 3), drawn by `experiments.figures` from the
-Phi-Nav runs; Tables 2 (RxR-CE: no RxR-style suite is wired in) and 6 are listed and skipped
-with what they lack.
+Phi-Nav runs; `table2` (RxR-CE: ETP-SS with and without Phi-Nav on a `--style=rxr` dataset the
+suite builds, with its own navclip and waypoint predictor and the nDTW teacher; NE, SR, SPL,
+nDTW, SDTW); Table 6 is listed and skipped with what it lacks.
 """
 
 from __future__ import annotations
@@ -75,7 +76,10 @@ R2R_ETP_SS = ("--config.trainer.updates=200", "--config.trainer.decay_every=30",
 CURVE = ("--config.eval.every=1",)
 EXPERT_FRACTIONS = (0.5, 0.7, 0.9)  # and 1.0, Table 1's runs (paper Sec. 4.4)
 METRICS = ("tl", "ne", "osr", "sr", "spl")
-_HEAD = {"tl": "TL", "ne": "NE↓", "osr": "OSR↑", "sr": "SR↑", "spl": "SPL↑"}
+DTW_METRICS = ("ndtw", "sdtw")  # read where the eval records them (Table 2)
+TABLE2_METRICS = ("ne", "sr", "spl", "ndtw", "sdtw")  # the paper's Table 2 columns
+_HEAD = {"tl": "TL", "ne": "NE↓", "osr": "OSR↑", "sr": "SR↑", "spl": "SPL↑", "ndtw": "nDTW↑",
+         "sdtw": "SDTW↑"}
 
 
 class SuiteError(ValueError):
@@ -118,12 +122,14 @@ def _read_json(path: Path) -> dict | None:
 
 
 def parse_train(workdir: Path) -> dict | None:
-    """`experiments.train`'s eval_<split>.json -> {split: {metric: value}} (fractions, metres)."""
+    """`experiments.train`'s eval_<split>.json -> {split: {metric: value}} (fractions, metres);
+    nDTW and SDTW too where the aggregate has them."""
     out = {}
     for split in ("val_seen", "val_unseen"):
         rec = _read_json(workdir / f"eval_{split}.json")
         if rec is not None:
-            out[split] = {k: float(rec["aggregate"][k]) for k in METRICS}
+            agg = rec["aggregate"]
+            out[split] = {k: float(agg[k]) for k in METRICS + DTW_METRICS if k in agg}
     return out or None
 
 
@@ -247,6 +253,13 @@ TABLE5_LAMBDAS = (  # (row, overrides); the last is etp_scheduled_sampling_phina
     ("TIAW†", ("--config.phinav.lambda_mode=tiaw_landmark",)),
 )
 ASSET_REFS = (("speaker", "assets/speaker"), ("navclip", "assets/navclip"))
+# Table 2 (RxR-CE): its own dataset (`build_dataset --style=rxr`: fine-grained instructions of
+# about 110 words over the same kind of houses), navclip and waypoint predictor trained on it,
+# and the ETP runs with the nDTW teacher (RxR's paths are not shortest paths).
+RXR_DATA, RXR_NAVCLIP, RXR_WAYPOINTS = "table2/assets/data", "table2/assets/navclip", \
+    "table2/assets/waypoints"
+RXR_REFS = (("data", RXR_DATA), ("waypoints", RXR_WAYPOINTS))
+RXR_TEACHER = ("--config.etp.teacher=ndtw",)
 WAYPOINTS_REF = ("waypoints", "assets/waypoints")
 
 
@@ -342,6 +355,21 @@ def paper_suite(s: Setup) -> list[Experiment]:
         "experiments.figures", "--what=qualitative", "--runs={p0}", "--out_dir={workdir}",
         f"--tag={s.preset}"), (("p0", phinav_runs[0]),), parse_figure("qualitative"))
     etp_sizes = R2R_ETP_SS if r2r else ()
+    rxr = Setup(s.preset, s.seeds, "", s.device)  # Table 2 builds its own dataset
+    t2_assets = (
+        Run(RXR_DATA, ("experiments.build_dataset", f"--preset={s.preset}", "--style=rxr",
+                       "--out_dir={workdir}/data", "--overwrite")),
+        Run(RXR_NAVCLIP, ("experiments.train_navclip", "--data_dir={data}/data",
+                          "--out={workdir}", *(R2R_NAVCLIP if r2r else ())), (("data", RXR_DATA),)),
+        Run(RXR_WAYPOINTS, ("experiments.train_waypoints", "--data_dir={data}/data",
+                            "--out={workdir}", f"--width={width}", f"--height={width}"),
+            (("data", RXR_DATA),)),
+    )
+    t2 = t2_assets + tuple(
+        Run(f"table2/{_slug(row)}/seed{seed}",
+            _etp_args(rxr, config, phinav, seed, RXR_TEACHER, etp_sizes),
+            RXR_REFS + ((("navclip", RXR_NAVCLIP),) if phinav else ()), parse_train)
+        for row, config, phinav in TABLE1_ETP_METHODS for seed in s.seeds)
     t1_etp = tuple(Run(f"table1_etp/{_slug(row)}/seed{seed}",
                        _etp_args(s, config, phinav, seed, sizes=etp_sizes), _etp_refs(s, phinav),
                        parse_train)
@@ -376,12 +404,8 @@ def paper_suite(s: Setup) -> list[Experiment]:
         Experiment("table1_etp", "Table 1: R2R-CE, scheduled sampling (panoramic topological "
                    "agent, ETPNav-style)", t1_etp, lambda r: render_table1_etp(r, s.seeds),
                    lambda r: findings_table1_etp(r, s.seeds)),
-        Experiment("table2", "Table 2: RxR-CE", skipped="the panoramic agent exists, but no "
-                   "RxR-style suite is wired in: its runs would need a dataset of "
-                   "`build_dataset --style=rxr`, a waypoint predictor and navclip trained on it, "
-                   "the ETP runs with the nDTW teacher (`--config.etp.teacher=ndtw`), and a "
-                   "parser and table of nDTW and SDTW (parse_train reads TL, NE, OSR, SR, SPL "
-                   "only)"),
+        Experiment("table2", "Table 2: RxR-CE (RxR-style fine-grained instructions)", t2,
+                   lambda r: render_table2(r, s.seeds), lambda r: findings_table2(r, s.seeds)),
         Experiment("table3", "Table 3: distributional alignment of generated instructions",
                    t3, lambda r: render_table3(r, s.seeds), lambda r: findings_table3(r, s.seeds)),
         Experiment("table4", "Table 4: mean TIAW with standard deviation", t4, render_table4,
@@ -490,6 +514,35 @@ def findings_table1_etp(results: dict, seeds) -> list[str]:
                      seed_stats(cma, "val_unseen", "sr"), "SR", 100.0,
                      runs=(_count(base, "val_unseen"), _count(cma, "val_unseen"))))
     return out
+
+
+def render_table2(results: dict, seeds) -> str:
+    """Table 2's layout: NE, SR, SPL, nDTW, SDTW on val_seen, then on val_unseen."""
+    head = "| Methods | " + " | ".join(f"{_HEAD[k]} (seen)" for k in TABLE2_METRICS) + " | " + \
+        " | ".join(f"{_HEAD[k]} (unseen)" for k in TABLE2_METRICS) + " |"
+    lines = [head, "|" + " --- |" * (1 + 2 * len(TABLE2_METRICS))]
+    for row, _, _ in TABLE1_ETP_METHODS:
+        recs = _runs_of(results, f"table2/{_slug(row)}")
+        n = sum(r is not None for r in recs)
+        lines.append(f"| {row} ({n}/{len(seeds)} seeds) | " + " | ".join(
+            _metric_cells(recs, "val_seen", TABLE2_METRICS)
+            + _metric_cells(recs, "val_unseen", TABLE2_METRICS)) + " |")
+    return ("\n".join(lines) + "\n\nThe panoramic topological agent on the `--style=rxr` dataset "
+            "(instructions of about 110 words that name every turn and landmark), its teacher "
+            "the waypoint that best follows the reference path (nDTW), its navclip and waypoint "
+            "predictor trained on that dataset; Φ-Nav with the narrator in context, so its "
+            "hindsight instructions imitate the fine-grained examples. Mean ± std over seeds "
+            "(ddof 0); NE in metres.")
+
+
+def findings_table2(results: dict, seeds) -> list[str]:
+    base = _runs_of(results, f"table2/{_slug('ETP-SS')}")
+    ours = _runs_of(results, f"table2/{_slug('ETP-SS w/ Φ-Nav')}")
+    return [claim(f"Φ-Nav raises ETP-SS's {split} {name} on RxR-style instructions (Table 2)",
+                  seed_stats(ours, split, key), seed_stats(base, split, key), name, 100.0,
+                  runs=(_count(ours, split), _count(base, split)))
+            for split in ("val_unseen", "val_seen") for key, name in (("sr", "SR"),
+                                                                       ("ndtw", "nDTW"))]
 
 
 TABLE3_SPEAKERS = (("Narrator", "narrator"), ("Learned", "learned"))

@@ -27,8 +27,9 @@ def test_paper_plan_both_presets(tmp_path):
         by = {e.name: e for e in suite}
         assert len(by["table1"].runs) == 4 * 3 and len(by["table5"].runs) == 4 * 3
         assert len(by["table1_etp"].runs) == 2 * 3 and not by["table1_etp"].skipped
-        assert by["table2"].skipped and not any(e.skipped for e in suite
-                                                if e.name.startswith("figure_"))
+        assert not by["table2"].skipped and not any(e.skipped for e in suite
+                                                    if e.name.startswith("figure_"))
+        assert by["table6"].skipped and len(by["table2"].runs) == 3 + 2 * 3
         assert len(by["figure_sample"].runs) == 2 * 3 * 3 + 1  # 50/70/90%, then the figure
         fig = by["figure_sample"].runs[-1]
         curves = sorted(ref for _, ref in fig.refs)
@@ -40,8 +41,6 @@ def test_paper_plan_both_presets(tmp_path):
         assert "--config.expert.fraction=0.7" in args["figure_sample/cma_d_phinav/f70/seed0"]
         assert dict(by["figure_tiaw"].runs[0].refs) == {
             f"p{k}": f"table1/cma_d_phinav/seed{k}" for k in range(3)}
-        assert "--style=rxr" in by["table2"].skipped and "teacher=ndtw" in by["table2"].skipped
-        assert "not built" not in by["table2"].skipped
         refs = {r.name: dict(r.refs) for e in suite for r in e.runs}
         assert refs["table1_etp/etp_ss/seed0"] == {"data": "assets/data",
                                                    "waypoints": "assets/waypoints"}
@@ -54,7 +53,7 @@ def test_paper_plan_both_presets(tmp_path):
         assert f"experiments/configs/cma_dagger.py:{preset}" in text
         assert ("--config.trainer.update_size=1000" in text) == (preset == "r2r")
         assert "--config.phinav.fixed_lambda=0.1" in text and "--what=pairs" in text
-        assert "[skipped] table2" in text and "[skipped] table1_etp" not in text
+        assert "[skipped] table6" in text and "[skipped] table2" not in text
         assert text.index("assets/speaker") < text.index("table1/cma_d_phinav/seed0")
         plan = {s.split(":")[0].split("] ")[1]: s.split(": ", 1)[1] for s in log
                 if s.startswith("[new]")}
@@ -83,6 +82,22 @@ def test_paper_plan_both_presets(tmp_path):
         assert f"--config.etp.waypoint_dir={runs}/assets/waypoints" in t5
         assert "--config.phinav.speaker=narrator" in t5 and t5.endswith(
             "--config.phinav.lambda_mode=fixed --config.phinav.fixed_lambda=0.1")
+        # Table 2: its own rxr dataset, navclip and waypoints, and the nDTW teacher
+        assert plan["table2/assets/data"] == (
+            f"python -m experiments.build_dataset --preset={preset} --style=rxr "
+            f"--out_dir={runs}/table2/assets/data/data --overwrite")
+        rxr_data = f"--data_dir={runs}/table2/assets/data/data"
+        assert rxr_data in plan["table2/assets/navclip"]
+        assert rxr_data in plan["table2/assets/waypoints"]
+        t2, t2_p = plan["table2/etp_ss/seed2"], plan["table2/etp_ss_phinav/seed0"]
+        for cmd in (t2, t2_p):
+            assert f"--config.data_dir={runs}/table2/assets/data/data" in cmd
+            assert f"--config.etp.waypoint_dir={runs}/table2/assets/waypoints" in cmd
+            assert cmd.endswith("--config.etp.teacher=ndtw")
+            assert ("--config.trainer.decay_every=30" in cmd) == (preset == "r2r")
+        assert f"--config.phinav.navclip_dir={runs}/table2/assets/navclip" in t2_p
+        assert "phinav" not in t2 and "--config.phinav.speaker=narrator" in t2_p
+        assert "teacher=ndtw" not in etp and "teacher=ndtw" not in t5
     # --only keeps the assets that a selected experiment's runs reference
     suite = rp.build_suite("paper", rp.Setup("small", seeds=(0,)))
     log = []
@@ -247,6 +262,39 @@ def test_results_findings():
     assert rp.compare((0.5, 0.1), (0.2, 0.1)) == "held"
     assert rp.compare((4.0, 0.1), (5.0, 0.1), higher_is_better=False) == "held"
     assert rp.compare((0.5, 0.2), (0.2, 0.1)) == "inconclusive (spreads overlap)"
+
+
+def test_table2_parse_render_findings(tmp_path):
+    """Table 2 from eval files in experiments.train's layout: parse_train keeps nDTW and SDTW
+    where the aggregate has them, and the table and findings use them."""
+    res = {}
+    for s in range(3):
+        for method, sr, ndtw in (("etp_ss", 0.30, 0.40), ("etp_ss_phinav", 0.36, 0.40)):
+            work = tmp_path / method / f"seed{s}"
+            work.mkdir(parents=True)
+            for split in ("val_seen", "val_unseen"):
+                agg = {"tl": 12.0, "ne": 6.0, "osr": 0.5, "sr": sr + s / 100, "spl": 0.25,
+                       "ndtw": ndtw + (s - 1) * 0.05, "sdtw": 0.2, "steps": 80.0}
+                (work / f"eval_{split}.json").write_text(json.dumps({"aggregate": agg}))
+            res[f"table2/{method}/seed{s}"] = rp.parse_train(work)
+    assert set(res["table2/etp_ss/seed0"]["val_unseen"]) == {"tl", "ne", "osr", "sr", "spl",
+                                                              "ndtw", "sdtw"}
+    old = tmp_path / "old"  # an aggregate without the DTW metrics still parses
+    old.mkdir()
+    (old / "eval_val_unseen.json").write_text(json.dumps({"aggregate": {
+        "tl": 1.0, "ne": 2.0, "osr": 0.1, "sr": 0.1, "spl": 0.1}}))
+    assert set(rp.parse_train(old)["val_unseen"]) == set(rp.METRICS)
+    t2 = next(e for e in rp.build_suite("paper", rp.Setup("small")) if e.name == "table2")
+    md = t2.render(res)
+    assert "| NE↓ (seen) | SR↑ (seen) | SPL↑ (seen) | nDTW↑ (seen) | SDTW↑ (seen) |" in md
+    assert "| ETP-SS w/ Φ-Nav (3/3 seeds) | 6.00 ± 0.00 | 37.00 ± 0.82 | 25.00 ± 0.00 | " \
+        "40.00 ± 4.08 | 20.00 ± 0.00 |" in md
+    found = t2.findings(res)
+    assert found[0] == ("**held**: Φ-Nav raises ETP-SS's val_unseen SR on RxR-style "
+                        "instructions (Table 2) (SR 37.00 ± 0.82 against 31.00 ± 0.82)")
+    assert found[1].startswith("**inconclusive (spreads overlap)**: Φ-Nav raises ETP-SS's "
+                               "val_unseen nDTW")
+    assert t2.findings({})[0].startswith("**not run**")
 
 
 def _alignment_json(folder: Path, shift: float) -> None:
