@@ -839,7 +839,10 @@ def run_suite(experiments: list[Experiment], out_dir: str | Path, *, dry_run: bo
               full: list[Experiment] | None = None, log=print, header: str = "") -> dict:
     """Runs (or resumes, or skips) every run of `experiments`, then writes OUT/RESULTS.md.
     `full`: the whole suite, so that runs referenced from other experiments (the assets) are
-    found. Returns {run name: record or None}."""
+    found, and so that RESULTS.md covers all of it: a suite run in parts (`--only=...` one call
+    at a time) keeps the results of the parts finished before, read from the runs of this commit
+    and config already done in OUT, and shows what is not run yet. Returns {run name: record or
+    None} of the selected runs."""
     out_dir = Path(out_dir)
     runs_dir = out_dir / "runs"
     this_commit = commit()
@@ -875,8 +878,15 @@ def run_suite(experiments: list[Experiment], out_dir: str | Path, *, dry_run: bo
         header = header or (f"Written by commit {this_commit} on "
                             f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC"
                             + (f"; {failed}" if failed else "") + ".")
+        shown = dict(results)
+        for e in full or ():  # earlier parts of the suite, finished in OUT
+            for run in e.runs:
+                if run.name not in shown and run.parse:
+                    loc = locate(run, runs_dir, this_commit)
+                    if loc.state == "done":
+                        shown[run.name] = run.parse(loc.folder)
         path = out_dir / "RESULTS.md"
-        atomic_write_bytes(path, render_results(experiments, results, header).encode())
+        atomic_write_bytes(path, render_results(full or experiments, shown, header).encode())
         log(f"wrote {path}")
     if failed:
         raise RuntimeError(failed)

@@ -188,6 +188,32 @@ def test_skip_other_commit_and_resume(tmp_path, monkeypatch):
     assert not a.with_name("a.5").exists()
 
 
+def test_suite_in_parts(tmp_path, monkeypatch):
+    """`--only` one experiment at a time: RESULTS.md keeps the parts finished before (same
+    commit and config), shows the ones not run yet, and drops a part of another commit."""
+    monkeypatch.setenv("PHINAV_COMMIT", "cccc333")
+    monkeypatch.delenv("FAIL_ONCE", raising=False)
+    parse = lambda w: rp._read_json(w / "result.json")  # noqa: E731
+    suite = [rp.Experiment(name, name.upper(), (rp.Run(f"{name}/r", ("-c", FAKE, "{workdir}", v),
+                                                       parse=parse),),
+                           lambda r, n=name: f"{n} value " + (
+                               str(r[f"{n}/r"]["value"]) if r.get(f"{n}/r") else "not run yet"))
+             for name, v in (("one", "1.25"), ("two", "2.75"))]
+    out = tmp_path / "out"
+    res = rp.run_suite(rp.select(suite, ["one"]), out, full=suite, log=lambda s: None)
+    assert list(res) == ["one/r"]
+    md = (out / "RESULTS.md").read_text()
+    assert "one value 1.25" in md and "two value not run yet" in md
+    rp.run_suite(rp.select(suite, ["two"]), out, full=suite, log=lambda s: None)
+    md = (out / "RESULTS.md").read_text()
+    assert "one value 1.25" in md and "two value 2.75" in md
+    assert calls(out / "runs" / "one" / "r") == 1  # read, not run again
+    monkeypatch.setenv("PHINAV_COMMIT", "dddd444")  # another commit: its results are not mixed in
+    rp.run_suite(rp.select(suite, ["two"]), out, full=suite, log=lambda s: None)
+    md = (out / "RESULTS.md").read_text()
+    assert "one value not run yet" in md and "two value 2.75" in md
+
+
 def _train_rec(sr_seen, sr_unseen):
     base = {"tl": 9.0, "ne": 5.0, "osr": 0.5, "spl": 0.2}
     return {"val_seen": base | {"sr": sr_seen}, "val_unseen": base | {"sr": sr_unseen}}
