@@ -528,7 +528,8 @@ def render_table2(results: dict, seeds) -> str:
             _metric_cells(recs, "val_seen", TABLE2_METRICS)
             + _metric_cells(recs, "val_unseen", TABLE2_METRICS)) + " |")
     return ("\n".join(lines) + "\n\nThe panoramic topological agent on the `--style=rxr` dataset "
-            "(instructions of about 110 words that name every turn and landmark), its teacher "
+            "(fine-grained instructions, several times R2R's length, that name the turns and "
+            "landmarks along the path), its teacher "
             "the waypoint that best follows the reference path (nDTW), its navclip and waypoint "
             "predictor trained on that dataset; Φ-Nav with the narrator in context, so its "
             "hindsight instructions imitate the fine-grained examples. Mean ± std over seeds "
