@@ -355,7 +355,7 @@ def paper_suite(s: Setup) -> list[Experiment]:
         "experiments.figures", "--what=qualitative", "--runs={p0}", "--out_dir={workdir}",
         f"--tag={s.preset}"), (("p0", phinav_runs[0]),), parse_figure("qualitative"))
     etp_sizes = R2R_ETP_SS if r2r else ()
-    rxr = Setup(s.preset, s.seeds, "", s.device)  # Table 2 builds its own dataset
+    rxr = dataclasses.replace(s, data_dir="")  # Table 2 builds its own dataset
     t2_assets = (
         Run(RXR_DATA, ("experiments.build_dataset", f"--preset={s.preset}", "--style=rxr",
                        "--out_dir={workdir}/data", "--overwrite")),
@@ -461,18 +461,19 @@ def _runs_of(results: dict, prefix: str) -> list:
     return [v for k, v in sorted(results.items()) if k.startswith(prefix + "/")]
 
 
-def _table1_lines(results: dict, seeds, experiment: str, methods) -> list[str]:
-    """Table 1's layout (every metric on val_seen, then on val_unseen), a row per method."""
-    head = "| Methods | " + " | ".join(f"{_HEAD[k]} (seen)" for k in METRICS) + " | " + \
-        " | ".join(f"{_HEAD[k]} (unseen)" for k in METRICS) + " |"
-    lines = [head, "|" + " --- |" * (1 + 2 * len(METRICS))]
+def _table1_lines(results: dict, seeds, experiment: str, methods,
+                  keys: Sequence[str] = METRICS) -> list[str]:
+    """The layout of Tables 1 and 2 (every metric of `keys` on val_seen, then on val_unseen), a
+    row per method."""
+    head = "| Methods | " + " | ".join(f"{_HEAD[k]} (seen)" for k in keys) + " | " + \
+        " | ".join(f"{_HEAD[k]} (unseen)" for k in keys) + " |"
+    lines = [head, "|" + " --- |" * (1 + 2 * len(keys))]
     for row, _, _ in methods:
         recs = _runs_of(results, f"{experiment}/{_slug(row)}")
         n = sum(r is not None for r in recs)
         lines.append(f"| {row} ({n}/{len(seeds)} seeds) | "
-                     + " | ".join(_metric_cells(recs, "val_seen") + _metric_cells(recs,
-                                                                                "val_unseen"))
-                     + " |")
+                     + " | ".join(_metric_cells(recs, "val_seen", keys)
+                                  + _metric_cells(recs, "val_unseen", keys)) + " |")
     return lines
 
 
@@ -518,22 +519,13 @@ def findings_table1_etp(results: dict, seeds) -> list[str]:
 
 def render_table2(results: dict, seeds) -> str:
     """Table 2's layout: NE, SR, SPL, nDTW, SDTW on val_seen, then on val_unseen."""
-    head = "| Methods | " + " | ".join(f"{_HEAD[k]} (seen)" for k in TABLE2_METRICS) + " | " + \
-        " | ".join(f"{_HEAD[k]} (unseen)" for k in TABLE2_METRICS) + " |"
-    lines = [head, "|" + " --- |" * (1 + 2 * len(TABLE2_METRICS))]
-    for row, _, _ in TABLE1_ETP_METHODS:
-        recs = _runs_of(results, f"table2/{_slug(row)}")
-        n = sum(r is not None for r in recs)
-        lines.append(f"| {row} ({n}/{len(seeds)} seeds) | " + " | ".join(
-            _metric_cells(recs, "val_seen", TABLE2_METRICS)
-            + _metric_cells(recs, "val_unseen", TABLE2_METRICS)) + " |")
+    lines = _table1_lines(results, seeds, "table2", TABLE1_ETP_METHODS, TABLE2_METRICS)
     return ("\n".join(lines) + "\n\nThe panoramic topological agent on the `--style=rxr` dataset "
             "(fine-grained instructions, several times R2R's length, that name the turns and "
-            "landmarks along the path), its teacher "
-            "the waypoint that best follows the reference path (nDTW), its navclip and waypoint "
-            "predictor trained on that dataset; Φ-Nav with the narrator in context, so its "
-            "hindsight instructions imitate the fine-grained examples. Mean ± std over seeds "
-            "(ddof 0); NE in metres.")
+            "landmarks along the path), its teacher the waypoint that best follows the reference "
+            "path (nDTW), its navclip and waypoint predictor trained on that dataset; Φ-Nav with "
+            "the narrator in context, so its hindsight instructions imitate the fine-grained "
+            "examples. Mean ± std over seeds (ddof 0); NE in metres.")
 
 
 def findings_table2(results: dict, seeds) -> list[str]:
