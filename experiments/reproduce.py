@@ -21,7 +21,8 @@ predictor of the panoramic agent), `table1` (CMA-D and CMA-D-P-A with and withou
 Phi-Nav; its Phi-Nav speaker is the narrator, since the learned speaker is trained on monocular
 frames and this agent's hindsight video is the 4-view panorama; Table 1's ETPNav rows), `table3`
 (distributional alignment of the narrator's and the learned speaker's instructions on the
-val_unseen expert paths, zero-shot / template / in-context, `instruction_alignment`), `table4`
+val_unseen expert paths, zero-shot / template / in-context, `instruction_alignment`, and the
+navigation SPL of ETP-SS + Phi-Nav trained with the narrator in each mode), `table4`
 (TIAW per instruction source, Table 4), `table5` (the lambda of Eq. 7 on ETP-SS + Phi-Nav, the
 agent of the paper's ablations, Table 5), `table7` (TPS and APS, Appendix C), `figure_sample`
 (Sec. 4.4: CMA-D's learning curves with and without Phi-Nav, `--config.eval.every=1`, and
@@ -374,13 +375,21 @@ def paper_suite(s: Setup) -> list[Experiment]:
                        _etp_args(s, config, phinav, seed, sizes=etp_sizes), _etp_refs(s, phinav),
                        parse_train)
                    for row, config, phinav in TABLE1_ETP_METHODS for seed in s.seeds)
+    # Table 3's Nav. SPL column: ETP-SS + Phi-Nav (the paper's ablation agent) trained with the
+    # narrator in each mode; in context it is Table 1's ETP-SS w/ Phi-Nav run itself (shared).
+    t3_nav = tuple(Run(f"table3/nav_{mode}/seed{seed}",
+                       _etp_args(s, "etp_scheduled_sampling_phinav", True, seed,
+                                 (f"--config.phinav.mode={mode}",), etp_sizes),
+                       _etp_refs(s, True), parse_train)
+                   for mode in TABLE3_NAV_MODES for seed in s.seeds)
     t3 = tuple(Run(f"table3/alignment/seed{seed}",
                    ("experiments.instruction_alignment", f"--data_dir={_data(s)}",
                     "--split=val_unseen", "--speakers=narrator,learned", "--speaker_dir={speaker}",
                     f"--width={width}", f"--height={width}", f"--seed={seed}",
                     "--out={workdir}/alignment.json"),
                    _data_refs(s) + (("speaker", "assets/speaker"),), parse_alignment)
-               for seed in s.seeds)
+               for seed in s.seeds) + t3_nav + tuple(
+                   r for r in t1_etp if r.name.startswith("table1_etp/etp_ss_phinav/"))
     t4 = (Run("table4/tiaw", ("experiments.tiaw_analysis", f"--data_dir={_data(s)}",
                               "--navclip_dir={navclip}", f"--width={width}",
                               "--out={workdir}/tiaw.json"),
@@ -543,14 +552,22 @@ TABLE3_MODES = (("Zero-shot", "zero_shot"), ("Template", "template"),
                 ("Expert-In-Context", "in_context"))
 TABLE3_CELLS = tuple(f"{g}_{k}" for g in ("lexical", "structural")
                      for k in ("bleu1", "bleu4", "rouge_l"))
+TABLE3_NAV_MODES = ("zero_shot", "template")  # in_context: Table 1's ETP-SS w/ Phi-Nav runs
+
+
+def _nav_runs(results: dict, mode: str) -> list:
+    """The seeds of ETP-SS + Phi-Nav trained with the narrator in `mode` (Table 3's Nav. SPL)."""
+    return _runs_of(results, "table1_etp/etp_ss_phinav" if mode == "in_context"
+                    else f"table3/nav_{mode}")
 
 
 def render_table3(results: dict, seeds) -> str:
     recs = _runs_of(results, "table3/alignment")
     n = sum(r is not None for r in recs)
     lines = ["| Speaker | Methods | BLEU-1↑ (lex.) | BLEU-4↑ (lex.) | ROUGE-L↑ (lex.) | "
-             "BLEU-1↑ (struct.) | BLEU-4↑ (struct.) | ROUGE-L↑ (struct.) |",
-             "|" + " --- |" * (2 + len(TABLE3_CELLS))]
+             "BLEU-1↑ (struct.) | BLEU-4↑ (struct.) | ROUGE-L↑ (struct.) | Nav. SPL↑ |",
+             "|" + " --- |" * (3 + len(TABLE3_CELLS))]
+    nav_n = []
     for name, speaker in TABLE3_SPEAKERS:
         for row, mode in TABLE3_MODES:
             if (speaker, mode) == ("learned", "template"):
@@ -558,13 +575,22 @@ def render_table3(results: dict, seeds) -> str:
             else:
                 cells = [_fmt(seed_stats(recs, "val_unseen", f"{speaker}/{mode}/{c}"))
                          for c in TABLE3_CELLS]
+            if speaker == "narrator":
+                nav = _nav_runs(results, mode)
+                nav_n.append(f"{_count(nav, 'val_unseen')}/{len(seeds)} {row.lower()}")
+                cells.append(_fmt(seed_stats(nav, "val_unseen", "spl"), 100.0))
+            else:
+                cells.append("n/a")
             lines.append(f"| {name} | {row} | " + " | ".join(cells) + " |")
     return ("\n".join(lines) + f"\n\nval_unseen expert paths, one generated instruction per "
             "path scored against all of the path's instructions; lexical on the words, "
             "structural on spaCy POS-tag sequences; 0-100 (the paper prints 0-1); the in-context "
             "example is a train instruction of another path. Mean ± std over "
             f"{n}/{len(seeds)} seeds (examples and sampling). The learned speaker has no template "
-            "mode. The paper's Nav. SPL column (training with each mode) is not run.")
+            "mode. Nav. SPL: val_unseen SPL of ETP-SS + Φ-Nav (the paper's ablation agent) "
+            "trained with the narrator in that mode (in context: Table 1's ETP-SS w/ Φ-Nav "
+            f"runs), mean ± std over seeds ({', '.join(nav_n)}); the learned speaker is trained "
+            "on monocular frames and does not describe this agent's panoramic video (n/a).")
 
 
 def findings_table3(results: dict, seeds) -> list[str]:
@@ -580,6 +606,11 @@ def findings_table3(results: dict, seeds) -> list[str]:
                              "(Table 3)", seed_stats(recs, "val_unseen", ours),
                              seed_stats(recs, "val_unseen", base), "BLEU-4",
                              runs=(_count(recs, "val_unseen"),) * 2))
+    ours, base = _nav_runs(results, "in_context"), _nav_runs(results, "zero_shot")
+    out.append(claim("Training with expert-in-context hindsight instructions gives a higher "
+                     "val_unseen SPL than with zero-shot ones (Table 3, narrator, ETP-SS + Φ-Nav)",
+                     seed_stats(ours, "val_unseen", "spl"), seed_stats(base, "val_unseen", "spl"),
+                     "SPL", 100.0, runs=(_count(ours, "val_unseen"), _count(base, "val_unseen"))))
     return out
 
 

@@ -341,19 +341,33 @@ def test_table3_plan_parse_render_findings(tmp_path):
     for preset, width in (("small", "32"), ("r2r", "64")):
         suite = rp.build_suite("paper", rp.Setup(preset))
         t3 = next(e for e in suite if e.name == "table3")
+        nav = [f"table3/nav_{m}/seed{s}" for m in ("zero_shot", "template") for s in (0, 1, 2)]
+        shared = [f"table1_etp/etp_ss_phinav/seed{s}" for s in (0, 1, 2)]
         assert not t3.skipped and [r.name for r in t3.runs] == [
-            f"table3/alignment/seed{s}" for s in (0, 1, 2)]
+            f"table3/alignment/seed{s}" for s in (0, 1, 2)] + nav + shared
         assert all(dict(r.refs) == {"data": "assets/data", "speaker": "assets/speaker"}
-                   for r in t3.runs)
+                   for r in t3.runs[:3])
+        # in context, the Nav. SPL is Table 1's ETP-SS w/ Phi-Nav run itself, not a copy of it
+        t1_etp = next(e for e in suite if e.name == "table1_etp")
+        assert all(r in t1_etp.runs for r in t3.runs[-3:])
         log: list[str] = []
         rp.run_suite(rp.select(suite, ["table3"]), tmp_path / preset, dry_run=True, full=suite,
                      log=log.append)
         assert [s.split(":")[0] for s in log if s.startswith("[new]")] == [
             "[new] assets/data", "[new] assets/speaker", "[new] table3/alignment/seed0",
-            "[new] table3/alignment/seed1", "[new] table3/alignment/seed2"]
+            "[new] table3/alignment/seed1", "[new] table3/alignment/seed2",
+            "[new] assets/waypoints", "[new] assets/navclip"] + [f"[new] {n}" for n in nav + shared]
         runs = tmp_path / preset / "runs"
         plan = {s.split(":")[0].split("] ")[1]: s.split(": ", 1)[1] for s in log
                 if s.startswith("[new]")}
+        nav_cmd = plan["table3/nav_template/seed2"]
+        assert nav_cmd.startswith("python -m experiments.train --config=experiments/configs/"
+                                  f"etp_scheduled_sampling_phinav.py:{preset} ")
+        assert nav_cmd.endswith("--config.phinav.speaker=narrator "
+                                f"--config.phinav.navclip_dir={runs}/assets/navclip "
+                                "--config.phinav.mode=template")
+        assert "--config.seed=2" in nav_cmd and "--config.phinav.mode" not in \
+            plan["table1_etp/etp_ss_phinav/seed2"]
         assert plan["table3/alignment/seed1"] == (
             f"python -m experiments.instruction_alignment --data_dir={runs}/assets/data/data "
             f"--split=val_unseen --speakers=narrator,learned --speaker_dir={runs}/assets/speaker "
@@ -373,9 +387,9 @@ def test_table3_plan_parse_render_findings(tmp_path):
     md = rp.render_results(suite, res)
     table = md.split("## Table 3: distributional alignment")[1].split("\n## ")[0]
     assert "| Narrator | Expert-In-Context | 73.50 ± 0.41 | 43.50 ± 0.41 | 63.50 ± 0.41 | " \
-        "90.50 ± 0.41 | 70.50 ± 0.41 | 80.50 ± 0.41 |" in table
-    assert "| Learned | Template | n/a | n/a | n/a | n/a | n/a | n/a |" in table
-    assert "3/3 seeds" in table and "Nav. SPL" in table
+        "90.50 ± 0.41 | 70.50 ± 0.41 | 80.50 ± 0.41 | - |" in table
+    assert "| Learned | Template | n/a | n/a | n/a | n/a | n/a | n/a | n/a |" in table
+    assert "3/3 seeds" in table and "Nav. SPL" in table and "0/3 zero-shot" in table
     findings = md.split("## Findings")[1].split("\n## ")[0]
     assert "**held**: Narrator speaker: expert-in-context instructions are closer to the " \
         "ground-truth distribution than zero-shot ones, lexical BLEU-4 (Table 3) (BLEU-4 " \
@@ -389,3 +403,19 @@ def test_table3_plan_parse_render_findings(tmp_path):
     t3 = next(e for e in suite if e.name == "table3")
     assert all(f.startswith("**not run**") for f in t3.findings({}))
     assert "| Narrator | Zero-shot | - |" in t3.render({})
+    # Nav. SPL: the zero-shot and template runs of table3, in context Table 1's ETP-SS w/ Phi-Nav
+    nav = {}
+    for s in range(3):
+        for name, spl in (("table3/nav_zero_shot", 0.40), ("table3/nav_template", 0.30),
+                          ("table1_etp/etp_ss_phinav", 0.50)):
+            rec = _train_rec(0.3, 0.3)
+            rec["val_unseen"]["spl"] = spl + s / 100
+            nav[f"{name}/seed{s}"] = rec
+    nav_md = t3.render(res | nav)
+    assert "| 80.50 ± 0.41 | 51.00 ± 0.82 |" in nav_md  # narrator in context
+    assert "| 31.00 ± 0.82 |\n" in nav_md and "| 41.00 ± 0.82 |\n" in nav_md
+    assert "3/3 zero-shot, 3/3 template, 3/3 expert-in-context" in nav_md
+    assert t3.findings(res | nav)[-1] == (
+        "**held**: Training with expert-in-context hindsight instructions gives a higher "
+        "val_unseen SPL than with zero-shot ones (Table 3, narrator, ETP-SS + Φ-Nav) (SPL 51.00 "
+        "± 0.82 against 41.00 ± 0.82)")
