@@ -26,15 +26,13 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from flax import struct
 from tqdm.auto import tqdm
 
 from phinav_jax.data.dataset import SplitData
 from phinav_jax.policy import etp
 from phinav_jax.sim import waypoints
-from phinav_jax.sim.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EnvConfig, NavEnv
-from phinav_jax.training.checkpoint import Checkpointer
+from phinav_jax.sim.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EnvConfig
 from phinav_jax.training.etp_rollout import (
     Decisions,
     ETPAgent,
@@ -43,7 +41,6 @@ from phinav_jax.training.etp_rollout import (
     make_rollout,
     make_update,
 )
-from phinav_jax.training.hindsight import HindsightStage
 from phinav_jax.training.trainer import NaNLoss, RunLog, TrainerConfig, seed_slice
 from phinav_jax.training.update import init_train_state
 
@@ -99,23 +96,12 @@ class ETPTrainer(RunLog):
         if cfg.mesh.devices not in (1,):
             raise ValueError(f"mesh.devices={cfg.mesh.devices}: the ETP trainer runs on one "
                              "device (data parallelism is the CMA trainer's)")
-        self.cfg, self.policy_cfg, self.agent_cfg, self.train = cfg, policy_cfg, agent_cfg, train
-        self.workdir = Path(workdir)
-        m = train.manifest
-        self.env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
+        self.setup(cfg, env_cfg, train, workdir, log)
+        self.policy_cfg, self.agent_cfg = policy_cfg, agent_cfg
         wp_params, wp_cfg = load_waypoints(agent_cfg, waypoint_dir)
         self.agent = ETPAgent(self.env, policy_cfg, agent_cfg, wp_params, wp_cfg)
-        self.optimizer = optax.adam(cfg.lr)
         self.rollout = make_rollout(self.agent, greedy=not cfg.sample_policy, seeds=True)
         self.update = make_update(self.agent, self.optimizer, seeds=True)
-        self.ckpt = Checkpointer(self.workdir)
-        self.log = log
-        self.hindsight = None
-        if cfg.phinav.enabled:
-            self.hindsight = HindsightStage(cfg.phinav, train, self.env,
-                                            train.instruction_tokens.shape[1], log)
-        self.metrics_path = self.workdir / "metrics.jsonl"
-        self._tb = None
 
     def initial(self):
         cam = self.env.config.camera

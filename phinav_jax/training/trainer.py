@@ -105,7 +105,8 @@ class TrainerConfig:
 class RunLog:
     """What both trainers (CMA's `Trainer`, `etp_trainer.ETPTrainer`) log: metrics.jsonl and
     TensorBoard, the means over updates and seeds, and the Stage 2 stats of a collection.
-    Needs `cfg` (num_seeds), `log`, `workdir`, `metrics_path` and `_tb` (None at first)."""
+    `setup` makes what both hold: the env, the optimizer, the checkpointer, the Phi-Nav stage
+    and the log's files."""
 
     stopped_by_time_budget: bool = False
     # The learning curve (the sample-efficiency figure, paper Sec. 4.4): `curve(step, state)` is
@@ -113,6 +114,21 @@ class RunLog:
     # point's checkpoint (so a resumed run may repeat a point: readers keep the last).
     curve: Callable | None = None
     curve_every: int = 0
+
+    def setup(self, cfg: TrainerConfig, env_cfg: EnvConfig, train: SplitData,
+              workdir: str | Path, log: Callable[[str], None]) -> None:
+        self.cfg, self.train, self.log = cfg, train, log
+        self.workdir = Path(workdir)
+        m = train.manifest
+        self.env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
+        self.optimizer = optax.adam(cfg.lr)
+        self.ckpt = Checkpointer(self.workdir)
+        self.hindsight = None
+        if cfg.phinav.enabled:
+            self.hindsight = HindsightStage(cfg.phinav, train, self.env,
+                                            train.instruction_tokens.shape[1], log)
+        self.metrics_path = self.workdir / "metrics.jsonl"
+        self._tb = None
 
     def curve_point(self, done: int, state) -> None:
         """After `done` iterations (DAgger) or updates (scheduled sampling)."""
@@ -179,31 +195,19 @@ class Trainer(RunLog):
 
     def __init__(self, cfg: TrainerConfig, policy_cfg: cma.CMAConfig, env_cfg: EnvConfig,
                  train: SplitData, workdir: str | Path, log: Callable[[str], None] = print):
-        self.cfg, self.policy_cfg, self.train = cfg, policy_cfg, train
-        self.workdir = Path(workdir)
-        m = train.manifest
-        self.env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
-        self.policy = cma_policy(policy_cfg)
-        self.optimizer = optax.adam(cfg.lr)
         if cfg.num_seeds < 1:
             raise ValueError(f"num_seeds must be >= 1, got {cfg.num_seeds}")
         self.mesh = sharding.make_mesh(cfg.mesh)
         sharding.check_divisible(self.mesh, **{"trainer.collect_batch": cfg.collect_batch,
                                                "trainer.batch_size": cfg.batch_size})
+        self.setup(cfg, env_cfg, train, workdir, log)
+        self.policy_cfg, self.policy = policy_cfg, cma_policy(policy_cfg)
         # Both with a leading seed axis [K] (see the module docstring).
         self.rollout = make_rollout(self.env, self.policy, cfg.rollout_steps,
                                     greedy=not cfg.sample_policy, seeds=True, mesh=self.mesh)
         self.update = make_update(self.env, self.policy, self.optimizer,
                                   LossConfig(cfg.inflection_coef, cfg.progress_weight,
                                              cfg.render_chunk), seeds=True, mesh=self.mesh)
-        self.ckpt = Checkpointer(self.workdir)
-        self.log = log
-        self.hindsight = None
-        if cfg.phinav.enabled:
-            self.hindsight = HindsightStage(cfg.phinav, train, self.env,
-                                            train.instruction_tokens.shape[1], log)
-        self.metrics_path = self.workdir / "metrics.jsonl"
-        self._tb = None
 
     # --- state --------------------------------------------------------------------------
 
