@@ -791,24 +791,29 @@ def test_phinav_tiaw_lambda_is_eqs_2_to_5_on_the_executed_frames(kit, tmp_path):
                .splitlines()]
     assert [w["episode_index"] for w in written] == expert["episode_index"].tolist()
     width = expert["tokens"].shape[1]
+
+    @jax.jit  # one shape for every episode: the path's frames and the landmarks under masks
+    def lambda_of(scene_idx, poses, steps, text_tokens, mark_tokens, n_marks):
+        scene = jax.tree.map(lambda x: jnp.asarray(x)[scene_idx], kit.train.scenes)
+        frames = jax.vmap(lambda p: kit.env.render_pose(scene, p)["rgb"])(poses)  # [T, H, W, 3]
+        marks = jnp.arange(phinav.max_landmarks) < n_marks
+        return tiaw(navclip.embed_frames(params, cfg, frames), jnp.arange(len(poses)) < steps,
+                    navclip.embed_text(params, cfg, text_tokens),
+                    navclip.embed_text(params, cfg, mark_tokens), marks)[0]
+
     for i in range(n):
         steps = max(int(expert["mask"][i].sum()), 1)
-        scene = jax.tree.map(
-            lambda x: jnp.asarray(x[kit.train.scene_index[expert["episode_index"][i]]]),
-            kit.train.scenes)
-        frames = jax.vmap(lambda p: kit.env.render_pose(scene, p)["rgb"])(
-            jnp.asarray(expert["pose"][i, :steps]))
         text = written[i]["text"]
         # the executed path I_H describes, as hindsight.jsonl records it (rounded to 1 cm)
         np.testing.assert_allclose(written[i]["path"], expert["pose"][i, :steps, :2], atol=6e-3)
         marks = extractor.landmarks(text)[: phinav.max_landmarks]
         assert list(marks) == written[i]["landmarks"]
-        mark_tokens = np.array([vocab.encode(m, phinav.landmark_tokens) for m in marks]
-                               or np.zeros((0, phinav.landmark_tokens)), np.int32)
-        lam, _, _ = tiaw(navclip.embed_frames(params, cfg, frames), jnp.ones(steps, bool),
-                         navclip.embed_text(params, cfg, jnp.asarray(vocab.encode(text, width))),
-                         navclip.embed_text(params, cfg, jnp.asarray(mark_tokens)).reshape(
-                             len(marks), -1), jnp.ones(len(marks), bool))
+        mark_tokens = np.zeros((phinav.max_landmarks, phinav.landmark_tokens), np.int32)
+        for j, m in enumerate(marks):
+            mark_tokens[j] = vocab.encode(m, phinav.landmark_tokens)
+        lam = lambda_of(kit.train.scene_index[expert["episode_index"][i]], expert["pose"][i],
+                        steps, np.asarray(vocab.encode(text, width), np.int32), mark_tokens,
+                        len(marks))
         np.testing.assert_allclose(written[i]["tiaw"], float(lam), atol=1e-4)
         np.testing.assert_allclose(written[i]["lambda"], max(float(lam), 0.0), atol=1e-4)
     # lambda > 0: a hindsight entry with that weight and I_H's tokens; lambda = 0: none
