@@ -389,7 +389,7 @@ def paper_suite(s: Setup) -> list[Experiment]:
                     "--out={workdir}/alignment.json"),
                    _data_refs(s) + (("speaker", "assets/speaker"),), parse_alignment)
                for seed in s.seeds) + t3_nav + tuple(
-                   r for r in t1_etp if r.name.startswith("table1_etp/etp_ss_phinav/"))
+                   r for r in t1_etp if r.name.startswith(TABLE3_IN_CONTEXT + "/"))
     t4 = (Run("table4/tiaw", ("experiments.tiaw_analysis", f"--data_dir={_data(s)}",
                               "--navclip_dir={navclip}", f"--width={width}",
                               "--out={workdir}/tiaw.json"),
@@ -553,11 +553,12 @@ TABLE3_MODES = (("Zero-shot", "zero_shot"), ("Template", "template"),
 TABLE3_CELLS = tuple(f"{g}_{k}" for g in ("lexical", "structural")
                      for k in ("bleu1", "bleu4", "rouge_l"))
 TABLE3_NAV_MODES = ("zero_shot", "template")  # in_context: Table 1's ETP-SS w/ Phi-Nav runs
+TABLE3_IN_CONTEXT = f"table1_etp/{_slug(TABLE1_ETP_METHODS[1][0])}"  # their run-name prefix
 
 
 def _nav_runs(results: dict, mode: str) -> list:
     """The seeds of ETP-SS + Phi-Nav trained with the narrator in `mode` (Table 3's Nav. SPL)."""
-    return _runs_of(results, "table1_etp/etp_ss_phinav" if mode == "in_context"
+    return _runs_of(results, TABLE3_IN_CONTEXT if mode == "in_context"
                     else f"table3/nav_{mode}")
 
 

@@ -82,12 +82,13 @@ if has ss; then
     ${R2R_SS:---config.trainer.updates=200 --config.trainer.decay_every=50 --config.trainer.batch_size=32 --config.trainer.collect_batch=32 --config.trainer.rollout_steps=200 --config.eval.batch_size=1024 --config.trainer.log_every=25}
 fi
 if has assets; then  # ASSETS names which to train (default both); a carried one is kept
-  if [[ ",${ASSETS:-speaker,navclip}," == *",speaker,"* ]]; then
+  assets=",${ASSETS:-speaker,navclip},"
+  if [[ $assets == *",speaker,"* ]]; then
     ( time timeout ${SPEAKER_LIMIT:-200} python -m experiments.train_speaker --data_dir=data/r2r \
         --out=runs/speaker_r2r --width=64 ${R2R_SPEAKER:---steps=800 --batch_size=64 --examples=1} ) 2>&1 \
       | grep --line-buffered -v "^I1\|^W1" | tee "$OUT"/r2r_speaker.log
   fi
-  if [[ ",${ASSETS:-speaker,navclip}," == *",navclip,"* ]]; then
+  if [[ $assets == *",navclip,"* ]]; then
     ( time timeout ${NAVCLIP_LIMIT:-200} python -m experiments.train_navclip --data_dir=data/r2r \
         --out=runs/navclip_r2r --width=64 --height=64 ${R2R_NAVCLIP:---extra_houses=0 --every=6} ) 2>&1 \
       | grep --line-buffered -v "^I1\|^W1" | tee "$OUT"/r2r_navclip.log
