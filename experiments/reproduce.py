@@ -247,11 +247,11 @@ TABLE1_ETP_METHODS = (  # (row, config, Phi-Nav); Phi-Nav: the narrator speaker,
     ("ETP-SS", "etp_scheduled_sampling", False),
     ("ETP-SS w/ Φ-Nav", "etp_scheduled_sampling_phinav", True),
 )
-TABLE5_LAMBDAS = (  # (row, overrides); the last is etp_scheduled_sampling_phinav's default
+TABLE5_LAMBDAS = (  # (row, overrides); None: etp_scheduled_sampling_phinav's default (TIAW-dagger)
     ("λ = 0.1", ("--config.phinav.lambda_mode=fixed", "--config.phinav.fixed_lambda=0.1")),
     ("λ = 1.0", ("--config.phinav.lambda_mode=fixed", "--config.phinav.fixed_lambda=1.0")),
     ("TIAW", ("--config.phinav.lambda_mode=tiaw",)),
-    ("TIAW†", ("--config.phinav.lambda_mode=tiaw_landmark",)),
+    ("TIAW†", None),  # Table 1's ETP-SS w/ Phi-Nav runs themselves (TABLE1_ETP_PHINAV), shared
 )
 ASSET_REFS = (("speaker", "assets/speaker"), ("navclip", "assets/navclip"))
 # Table 2 (RxR-CE): its own dataset (`build_dataset --style=rxr`: fine-grained instructions of
@@ -303,6 +303,16 @@ def _etp_refs(s: Setup, phinav: bool) -> tuple[tuple[str, str], ...]:
 def _slug(row: str) -> str:
     return (row.lower().replace(" w/ φ-nav", "_phinav").replace("λ = ", "lambda")
             .replace("†", "_dagger").replace("-", "_").replace(" ", "_"))
+
+
+# Table 1's ETP-SS w/ Phi-Nav runs (narrator in context, TIAW-dagger: the config's defaults) are
+# also Table 3's in-context Nav. SPL cell and Table 5's TIAW-dagger row: one run, three tables.
+TABLE1_ETP_PHINAV = f"table1_etp/{_slug(TABLE1_ETP_METHODS[1][0])}"  # their run-name prefix
+
+
+def _lambda_runs(results: dict, row: str, extra) -> list:
+    """The seeds of Table 5's `row` (`extra` None: the shared Table 1 runs)."""
+    return _runs_of(results, TABLE1_ETP_PHINAV if extra is None else f"table5/{_slug(row)}")
 
 
 def paper_suite(s: Setup) -> list[Experiment]:
@@ -389,7 +399,7 @@ def paper_suite(s: Setup) -> list[Experiment]:
                     "--out={workdir}/alignment.json"),
                    _data_refs(s) + (("speaker", "assets/speaker"),), parse_alignment)
                for seed in s.seeds) + t3_nav + tuple(
-                   r for r in t1_etp if r.name.startswith(TABLE3_IN_CONTEXT + "/"))
+                   r for r in t1_etp if r.name.startswith(TABLE1_ETP_PHINAV + "/"))
     t4 = (Run("table4/tiaw", ("experiments.tiaw_analysis", f"--data_dir={_data(s)}",
                               "--navclip_dir={navclip}", f"--width={width}",
                               "--out={workdir}/tiaw.json"),
@@ -397,7 +407,8 @@ def paper_suite(s: Setup) -> list[Experiment]:
     t5 = tuple(Run(f"table5/{_slug(row)}/seed{seed}",
                    _etp_args(s, "etp_scheduled_sampling_phinav", True, seed, extra, etp_sizes),
                    _etp_refs(s, True), parse_train)
-               for row, extra in TABLE5_LAMBDAS for seed in s.seeds)
+               for row, extra in TABLE5_LAMBDAS if extra is not None for seed in s.seeds) + \
+        tuple(r for r in t1_etp if r.name.startswith(TABLE1_ETP_PHINAV + "/"))
     t7 = (Run("table7/pairs", ("experiments.benchmark", "--what=pairs", f"--device={s.device}",
                                f"--preset={s.preset}", f"--data_dir={_data(s)}",
                                "--speaker_dir={speaker}", "--navclip_dir={navclip}",
@@ -553,12 +564,11 @@ TABLE3_MODES = (("Zero-shot", "zero_shot"), ("Template", "template"),
 TABLE3_CELLS = tuple(f"{g}_{k}" for g in ("lexical", "structural")
                      for k in ("bleu1", "bleu4", "rouge_l"))
 TABLE3_NAV_MODES = ("zero_shot", "template")  # in_context: Table 1's ETP-SS w/ Phi-Nav runs
-TABLE3_IN_CONTEXT = f"table1_etp/{_slug(TABLE1_ETP_METHODS[1][0])}"  # their run-name prefix
 
 
 def _nav_runs(results: dict, mode: str) -> list:
     """The seeds of ETP-SS + Phi-Nav trained with the narrator in `mode` (Table 3's Nav. SPL)."""
-    return _runs_of(results, TABLE3_IN_CONTEXT if mode == "in_context"
+    return _runs_of(results, TABLE1_ETP_PHINAV if mode == "in_context"
                     else f"table3/nav_{mode}")
 
 
@@ -655,8 +665,8 @@ def render_table5(results: dict, seeds) -> str:
     keys = ("tl", "ne", "sr", "spl")
     lines = ["| Method | " + " | ".join(_HEAD[k] for k in keys) + " |",
              "|" + " --- |" * (1 + len(keys))]
-    for row, _ in TABLE5_LAMBDAS:
-        recs = _runs_of(results, f"table5/{_slug(row)}")
+    for row, extra in TABLE5_LAMBDAS:
+        recs = _lambda_runs(results, row, extra)
         n = sum(r is not None for r in recs)
         lines.append(f"| {row} ({n}/{len(seeds)} seeds) | "
                      + " | ".join(_metric_cells(recs, "val_unseen", keys)) + " |")
@@ -666,7 +676,7 @@ def render_table5(results: dict, seeds) -> str:
 
 
 def findings_table5(results: dict, seeds) -> list[str]:
-    recs = {row: _runs_of(results, f"table5/{_slug(row)}") for row, _ in TABLE5_LAMBDAS}
+    recs = {row: _lambda_runs(results, row, extra) for row, extra in TABLE5_LAMBDAS}
     ours = recs.pop("TIAW†")
     return [claim(f"TIAW† gives a higher val_unseen SR than {row} (Table 5)",
                   seed_stats(ours, "val_unseen", "sr"), seed_stats(other, "val_unseen", "sr"),

@@ -26,6 +26,11 @@ def test_paper_plan_both_presets(tmp_path):
         assert {"assets", "table1", "table1_etp", "table4", "table5", "table7"} <= set(names)
         by = {e.name: e for e in suite}
         assert len(by["table1"].runs) == 4 * 3 and len(by["table5"].runs) == 4 * 3
+        # Table 5's TIAW-dagger row is Table 1's ETP-SS w/ Phi-Nav runs themselves (its defaults)
+        assert [r.name for r in by["table5"].runs[-3:]] == [
+            f"table1_etp/etp_ss_phinav/seed{k}" for k in range(3)]
+        assert all(r in by["table1_etp"].runs for r in by["table5"].runs[-3:])
+        assert not any(r.name.startswith("table5/tiaw_dagger") for r in by["table5"].runs)
         assert len(by["table1_etp"].runs) == 2 * 3 and not by["table1_etp"].skipped
         assert not by["table2"].skipped and not any(e.skipped for e in suite
                                                     if e.name.startswith("figure_"))
@@ -253,7 +258,16 @@ def test_results_findings():
         "61.00 ± 0.82 | 20.00 ± 0.00 |" in etp_table
     assert "| ETP-SS (3/3 seeds) |" in etp_table and "CMA-D" not in etp_table
     assert "| SR↑ (seen) |" in etp_table and "| SR↑ (unseen) |" in etp_table
-    assert "ETP-SS + Φ-Nav (narrator" in md.split("## Table 5")[1]
+    t5_md = md.split("## Table 5")[1].split("\n## ")[0]
+    assert "ETP-SS + Φ-Nav (narrator" in t5_md
+    assert "| TIAW† (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | 61.00 ± 0.82 | 20.00 ± 0.00 |" \
+        in t5_md and "| λ = 0.1 (0/3 seeds) | - |" in t5_md  # the shared Table 1 runs
+    for s in range(3):
+        res[f"table5/lambda0.1/seed{s}"] = _train_rec(0.4, 0.50 + s / 100)
+    t5 = next(e for e in suite if e.name == "table5")
+    assert t5.findings(res)[0] == (
+        "**held**: TIAW† gives a higher val_unseen SR than λ = 0.1 (Table 5) (SR 61.00 ± 0.82 "
+        "against 51.00 ± 0.82)")
     assert "(table1_etp)" not in md.split("## Skipped")[1]
     assert "| CMA-D w/ Φ-Nav (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | 50.00 ± 0.00 | " \
         "10.00 ± 0.00 | 20.00 ± 0.00 |" in md
