@@ -24,9 +24,11 @@ frames and this agent's hindsight video is the 4-view panorama; Table 1's ETPNav
 val_unseen expert paths, zero-shot / template / in-context, `instruction_alignment`, and the
 navigation SPL of ETP-SS + Phi-Nav trained with the narrator in each mode), `table4`
 (TIAW per instruction source, Table 4), `table5` (the lambda of Eq. 7 on ETP-SS + Phi-Nav, the
-agent of the paper's ablations, Table 5), `table7` (TPS and APS, Appendix C), `figure_sample`
-(Sec. 4.4: CMA-D's learning curves with and without Phi-Nav, `--config.eval.every=1`, and
-runs on 50/70/90% of the expert episodes, `--config.expert.fraction`), `figure_tiaw`
+agent of the paper's ablations, Table 5; its TIAW-dagger row and Table 3's in-context Nav. SPL
+cell are `table1_etp`'s ETP-SS w/ Phi-Nav runs, shared, not run again), `table7` (TPS and
+APS, Appendix C), `figure_sample` (Sec. 4.4: CMA-D's learning curves with and without
+Phi-Nav, `--config.eval.every=1`, and runs on 50/70/90% of the expert episodes,
+`--config.expert.fraction`), `figure_tiaw`
 (Appendix B) and `figure_qualitative` (Figure 3), drawn by `experiments.figures` from the
 Phi-Nav runs; `table2` (RxR-CE: ETP-SS with and without Phi-Nav on a `--style=rxr` dataset the
 suite builds, with its own navclip and waypoint predictor and the nDTW teacher; NE, SR, SPL,
