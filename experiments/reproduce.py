@@ -387,6 +387,7 @@ def paper_suite(s: Setup) -> list[Experiment]:
                        _etp_args(s, config, phinav, seed, sizes=etp_sizes), _etp_refs(s, phinav),
                        parse_train)
                    for row, config, phinav in TABLE1_ETP_METHODS for seed in s.seeds)
+    shared = tuple(r for r in t1_etp if r.name.startswith(TABLE1_ETP_PHINAV + "/"))  # Tables 3, 5
     # Table 3's Nav. SPL column: ETP-SS + Phi-Nav (the paper's ablation agent) trained with the
     # narrator in each mode; in context it is Table 1's ETP-SS w/ Phi-Nav run itself (shared).
     t3_nav = tuple(Run(f"table3/nav_{mode}/seed{seed}",
@@ -400,8 +401,7 @@ def paper_suite(s: Setup) -> list[Experiment]:
                     f"--width={width}", f"--height={width}", f"--seed={seed}",
                     "--out={workdir}/alignment.json"),
                    _data_refs(s) + (("speaker", "assets/speaker"),), parse_alignment)
-               for seed in s.seeds) + t3_nav + tuple(
-                   r for r in t1_etp if r.name.startswith(TABLE1_ETP_PHINAV + "/"))
+               for seed in s.seeds) + t3_nav + shared
     t4 = (Run("table4/tiaw", ("experiments.tiaw_analysis", f"--data_dir={_data(s)}",
                               "--navclip_dir={navclip}", f"--width={width}",
                               "--out={workdir}/tiaw.json"),
@@ -409,8 +409,7 @@ def paper_suite(s: Setup) -> list[Experiment]:
     t5 = tuple(Run(f"table5/{_slug(row)}/seed{seed}",
                    _etp_args(s, "etp_scheduled_sampling_phinav", True, seed, extra, etp_sizes),
                    _etp_refs(s, True), parse_train)
-               for row, extra in TABLE5_LAMBDAS if extra is not None for seed in s.seeds) + \
-        tuple(r for r in t1_etp if r.name.startswith(TABLE1_ETP_PHINAV + "/"))
+               for row, extra in TABLE5_LAMBDAS if extra is not None for seed in s.seeds) + shared
     t7 = (Run("table7/pairs", ("experiments.benchmark", "--what=pairs", f"--device={s.device}",
                                f"--preset={s.preset}", f"--data_dir={_data(s)}",
                                "--speaker_dir={speaker}", "--navclip_dir={navclip}",
