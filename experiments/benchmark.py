@@ -37,7 +37,7 @@ import numpy as np
 from absl import app, flags
 
 from phinav_jax.data.presets import PRESETS, get_preset
-from phinav_jax.data.r2r_format import atomic_write_bytes
+from phinav_jax.data.r2r_format import atomic_write_bytes, write_report
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim import bench
 from phinav_jax.sim.env import EnvConfig, NavEnv
@@ -1149,7 +1149,7 @@ def update_json(path: str | os.PathLike, key: str, record: dict) -> None:
     path = Path(path)
     data = json.loads(path.read_text()) if path.exists() else {}
     data[key] = record
-    atomic_write_bytes(path, (json.dumps(data, indent=1, sort_keys=True) + "\n").encode())
+    write_report(path, data, sort_keys=True)
 
 
 def run(cfg: BenchConfig) -> dict[str, dict]:

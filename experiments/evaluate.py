@@ -8,11 +8,9 @@ per episode, the positions, stop_called and the geodesic distances).
 
 from __future__ import annotations
 
-import sys
-
 from absl import app, flags, logging
 
-from phinav_jax.data.r2r_format import DatasetError
+from experiments.cli import main_for
 from phinav_jax.training.run import evaluate_workdir
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training workdir.")
@@ -20,14 +18,11 @@ _SPLIT = flags.DEFINE_enum("split", "val_unseen", ["train", "val_seen", "val_uns
 flags.mark_flag_as_required("workdir")
 
 
-def main(argv):
-    del argv
+def _setup() -> None:
     logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
-    try:
-        evaluate_workdir(_WORKDIR.value, _SPLIT.value)
-    except (DatasetError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(1)
+
+
+main = main_for(lambda: evaluate_workdir(_WORKDIR.value, _SPLIT.value), setup=_setup)
 
 
 if __name__ == "__main__":

@@ -35,7 +35,6 @@ hindsight instructions); that comes from training runs (experiments/reproduce.py
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from collections.abc import Sequence
@@ -45,7 +44,7 @@ import numpy as np
 from absl import app, flags
 
 from phinav_jax.data.dataset import SplitData, load_split
-from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
+from phinav_jax.data.r2r_format import DatasetError, write_report
 from phinav_jax.evaluation.language import bleu, normalize, rouge_l
 from phinav_jax.scoring.landmarks import SPACY_MODEL
 from phinav_jax.speakers import SPEAKERS, make_speaker
@@ -401,8 +400,7 @@ def run(data_dir: str, split_name: str = "val_unseen", speakers: Sequence[str] =
     log(f"({report['wall_s']} s)")
     if out:
         path = Path(out)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(path, (json.dumps(report, indent=1) + "\n").encode())
+        write_report(path, report)
         log(f"wrote {path}")
     return report
 

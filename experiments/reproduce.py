@@ -54,7 +54,7 @@ from typing import Callable, Sequence
 
 from absl import app, flags
 
-from phinav_jax.data.r2r_format import atomic_write_bytes
+from phinav_jax.data.r2r_format import atomic_write_bytes, write_report
 
 ROOT = Path(__file__).resolve().parents[1]
 SUITES = ("paper",)
@@ -801,7 +801,7 @@ def device_name(workdir: Path) -> str:
 
 
 def write_json(path: Path, obj: dict) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
+    write_report(path, obj, sort_keys=True)
 
 
 @dataclasses.dataclass

@@ -18,7 +18,6 @@ faithful text outscores its corrupted twin on the same path.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
@@ -27,7 +26,7 @@ import numpy as np
 from absl import app, flags
 
 from phinav_jax.data.dataset import load_split
-from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
+from phinav_jax.data.r2r_format import DatasetError, write_report
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.scoring import navclip
 from phinav_jax.scoring.landmarks import LandmarkExtractor
@@ -155,7 +154,7 @@ def main(argv):
     record = {"data_dir": _DATA.value, "split": _SPLIT.value, "episodes": n, "seed": _SEED.value,
               "navclip_dir": _CLIP.value, "width": _WIDTH.value, "summary": summary,
               "examples": {k: v[:3] for k, v in sources.items()}, "per_episode": results}
-    atomic_write_bytes(out, (json.dumps(record, indent=1) + "\n").encode())
+    write_report(out, record)
     print(f"\nwrote {out} in {time.time() - t0:.1f} s")
 
 

@@ -15,17 +15,16 @@ and OUT/navclip_eval.json.
 from __future__ import annotations
 
 import dataclasses
-import json
-import sys
 import time
 from pathlib import Path
 
 import jax
 from absl import app, flags
 
+from experiments.cli import main_for
 from phinav_jax.data.dataset import load_split
 from phinav_jax.data.presets import get_preset
-from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
+from phinav_jax.data.r2r_format import DatasetError, write_report
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.scoring import navclip
 from phinav_jax.sim.env import EnvConfig, NavEnv
@@ -148,19 +147,13 @@ def run() -> dict:
         "wall_s": round(time.time() - t0, 1), "device": jax.devices()[0].device_kind,
         "metrics": results,
     }
-    atomic_write_bytes(out / "navclip_eval.json", (json.dumps(report, indent=1) + "\n").encode())
+    write_report(out / "navclip_eval.json", report)
     print(f"wrote {out / navclip.PARAMS_FILE}, {out / navclip.CONFIG_FILE} and "
           f"{out / 'navclip_eval.json'} ({time.time() - t0:.1f} s in all)")
     return report
 
 
-def main(argv):
-    del argv
-    try:
-        run()
-    except (DatasetError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(1)
+main = main_for(run)
 
 
 if __name__ == "__main__":

@@ -17,8 +17,6 @@ OUT/metrics.json.
 from __future__ import annotations
 
 import dataclasses
-import json
-import sys
 import time
 from pathlib import Path
 
@@ -26,9 +24,10 @@ import jax
 import numpy as np
 from absl import app, flags
 
+from experiments.cli import main_for
 from experiments.configs.common import SIZES
 from phinav_jax.data.dataset import load_split
-from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
+from phinav_jax.data.r2r_format import DatasetError, write_report
 from phinav_jax.evaluation.language import language_metrics
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim.env import EnvConfig, NavEnv
@@ -177,7 +176,7 @@ def run() -> dict:
         "device": jax.devices()[0].device_kind, "num_params": learned.num_params(params),
         "metrics": results, "words_by_bucket": lengths, "examples": examples,
     }
-    atomic_write_bytes(out / "metrics.json", (json.dumps(report, indent=1) + "\n").encode())
+    write_report(out / "metrics.json", report)
     print(f"\nwrote the speaker and {out / 'metrics.json'} ({time.time() - t0:.1f} s in all)")
     return report
 
@@ -190,13 +189,7 @@ def _bucket_label(b: int, edges: tuple[int, ...]) -> str:
     return f"{edges[b - 1]}-{edges[b] - 1}"
 
 
-def main(argv):
-    del argv
-    try:
-        run()
-    except (DatasetError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(1)
+main = main_for(run)
 
 
 if __name__ == "__main__":

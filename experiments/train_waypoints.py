@@ -16,16 +16,15 @@ OUT/waypoints_config.json (`phinav_jax.sim.waypoints.load` reads them back) and 
 from __future__ import annotations
 
 import dataclasses
-import json
-import sys
 import time
 from pathlib import Path
 
 import jax
 from absl import app, flags
 
+from experiments.cli import main_for
 from phinav_jax.data.dataset import load_split
-from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
+from phinav_jax.data.r2r_format import DatasetError, write_report
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim import waypoints
 from phinav_jax.sim.env import EnvConfig, NavEnv
@@ -116,19 +115,13 @@ def run() -> dict:
         "train_s": round(train_s, 1), "wall_s": round(time.time() - t0, 1),
         "device": jax.devices()[0].device_kind, "metrics": results,
     }
-    atomic_write_bytes(out / "metrics.json", (json.dumps(report, indent=1) + "\n").encode())
+    write_report(out / "metrics.json", report)
     print(f"wrote {out / waypoints.PARAMS_FILE}, {out / waypoints.CONFIG_FILE} and "
           f"{out / 'metrics.json'} ({time.time() - t0:.1f} s in all)")
     return report
 
 
-def main(argv):
-    del argv
-    try:
-        run()
-    except (DatasetError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(1)
+main = main_for(run)
 
 
 if __name__ == "__main__":

@@ -47,6 +47,11 @@ def dumps_json(obj: Any) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
 
 
+def write_report(path: str | os.PathLike, obj: Any, sort_keys: bool = False) -> None:
+    """Writes a human-read JSON report (indented, newline-terminated) atomically."""
+    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=sort_keys) + "\n").encode())
+
+
 def write_json_gz(path: str | os.PathLike, obj: Any) -> None:
     atomic_write_bytes(path, gzip.compress(dumps_json(obj), compresslevel=6, mtime=0))
 

@@ -183,24 +183,15 @@ class ETPTrainer(RunLog):
                 counts[key] = counts.get(key, 0) + int(v)
             totals: dict = {}
             batch = self.batch(dec, idx, u, totals)
-            if self.hindsight is not None:
-                h = self.hindsight_summary(totals)
-                for key, v in h.items():
-                    sums[key] = sums.get(key, 0.0) + np.full(cfg.num_seeds, v, np.float64)
+            self.add_hindsight_sums(sums, totals)
             state, m = self.update(state, batch)
             m = {k: np.broadcast_to(np.asarray(v, np.float64), (cfg.num_seeds,))
                  for k, v in m.items()}
             if not np.all(np.isfinite(m["loss"])):
                 raise NaNLoss(f"non-finite loss {m['loss'].tolist()} at update {u}; the last "
                               f"good checkpoint is kept in {self.ckpt.directory}")
-            for k, v in m.items():
-                sums[k] = sums.get(k, 0.0) + v
+            stop = self.end_update(sums, m, u, t0, state, bar, progress)
             count += 1
-            bar.update(1)
-            if progress:
-                progress(0, 0, u)
-            stop = self.out_of_time(t0, u)
-            self.curve_point(u + 1, state)
             if (u + 1) % cfg.log_every == 0 or u + 1 == cfg.updates or stop:
                 rec = self.summarise(sums, count)
                 rec.update(counts, update=u, teacher_ratio=ratio, step=int(state.step[0]))

@@ -160,6 +160,29 @@ class RunLog:
         return {k: (v if k in COUNT_STATS or k == "example_text" else v / n)
                 for k, v in totals.items()}
 
+    def add_hindsight_sums(self, sums: dict, totals: dict) -> None:
+        """Adds one batch's Stage 2 means (`totals`, filled by `add_stats`) into a scheduled-
+        sampling loop's per-update `sums`, one value per seed (Phi-Nav only)."""
+        if self.hindsight is None:
+            return
+        h = self.hindsight_summary(totals)
+        h.pop("example_text", None)
+        for key, v in h.items():
+            sums[key] = sums.get(key, 0.0) + np.full(self.cfg.num_seeds, v, np.float64)
+
+    def end_update(self, sums: dict, m: dict, u: int, t0: float, state, bar,
+                   progress: Callable | None) -> bool:
+        """After scheduled-sampling update `u`: its metrics `m` into `sums`, the progress bar and
+        callback, the learning-curve point; returns whether the time budget stops the loop."""
+        for k, v in m.items():
+            sums[k] = sums.get(k, 0.0) + v
+        bar.update(1)
+        if progress:
+            progress(0, 0, u)
+        stop = self.out_of_time(t0, u)
+        self.curve_point(u + 1, state)
+        return stop
+
     def summarise(self, sums: dict, count: int) -> dict:
         """Means over updates and seeds, with the std over seeds where there are several."""
         rec = {}
@@ -485,21 +508,11 @@ class Trainer(RunLog):
             totals: dict = {}
             self.collect(state.params, idx, ratio, self._keys(u),
                          self.add_chunk(buffers, idx, totals, u))
-            if self.hindsight is not None:  # the three-stage cycle on this batch
-                h = self.hindsight_summary(totals)
-                h.pop("example_text")
-                for key, v in h.items():
-                    sums[key] = sums.get(key, 0.0) + np.full(cfg.num_seeds, v, np.float64)
+            self.add_hindsight_sums(sums, totals)  # the three-stage cycle on this batch
             state, m = self.train_step(state, [self.whole_batch(buf) for buf in buffers],
                                        f"update {u}")
-            for k, v in m.items():
-                sums[k] = sums.get(k, 0.0) + v
+            stop = self.end_update(sums, m, u, t0, state, bar, progress)
             count += 1
-            bar.update(1)
-            if progress:
-                progress(0, 0, u)
-            stop = self.out_of_time(t0, u)
-            self.curve_point(u + 1, state)
             if (u + 1) % cfg.log_every == 0 or u + 1 == cfg.updates or stop:
                 rec = self.summarise(sums, count)
                 rec.update(update=u, teacher_ratio=ratio, step=int(state.step[0]))
