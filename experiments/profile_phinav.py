@@ -41,11 +41,11 @@ from absl import app, flags
 
 from experiments.benchmark import SECTION_MARK, select_device, update_json, update_markdown
 from phinav_jax.data.dataset import load_split
+from phinav_jax.data.r2r_format import write_report
 from phinav_jax.evaluation.profile import find_trace, idle_profile, load_events, track_summary
 from phinav_jax.sim.bench import OtherLoad
 from phinav_jax.training import run as run_lib
 from phinav_jax.training.buffer import Buffer
-from phinav_jax.training.trainer import write_json
 
 WINDOW = "phinav/collect"  # the annotation around one collect: the measured window
 HOST = "phinav/stage2"  # the annotation around each chunk's Stage 2 on the host
@@ -218,7 +218,7 @@ def run(cfg: ProfileConfig, log=print) -> dict:
     meta.update(scorer=scorer, identical=identical, tracks=first["profile"]["tracks"],
                 trace_tracks=first["trace_tracks"])  # all tracks of the trace, events each
     result = {"meta": meta, "rows": rows}
-    write_json(out_dir / "profile.json", result)
+    write_report(out_dir / "profile.json", result, sort_keys=True)
     key = f"{meta['device']}/profile/{cfg.speaker}"
     if cfg.out:
         update_markdown(cfg.out, key, format_section(key, result))

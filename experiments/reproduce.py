@@ -800,10 +800,6 @@ def device_name(workdir: Path) -> str:
     return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
 
 
-def write_json(path: Path, obj: dict) -> None:
-    write_report(path, obj, sort_keys=True)
-
-
 @dataclasses.dataclass
 class Located:
     folder: Path
@@ -935,7 +931,7 @@ def _execute(run: Run, folder: Path, cmd: list[str], this_commit: str) -> tuple[
            "config_hash": run.config_hash(), "commit": this_commit}
     if (folder / DONE).exists():  # a done.json of another run cannot be here (locate)
         raise RuntimeError(f"{folder / DONE} exists")
-    write_json(folder / STARTED, rec | {"started": time.time()})
+    write_report(folder / STARTED, rec | {"started": time.time()}, sort_keys=True)
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
         [str(ROOT)] + ([os.environ["PYTHONPATH"]] if os.environ.get("PYTHONPATH") else [])))
     t0 = time.time()
@@ -946,8 +942,8 @@ def _execute(run: Run, folder: Path, cmd: list[str], this_commit: str) -> tuple[
         rc = subprocess.run(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
     wall = time.time() - t0
     if rc == 0:
-        write_json(folder / DONE, rec | {"wall_s": wall, "device": device_name(folder),
-                                         "finished": time.time()})
+        write_report(folder / DONE, rec | {"wall_s": wall, "device": device_name(folder),
+                                           "finished": time.time()}, sort_keys=True)
     return rc, wall
 
 

@@ -22,13 +22,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from scipy import stats
+
+from phinav_jax.data.r2r_format import write_report
 
 METRICS = ("tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw")
 HEAD = ("TL", "NE↓", "OSR↑", "SR↑", "SPL↑", "nDTW↑", "SDTW↑")
@@ -74,14 +74,6 @@ def welch(a: list[dict], b: list[dict]) -> dict:
 def cma_seeds(path: Path, split: str) -> list[dict]:
     d = json.loads(path.read_text())["methods"]["cma_dagger"]
     return [s["splits"][split]["metrics"] for s in d["seeds"]]
-
-
-def write_json(path: Path, obj) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-        f.write("\n")
-    os.replace(tmp, path)
 
 
 def main():
@@ -131,7 +123,7 @@ def main():
         summary["splits"][split] = block
     if args.out:
         args.out.mkdir(parents=True, exist_ok=True)
-        write_json(args.out / "summary.json", summary)
+        write_report(args.out / "summary.json", summary, sort_keys=True)
         for wd in (args.baseline, args.phinav):
             dest = args.out / wd.name
             dest.mkdir(exist_ok=True)
@@ -142,7 +134,7 @@ def main():
                 ev = json.loads((wd / f"eval_{split}.json").read_text())
                 ev.pop("episodes", None)
                 ev.pop("seed_episodes", None)
-                write_json(dest / f"eval_{split}_summary.json", ev)
+                write_report(dest / f"eval_{split}_summary.json", ev, sort_keys=True)
         print(f"\nwrote {args.out}/summary.json and the run records")
 
 

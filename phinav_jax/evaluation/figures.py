@@ -32,7 +32,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import FancyBboxPatch
 
-from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
+from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes, write_report
 
 HINDSIGHT_FILE = "hindsight.jsonl"
 DEFAULT_BINS = 500
@@ -256,8 +256,7 @@ def tiaw_distribution(runs: Sequence[str | os.PathLike], out_png: str | os.PathL
     }
     _draw_distribution(result, out_png, title)
     result["png"] = str(out_png)
-    atomic_write_bytes(Path(out_png).with_suffix(".json"),
-                       (json.dumps(result, indent=1) + "\n").encode())
+    write_report(Path(out_png).with_suffix(".json"), result)
     return result
 
 
@@ -536,8 +535,7 @@ def qualitative(run: str | os.PathLike, split, out_png: str | os.PathLike,
         "run": str(path.parent), "data_dir": str(split.data_dir), "split": split.split,
         "selection": "episodes" if episodes else "lowest, median and highest TIAW",
         "note": EXECUTED_PATH_NOTE, "panels": panels, "png": str(out_png)}
-    atomic_write_bytes(Path(out_png).with_suffix(".json"),
-                       (json.dumps(result, indent=1) + "\n").encode())
+    write_report(Path(out_png).with_suffix(".json"), result)
     return result
 
 

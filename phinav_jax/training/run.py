@@ -15,7 +15,7 @@ import numpy as np
 
 from phinav_jax.data.builder import build_augmentation
 from phinav_jax.data.dataset import SplitData, load_split, merge_splits, subset_split
-from phinav_jax.data.r2r_format import AUG_SPLIT
+from phinav_jax.data.r2r_format import AUG_SPLIT, write_report
 from phinav_jax.evaluation import metrics, rollouts
 from phinav_jax.policy import cma, etp
 from phinav_jax.scenes.mjcf import CameraConfig
@@ -32,7 +32,6 @@ from phinav_jax.training.trainer import (
     TrainerConfig,
     cma_policy,
     seed_slice,
-    write_json,
 )
 
 
@@ -158,12 +157,12 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     for split in config["eval"]["splits"]:
         results[split] = evaluate_params(config, state.params, split, workdir, log=log,
                                          evaluate=evaluator(split))
-    write_json(workdir / "run.json", {"train_wall_s": wall, "device": jax.devices()[0].device_kind,
-                                      "mesh_devices": sharding.mesh_size(
-                                          getattr(trainer, "mesh", None)),
-                                      "platform": platform.platform(), "commit": commit(),
-                                      "updates": int(state.step[0]), "seeds": tc.seeds,
-                                      "stopped_by_time_budget": trainer.stopped_by_time_budget})
+    record = {"train_wall_s": wall, "device": jax.devices()[0].device_kind,
+              "mesh_devices": sharding.mesh_size(getattr(trainer, "mesh", None)),
+              "platform": platform.platform(), "commit": commit(),
+              "updates": int(state.step[0]), "seeds": tc.seeds,
+              "stopped_by_time_budget": trainer.stopped_by_time_budget}
+    write_report(workdir / "run.json", record, sort_keys=True)
     return results
 
 
@@ -253,7 +252,7 @@ def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=pr
         out["forced_stop_rate"] = forced
         log(f"{split_name}: STOP forced at the decision limit in "
             + ", ".join(f"{100 * f:.1f}%" for f in forced) + " of the episodes")
-    write_json(workdir / f"eval_{split_name}.json", out)
+    write_report(workdir / f"eval_{split_name}.json", out, sort_keys=True)
     name = config.get("name", "policy")
     if len(seeds) > 1:
         rows = {f"{name} seed {s}": a for s, a in zip(seeds, per_seed)}

@@ -33,7 +33,6 @@ import optax
 from tqdm.auto import tqdm
 
 from phinav_jax.data.dataset import SplitData
-from phinav_jax.data.r2r_format import atomic_write_bytes
 from phinav_jax.policy import cma
 from phinav_jax.sim.batch import padded_chunks
 from phinav_jax.sim.env import EnvConfig, NavEnv
@@ -531,7 +530,3 @@ class Trainer(RunLog):
 def seed_slice(tree, k: int):
     """Seed k's part of a tree with a leading seed axis (e.g. `TrainState.params`)."""
     return jax.tree.map(lambda x: x[k], tree)
-
-
-def write_json(path: str | Path, obj) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode())
