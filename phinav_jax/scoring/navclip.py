@@ -42,6 +42,7 @@ from phinav_jax.serialization import (
     save_model,
 )
 from phinav_jax.sim.env import TURN_LEFT, TURN_RIGHT, EnvConfig, NavEnv
+from phinav_jax.training.optim import warmup_cosine_adamw
 
 PAD = 0  # token id of padding (`phinav_jax.data.vocab.Vocab.PAD`)
 PARAMS_FILE = "navclip.msgpack"
@@ -740,11 +741,8 @@ def loss(params: Params, config: NavCLIPConfig, batch: dict[str, jax.Array],
 
 
 def optimizer(tc: TrainConfig) -> optax.GradientTransformation:
-    """AdamW with linear warm-up and cosine decay over `tc.steps`, gradients clipped at norm 1."""
-    schedule = optax.warmup_cosine_decay_schedule(
-        0.0, tc.lr, min(tc.warmup, max(tc.steps - 1, 1)), max(tc.steps, 2), tc.lr * 0.05)
-    return optax.chain(optax.clip_by_global_norm(1.0),
-                       optax.adamw(schedule, weight_decay=tc.weight_decay))
+    """`training.optim.warmup_cosine_adamw` with `tc`'s rate, warm-up, steps and decay."""
+    return warmup_cosine_adamw(tc.lr, tc.warmup, tc.steps, tc.weight_decay)
 
 
 @functools.partial(jax.jit, static_argnums=(3, 4))

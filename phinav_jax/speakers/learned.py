@@ -56,6 +56,7 @@ from phinav_jax.scoring.navclip import conv_kernel_init, padded_size, path_poses
 from phinav_jax.serialization import config_from_json, config_to_json, restore_params
 from phinav_jax.sim.env import NUM_ACTIONS, NavEnv
 from phinav_jax.speakers.base import Request
+from phinav_jax.training.optim import warmup_cosine_adamw
 
 PAD, UNK, BOS, EOS = Vocab.PAD, Vocab.UNK, Vocab.BOS, Vocab.EOS
 PARAMS_FILE = "speaker.msgpack"
@@ -864,11 +865,8 @@ class TrainConfig:
 
 
 def optimizer(tc: TrainConfig) -> optax.GradientTransformation:
-    """AdamW with linear warm-up and cosine decay over `tc.steps`, gradients clipped at norm 1."""
-    schedule = optax.warmup_cosine_decay_schedule(
-        0.0, tc.lr, min(tc.warmup, max(tc.steps - 1, 1)), max(tc.steps, 2), tc.lr * 0.05)
-    return optax.chain(optax.clip_by_global_norm(1.0),
-                       optax.adamw(schedule, weight_decay=tc.weight_decay))
+    """`training.optim.warmup_cosine_adamw` with `tc`'s rate, warm-up, steps and decay."""
+    return warmup_cosine_adamw(tc.lr, tc.warmup, tc.steps, tc.weight_decay)
 
 
 @functools.partial(jax.jit, static_argnums=(3, 4))

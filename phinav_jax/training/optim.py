@@ -1,0 +1,21 @@
+"""The optimiser shared by the in-project encoders (navclip, the learned speaker).
+
+Not part of the paper's method: both auxiliary models are trained as small transformers
+usually are, with AdamW, a linear warm-up, a cosine decay to 5% of the peak rate and the
+gradient norm clipped at 1. The navigation policy keeps its own plain Adam
+(`training/trainer.py`).
+"""
+
+from __future__ import annotations
+
+import optax
+
+
+def warmup_cosine_adamw(lr: float, warmup: int, steps: int,
+                        weight_decay: float) -> optax.GradientTransformation:
+    """AdamW at peak rate `lr`, warm-up over `warmup` steps (at most steps - 1), cosine decay to
+    0.05 * lr at `steps`, gradients clipped at global norm 1."""
+    schedule = optax.warmup_cosine_decay_schedule(
+        0.0, lr, min(warmup, max(steps - 1, 1)), max(steps, 2), lr * 0.05)
+    return optax.chain(optax.clip_by_global_norm(1.0),
+                       optax.adamw(schedule, weight_decay=weight_decay))
