@@ -27,6 +27,8 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
+from phinav_jax.data.r2r_format import write_report
+
 METRICS = ("tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw")
 HEAD = ("TL", "NE↓", "OSR↑", "SR↑", "SPL↑", "nDTW↑", "SDTW↑")
 PERCENT = {"osr", "sr", "spl", "ndtw", "sdtw"}  # fractions in the eval files; shown x100
@@ -235,7 +237,7 @@ def main() -> None:
     runs, out = Path(args.runs), Path(args.out)
     summary = summarise(runs)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, ensure_ascii=False) + "\n")
+    write_report(out / "summary.json", summary, ensure_ascii=False)
     for dirs in RUNS.values():
         for d in dirs:
             (out / d["dir"]).mkdir(exist_ok=True)

@@ -47,9 +47,12 @@ def dumps_json(obj: Any) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
 
 
-def write_report(path: str | os.PathLike, obj: Any, sort_keys: bool = False) -> None:
-    """Writes a human-read JSON report (indented, newline-terminated) atomically."""
-    atomic_write_bytes(path, (json.dumps(obj, indent=1, sort_keys=sort_keys) + "\n").encode())
+def write_report(path: str | os.PathLike, obj: Any, sort_keys: bool = False,
+                 ensure_ascii: bool = True) -> None:
+    """Writes a human-read JSON report (indented, newline-terminated, UTF-8) atomically;
+    `ensure_ascii=False` keeps symbols such as the paper's Φ and λ readable in the file."""
+    text = json.dumps(obj, indent=1, sort_keys=sort_keys, ensure_ascii=ensure_ascii) + "\n"
+    atomic_write_bytes(path, text.encode())
 
 
 def write_json_gz(path: str | os.PathLike, obj: Any) -> None:

@@ -26,7 +26,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from phinav_jax.data.r2r_format import atomic_write_bytes
+from phinav_jax.data.r2r_format import write_report
 from phinav_jax.evaluation.figures import FigureError, _save
 from phinav_jax.training.run import read_curve
 
@@ -110,8 +110,7 @@ def sample_efficiency(runs: Sequence[str | os.PathLike], out_png: str | os.PathL
               "runs": sorted({s["run"] for s in series})}
     _draw(result, out_png, title)
     result["png"] = str(out_png)
-    atomic_write_bytes(Path(out_png).with_suffix(".json"),
-                       (json.dumps(result, indent=1, ensure_ascii=False) + "\n").encode())
+    write_report(Path(out_png).with_suffix(".json"), result, ensure_ascii=False)
     return result
 
 
