@@ -32,7 +32,10 @@ Phi-Nav, `--config.eval.every=1`, and runs on 50/70/90% of the expert episodes,
 (Appendix B) and `figure_qualitative` (Figure 3), drawn by `experiments.figures` from the
 Phi-Nav runs; `table2` (RxR-CE: ETP-SS with and without Phi-Nav on a `--style=rxr` dataset the
 suite builds, with its own navclip and waypoint predictor and the nDTW teacher; NE, SR, SPL,
-nDTW, SDTW); Table 6 is listed and skipped with what it lacks.
+nDTW, SDTW); `table6` (the hindsight speaker's backbone on ETP-SS + Phi-Nav: the narrator, which
+is Table 1's shared run, the learned speaker trained on the 4-view panoramic frames, and one row
+per local LVLM checkpoint given with `--lvlm_models`; without any, the Qwen-VL rows are named as
+missing in the table's note).
 """
 
 from __future__ import annotations
@@ -237,6 +240,8 @@ class Setup:
     seeds: tuple[int, ...] = (0, 1, 2)
     data_dir: str = ""  # empty: the suite builds it (the run assets/data)
     device: str = "cpu"  # benchmark's --device
+    # Table 6's LVLM backbones: local Qwen-VL checkpoint directories (none can be fetched here)
+    lvlm_models: tuple[str, ...] = ()
 
 
 TABLE1_METHODS = (  # (row, config, Phi-Nav overrides)
@@ -255,6 +260,12 @@ TABLE5_LAMBDAS = (  # (row, overrides); None: etp_scheduled_sampling_phinav's de
     ("TIAW", ("--config.phinav.lambda_mode=tiaw",)),
     ("TIAW†", None),  # Table 1's ETP-SS w/ Phi-Nav runs themselves (TABLE1_ETP_PHINAV), shared
 )
+# Table 6 (the speaker's backbone) on ETP-SS + Phi-Nav: the narrator row is Table 1's ETP-SS w/
+# Phi-Nav runs (shared); the learned speaker trained on the 4-view panoramic frames of this
+# agent's hindsight video (its own asset); one row per local LVLM checkpoint (--lvlm_models).
+TABLE6_NARRATOR = "narrator (privileged, in context)"
+TABLE6_LEARNED = "learned (in-project, 4 views)"
+TABLE6_SPEAKER = "table6/assets/speaker_pano"
 ASSET_REFS = (("speaker", "assets/speaker"), ("navclip", "assets/navclip"))
 # Table 2 (RxR-CE): its own dataset (`build_dataset --style=rxr`: fine-grained instructions of
 # about 110 words over the same kind of houses), navclip and waypoint predictor trained on it,
@@ -285,15 +296,19 @@ def _train_args(s: Setup, config: str, phinav: bool, seed: int, extra: Sequence[
     return tuple(args) + tuple(extra)
 
 
+NARRATOR = ("--config.phinav.speaker=narrator",)
+
+
 def _etp_args(s: Setup, config: str, phinav: bool, seed: int, extra: Sequence[str] = (),
-              sizes: Sequence[str] = ()) -> tuple[str, ...]:
+              sizes: Sequence[str] = (), speaker: Sequence[str] = NARRATOR) -> tuple[str, ...]:
     """A training run of the panoramic topological agent: the waypoint predictor of the run
-    assets/waypoints; with Phi-Nav the narrator speaker (the learned one is trained on monocular
-    frames and refuses the panoramic video) and navclip's TIAW."""
+    assets/waypoints; with Phi-Nav the `speaker` overrides (default the narrator: the suite's
+    learned speaker, assets/speaker, is trained on monocular frames and refuses the panoramic
+    video; Table 6 trains a 4-view one) and navclip's TIAW."""
     args = [*_train_args(s, config, False, seed, sizes=sizes),
             "--config.etp.waypoint_dir={waypoints}"]
     if phinav:
-        args += ["--config.phinav.enabled=True", "--config.phinav.speaker=narrator",
+        args += ["--config.phinav.enabled=True", *speaker,
                  "--config.phinav.navclip_dir={navclip}"]
     return tuple(args) + tuple(extra)
 
@@ -410,6 +425,25 @@ def paper_suite(s: Setup) -> list[Experiment]:
                    _etp_args(s, "etp_scheduled_sampling_phinav", True, seed, extra, etp_sizes),
                    _etp_refs(s, True), parse_train)
                for row, extra in TABLE5_LAMBDAS if extra is not None for seed in s.seeds) + shared
+    t6_learned = tuple(
+        Run(f"table6/learned/seed{seed}",
+            _etp_args(s, "etp_scheduled_sampling_phinav", True, seed, sizes=etp_sizes,
+                      speaker=("--config.phinav.speaker=learned",
+                               "--config.phinav.speaker_dir={speaker_pano}")),
+            _etp_refs(s, True) + (("speaker_pano", TABLE6_SPEAKER),), parse_train)
+        for seed in s.seeds)
+    hf_device = "cuda" if s.device == "gpu" else "cpu"  # where transformers runs the LVLM
+    t6_lvlm = tuple(
+        Run(f"table6/{_lvlm_slug(model)}/seed{seed}",
+            _etp_args(s, "etp_scheduled_sampling_phinav", True, seed, sizes=etp_sizes,
+                      speaker=("--config.phinav.speaker=lvlm",
+                               f"--config.phinav.lvlm_model={model}",
+                               f"--config.phinav.hf_device={hf_device}")),
+            _etp_refs(s, True), parse_train)
+        for model in s.lvlm_models for seed in s.seeds)
+    t6 = (Run(TABLE6_SPEAKER, ("experiments.train_speaker", f"--data_dir={_data(s)}",
+                               "--out={workdir}", "--views=pano", *(R2R_SPEAKER if r2r else ())),
+              _data_refs(s)),) + t6_learned + t6_lvlm + shared
     t7 = (Run("table7/pairs", ("experiments.benchmark", "--what=pairs", f"--device={s.device}",
                                f"--preset={s.preset}", f"--data_dir={_data(s)}",
                                "--speaker_dir={speaker}", "--navclip_dir={navclip}",
@@ -433,9 +467,9 @@ def paper_suite(s: Setup) -> list[Experiment]:
                    findings_table4),
         Experiment("table5", "Table 5: the weighting of the hindsight loss (val_unseen)", t5,
                    lambda r: render_table5(r, s.seeds), lambda r: findings_table5(r, s.seeds)),
-        Experiment("table6", "Table 6: LVLM backbones of different sizes",
-                   skipped="no LVLM checkpoints can be fetched here (the lvlm speaker needs "
-                   "--config.phinav.lvlm_model=DIR of local weights)"),
+        Experiment("table6", "Table 6: the hindsight speaker's backbone", t6,
+                   lambda r: render_table6(r, s.seeds, s.lvlm_models),
+                   lambda r: findings_table6(r, s.seeds, s.lvlm_models)),
         Experiment("table7", "Table 7: computational analysis (TPS, APS in 600 s)", t7,
                    render_table7, findings_table7),
         Experiment("figure_sample", "Figure: sample efficiency (CMA-D, val_unseen SR)",
@@ -683,6 +717,51 @@ def findings_table5(results: dict, seeds) -> list[str]:
                   seed_stats(ours, "val_unseen", "sr"), seed_stats(other, "val_unseen", "sr"),
                   "SR", 100.0, runs=(_count(ours, "val_unseen"), _count(other, "val_unseen")))
             for row, other in recs.items()]
+
+
+def _lvlm_slug(model: str) -> str:
+    """A run-name part for a local LVLM checkpoint directory: lvlm_<its folder name>."""
+    name = Path(model.rstrip("/")).name.lower()
+    return "lvlm_" + "".join(c if c.isalnum() else "_" for c in name)
+
+
+def _table6_rows(lvlm_models) -> list[tuple[str, str]]:
+    """(row, run-name prefix) of Table 6, the narrator's being Table 1's shared runs."""
+    return ([(TABLE6_NARRATOR, TABLE1_ETP_PHINAV), (TABLE6_LEARNED, "table6/learned")]
+            + [(f"lvlm {Path(m.rstrip('/')).name}", f"table6/{_lvlm_slug(m)}")
+               for m in lvlm_models])
+
+
+def render_table6(results: dict, seeds, lvlm_models=()) -> str:
+    keys = ("tl", "ne", "sr", "spl")
+    lines = ["| Speaker | " + " | ".join(_HEAD[k] for k in keys) + " |",
+             "|" + " --- |" * (1 + len(keys))]
+    for row, prefix in _table6_rows(lvlm_models):
+        recs = _runs_of(results, prefix)
+        n = sum(r is not None for r in recs)
+        lines.append(f"| {row} ({n}/{len(seeds)} seeds) | "
+                     + " | ".join(_metric_cells(recs, "val_unseen", keys)) + " |")
+    note = ("ETP-SS + Φ-Nav (the panoramic agent of the paper's ablations, navclip's TIAW†) "
+            "with each hindsight speaker; val_unseen, mean ± std over seeds. The paper compares "
+            "Qwen-VL sizes (3B, 7B, 8B); its counterpart here orders speakers by how faithful "
+            "they can be: the narrator reads the simulator's truth along the path, the learned "
+            "encoder-decoder sees only the 4-view frames.")
+    if not lvlm_models:
+        note += (" No Qwen-VL rows: no LVLM weights can be fetched here; pass local checkpoint "
+                 "directories with --lvlm_models=DIR,DIR (each a row, speaker=lvlm).")
+    return "\n".join(lines) + "\n\n" + note
+
+
+def findings_table6(results: dict, seeds, lvlm_models=()) -> list[str]:
+    rows = _table6_rows(lvlm_models)
+    recs = {row: _runs_of(results, prefix) for row, prefix in rows}
+    narrator, learned = recs[TABLE6_NARRATOR], recs[TABLE6_LEARNED]
+    return [claim("the stronger speaker trains the better navigator: the privileged narrator's "
+                  "hindsight instructions give a higher val_unseen SR than the learned "
+                  "speaker's (Table 6: the weakest backbone is weakest on every metric)",
+                  seed_stats(narrator, "val_unseen", "sr"),
+                  seed_stats(learned, "val_unseen", "sr"), "SR", 100.0,
+                  runs=(_count(narrator, "val_unseen"), _count(learned, "val_unseen")))]
 
 
 def render_table7(results: dict) -> str:
@@ -960,8 +1039,28 @@ def define_flags() -> None:
     flags.DEFINE_string("data_dir", "", "A built dataset to use (default: build one into "
                         "OUT/runs/assets/data/data, as the run assets/data).")
     flags.DEFINE_list("seeds", ["0", "1", "2"], "Seeds of the training runs.")
-    flags.DEFINE_enum("device", "cpu", ["cpu", "gpu"], "benchmark's --device (Table 7).")
+    flags.DEFINE_enum("device", "cpu", ["cpu", "gpu"], "benchmark's --device (Table 7); with "
+                      "gpu, Table 6's LVLM speakers run on cuda.")
+    flags.DEFINE_list("lvlm_models", [], "Local Qwen-VL checkpoint directories, one Table 6 row "
+                      "each (the lvlm speaker; none can be fetched here).")
     flags.mark_flag_as_required("out_dir")
+
+
+def lvlm_models(dirs: Sequence[str]) -> tuple[str, ...]:
+    """--lvlm_models as absolute paths: each must be a directory with a config.json (a
+    transformers checkpoint), and no two may share a folder name (the row and run names)."""
+    out = []
+    for d in dirs:
+        path = Path(d).expanduser().resolve()
+        if not (path / "config.json").is_file():
+            raise SuiteError(f"--lvlm_models: {d!r} is not a transformers checkpoint directory "
+                             f"(no {path / 'config.json'})")
+        out.append(str(path))
+    slugs = [_lvlm_slug(m) for m in out]
+    if len(set(slugs)) != len(slugs):
+        raise SuiteError(f"--lvlm_models: two checkpoints share a folder name ({', '.join(dirs)}); "
+                         "rename one")
+    return tuple(out)
 
 
 def main(argv):
@@ -971,7 +1070,8 @@ def main(argv):
         if not f.seeds or not all(s.lstrip("-").isdigit() for s in f.seeds):
             raise SuiteError(f"--seeds must be integers, got {','.join(f.seeds)!r}")
         setup = Setup(f.preset, tuple(int(s) for s in f.seeds),
-                      os.path.abspath(f.data_dir) if f.data_dir else "", f.device)
+                      os.path.abspath(f.data_dir) if f.data_dir else "", f.device,
+                      lvlm_models(f.lvlm_models))
         full = build_suite(f.suite, setup)
         chosen = select(full, f.only)
         run_suite(chosen, os.path.abspath(f.out_dir), dry_run=f.dry_run, full=full)

@@ -34,7 +34,12 @@ def test_paper_plan_both_presets(tmp_path):
         assert len(by["table1_etp"].runs) == 2 * 3 and not by["table1_etp"].skipped
         assert not by["table2"].skipped and not any(e.skipped for e in suite
                                                     if e.name.startswith("figure_"))
-        assert by["table6"].skipped and len(by["table2"].runs) == 3 + 2 * 3
+        assert not by["table6"].skipped and len(by["table2"].runs) == 3 + 2 * 3
+        # Table 6: its 4-view speaker, the learned rows, the narrator row shared with Table 1
+        assert [r.name for r in by["table6"].runs] == ["table6/assets/speaker_pano"] + [
+            f"table6/learned/seed{k}" for k in range(3)] + [
+            f"table1_etp/etp_ss_phinav/seed{k}" for k in range(3)]
+        assert all(r in by["table1_etp"].runs for r in by["table6"].runs[-3:])
         assert len(by["figure_sample"].runs) == 2 * 3 * 3 + 1  # 50/70/90%, then the figure
         fig = by["figure_sample"].runs[-1]
         curves = sorted(ref for _, ref in fig.refs)
@@ -58,12 +63,22 @@ def test_paper_plan_both_presets(tmp_path):
         assert f"experiments/configs/cma_dagger.py:{preset}" in text
         assert ("--config.trainer.update_size=1000" in text) == (preset == "r2r")
         assert "--config.phinav.fixed_lambda=0.1" in text and "--what=pairs" in text
-        assert "[skipped] table6" in text and "[skipped] table2" not in text
+        assert "[skipped]" not in text
         assert text.index("assets/speaker") < text.index("table1/cma_d_phinav/seed0")
         plan = {s.split(":")[0].split("] ")[1]: s.split(": ", 1)[1] for s in log
                 if s.startswith("[new]")}
         runs = tmp_path / preset / "runs"
         width = "64" if preset == "r2r" else "32"
+        t6 = plan["table6/learned/seed1"]
+        assert f"experiments/configs/etp_scheduled_sampling_phinav.py:{preset} " in t6
+        assert "--config.phinav.speaker=learned --config.phinav.speaker_dir=" \
+            f"{runs}/table6/assets/speaker_pano --config.phinav.navclip_dir=" \
+            f"{runs}/assets/navclip" in t6 and "speaker=narrator" not in t6
+        assert f"--config.etp.waypoint_dir={runs}/assets/waypoints" in t6
+        assert plan["table6/assets/speaker_pano"].endswith(
+            f"--out={runs}/table6/assets/speaker_pano --views=pano"
+            + (" --width=64 --steps=800 --batch_size=64 --examples=1" if preset == "r2r" else ""))
+        assert text.index("[new] table6/assets/speaker_pano") < text.index("table6/learned/seed0")
         assert plan["assets/waypoints"] == (
             f"python -m experiments.train_waypoints --data_dir={runs}/assets/data/data "
             f"--out={runs}/assets/waypoints --width={width} --height={width}")
@@ -268,10 +283,10 @@ def test_results_findings():
     assert t5.findings(res)[0] == (
         "**held**: TIAW† gives a higher val_unseen SR than λ = 0.1 (Table 5) (SR 61.00 ± 0.82 "
         "against 51.00 ± 0.82)")
-    assert "(table1_etp)" not in md.split("## Skipped")[1]
+    assert "## Skipped" not in md  # every experiment runs here (Table 6 without LVLM rows)
     assert "| CMA-D w/ Φ-Nav (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | 50.00 ± 0.00 | " \
         "10.00 ± 0.00 | 20.00 ± 0.00 |" in md
-    assert md.index("## Findings") < md.index("## Table 1") < md.index("## Skipped")
+    assert md.index("## Findings") < md.index("## Table 1") < md.index("## Table 6")
     assert "**not run**: Φ-Nav with 90% of the expert data reaches" in findings
     assert "(not run yet)" in md.split("## Figure: sample efficiency")[1].split("\n## ")[0]
     png = Path("/x/out/runs/figure_sample/figure/sample_efficiency_small.png")
@@ -413,7 +428,7 @@ def test_table3_plan_parse_render_findings(tmp_path):
     assert "**inconclusive (spreads overlap)**: Learned speaker: expert-in-context instructions " \
         "are closer to the ground-truth distribution than zero-shot ones, structural (POS) " \
         "BLEU-4" in findings
-    assert "(table3)" not in md.split("## Skipped")[1]
+    assert "## Table 3" in md and "## Skipped" not in md
     t3 = next(e for e in suite if e.name == "table3")
     assert all(f.startswith("**not run**") for f in t3.findings({}))
     assert "| Narrator | Zero-shot | - |" in t3.render({})
@@ -433,3 +448,49 @@ def test_table3_plan_parse_render_findings(tmp_path):
         "**held**: Training with expert-in-context hindsight instructions gives a higher "
         "val_unseen SPL than with zero-shot ones (Table 3, narrator, ETP-SS + Φ-Nav) (SPL 51.00 "
         "± 0.82 against 41.00 ± 0.82)")
+
+
+def test_table6_plan_render_findings(tmp_path):
+    """Table 6: a row per local LVLM checkpoint given (checked: a transformers directory, folder
+    names distinct), the table's note naming what is missing, and the speaker finding."""
+    with pytest.raises(rp.SuiteError, match=r"--lvlm_models: '.*nope' is not a transformers "
+                       r"checkpoint directory \(no .*nope/config.json\)"):
+        rp.lvlm_models([str(tmp_path / "nope")])
+    for name in ("a/Qwen2.5-VL-3B", "b/Qwen2.5-VL-3B", "Qwen3-VL-8B"):
+        (tmp_path / name).mkdir(parents=True)
+        (tmp_path / name / "config.json").write_text("{}")
+    with pytest.raises(rp.SuiteError, match="two checkpoints share a folder name"):
+        rp.lvlm_models([str(tmp_path / "a/Qwen2.5-VL-3B"), str(tmp_path / "b/Qwen2.5-VL-3B")])
+    models = rp.lvlm_models([str(tmp_path / "a/Qwen2.5-VL-3B"), str(tmp_path / "Qwen3-VL-8B")])
+    assert models == (str(tmp_path / "a/Qwen2.5-VL-3B"), str(tmp_path / "Qwen3-VL-8B"))
+    for device, hf in (("cpu", "cpu"), ("gpu", "cuda")):
+        suite = rp.build_suite("paper", rp.Setup("small", (0, 1), device=device,
+                                                 lvlm_models=models))
+        t6 = next(e for e in suite if e.name == "table6")
+        args = {r.name: " ".join(r.args) for r in t6.runs}
+        assert list(args)[3:7] == ["table6/lvlm_qwen2_5_vl_3b/seed0",
+                                   "table6/lvlm_qwen2_5_vl_3b/seed1",
+                                   "table6/lvlm_qwen3_vl_8b/seed0", "table6/lvlm_qwen3_vl_8b/seed1"]
+        lv = args["table6/lvlm_qwen3_vl_8b/seed1"]
+        assert (f"--config.phinav.speaker=lvlm --config.phinav.lvlm_model={models[1]} "
+                f"--config.phinav.hf_device={hf} --config.phinav.navclip_dir={{navclip}}") in lv
+        assert "--config.seed=1" in lv and "speaker_dir" not in lv
+    res = {}
+    for s in range(3):
+        res[f"table1_etp/etp_ss_phinav/seed{s}"] = _train_rec(0.4, 0.60 + s / 100)
+        res[f"table6/learned/seed{s}"] = _train_rec(0.4, 0.40 + s / 100)
+    plain = next(e for e in rp.build_suite("paper", rp.Setup("small")) if e.name == "table6")
+    md = plain.render(res)
+    assert "| narrator (privileged, in context) (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | " \
+        "61.00 ± 0.82 | 20.00 ± 0.00 |" in md
+    assert "| learned (in-project, 4 views) (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | " \
+        "41.00 ± 0.82 |" in md
+    assert "No Qwen-VL rows" in md and "--lvlm_models=DIR,DIR" in md
+    assert plain.findings(res) == [
+        "**held**: the stronger speaker trains the better navigator: the privileged narrator's "
+        "hindsight instructions give a higher val_unseen SR than the learned speaker's (Table 6: "
+        "the weakest backbone is weakest on every metric) (SR 61.00 ± 0.82 against 41.00 ± 0.82)"]
+    with_lvlm = next(e for e in suite if e.name == "table6")
+    md = with_lvlm.render(res)
+    assert "| lvlm Qwen3-VL-8B (0/2 seeds) | - | - | - | - |" in md and "No Qwen-VL" not in md
+    assert "**not run**" in plain.findings({})[0]
