@@ -628,6 +628,50 @@ def test_phinav_batch_scores_tiaw_on_the_panoramas(kit, trained, tmp_path):
         np.testing.assert_allclose(written[b]["tiaw"], float(lam), atol=1e-4)
 
 
+def test_phinav_batch_with_the_learned_4_view_speaker(kit, trained, tmp_path):
+    """Table 6's learned row: the learned speaker trained on the 4-view frames describes the
+    executed decisions' panoramas (untrained here: its text may be empty, costing that episode its
+    hindsight pass); one trained on monocular frames is refused, naming the field."""
+    from phinav_jax.scoring import navclip
+    from phinav_jax.speakers import learned
+
+    vocab = kit.train.vocab
+    cam = kit.env.config.camera
+    clip_cfg = navclip.NavCLIPConfig.tiny(len(vocab))
+    navclip.save(tmp_path / "clip", navclip.init(clip_cfg, jax.random.key(0), (16, 16)),
+                 clip_cfg)
+    for views in ("pano", "mono"):
+        sc = learned.SpeakerConfig.preset("tiny", len(vocab), image_shape=(cam.height, cam.width),
+                                          max_len=8, max_frames=4, views=views)
+        learned.save(tmp_path / views, learned.init(sc, jax.random.key(1)), sc, vocab)
+    c = etp_scheduled_sampling_phinav.get_config("tiny")
+    phinav = dict(c.phinav.to_dict(), navclip_dir=str(tmp_path / "clip"), speaker="learned")
+    with pytest.raises(learned.SpeakerFileError, match=r"field 'views' is 'mono'.*'pano'"):
+        run.make_trainer(dict(kit.config, name=c.name, phinav=dict(
+            phinav, speaker_dir=str(tmp_path / "mono"))), kit.train, tmp_path / "m",
+            log=lambda s: None)
+    config = dict(kit.config, name=c.name, phinav=dict(phinav, speaker_dir=str(tmp_path / "pano")))
+    (tmp_path / "run").mkdir()
+    tr = run.make_trainer(config, kit.train, tmp_path / "run", log=lambda s: None)
+    tr.ckpt.close()
+    idx = np.stack([PATHS[:B], PATHS[2:2 + B]])
+    dec, _ = tr.collect(tr.initial()[0].params, idx, 0.5, 0)
+    totals: dict = {}
+    batch = host(tr.batch(dec, idx, 0, totals))
+    written = read_jsonl(tmp_path / "run" / "hindsight.jsonl")
+    assert len(written) == SEEDS * B
+    assert totals["hindsight_pairs"] + totals["speaker_failures"] == SEEDS * B
+    weight = batch.weight[:, B:].ravel()
+    for w, lam in zip(written, weight):
+        assert isinstance(w["text"], str)
+        if w["text"].strip():
+            assert lam == pytest.approx(w["lambda"], rel=1e-6) and 0.0 <= lam <= 1.0
+        else:  # an empty text: no hindsight pass for this episode
+            assert lam == 0.0
+    assert batch.target.shape == (SEEDS, 2 * B, kit.agent.cfg.max_decisions)
+    np.testing.assert_array_equal(batch.target[:, B:], dec.action)
+
+
 # 10. BAD INPUT
 
 
