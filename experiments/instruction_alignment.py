@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 from absl import app, flags
 
-from phinav_jax.data.dataset import SplitData, load_split
+from phinav_jax.data.dataset import SplitData, group_paths, load_split
 from phinav_jax.data.r2r_format import DatasetError, write_report
 from phinav_jax.evaluation.language import bleu, normalize, rouge_l
 from phinav_jax.scoring.landmarks import SPACY_MODEL
@@ -130,16 +130,12 @@ def alignment_metrics(hypotheses: Sequence[str | None], references: Sequence[Seq
 def unique_paths(split: SplitData, limit: int = 0) -> tuple[list[int], list[list[str]]]:
     """The first episode of each unique path (trajectory_id), in order, and all the path's
     instructions (the references)."""
-    firsts: dict = {}
-    refs: dict = {}
-    for i, ep in enumerate(split.episodes):
-        key = ep.get("trajectory_id", f"episode {ep['episode_id']}")
-        if key not in firsts:
-            firsts[key] = i
-            refs[key] = []
-        refs[key].append(ep["instruction"]["instruction_text"])
-    keys = list(firsts)[: limit or None]
-    return [firsts[k] for k in keys], [refs[k] for k in keys]
+    episode_path, firsts = group_paths(split)
+    refs: list[list[str]] = [[] for _ in firsts]
+    for ep, p in zip(split.episodes, episode_path):
+        refs[p].append(ep["instruction"]["instruction_text"])
+    keep = slice(limit or None)
+    return firsts[keep], refs[keep]
 
 
 def sample_examples(split: SplitData, train: SplitData, firsts: Sequence[int],

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from experiments import instruction_alignment as ia
-from phinav_jax.data.dataset import load_split
+from phinav_jax.data.dataset import group_paths, load_split
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -165,3 +165,22 @@ def test_errors(tmp_path):
                           capture_output=True, text=True,
                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert proc.returncode == 1 and "unknown speaker(s) 'poet'" in proc.stderr
+
+
+def test_group_paths_and_unique_paths(tiny_data):
+    """Episodes group by trajectory_id in the order the paths first appear; one without a
+    trajectory_id is a path of its own; unique_paths' limit keeps the first paths."""
+    split = load_split(tiny_data, "train")
+    episode_path, first = group_paths(split)
+    traj = [ep["trajectory_id"] for ep in split.episodes]
+    assert episode_path.shape == (len(split),) and episode_path.dtype == np.int32
+    assert [traj[i] for i in first] == list(dict.fromkeys(traj))
+    for i, p in enumerate(episode_path):
+        assert traj[i] == traj[first[p]]
+    del split.episodes[-1]["trajectory_id"]
+    episode_path, first2 = group_paths(split)
+    assert len(first2) == len(first) + (sum(t == traj[-1] for t in traj) > 1)
+    assert episode_path[-1] == len(first2) - 1 and first2[-1] == len(split) - 1
+    firsts, refs = ia.unique_paths(split, limit=1)
+    assert firsts == [0] and refs[0] == [split.episodes[i]["instruction"]["instruction_text"]
+                                         for i in range(len(split)) if episode_path[i] == 0]

@@ -176,6 +176,22 @@ def load_split(data_dir: str | Path, split: str) -> SplitData:
     )
 
 
+def group_paths(split: SplitData) -> tuple[np.ndarray, list[int]]:
+    """Episodes that share a `trajectory_id` (R2R's several instructions of one path) share one
+    path: (episode_path [N] i32, the path of each episode; the first episode of each path [K], in
+    the order the paths first appear). An episode without a trajectory_id is a path of its own."""
+    path_of: dict = {}
+    episode_path = np.zeros(len(split), np.int32)
+    first: list[int] = []
+    for i, ep in enumerate(split.episodes):
+        key = ep.get("trajectory_id", f"episode {ep['episode_id']}")
+        if key not in path_of:
+            path_of[key] = len(first)
+            first.append(i)
+        episode_path[i] = path_of[key]
+    return episode_path, first
+
+
 def subset_split(split: SplitData, idx: np.ndarray, name: str) -> SplitData:
     """Episodes `idx` [n] of `split` (scenes, houses and geodesic fields kept whole, so that the
     episodes' indices into them stay valid), named `name`."""

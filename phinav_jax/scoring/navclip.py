@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from phinav_jax.data.dataset import SplitData
+from phinav_jax.data.dataset import SplitData, group_paths
 from phinav_jax.data.r2r_format import DatasetError
 from phinav_jax.data.vocab import Vocab
 from phinav_jax.scenes.catalogue import CATEGORIES, COLOURS, SEMANTIC_CLASSES, SEMANTIC_ID
@@ -500,15 +500,7 @@ def frame_phrase_data(split: SplitData, env: NavEnv, vocab: Vocab | None = None,
         raise DatasetError(f"{split.data_dir / (split.split + '.json.gz')}: field "
                            "'instruction_vocab' differs from the vocabulary of the phrases")
     phrases = landmark_phrases(vocab)
-    path_of: dict[Any, int] = {}
-    episode_path = np.zeros(len(split), np.int32)
-    first_episode = []
-    for i, ep in enumerate(split.episodes):
-        key = ep.get("trajectory_id", f"episode {ep['episode_id']}")
-        if key not in path_of:
-            path_of[key] = len(first_episode)
-            first_episode.append(i)
-        episode_path[i] = path_of[key]
+    episode_path, first_episode = group_paths(split)  # [N], [K]
     poses, scene_of, frame_path, starts, lens = [], [], [], [], []
     total = 0
     for k, i in enumerate(first_episode):

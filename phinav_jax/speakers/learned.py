@@ -49,7 +49,7 @@ import numpy as np
 import optax
 from flax import struct
 
-from phinav_jax.data.dataset import SplitData
+from phinav_jax.data.dataset import SplitData, group_paths
 from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
 from phinav_jax.data.vocab import Vocab, tokenize
 from phinav_jax.scoring.navclip import conv_kernel_init, padded_size, path_poses, render_frames
@@ -754,21 +754,6 @@ class SpeakerData:
         for p, t in zip(self.episode_path, self.texts):
             refs[int(p)].append(t)
         return refs
-
-
-def group_paths(split: SplitData) -> tuple[np.ndarray, list[int]]:
-    """Episodes that share a `trajectory_id` share one path: (episode_path [N] i32, the first
-    episode of each path [K])."""
-    path_of: dict[Any, int] = {}
-    episode_path = np.zeros(len(split), np.int32)
-    first: list[int] = []
-    for i, ep in enumerate(split.episodes):
-        key = ep.get("trajectory_id", f"episode {ep['episode_id']}")
-        if key not in path_of:
-            path_of[key] = len(first)
-            first.append(i)
-        episode_path[i] = path_of[key]
-    return episode_path, first
 
 
 def target_tokens(ids: np.ndarray, max_len: int) -> np.ndarray:
