@@ -172,9 +172,7 @@ class ETPTrainer(RunLog):
                    disable=not cfg.progress_bar, leave=False)
         t0 = time.time()
         for u in range(phase, cfg.updates):
-            ratio = cfg.ratio_base ** (u // cfg.decay_every + 1)
-            idx = np.stack([np.random.default_rng([seed, u]).choice(
-                n, cfg.batch_size, replace=cfg.batch_size > n) for seed in cfg.seeds])
+            ratio, idx = cfg.teacher_ratio(u), cfg.update_episodes(u, n)
             dec, path_len = self.collect(state.params, idx, ratio, u)
             for key, v in (("no_candidate_decisions", dec.no_candidates.sum()),
                            ("forced_stops", dec.forced_stop.sum()),

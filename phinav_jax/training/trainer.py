@@ -100,6 +100,18 @@ class TrainerConfig:
     def seeds(self) -> list[int]:
         return [self.seed + k for k in range(self.num_seeds)]
 
+    def teacher_ratio(self, update: int) -> float:
+        """Scheduled sampling's share of teacher actions at `update`: ratio_base^(k + 1), k =
+        update // decay_every (ETPNav's decay)."""
+        return self.ratio_base ** (update // self.decay_every + 1)
+
+    def update_episodes(self, update: int, n: int) -> np.ndarray:
+        """Scheduled sampling's episodes of `update`, [K, batch_size] indices into the n train
+        episodes: each seed's own draw, a pure function of (seed, update), so a resumed run
+        draws what the uninterrupted one would have."""
+        return np.stack([np.random.default_rng([seed, update]).choice(
+            n, self.batch_size, replace=self.batch_size > n) for seed in self.seeds])
+
 
 class RunLog:
     """What both trainers (CMA's `Trainer`, `etp_trainer.ETPTrainer`) log: metrics.jsonl and
@@ -499,9 +511,7 @@ class Trainer(RunLog):
                    disable=not cfg.progress_bar, leave=False)
         t0 = time.time()
         for u in range(phase, cfg.updates):
-            ratio = cfg.ratio_base ** (u // cfg.decay_every + 1)
-            idx = np.stack([np.random.default_rng([seed, u]).choice(
-                n, cfg.batch_size, replace=cfg.batch_size > n) for seed in cfg.seeds])
+            ratio, idx = cfg.teacher_ratio(u), cfg.update_episodes(u, n)
             for buf in buffers:
                 buf.size = buf.cursor = 0
             totals: dict = {}
