@@ -266,6 +266,7 @@ TABLE5_LAMBDAS = (  # (row, overrides); None: etp_scheduled_sampling_phinav's de
 TABLE6_NARRATOR = "narrator (privileged, in context)"
 TABLE6_LEARNED = "learned (in-project, 4 views)"
 TABLE6_SPEAKER = "table6/assets/speaker_pano"
+TABLE6_LEARNED_RUNS = "table6/learned"  # the learned row's run-name prefix
 ASSET_REFS = (("speaker", "assets/speaker"), ("navclip", "assets/navclip"))
 # Table 2 (RxR-CE): its own dataset (`build_dataset --style=rxr`: fine-grained instructions of
 # about 110 words over the same kind of houses), navclip and waypoint predictor trained on it,
@@ -426,7 +427,7 @@ def paper_suite(s: Setup) -> list[Experiment]:
                    _etp_refs(s, True), parse_train)
                for row, extra in TABLE5_LAMBDAS if extra is not None for seed in s.seeds) + shared
     t6_learned = tuple(
-        Run(f"table6/learned/seed{seed}",
+        Run(f"{TABLE6_LEARNED_RUNS}/seed{seed}",
             _etp_args(s, "etp_scheduled_sampling_phinav", True, seed, sizes=etp_sizes,
                       speaker=("--config.phinav.speaker=learned",
                                "--config.phinav.speaker_dir={speaker_pano}")),
@@ -469,7 +470,7 @@ def paper_suite(s: Setup) -> list[Experiment]:
                    lambda r: render_table5(r, s.seeds), lambda r: findings_table5(r, s.seeds)),
         Experiment("table6", "Table 6: the hindsight speaker's backbone", t6,
                    lambda r: render_table6(r, s.seeds, s.lvlm_models),
-                   lambda r: findings_table6(r, s.seeds, s.lvlm_models)),
+                   findings_table6),
         Experiment("table7", "Table 7: computational analysis (TPS, APS in 600 s)", t7,
                    render_table7, findings_table7),
         Experiment("figure_sample", "Figure: sample efficiency (CMA-D, val_unseen SR)",
@@ -696,15 +697,22 @@ def findings_table4(results: dict) -> list[str]:
     return out
 
 
-def render_table5(results: dict, seeds) -> str:
+def _ablation_lines(rows, seeds, head: str) -> list[str]:
+    """The layout of Tables 5 and 6 (TL, NE, SR, SPL on val_unseen): a line per (row, the row's
+    records), the seeds found of those asked."""
     keys = ("tl", "ne", "sr", "spl")
-    lines = ["| Method | " + " | ".join(_HEAD[k] for k in keys) + " |",
+    lines = [f"| {head} | " + " | ".join(_HEAD[k] for k in keys) + " |",
              "|" + " --- |" * (1 + len(keys))]
-    for row, extra in TABLE5_LAMBDAS:
-        recs = _lambda_runs(results, row, extra)
+    for row, recs in rows:
         n = sum(r is not None for r in recs)
         lines.append(f"| {row} ({n}/{len(seeds)} seeds) | "
                      + " | ".join(_metric_cells(recs, "val_unseen", keys)) + " |")
+    return lines
+
+
+def render_table5(results: dict, seeds) -> str:
+    lines = _ablation_lines([(row, _lambda_runs(results, row, extra))
+                             for row, extra in TABLE5_LAMBDAS], seeds, "Method")
     return ("\n".join(lines) + "\n\nETP-SS + Φ-Nav (narrator speaker on the panoramic hindsight "
             "video, navclip's TIAW), the panoramic topological agent of the paper's ablations; "
             "val_unseen, mean ± std over seeds.")
@@ -727,20 +735,14 @@ def _lvlm_slug(model: str) -> str:
 
 def _table6_rows(lvlm_models) -> list[tuple[str, str]]:
     """(row, run-name prefix) of Table 6, the narrator's being Table 1's shared runs."""
-    return ([(TABLE6_NARRATOR, TABLE1_ETP_PHINAV), (TABLE6_LEARNED, "table6/learned")]
+    return ([(TABLE6_NARRATOR, TABLE1_ETP_PHINAV), (TABLE6_LEARNED, TABLE6_LEARNED_RUNS)]
             + [(f"lvlm {Path(m.rstrip('/')).name}", f"table6/{_lvlm_slug(m)}")
                for m in lvlm_models])
 
 
 def render_table6(results: dict, seeds, lvlm_models=()) -> str:
-    keys = ("tl", "ne", "sr", "spl")
-    lines = ["| Speaker | " + " | ".join(_HEAD[k] for k in keys) + " |",
-             "|" + " --- |" * (1 + len(keys))]
-    for row, prefix in _table6_rows(lvlm_models):
-        recs = _runs_of(results, prefix)
-        n = sum(r is not None for r in recs)
-        lines.append(f"| {row} ({n}/{len(seeds)} seeds) | "
-                     + " | ".join(_metric_cells(recs, "val_unseen", keys)) + " |")
+    lines = _ablation_lines([(row, _runs_of(results, prefix))
+                             for row, prefix in _table6_rows(lvlm_models)], seeds, "Speaker")
     note = ("ETP-SS + Φ-Nav (the panoramic agent of the paper's ablations, navclip's TIAW†) "
             "with each hindsight speaker; val_unseen, mean ± std over seeds. The paper compares "
             "Qwen-VL sizes (3B, 7B, 8B); its counterpart here orders speakers by how faithful "
@@ -752,10 +754,9 @@ def render_table6(results: dict, seeds, lvlm_models=()) -> str:
     return "\n".join(lines) + "\n\n" + note
 
 
-def findings_table6(results: dict, seeds, lvlm_models=()) -> list[str]:
-    rows = _table6_rows(lvlm_models)
-    recs = {row: _runs_of(results, prefix) for row, prefix in rows}
-    narrator, learned = recs[TABLE6_NARRATOR], recs[TABLE6_LEARNED]
+def findings_table6(results: dict) -> list[str]:
+    narrator = _runs_of(results, TABLE1_ETP_PHINAV)
+    learned = _runs_of(results, TABLE6_LEARNED_RUNS)
     return [claim("the stronger speaker trains the better navigator: the privileged narrator's "
                   "hindsight instructions give a higher val_unseen SR than the learned "
                   "speaker's (Table 6: the weakest backbone is weakest on every metric)",
