@@ -22,7 +22,7 @@ import jax
 from absl import app, flags
 
 from experiments.cli import main_for
-from phinav_jax.data.dataset import load_split
+from phinav_jax.data.dataset import load_split, merge_splits
 from phinav_jax.data.presets import get_preset
 from phinav_jax.data.r2r_format import DatasetError, write_report
 from phinav_jax.scenes.mjcf import CameraConfig
@@ -52,6 +52,13 @@ _HARD = flags.DEFINE_float(
 _CALIB = flags.DEFINE_float(
     "calibration_weight", 0.0, "Weight of the hinge that puts categories in view above 0.5 "
     "cosine and the others below 0 (navclip.calibration_loss; 0: off).")
+_SIGMOID = flags.DEFINE_float(
+    "sigmoid_weight", 0.0, "Weight of the pairwise sigmoid loss that puts every true "
+    "trajectory-instruction cosine above one shared threshold and every wrong or landmark-swapped "
+    "one below it (navclip.sentence_sigmoid_loss; 0: off).")
+_AUGMENT = flags.DEFINE_bool(
+    "augment", False, "Also train on the train_aug split's paths and instructions (made by "
+    "build_dataset --augment_only): more trajectory-instruction pairs in the train houses.")
 _TINY = flags.DEFINE_bool("tiny_model", False, "Use NavCLIPConfig.tiny (for smoke tests).")
 flags.mark_flags_as_required(["data_dir", "out"])
 
@@ -71,6 +78,8 @@ def check_flags() -> None:
             raise app.UsageError(f"--{name}={value}: must be >= 1")
     if _CALIB.value < 0:
         raise app.UsageError(f"--calibration_weight={_CALIB.value}: must be >= 0")
+    if _SIGMOID.value < 0:
+        raise app.UsageError(f"--sigmoid_weight={_SIGMOID.value}: must be >= 0")
     if not 0.0 <= _HARD.value <= 1.0:
         raise app.UsageError(f"--hard_negative_rate={_HARD.value}: must be in [0, 1]")
 
@@ -96,6 +105,12 @@ def run() -> dict:
     check_flags()
     t0 = time.time()
     splits = {name: load_split(_DATA.value, name) for name in ("train", *EVAL_SPLITS)}
+    if _AUGMENT.value:
+        if not (Path(_DATA.value) / "train_aug.json.gz").is_file():
+            raise DatasetError(f"--augment: {Path(_DATA.value) / 'train_aug.json.gz'} not found "
+                               f"(python -m experiments.build_dataset --augment_only "
+                               f"--out_dir={_DATA.value})")
+        splits["train"] = merge_splits(splits["train"], load_split(_DATA.value, "train_aug"))
     train = splits["train"]
     m = train.manifest
     env = NavEnv(m.budget, EnvConfig(camera=CameraConfig(_WIDTH.value, _HEIGHT.value),
@@ -124,7 +139,8 @@ def run() -> dict:
     tc = navclip.TrainConfig(steps=_STEPS.value, batch_size=_BATCH.value,
                              paths_per_batch=_PATHS.value, lr=_LR.value,
                              hard_negative_rate=_HARD.value,
-                             calibration_weight=_CALIB.value)
+                             calibration_weight=_CALIB.value,
+                             sigmoid_weight=_SIGMOID.value)
     t1 = time.time()
     params, history = navclip.fit(fit_data, config, tc, seed=_SEED.value,
                                   log_every=max(_STEPS.value // 10, 1))
@@ -141,7 +157,8 @@ def run() -> dict:
     report = {
         "data_dir": _DATA.value, "seed": _SEED.value, "frame_size": [_HEIGHT.value, _WIDTH.value],
         "every": _EVERY.value, "min_pixels": _MIN_PIXELS.value, "extra_houses": _EXTRA.value,
-        "extra_frames_per_house": _EXTRA_FRAMES.value, "config": config.to_json(),
+        "extra_frames_per_house": _EXTRA_FRAMES.value, "augment": _AUGMENT.value,
+        "config": config.to_json(),
         "train_config": dataclasses.asdict(tc), "phrases": list(ph.texts),
         "skipped_phrases": list(ph.skipped), "history": history, "train_s": round(train_s, 1),
         "wall_s": round(time.time() - t0, 1), "device": jax.devices()[0].device_kind,

@@ -350,3 +350,31 @@ def test_calibration_loss_on_a_hand_example_and_in_the_training_loss(kit):
     assert float(m["calibration_loss"]) > 0
     with pytest.raises(ValueError, match="calibration_weight"):
         navclip.TrainConfig(calibration_weight=-1.0)
+
+
+def test_sentence_sigmoid_loss_on_a_hand_example_and_in_the_training_loss(kit):
+    from jax.nn import softplus
+
+    s, c = navclip.SIGMOID_SCALE, navclip.SIGMOID_CENTER
+    cos = jnp.array([[0.8, 0.1], [0.3, 0.5]])  # [K=2, K] true pairs on the diagonal
+    z = lambda x: s * (x - c)  # noqa: E731
+    want = (float(softplus(-z(0.8)) + softplus(-z(0.5))) / 2
+            + float(softplus(z(0.1)) + softplus(z(0.3))) / 2)
+    np.testing.assert_allclose(float(navclip.sentence_sigmoid_loss(cos)), want, rtol=1e-6)
+    # the hard negatives: only the valid ones, their mean as a third term
+    hard = jnp.array([0.6, -0.2])
+    with_hard = navclip.sentence_sigmoid_loss(cos, hard, jnp.array([True, False]))
+    np.testing.assert_allclose(float(with_hard), want + float(softplus(z(0.6))), rtol=1e-6)
+    none_valid = navclip.sentence_sigmoid_loss(cos, hard, jnp.array([False, False]))
+    np.testing.assert_allclose(float(none_valid), want, rtol=1e-6)
+    # one threshold for every path: raising a wrong pair's cosine always costs more
+    assert float(navclip.sentence_sigmoid_loss(cos.at[0, 1].set(0.7))) > want
+    tc = dataclasses.replace(TRAIN, hard_negative_rate=0.5, sigmoid_weight=3.0)
+    batch = navclip.sample_batch(kit.data, np.random.default_rng(7), tc)
+    total, m = navclip.loss(kit.params, kit.config, batch, 1.0, 0.0, 3.0)
+    base, _ = navclip.loss(kit.params, kit.config, batch, 1.0, 0.0, 0.0)
+    np.testing.assert_allclose(float(total), float(base) + 3.0 * float(m["sigmoid_loss"]),
+                               rtol=1e-5)
+    assert float(m["sigmoid_loss"]) > 0
+    with pytest.raises(ValueError, match="sigmoid_weight"):
+        navclip.TrainConfig(sigmoid_weight=-1.0)

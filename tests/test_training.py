@@ -683,6 +683,11 @@ def test_augmentation_pairs_join_the_training_pool(kit):
     assert not train_texts & {e["instruction"]["instruction_text"] for e in aug.episodes}
     pool = merge_splits(kit.train, aug)
     assert len(pool) == len(kit.train) + len(aug)
+    # Both splits number their paths from 1: the pool keeps them apart.
+    from phinav_jax.data.dataset import group_paths
+    assert {e["trajectory_id"] for e in aug.episodes} & {e["trajectory_id"]
+                                                         for e in kit.train.episodes}
+    assert len(group_paths(pool)[1]) == len(group_paths(kit.train)[1]) + len(group_paths(aug)[1])
     n = len(kit.train)
     for own, idx in ((kit.train, np.arange(3)), (aug, np.arange(len(aug)))):
         offset = n if own is aug else 0

@@ -208,7 +208,9 @@ def subset_split(split: SplitData, idx: np.ndarray, name: str) -> SplitData:
 def merge_splits(a: SplitData, b: SplitData) -> SplitData:
     """One training pool of two splits of the same dataset (e.g. train and train_aug): episode
     i < len(a) is a's, the rest b's. The vocabularies must be the same; b's ground-truth keys
-    become "<b.split>/<episode_id>"."""
+    become "<b.split>/<episode_id>", and so do b's trajectory ids ("<b.split>/<trajectory_id>"),
+    since each split numbers its paths from 1 and `group_paths` must not join a path of a with
+    one of b."""
     if a.vocab.itos != b.vocab.itos:
         raise DatasetError(f"{b.data_dir / (b.split + '.json.gz')}: field 'instruction_vocab' "
                            f"differs from {a.split}'s; the pairs must share one vocabulary")
@@ -224,7 +226,10 @@ def merge_splits(a: SplitData, b: SplitData) -> SplitData:
     cat = np.concatenate
     return SplitData(
         data_dir=a.data_dir, split=f"{a.split}+{b.split}", manifest=a.manifest,
-        episodes=a.episodes + b.episodes,
+        episodes=a.episodes + [
+            {**ep, "trajectory_id": f"{b.split}/"
+             f"{ep.get('trajectory_id', 'episode ' + str(ep['episode_id']))}"}
+            for ep in b.episodes],
         gt=a.gt | {f"{b.split}/{k}": v for k, v in b.gt.items()}, vocab=a.vocab,
         houses=a.houses + b.houses,
         scenes=concat_scenes(a.scenes, b.scenes),

@@ -623,6 +623,9 @@ class TrainConfig:
     # Weight of the calibration hinge (`calibration_loss`): categories in view above
     # CALIBRATION_MARGINS[0] cosine, the others below CALIBRATION_MARGINS[1]; 0 turns it off.
     calibration_weight: float = 0.0
+    # Weight of the pairwise sigmoid loss on the trajectory-instruction cosine
+    # (`sentence_sigmoid_loss`: true pairs above SIGMOID_CENTER, others below); 0 turns it off.
+    sigmoid_weight: float = 0.0
 
     def __post_init__(self):
         if not 0.0 <= self.hard_negative_rate <= 1.0:
@@ -631,6 +634,9 @@ class TrainConfig:
         if self.calibration_weight < 0:
             raise ValueError("TrainConfig.calibration_weight must be >= 0, got "
                              f"{self.calibration_weight}")
+        if self.sigmoid_weight < 0:
+            raise ValueError("TrainConfig.sigmoid_weight must be >= 0, got "
+                             f"{self.sigmoid_weight}")
 
 
 CALIBRATION_MARGINS = (0.5, 0.0)  # (in view: cosine at least, not in view: cosine at most)
@@ -654,6 +660,40 @@ def calibration_loss(frames: jax.Array, categories: jax.Array, visible: jax.Arra
     below = jnp.sum(jax.nn.relu(hi - cos) * pos) / jnp.maximum(pos.sum(), 1.0)
     above = jnp.sum(jax.nn.relu(cos - lo) * (1 - pos)) / jnp.maximum((1 - pos).sum(), 1.0)
     return below + above
+
+
+SIGMOID_SCALE, SIGMOID_CENTER = 10.0, 0.3  # logit = scale * (cosine - center)
+
+
+def sentence_sigmoid_loss(cos: jax.Array, hard_cos: jax.Array | None = None,
+                          hard_valid: jax.Array | None = None) -> jax.Array:
+    """A pairwise sigmoid loss on trajectory-instruction cosines (the sigmoid loss of SigLIP,
+    Zhai et al. 2023, with a fixed scale and bias); [] f32.
+
+    InfoNCE is unchanged by adding a constant to a row's logits, so it leaves each path's cosine
+    level free: a faithful instruction of one path may score below a hallucinated one of
+    another, and S_coarse (Eq. 2), read as an absolute number across episodes, varies from path
+    to path more than with faithfulness. Here every pair is a binary decision against one
+    threshold shared by all paths: true pairs above SIGMOID_CENTER, another path's instruction
+    and the landmark-swapped copy below. The mean over the true pairs, plus the mean over the
+    other paths' instructions, plus the mean over the valid hard negatives (each kind weighted
+    alike).
+
+    Args:
+      cos: [K, K] cosine of path i's mean frame embedding and instruction j (pair i = (i, i)).
+      hard_cos: [K] cosine of path i and its landmark-swapped instruction, or None.
+      hard_valid: [K] bool, the swapped copy differs from the instruction.
+    """
+    k = cos.shape[0]
+    z = SIGMOID_SCALE * (cos - SIGMOID_CENTER)  # [K, K]
+    eye = jnp.eye(k, dtype=cos.dtype)
+    total = (jnp.sum(jax.nn.softplus(-z) * eye) / k
+             + jnp.sum(jax.nn.softplus(z) * (1 - eye)) / max(k * (k - 1), 1))
+    if hard_cos is not None:
+        v = hard_valid.astype(cos.dtype)
+        zh = SIGMOID_SCALE * (hard_cos - SIGMOID_CENTER)  # [K]
+        total = total + jnp.sum(jax.nn.softplus(zh) * v) / jnp.maximum(v.sum(), 1.0)
+    return total
 
 
 def multi_positive_mask(visible: jax.Array, phrase_id: jax.Array) -> jax.Array:
@@ -694,14 +734,16 @@ def contrastive_loss(logits: jax.Array, pos: jax.Array,
 
 @functools.partial(jax.jit, static_argnums=(1,))
 def loss(params: Params, config: NavCLIPConfig, batch: dict[str, jax.Array],
-         sentence_weight: float = 1.0, calibration_weight: float = 0.0
-         ) -> tuple[jax.Array, dict[str, jax.Array]]:
+         sentence_weight: float = 1.0, calibration_weight: float = 0.0,
+         sigmoid_weight: float = 0.0) -> tuple[jax.Array, dict[str, jax.Array]]:
     """The training loss of a batch from `sample_batch`: frame<->phrase + sentence_weight *
-    trajectory<->instruction InfoNCE.
+    trajectory<->instruction InfoNCE (+ calibration_weight * `calibration_loss` where the batch
+    holds `category_tokens`, + sigmoid_weight * `sentence_sigmoid_loss`).
 
     Returns:
-      The scalar loss and metrics: `phrase_loss`, `sentence_loss`, `phrase_acc` (in-batch
-      frame->phrase top-1 among the batch's phrases counting any phrase in view), `scale`.
+      The scalar loss and metrics: `phrase_loss`, `sentence_loss`, `sigmoid_loss`, `phrase_acc`
+      (in-batch frame->phrase top-1 among the batch's phrases counting any phrase in view),
+      `scale`.
     """
     scale = logit_scale(params, config)
     frames = embed_frames(params, config, batch["frames"])  # [B, D]
@@ -716,14 +758,18 @@ def loss(params: Params, config: NavCLIPConfig, batch: dict[str, jax.Array],
     mean = _unit(jnp.sum(traj * m, 1) / jnp.maximum(jnp.sum(m, 1), 1.0))  # [K, D] (Eq. 2)
     sent = embed_text(params, config, batch["instruction_tokens"])  # [K, D]
     k = mean.shape[0]
-    neg_logits = None
+    cos = mean @ sent.T  # [K, K]
+    neg_logits = hard_cos = hard_valid = None
     if "negative_tokens" in batch:  # landmark-swapped copies: extra wrong columns of each row
         neg = embed_text(params, config, batch["negative_tokens"])  # [K, D]
-        neg_logits = jnp.where(batch["negative_valid"][None, :], scale * mean @ neg.T, -1e9)
-    sentence_loss = contrastive_loss(scale * mean @ sent.T, jnp.eye(k, dtype=bool), neg_logits)
-    total = phrase_loss + sentence_weight * sentence_loss
+        hard_valid = batch["negative_valid"]  # [K]
+        neg_logits = jnp.where(hard_valid[None, :], scale * mean @ neg.T, -1e9)  # [K, K]
+        hard_cos = jnp.sum(mean * neg, axis=1)  # [K] each path against its own swapped copy
+    sentence_loss = contrastive_loss(scale * cos, jnp.eye(k, dtype=bool), neg_logits)
+    sigmoid_loss = sentence_sigmoid_loss(cos, hard_cos, hard_valid)
+    total = phrase_loss + sentence_weight * sentence_loss + sigmoid_weight * sigmoid_loss
     metrics = {"phrase_loss": phrase_loss, "sentence_loss": sentence_loss,
-               "phrase_acc": phrase_acc, "scale": scale}
+               "sigmoid_loss": sigmoid_loss, "phrase_acc": phrase_acc, "scale": scale}
     if "category_tokens" in batch:  # the calibration hinge (TrainConfig.calibration_weight)
         cats = embed_text(params, config, batch["category_tokens"])  # [C, D]
         c = cats.shape[0]
@@ -742,7 +788,7 @@ def train_step(params: Params, opt_state: optax.OptState, batch: dict[str, jax.A
                config: NavCLIPConfig, tc: TrainConfig):
     """One optimiser step: (params, opt_state, metrics). Compiled once per (config, tc, shapes)."""
     (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(
-        params, config, batch, tc.sentence_weight, tc.calibration_weight)
+        params, config, batch, tc.sentence_weight, tc.calibration_weight, tc.sigmoid_weight)
     updates, opt_state = optimizer(tc).update(grads, opt_state, params)
     return optax.apply_updates(params, updates), opt_state, metrics
 
