@@ -372,7 +372,8 @@ def test_sentence_sigmoid_loss_on_a_hand_example_and_in_the_training_loss(kit):
     tc = dataclasses.replace(TRAIN, hard_negative_rate=0.5, sigmoid_weight=3.0)
     batch = navclip.sample_batch(kit.data, np.random.default_rng(7), tc)
     total, m = navclip.loss(kit.params, kit.config, batch, 1.0, 0.0, 3.0)
-    base, _ = navclip.loss(kit.params, kit.config, batch, 1.0, 0.0, 0.0)
+    base, plain = navclip.loss(kit.params, kit.config, batch, 1.0, 0.0, 0.0)
+    assert "sigmoid_loss" not in plain  # off: not in the program at all
     np.testing.assert_allclose(float(total), float(base) + 3.0 * float(m["sigmoid_loss"]),
                                rtol=1e-5)
     assert float(m["sigmoid_loss"]) > 0

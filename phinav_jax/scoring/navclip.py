@@ -732,7 +732,7 @@ def contrastive_loss(logits: jax.Array, pos: jax.Array,
     return 0.5 * (rows.mean() + cols.mean())
 
 
-@functools.partial(jax.jit, static_argnums=(1,))
+@functools.partial(jax.jit, static_argnums=(1, 3, 4, 5))
 def loss(params: Params, config: NavCLIPConfig, batch: dict[str, jax.Array],
          sentence_weight: float = 1.0, calibration_weight: float = 0.0,
          sigmoid_weight: float = 0.0) -> tuple[jax.Array, dict[str, jax.Array]]:
@@ -740,10 +740,13 @@ def loss(params: Params, config: NavCLIPConfig, batch: dict[str, jax.Array],
     trajectory<->instruction InfoNCE (+ calibration_weight * `calibration_loss` where the batch
     holds `category_tokens`, + sigmoid_weight * `sentence_sigmoid_loss`).
 
+    The three weights are static (a new program per value, as `train_step` compiles per
+    TrainConfig anyway), so a term whose weight is 0 is not in the program at all.
+
     Returns:
-      The scalar loss and metrics: `phrase_loss`, `sentence_loss`, `sigmoid_loss`, `phrase_acc`
-      (in-batch frame->phrase top-1 among the batch's phrases counting any phrase in view),
-      `scale`.
+      The scalar loss and metrics: `phrase_loss`, `sentence_loss`, `phrase_acc` (in-batch
+      frame->phrase top-1 among the batch's phrases counting any phrase in view), `scale`;
+      `calibration_loss` and `sigmoid_loss` where those terms are on.
     """
     scale = logit_scale(params, config)
     frames = embed_frames(params, config, batch["frames"])  # [B, D]
@@ -758,18 +761,19 @@ def loss(params: Params, config: NavCLIPConfig, batch: dict[str, jax.Array],
     mean = _unit(jnp.sum(traj * m, 1) / jnp.maximum(jnp.sum(m, 1), 1.0))  # [K, D] (Eq. 2)
     sent = embed_text(params, config, batch["instruction_tokens"])  # [K, D]
     k = mean.shape[0]
-    cos = mean @ sent.T  # [K, K]
-    neg_logits = hard_cos = hard_valid = None
+    neg = neg_logits = None
     if "negative_tokens" in batch:  # landmark-swapped copies: extra wrong columns of each row
         neg = embed_text(params, config, batch["negative_tokens"])  # [K, D]
-        hard_valid = batch["negative_valid"]  # [K]
-        neg_logits = jnp.where(hard_valid[None, :], scale * mean @ neg.T, -1e9)  # [K, K]
-        hard_cos = jnp.sum(mean * neg, axis=1)  # [K] each path against its own swapped copy
-    sentence_loss = contrastive_loss(scale * cos, jnp.eye(k, dtype=bool), neg_logits)
-    sigmoid_loss = sentence_sigmoid_loss(cos, hard_cos, hard_valid)
-    total = phrase_loss + sentence_weight * sentence_loss + sigmoid_weight * sigmoid_loss
+        neg_logits = jnp.where(batch["negative_valid"][None, :], scale * mean @ neg.T, -1e9)
+    sentence_loss = contrastive_loss(scale * mean @ sent.T, jnp.eye(k, dtype=bool), neg_logits)
+    total = phrase_loss + sentence_weight * sentence_loss
     metrics = {"phrase_loss": phrase_loss, "sentence_loss": sentence_loss,
-               "sigmoid_loss": sigmoid_loss, "phrase_acc": phrase_acc, "scale": scale}
+               "phrase_acc": phrase_acc, "scale": scale}
+    if sigmoid_weight > 0:  # (the weights are static: with it off, the program is the plain one)
+        hard_cos = None if neg is None else jnp.sum(mean * neg, axis=1)  # [K] own swapped copy
+        metrics["sigmoid_loss"] = sentence_sigmoid_loss(
+            mean @ sent.T, hard_cos, batch.get("negative_valid"))
+        total = total + sigmoid_weight * metrics["sigmoid_loss"]
     if "category_tokens" in batch:  # the calibration hinge (TrainConfig.calibration_weight)
         cats = embed_text(params, config, batch["category_tokens"])  # [C, D]
         c = cats.shape[0]
