@@ -24,7 +24,7 @@ from absl import app, flags
 from experiments.cli import main_for
 from phinav_jax.data.dataset import load_split, merge_splits
 from phinav_jax.data.presets import get_preset
-from phinav_jax.data.r2r_format import DatasetError, write_report
+from phinav_jax.data.r2r_format import AUG_SPLIT, DatasetError, write_report
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.scoring import navclip
 from phinav_jax.sim.env import EnvConfig, NavEnv
@@ -106,11 +106,11 @@ def run() -> dict:
     t0 = time.time()
     splits = {name: load_split(_DATA.value, name) for name in ("train", *EVAL_SPLITS)}
     if _AUGMENT.value:
-        if not (Path(_DATA.value) / "train_aug.json.gz").is_file():
-            raise DatasetError(f"--augment: {Path(_DATA.value) / 'train_aug.json.gz'} not found "
-                               f"(python -m experiments.build_dataset --augment_only "
-                               f"--out_dir={_DATA.value})")
-        splits["train"] = merge_splits(splits["train"], load_split(_DATA.value, "train_aug"))
+        aug_file = Path(_DATA.value) / f"{AUG_SPLIT}.json.gz"
+        if not aug_file.is_file():
+            raise DatasetError(f"--augment: {aug_file} not found (python -m "
+                               f"experiments.build_dataset --augment_only --out_dir={_DATA.value})")
+        splits["train"] = merge_splits(splits["train"], load_split(_DATA.value, AUG_SPLIT))
     train = splits["train"]
     m = train.manifest
     env = NavEnv(m.budget, EnvConfig(camera=CameraConfig(_WIDTH.value, _HEIGHT.value),

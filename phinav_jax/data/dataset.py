@@ -176,6 +176,12 @@ def load_split(data_dir: str | Path, split: str) -> SplitData:
     )
 
 
+def path_key(ep: dict) -> str | int:
+    """The path an episode follows: its `trajectory_id`, or "episode <episode_id>" without one
+    (a path of its own)."""
+    return ep.get("trajectory_id", f"episode {ep['episode_id']}")
+
+
 def group_paths(split: SplitData) -> tuple[np.ndarray, list[int]]:
     """Episodes that share a `trajectory_id` (R2R's several instructions of one path) share one
     path: (episode_path [N] i32, the path of each episode; the first episode of each path [K], in
@@ -184,7 +190,7 @@ def group_paths(split: SplitData) -> tuple[np.ndarray, list[int]]:
     episode_path = np.zeros(len(split), np.int32)
     first: list[int] = []
     for i, ep in enumerate(split.episodes):
-        key = ep.get("trajectory_id", f"episode {ep['episode_id']}")
+        key = path_key(ep)
         if key not in path_of:
             path_of[key] = len(first)
             first.append(i)
@@ -226,10 +232,8 @@ def merge_splits(a: SplitData, b: SplitData) -> SplitData:
     cat = np.concatenate
     return SplitData(
         data_dir=a.data_dir, split=f"{a.split}+{b.split}", manifest=a.manifest,
-        episodes=a.episodes + [
-            {**ep, "trajectory_id": f"{b.split}/"
-             f"{ep.get('trajectory_id', 'episode ' + str(ep['episode_id']))}"}
-            for ep in b.episodes],
+        episodes=a.episodes + [{**ep, "trajectory_id": f"{b.split}/{path_key(ep)}"}
+                               for ep in b.episodes],
         gt=a.gt | {f"{b.split}/{k}": v for k, v in b.gt.items()}, vocab=a.vocab,
         houses=a.houses + b.houses,
         scenes=concat_scenes(a.scenes, b.scenes),
