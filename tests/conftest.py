@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import jax
 import jax.numpy as jnp
@@ -74,3 +75,39 @@ def init_once(init):
         return jax.tree.map(jnp.array, memo[k])
 
     return cached
+
+
+# How much the persistent compilation cache (tests/__init__.py) saved in the pytest processes
+# (the subprocesses' hits are not counted): each xdist worker sends its totals to the
+# controller, which prints them under the durations.
+_CACHE_STATS = {"hits": 0, "saved_s": 0.0}
+
+
+def _on_cache_hit(event, duration, **kwargs):
+    if event == "/jax/compilation_cache/compile_time_saved_sec":
+        _CACHE_STATS["hits"] += 1
+        _CACHE_STATS["saved_s"] += duration
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_cache_hit)
+
+
+def pytest_sessionfinish(session):
+    worker_output = getattr(session.config, "workeroutput", None)
+    if worker_output is not None:  # an xdist worker
+        worker_output["jax_cache"] = dict(_CACHE_STATS)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):  # the xdist controller, as each worker ends
+    stats = getattr(node, "workeroutput", {}).get("jax_cache")
+    if stats:
+        _CACHE_STATS["hits"] += stats["hits"]
+        _CACHE_STATS["saved_s"] += stats["saved_s"]
+
+
+def pytest_terminal_summary(terminalreporter):
+    terminalreporter.write_line(
+        f"JAX persistent compilation cache ({os.environ['JAX_COMPILATION_CACHE_DIR']}): "
+        f"{_CACHE_STATS['hits']} hits, {_CACHE_STATS['saved_s']:.0f} s of compiling saved "
+        "in the pytest processes")
