@@ -2,9 +2,10 @@
 the notebooks in notebooks/.
 
 Each notebook runs with nbclient in a python3 kernel of this interpreter, with the repository on
-its PYTHONPATH, JAX on the CPU and one shared temp dir (`PHINAV_NOTEBOOK_DIR`) for the data, the
-runs and JAX's compilation cache, so the notebooks share the tiny dataset and the compiles they
-have in common, as they do when run one after another by hand.
+its PYTHONPATH, JAX on the CPU and one shared temp dir (`PHINAV_NOTEBOOK_DIR`) for the data and
+the runs, so the notebooks share the tiny dataset, as they do when run one after another by hand.
+Their compiles go to the suite's persistent compilation cache (`JAX_COMPILATION_CACHE_DIR`, set
+in tests/__init__.py), shared with the other tests and kept between runs.
 
   python -m tests.test_notebooks [NAME.ipynb ...]   # executes them and writes the outputs back
 """
