@@ -7,7 +7,9 @@ them compiled is loaded from disk by the others instead of compiled again (XLA's
 most of the suite's time). The cache lives in `.pytest_cache/jax` (git-ignored) and so also
 carries over between local runs; a fresh clone starts empty. Set `JAX_COMPILATION_CACHE_DIR`
 yourself to use another directory. JAX keys every entry by the program's HLO, the compile
-options, the backend and the jax version, so a stale entry is never loaded.
+options, the backend and the jax version, so a stale entry is never loaded; but old entries stay
+(a cold run writes about 60 MB): `rm -rf .pytest_cache/jax`, or set
+`JAX_COMPILATION_CACHE_MAX_SIZE` (bytes; JAX then evicts the least recently used entries).
 """
 
 import os
