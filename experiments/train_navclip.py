@@ -105,11 +105,7 @@ def run() -> dict:
     check_flags()
     t0 = time.time()
     splits = {name: load_split(_DATA.value, name) for name in ("train", *EVAL_SPLITS)}
-    if _AUGMENT.value:
-        aug_file = Path(_DATA.value) / f"{AUG_SPLIT}.json.gz"
-        if not aug_file.is_file():
-            raise DatasetError(f"--augment: {aug_file} not found (python -m "
-                               f"experiments.build_dataset --augment_only --out_dir={_DATA.value})")
+    if _AUGMENT.value:  # a missing train_aug is refused by read_episodes, with its build command
         splits["train"] = merge_splits(splits["train"], load_split(_DATA.value, AUG_SPLIT))
     train = splits["train"]
     m = train.manifest

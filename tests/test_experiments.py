@@ -157,6 +157,8 @@ def test_a_missing_or_wrong_model_directory_is_refused(data, tmp_path, override,
     ("experiments.train_navclip", "--hard_negative_rate=1.5", ("--hard_negative_rate=1.5",
                                                               "[0, 1]")),
     ("experiments.train_navclip", "--sigmoid_weight=-1", ("--sigmoid_weight=-1.0", ">= 0")),
+    ("experiments.train_navclip", "--augment", ("train_aug.json.gz", "is missing",
+                                                "build_dataset --augment_only")),
 ])
 def test_asset_scripts_refuse_bad_flags(data, tmp_path, script, flag, words):
     proc = run(script, f"--data_dir={data}", f"--out={tmp_path / 'o'}", flag, check=False)
