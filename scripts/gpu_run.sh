@@ -20,6 +20,8 @@
 #           (house, fast) and tiaw up to batch 4096, the speakers (narrator, learned) and whole
 #           DAgger iterations (baseline, Phi-Nav narrator/learned) in chunks of 128, on data/r2r
 #           with runs/*_r2r (estimated 6 minutes on an H100)
+#   render  the render stage and its roofline alone (house and fast casters, batch up to
+#           RENDER_BATCHES, default 64,1024,4096): needs no dataset, only mujoco (about 2 minutes)
 #   etp     the panoramic topological agent with scheduled sampling on data/r2r, without and with
 #           Phi-Nav (narrator, navclip_r2r), with the waypoint predictor runs/waypoints_r2r
 #           (experiments/train_waypoints.py at 64x64, trained on the CPU and carried); sized by
@@ -50,7 +52,7 @@ python -c "import jax, flax, optax, orbax.checkpoint as oc, mujoco, scipy; print
 PARTS=${PARTS:-env,policy,tests}
 has() { [[ ",$PARTS," == *",$1,"* ]]; }
 # $OUT brings back at most 8 files: the benchmark files only when benchmarking, a run as one tar.
-if has env || has policy || has pairs || has profile || has stages; then
+if has env || has policy || has pairs || has profile || has stages || has render; then
   cp docs/benchmarks.md docs/benchmarks.json "$OUT"/
 fi
 bench() { python -m experiments.benchmark --device=gpu --preset=r2r \
@@ -156,6 +158,10 @@ if has profile; then  # traces in /tmp (hundreds of MB); the learned speaker's p
       done
     fi
   done
+fi
+if has render; then  # the bench houses come from the preset: no data/r2r needed
+  bench --what=render --render_casters=house,fast --batch_sizes=${RENDER_BATCHES:-64,1024,4096} \
+    --repeats=2 | tee "$OUT"/gpu_render.log
 fi
 if has stages; then  # two processes (each builds the bench houses once); about 6 minutes
   R2R_ASSETS="--data_dir=data/r2r --speaker_dir=runs/speaker_r2r --navclip_dir=runs/navclip_r2r"

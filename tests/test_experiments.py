@@ -161,6 +161,9 @@ def test_a_missing_or_wrong_model_directory_is_refused(data, tmp_path, override,
                                                 "build_dataset --augment_only")),
 ])
 def test_asset_scripts_refuse_bad_flags(data, tmp_path, script, flag, words):
+    if flag == "--augment":  # the module's `trained` run may have built train_aug in `data`
+        data = shutil.copytree(data, tmp_path / "no_aug",
+                               ignore=shutil.ignore_patterns("train_aug*"))
     proc = run(script, f"--data_dir={data}", f"--out={tmp_path / 'o'}", flag, check=False)
     assert proc.returncode != 0 and not (tmp_path / "o").exists()
     assert all(w in proc.stderr for w in words), proc.stderr
