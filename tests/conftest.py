@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import os
+import re
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -90,6 +93,32 @@ def _on_cache_hit(event, duration, **kwargs):
 
 
 jax.monitoring.register_event_duration_secs_listener(_on_cache_hit)
+
+
+class _CompileLog(logging.Handler):
+    """With PHINAV_COMPILE_LOG=DIR, each pytest process appends one line per XLA compile to
+    DIR/<pid>.tsv: the test, the jitted function, the seconds, and whether the persistent cache
+    served it. What tells which programs are compiled again in other files (a different shape or
+    config), the suite's main cost: `sort -t$'\\t' -k2` the files and compare."""
+
+    def __init__(self, path: Path):
+        super().__init__(logging.WARNING)
+        self.path, self.hits = path, 0
+
+    def emit(self, record):
+        found = re.match(r"Finished XLA compilation of (.+) in ([0-9.]+) sec", record.getMessage())
+        if found:
+            hit, self.hits = _CACHE_STATS["hits"] != self.hits, _CACHE_STATS["hits"]
+            test = os.environ.get("PYTEST_CURRENT_TEST", "-").rsplit(" ", 1)[0]
+            with self.path.open("a") as f:
+                f.write(f"{test}\t{found[1]}\t{float(found[2]):.2f}\t{int(hit)}\n")
+
+
+if os.environ.get("PHINAV_COMPILE_LOG"):
+    _log_dir = Path(os.environ["PHINAV_COMPILE_LOG"])
+    _log_dir.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_log_compiles", True)
+    logging.getLogger("jax._src.dispatch").addHandler(_CompileLog(_log_dir / f"{os.getpid()}.tsv"))
 
 
 def pytest_sessionfinish(session):

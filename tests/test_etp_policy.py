@@ -240,7 +240,12 @@ def test_gradients_finite_and_nonzero(params, episodes):
         g = np.asarray(g)
         name = jax.tree_util.keystr(path)
         assert np.isfinite(g).all(), name
-        assert np.abs(g).max() > 0, name
+        if name == "['head']['bias']":
+            # One bias added to every logit: the softmax cross-entropy does not change with it,
+            # so its gradient is sum(p) - 1 = 0 up to float noise (exactly 0 on some runs).
+            assert np.abs(g).max() < 1e-5, name
+        else:
+            assert np.abs(g).max() > 0, name
 
 
 def test_tiny_overfit(params, episodes):
