@@ -10,6 +10,13 @@ yourself to use another directory. JAX keys every entry by the program's HLO, th
 options, the backend and the jax version, so a stale entry is never loaded; but old entries stay
 (a cold run writes about 60 MB): `rm -rf .pytest_cache/jax`, or set
 `JAX_COMPILATION_CACHE_MAX_SIZE` (bytes; JAX then evicts the least recently used entries).
+
+It also adds `TEST_XLA_FLAGS` to `XLA_FLAGS`: LLVM's optimisation level 0 and no expensive LLVM
+passes for XLA's CPU code. The suite's programs run on batches of a few episodes, so compiling
+them is most of their cost, and these flags cut a cold compile by about a quarter (tests/test_cma.py
+with tests/test_env.py: 130 s -> 99 s on this 2-core CPU). They change how the CPU code is
+optimised, not what it computes (XLA's HLO passes and float semantics stay as they are). Set
+`PHINAV_TEST_XLA_OPT=1` to test with XLA's default optimisation instead.
 """
 
 import os
@@ -17,3 +24,8 @@ from pathlib import Path
 
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax"))
+
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if os.environ.get("PHINAV_TEST_XLA_OPT") != "1" and TEST_XLA_FLAGS not in os.environ.get(
+        "XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()

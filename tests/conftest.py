@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import logging
 import os
 import re
+import shutil
+import tempfile
 from pathlib import Path
 
 import jax
@@ -78,6 +81,36 @@ def init_once(init):
         return jax.tree.map(jnp.array, memo[k])
 
     return cached
+
+
+def optimised_env() -> dict[str, str]:
+    """os.environ for a subprocess that runs with XLA's default CPU optimisation, without the
+    suite's compile-fast TEST_XLA_FLAGS (tests/__init__.py): for a test whose cost is running
+    its programs (minutes of rollouts), not compiling them."""
+    from tests import TEST_XLA_FLAGS
+
+    flags = os.environ.get("XLA_FLAGS", "").replace(TEST_XLA_FLAGS, "").strip()
+    return dict(os.environ, XLA_FLAGS=flags, PHINAV_TEST_XLA_OPT="1",
+                PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+
+
+_TINY: dict[str, Path] = {}
+
+
+def build_tiny(dest: Path) -> Path:
+    """The `tiny` preset's dataset (seed 0) at `dest`: built once per test process, then copied
+    (a build is about 5-10 s of expert rollouts even with its compile cached; a dozen files use
+    one). Each caller gets its own copy, which it may write into (train_aug, edits)."""
+    if "root" not in _TINY:
+        from phinav_jax.data.builder import build_dataset
+        from phinav_jax.data.presets import get_preset
+
+        root = Path(tempfile.mkdtemp(prefix="phinav_tiny_")) / "tiny"
+        atexit.register(shutil.rmtree, root.parent, True)
+        build_dataset(get_preset("tiny"), root, seed=0, log=lambda s: None)
+        _TINY["root"] = root
+    shutil.copytree(_TINY["root"], dest)
+    return Path(dest)
 
 
 # How much the persistent compilation cache (tests/__init__.py) saved in the pytest processes

@@ -11,7 +11,7 @@ import pytest
 
 from experiments import benchmark
 from phinav_jax.scenes.mjcf import CameraConfig
-from tests.conftest import TINY_CAMERA
+from tests.conftest import TINY_CAMERA, build_tiny
 
 OTHER = "Fake GPU/env"
 
@@ -132,11 +132,9 @@ def test_rollout_and_train_stages_with_the_policy(tmp_path):
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     """A built tiny dataset, shared by the stages that read one (pairs, speaker, tiaw, phinav)."""
-    from phinav_jax.data.builder import build_dataset
-    from phinav_jax.data.presets import get_preset
 
     root = tmp_path_factory.mktemp("bench") / "data"
-    build_dataset(get_preset("tiny"), root, seed=0, log=lambda s: None)
+    build_tiny(root)
     return root
 
 

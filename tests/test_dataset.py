@@ -6,6 +6,8 @@ import gzip
 import hashlib
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import mujoco
@@ -18,6 +20,9 @@ from phinav_jax.data.presets import get_preset
 from phinav_jax.data.r2r_format import SPLITS, DatasetError, read_gt, write_json_gz
 from phinav_jax.evaluation import rollouts
 from phinav_jax.sim.env import EnvConfig, NavEnv
+from tests.conftest import optimised_env
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _digest(root: Path) -> dict[str, str]:
@@ -239,23 +244,43 @@ def test_manifest(tiny):
     assert m.stats["splits"]["train"]["episodes"] == get_preset("tiny").episodes["train"]
 
 
+SMALL_EXPERT = """
+import json, sys
+import numpy as np
+from phinav_jax.data.builder import build_dataset
+from phinav_jax.data.dataset import load_split
+from phinav_jax.data.presets import get_preset
+from phinav_jax.evaluation import rollouts
+from phinav_jax.sim.env import EnvConfig, NavEnv
+
+stats = build_dataset(get_preset("small"), sys.argv[1], seed=0, log=lambda s: None)
+split = load_split(sys.argv[1], "val_unseen")
+m = split.manifest
+env = NavEnv(m.budget, EnvConfig(render=False, grid_resolution=m.grid_resolution),
+             agent_radius=m.agent_radius)
+agg, per, _ = rollouts.evaluate(env, split, rollouts.expert_policy(env), batch_size=64)
+print(json.dumps({"stats": stats["splits"], "sr": float(agg["sr"]),
+                  "tl_ratio": float(np.mean(per["tl"] / split.geodesic_distance))}))
+"""
+
+
 @pytest.mark.slow
 def test_expert_on_small_val_unseen(tmp_path_factory):
     """The issue's bar: the expert from every val_unseen start of `small` reaches SR >= 99% with
-    mean TL / geodesic distance <= 1.15."""
+    mean TL / geodesic distance <= 1.15. In a subprocess with XLA's default optimisation (see
+    tests/__init__.py): building `small` is minutes of expert rollouts, not of compiling."""
     out = tmp_path_factory.mktemp("small") / "small"
-    stats = build_dataset(get_preset("small"), out, seed=0, log=lambda s: None)
-    assert stats["splits"]["val_unseen"]["episodes"] == get_preset("small").episodes["val_unseen"]
+    proc = subprocess.run([sys.executable, "-c", SMALL_EXPERT, str(out)], cwd=ROOT,
+                          env=optimised_env(), capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    stats = result["stats"]
+    assert stats["val_unseen"]["episodes"] == get_preset("small").episodes["val_unseen"]
     lo, hi = get_preset("small").path_length
-    for s in stats["splits"].values():
+    for s in stats.values():
         assert lo <= s["path_length_min"] and s["path_length_max"] <= hi
-    split = load_split(out, "val_unseen")
-    m = split.manifest
-    env = NavEnv(m.budget, EnvConfig(render=False, grid_resolution=m.grid_resolution),
-                 agent_radius=m.agent_radius)
-    agg, per, _ = rollouts.evaluate(env, split, rollouts.expert_policy(env), batch_size=64)
-    assert agg["sr"] >= 0.99
-    assert float(np.mean(per["tl"] / split.geodesic_distance)) <= 1.15
+    assert result["sr"] >= 0.99
+    assert result["tl_ratio"] <= 1.15
 
 
 def test_rxr_style_is_fine_grained(tmp_path):

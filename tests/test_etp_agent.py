@@ -27,9 +27,7 @@ import numpy as np
 import pytest
 
 from experiments.configs import etp_scheduled_sampling, etp_scheduled_sampling_phinav
-from phinav_jax.data.builder import build_dataset
 from phinav_jax.data.dataset import SplitData, load_split
-from phinav_jax.data.presets import get_preset
 from phinav_jax.evaluation import metrics
 from phinav_jax.policy import etp, topo_map
 from phinav_jax.sim import geodesic
@@ -39,6 +37,7 @@ from phinav_jax.training.checkpoint import Checkpointer
 from phinav_jax.training.etp_rollout import Decisions, ETPAgent, ETPAgentConfig, ETPBatch
 from phinav_jax.training.etp_trainer import hindsight_path, load_waypoints
 from phinav_jax.training.trainer import seed_slice
+from tests.conftest import build_tiny
 
 B = 4  # episodes per rollout (program A) and per seed in the trainer (program B)
 SEEDS = 2
@@ -131,7 +130,7 @@ class Kit:
 @pytest.fixture(scope="module")
 def kit(tmp_path_factory):
     root = tmp_path_factory.mktemp("etp_agent")
-    build_dataset(get_preset("tiny"), root / "data", seed=0, log=lambda s: None)
+    build_tiny(root / "data")
     config = base_config(root)
     train = load_split(root / "data", "train")
     with pytest.MonkeyPatch.context() as mp:

@@ -15,9 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from phinav_jax.data.builder import build_dataset
 from phinav_jax.data.dataset import load_split
-from phinav_jax.data.presets import get_preset
+from tests.conftest import build_tiny
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "experiments/configs/cma_pm_dagger_aug.py:tiny"
@@ -35,7 +34,7 @@ def run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def data(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("experiments") / "tiny"
-    build_dataset(get_preset("tiny"), root, seed=0, log=lambda s: None)
+    build_tiny(root)
     return root
 
 

@@ -13,6 +13,7 @@ from PIL import Image
 
 from experiments import figures as cli
 from phinav_jax.evaluation import figures
+from tests.conftest import build_tiny
 
 
 def _record(seed, i, tiaw, text="walk past the white desk and stop by the sofa", **extra):
@@ -194,12 +195,10 @@ def test_cli_errors_and_tag(two_runs, tmp_path):
 
 @pytest.fixture(scope="module")
 def tiny_split(tmp_path_factory):
-    from phinav_jax.data.builder import build_dataset
     from phinav_jax.data.dataset import load_split
-    from phinav_jax.data.presets import get_preset
 
     root = tmp_path_factory.mktemp("figures") / "tiny"
-    build_dataset(get_preset("tiny"), root, seed=0, log=lambda s: None)
+    build_tiny(root)
     return load_split(root, "train")
 
 

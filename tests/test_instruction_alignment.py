@@ -15,6 +15,7 @@ import pytest
 
 from experiments import instruction_alignment as ia
 from phinav_jax.data.dataset import group_paths, load_split
+from tests.conftest import build_tiny
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -26,11 +27,9 @@ def tagger():
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
-    from phinav_jax.data.builder import build_dataset
-    from phinav_jax.data.presets import get_preset
 
     root = tmp_path_factory.mktemp("alignment") / "data"
-    build_dataset(get_preset("tiny"), root, seed=0, log=lambda s: None)
+    build_tiny(root)
     return root
 
 

@@ -6,18 +6,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from phinav_jax.data.builder import build_dataset
 from phinav_jax.data.dataset import load_split
 from phinav_jax.data.path_facts import describe_path
-from phinav_jax.data.presets import get_preset
 from phinav_jax.data.vocab import tokenize
 from phinav_jax.speakers.narrator import NarratorConfig, corrupt, narrate, narrate_trajectory
+from tests.conftest import build_tiny
 
 
 @pytest.fixture(scope="module")
 def paths(tmp_path_factory):
     root = tmp_path_factory.mktemp("narrator") / "tiny"
-    build_dataset(get_preset("tiny"), root, seed=0, log=lambda s: None)
+    build_tiny(root)
     split = load_split(root, "train")
     houses = {h.scene_id: h for h in split.houses}
     out = []

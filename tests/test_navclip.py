@@ -18,13 +18,13 @@ import numpy as np
 import optax
 import pytest
 
-from phinav_jax.data.builder import build_dataset
 from phinav_jax.data.dataset import load_split
 from phinav_jax.data.presets import get_preset
 from phinav_jax.scenes.catalogue import SEMANTIC_ID
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.scoring import navclip
 from phinav_jax.sim.env import FORWARD, EnvConfig, NavEnv
+from tests.conftest import build_tiny
 
 SIZE = 16
 TRAIN = navclip.TrainConfig(steps=40, batch_size=32, paths_per_batch=6, frames_per_path=4,
@@ -45,7 +45,7 @@ class Kit:
 @pytest.fixture(scope="module")
 def kit(tmp_path_factory) -> Kit:
     root = tmp_path_factory.mktemp("navclip") / "tiny"
-    build_dataset(get_preset("tiny"), root, seed=0, log=lambda s: None)
+    build_tiny(root)
     split = load_split(root, "train")
     m = split.manifest
     env = NavEnv(m.budget, EnvConfig(camera=CameraConfig(SIZE, SIZE), semantic=True),

@@ -15,6 +15,7 @@ import pytest
 
 from phinav_jax.evaluation import profile as pr
 from phinav_jax.training.trainer import Trainer, TrainerConfig
+from tests.conftest import build_tiny
 
 
 def meta(pid, name, tid=None):
@@ -118,11 +119,9 @@ def test_collect_dispatches_ahead_only_with_the_overlap(overlap, order):
 @pytest.fixture(scope="module")
 def profiled(tmp_path_factory):
     from experiments import profile_phinav
-    from phinav_jax.data.builder import build_dataset
-    from phinav_jax.data.presets import get_preset
 
     root = tmp_path_factory.mktemp("profile")
-    build_dataset(get_preset("tiny"), root / "data", seed=0, log=lambda s: None)
+    build_tiny(root / "data")
     cfg = profile_phinav.ProfileConfig(
         data_dir=str(root / "data"), size="tiny", speaker="narrator",
         navclip_dir=str(root / "no_navclip"), collect_batch=3, chunks=2, rollout_steps=24,

@@ -74,7 +74,8 @@ def test_the_config_carries_the_mesh_to_the_trainer():
 
 @pytest.mark.slow
 def test_four_devices_match_one(tmp_path):
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=4"
+    env = dict(os.environ, XLA_FLAGS=flags.strip(),
                JAX_PLATFORMS="cpu", PYTHONPATH=str(ROOT))
     proc = subprocess.run([sys.executable, str(ROOT / "tests" / "sharded_check.py"),
                            str(tmp_path)], env=env, capture_output=True, text=True, timeout=900)

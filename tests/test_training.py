@@ -17,9 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phinav_jax.data.builder import build_dataset
 from phinav_jax.data.dataset import SplitData, load_split
-from phinav_jax.data.presets import get_preset
 from phinav_jax.evaluation.rollouts import episode_records, evaluate_policy
 from phinav_jax.policy import cma
 from phinav_jax.scenes.mjcf import CameraConfig
@@ -37,7 +35,7 @@ from phinav_jax.training.update import (
     render_batch,
     replay,
 )
-from tests.conftest import init_once
+from tests.conftest import build_tiny, init_once
 
 ENV_CONFIG = EnvConfig(camera=CameraConfig(width=16, height=16), semantic=False, max_steps=100)
 # The DAgger run of the resume test; every trainer here shares its compiled shapes.
@@ -169,7 +167,7 @@ def kit(tmp_path_factory):
 
 
 def make_kit(root: Path) -> Kit:
-    build_dataset(get_preset("tiny"), root / "data", seed=0, log=lambda s: None)
+    build_tiny(root / "data")
     train = load_split(root / "data", "train")
     val = load_split(root / "data", "val_unseen")
     policy_cfg = cma.CMAConfig.tiny(vocab_size=len(train.vocab))

@@ -12,11 +12,10 @@ import pytest
 from PIL import Image
 
 from experiments import visualize as script
-from phinav_jax.data.builder import build_dataset
-from phinav_jax.data.presets import get_preset
 from phinav_jax.data.r2r_format import DatasetError, read_episodes, read_gt
 from phinav_jax.evaluation import visualize as viz
 from phinav_jax.sim.env import quat_xyzw_to_yaw
+from tests.conftest import build_tiny
 
 ROOT = Path(__file__).resolve().parents[1]
 SPLIT = "val_seen"
@@ -26,7 +25,7 @@ CAM = 32
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("viz") / "tiny"
-    build_dataset(get_preset("tiny"), d, log=lambda _: None)
+    build_tiny(d)
     return d
 
 

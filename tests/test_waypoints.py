@@ -18,12 +18,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phinav_jax.data.builder import build_dataset
 from phinav_jax.data.dataset import load_split
-from phinav_jax.data.presets import get_preset
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim import waypoints as wp
 from phinav_jax.sim.env import EnvConfig, NavEnv
+from tests.conftest import build_tiny
 
 SIZE = 16
 RES = 0.1
@@ -236,7 +235,7 @@ class Kit:
 @pytest.fixture(scope="module")
 def kit(tmp_path_factory) -> Kit:
     root = tmp_path_factory.mktemp("waypoints") / "tiny"
-    build_dataset(get_preset("tiny"), root, seed=0, log=lambda s: None)
+    build_tiny(root)
     train, val = load_split(root, "train"), load_split(root, "val_unseen")
     m = train.manifest
     env = NavEnv(m.budget, EnvConfig(views="pano", camera=CameraConfig(SIZE, SIZE),
