@@ -13,10 +13,13 @@ options, the backend and the jax version, so a stale entry is never loaded; but 
 
 It also adds `TEST_XLA_FLAGS` to `XLA_FLAGS`: LLVM's optimisation level 0 and no expensive LLVM
 passes for XLA's CPU code. The suite's programs run on batches of a few episodes, so compiling
-them is most of their cost, and these flags cut a cold compile by about a quarter (tests/test_cma.py
-with tests/test_env.py: 130 s -> 99 s on this 2-core CPU). They change how the CPU code is
-optimised, not what it computes (XLA's HLO passes and float semantics stay as they are). Set
-`PHINAV_TEST_XLA_OPT=1` to test with XLA's default optimisation instead.
+them is most of their cost, and these flags cut cold compiles by about a quarter (tests/test_cma.py
+with tests/test_env.py, empty cache: 130 s -> 99 s on this 2-core CPU; the whole suite from a fresh
+clone: 23-28 min -> 19.7 min). XLA's HLO passes stay as they are; LLVM may fuse fewer
+multiply-adds, which can move the last bits of a float result (the suite passes under
+both settings). A test whose cost is running, not compiling, starts a
+subprocess with `conftest.optimised_env()`. Set `PHINAV_TEST_XLA_OPT=1` to run the whole suite
+with XLA's default optimisation.
 """
 
 import os
