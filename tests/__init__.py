@@ -12,14 +12,14 @@ options, the backend and the jax version, so a stale entry is never loaded; but 
 `JAX_COMPILATION_CACHE_MAX_SIZE` (bytes; JAX then evicts the least recently used entries).
 
 It also adds `TEST_XLA_FLAGS` to `XLA_FLAGS`: LLVM's optimisation level 0 and no expensive LLVM
-passes for XLA's CPU code. The suite's programs run on batches of a few episodes, so compiling
-them is most of their cost, and these flags cut cold compiles by about a quarter (tests/test_cma.py
-with tests/test_env.py, empty cache: 130 s -> 99 s on this 2-core CPU; the whole suite from a fresh
-clone: 23-28 min -> 19.7 min). XLA's HLO passes stay as they are; LLVM may fuse fewer
-multiply-adds, which can move the last bits of a float result (the suite passes under
-both settings). A test whose cost is running, not compiling, starts a
-subprocess with `conftest.optimised_env()`. Set `PHINAV_TEST_XLA_OPT=1` to run the whole suite
-with XLA's default optimisation.
+passes for XLA's CPU code. The suite's programs run on batches of a few episodes, so compiling them
+is most of their cost, and these flags cut cold compiles by about a quarter (tests/test_cma.py with
+tests/test_env.py, empty cache: 130 s -> 99 s on this 2-core CPU; with conftest's one tiny dataset
+build per process, the suite from a fresh clone went from 23-28 min to 19.7 min). XLA's HLO passes
+stay as they are; LLVM may fuse fewer multiply-adds, which can move the last bits of a float result
+(the suite passes under both settings). A test whose cost is running, not compiling, starts a
+subprocess with `conftest.optimised_env()`. Set `PHINAV_TEST_XLA_OPT=1` to run the whole suite with
+XLA's default optimisation.
 """
 
 import os
