@@ -39,19 +39,23 @@ def data(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def trained(data, tmp_path_factory):
-    workdir = tmp_path_factory.mktemp("run") / "w"
+def trained(tmp_path_factory):
+    """One short CMA-PM-D-A run with two seeds, on a dataset of its own: the run builds
+    `train_aug` into it, and the other tests expect `data` without one."""
+    root = tmp_path_factory.mktemp("run")
+    data, workdir = root / "tiny", root / "w"
+    build_tiny(data)
     proc = run("experiments.train", f"--config={CONFIG}", f"--workdir={workdir}",
                f"--config.data_dir={data}", "--config.num_seeds=2",
                "--config.trainer.iterations=1", "--config.trainer.epochs=1",
                "--config.trainer.update_size=6", "--config.trainer.rollout_steps=30",
                "--config.trainer.progress_bar=False", "--config.eval.batch_size=8",
                "--config.eval.every=1", "--config.expert.fraction=0.5")
-    return workdir, proc
+    return workdir, proc, data
 
 
-def test_train_writes_checkpoints_metrics_and_evaluations(data, trained):
-    workdir, proc = trained
+def test_train_writes_checkpoints_metrics_and_evaluations(trained):
+    workdir, proc, data = trained
     assert (data / "train_aug.json.gz").is_file()  # built at the first run
     assert "train_aug episodes" in proc.stdout
     config = json.loads((workdir / "config.json").read_text())
@@ -74,10 +78,10 @@ def test_train_writes_checkpoints_metrics_and_evaluations(data, trained):
     assert run_info["seeds"] == [0, 1] and run_info["updates"] > 0
 
 
-def test_train_records_the_learning_curve_on_its_share_of_the_expert_data(data, trained):
+def test_train_records_the_learning_curve_on_its_share_of_the_expert_data(trained):
     from phinav_jax.training.run import read_curve
 
-    workdir, proc = trained
+    workdir, proc, data = trained
     n = len(load_split(data, "train"))
     assert f"training on {round(n / 2)} expert episodes (50% of the train split)" in proc.stdout
     (point,) = read_curve(workdir)  # one DAgger iteration: one point, the final policy
@@ -89,7 +93,7 @@ def test_train_records_the_learning_curve_on_its_share_of_the_expert_data(data, 
 
 
 def test_evaluate_prints_the_table_and_writes_the_json(trained):
-    workdir, _ = trained
+    workdir, _, _ = trained
     (workdir / "eval_val_unseen.json").unlink()
     proc = run("experiments.evaluate", f"--workdir={workdir}", "--split=val_unseen")
     assert "SPL" in proc.stdout and "nDTW" in proc.stdout
@@ -103,8 +107,8 @@ def test_an_unknown_config_key_is_refused(data, tmp_path):
     assert proc.returncode != 0 and "no_such_key" in proc.stderr
 
 
-def test_a_workdir_of_another_config_is_refused(data, trained):
-    workdir, _ = trained
+def test_a_workdir_of_another_config_is_refused(trained):
+    workdir, _, data = trained
     proc = run("experiments.train", f"--config={CONFIG}", f"--workdir={workdir}",
                f"--config.data_dir={data}", "--config.trainer.lr=0.5", check=False)
     assert proc.returncode == 1
@@ -160,9 +164,6 @@ def test_a_missing_or_wrong_model_directory_is_refused(data, tmp_path, override,
                                                 "build_dataset --augment_only")),
 ])
 def test_asset_scripts_refuse_bad_flags(data, tmp_path, script, flag, words):
-    if flag == "--augment":  # the module's `trained` run may have built train_aug in `data`
-        data = shutil.copytree(data, tmp_path / "no_aug",
-                               ignore=shutil.ignore_patterns("train_aug*"))
     proc = run(script, f"--data_dir={data}", f"--out={tmp_path / 'o'}", flag, check=False)
     assert proc.returncode != 0 and not (tmp_path / "o").exists()
     assert all(w in proc.stderr for w in words), proc.stderr
