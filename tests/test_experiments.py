@@ -41,7 +41,7 @@ def data(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """One short CMA-PM-D-A run with two seeds, on a dataset of its own: the run builds
-    `train_aug` into it, and the other tests expect `data` without one."""
+    `train_aug` into it, which the first test checks."""
     root = tmp_path_factory.mktemp("run")
     data, workdir = root / "tiny", root / "w"
     build_tiny(data)
@@ -164,6 +164,10 @@ def test_a_missing_or_wrong_model_directory_is_refused(data, tmp_path, override,
                                                 "build_dataset --augment_only")),
 ])
 def test_asset_scripts_refuse_bad_flags(data, tmp_path, script, flag, words):
+    if flag == "--augment":  # the refusal tests above train the aug config on `data`, and a
+        # run that fails on a model directory has built train_aug there first
+        data = shutil.copytree(data, tmp_path / "no_aug",
+                               ignore=shutil.ignore_patterns("train_aug*"))
     proc = run(script, f"--data_dir={data}", f"--out={tmp_path / 'o'}", flag, check=False)
     assert proc.returncode != 0 and not (tmp_path / "o").exists()
     assert all(w in proc.stderr for w in words), proc.stderr
