@@ -916,3 +916,19 @@ def test_a_workdir_of_another_config_is_refused_naming_only_the_real_differences
     save_config(tmp_path, {**config, "expert": {"fraction": 1.0, "subset_seed": 0}})
     with pytest.raises(ConfigMismatch, match=r"differs in: expert.fraction\)"):
         save_config(tmp_path, {**config, "expert": {"fraction": 0.5, "subset_seed": 0}})
+
+
+@pytest.mark.parametrize("override, words", [
+    ({"agent": "gru"}, "agent: unknown value 'gru'"),
+    ({"phinav": {"enabled": True, "speaker": "gpt"}}, "phinav.speaker: unknown value 'gpt'"),
+])
+def test_a_bad_config_name_fails_before_any_dataset_work(tmp_path, override, words):
+    """The names are checked before the train split is read (here there is none: a later
+    check would fail on the dataset instead) or its augmentation pairs are built."""
+    from phinav_jax.training.run import train_and_evaluate
+
+    config = {"seed": 0, "data_dir": str(tmp_path / "no_such_dataset"),
+              "augment": {"enabled": True}, "eval": {"splits": ("val_unseen",)}, **override}
+    with pytest.raises(ValueError, match=words):
+        train_and_evaluate(config, tmp_path / "w")
+    assert not (tmp_path / "no_such_dataset").exists()
