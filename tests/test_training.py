@@ -923,12 +923,13 @@ def test_a_workdir_of_another_config_is_refused_naming_only_the_real_differences
     ({"phinav": {"enabled": True, "speaker": "gpt"}}, "phinav.speaker: unknown value 'gpt'"),
 ])
 def test_a_bad_config_name_fails_before_any_dataset_work(tmp_path, override, words):
-    """The names are checked before the train split is read (here there is none: a later
-    check would fail on the dataset instead) or its augmentation pairs are built."""
+    """The names are checked before the config is saved (a corrected rerun in the same workdir
+    is not refused as another config) and before the train split is read (here there is none:
+    a later check would fail on the dataset instead) or its augmentation pairs are built."""
     from phinav_jax.training.run import train_and_evaluate
 
     config = {"seed": 0, "data_dir": str(tmp_path / "no_such_dataset"),
               "augment": {"enabled": True}, "eval": {"splits": ("val_unseen",)}, **override}
     with pytest.raises(ValueError, match=words):
         train_and_evaluate(config, tmp_path / "w")
-    assert not (tmp_path / "no_such_dataset").exists()
+    assert not (tmp_path / "no_such_dataset").exists() and not (tmp_path / "w").exists()

@@ -130,13 +130,14 @@ def commit() -> str:
 
 def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     """Trains (or resumes) the run in `workdir`, then evaluates it on the config's eval splits."""
+    # The config's names first (agent, phinav's speaker, scorer, modes): a typo fails before
+    # the config is saved (a corrected rerun in the same workdir is then not "another config")
+    # and before the augmentation pairs or anything else are built.
+    is_etp(config)
+    PhiNavConfig(**config.get("phinav", {}))
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     save_config(workdir, config)
-    # The config's names first (agent, phinav's speaker, scorer, modes): a typo fails before
-    # the augmentation pairs or anything else are built.
-    is_etp(config)
-    PhiNavConfig(**config.get("phinav", {}))
     train = training_pool(config, log)
     t0 = time.time()
     trainer = make_trainer(config, train, workdir, log)
