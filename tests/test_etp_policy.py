@@ -115,6 +115,14 @@ def test_shapes_and_column_headings(params, episodes):
     np.testing.assert_allclose(angular_all[0], angular, rtol=1e-5, atol=1e-6)
     lg = apply_fn(params, CONFIG, *args(ep))
     assert lg.shape == (CONFIG.max_nodes + 1,) and np.all(np.isfinite(lg))
+    # The episode's memory: one row per decision, written as the decisions come.
+    memory = etp.Memory.empty(CONFIG, D, 16).write(1, pano, angular, 0.5)
+    assert memory.pano.shape == (D, d) and memory.angular.shape == (D, 16, d)
+    np.testing.assert_array_equal(memory.pano[1], pano)
+    np.testing.assert_array_equal(memory.angular[1], angular)
+    np.testing.assert_array_equal(memory.yaw, [0.0, 0.5, 0.0])
+    rest = np.array([0, 2])
+    assert not np.any(memory.pano[rest]) and not np.any(memory.angular[rest])
     # Headings: the brief's pinhole formula at each 4-pixel strip's centre, views CCW.
     f = (SIZE / 2) / math.tan(math.radians(45))
     expect = []
@@ -164,8 +172,9 @@ def test_ghosts_read_the_column_towards_them(params, episodes):
     pano, angular = pano_fn(params, CONFIG, ep["rgb"], ep["depth"])
     gd = graph_dist_fn(m)
     feats = jax.jit(etp.node_features, static_argnums=1)
-    rest = (ep["decision_yaw"], m, ep["agent_pose"], gd)
-    base = np.asarray(feats(params, CONFIG, pano, angular, *rest))
+    rest = (m, ep["agent_pose"], gd)
+    memory = lambda p, a: etp.Memory(pano=p, angular=a, yaw=ep["decision_yaw"])  # noqa: E731
+    base = np.asarray(feats(params, CONFIG, memory(pano, angular), *rest))
     headings = etp.column_headings(4)
     g = int(np.flatnonzero(np.asarray(tm.ghost_mask(m)))[0])
     s = int(m.source[g])
@@ -174,13 +183,14 @@ def test_ghosts_read_the_column_towards_them(params, episodes):
     # A random direction (a constant shift would vanish in the LayerNorm).
     delta = 3.0 * jax.random.normal(jax.random.key(5), (CONFIG.hidden,))
     bump = lambda a, jj: a.at[s, jj].add(delta)  # noqa: E731
-    moved = np.asarray(feats(params, CONFIG, pano, bump(angular, j), *rest))
+    moved = np.asarray(feats(params, CONFIG, memory(pano, bump(angular, j)), *rest))
     assert not np.allclose(moved[g], base[g])
-    still = np.asarray(feats(params, CONFIG, pano, bump(angular, (j + 1) % 16), *rest))
+    still = np.asarray(feats(params, CONFIG, memory(pano, bump(angular, (j + 1) % 16)), *rest))
     np.testing.assert_allclose(still[g], base[g], rtol=1e-6)
     # Visited nodes read the pano feature of their source; free slots are zero.
     v = int(np.flatnonzero(np.asarray(m.visited))[0])
-    moved = np.asarray(feats(params, CONFIG, pano.at[int(m.source[v])].add(delta), angular, *rest))
+    moved = np.asarray(feats(params, CONFIG, memory(pano.at[int(m.source[v])].add(delta), angular),
+                             *rest))
     assert not np.allclose(moved[v], base[v]) and np.allclose(moved[g], base[g])
     assert np.all(base[~np.asarray(m.valid)] == 0)
 
@@ -197,16 +207,16 @@ def test_node_slot_permutation(params, episodes):
     ep = episodes[1]
     instruction = encode_fn(params, CONFIG, ep["tokens"])
     pano, angular = pano_fn(params, CONFIG, ep["rgb"], ep["depth"])
-    rest = (pano, angular, ep["decision_yaw"])
+    memory = etp.Memory(pano=pano, angular=angular, yaw=ep["decision_yaw"])
     m = ep["m"]
     gd = graph_dist_fn(m)
-    base = np.asarray(logits_fn(params, CONFIG, instruction, *rest, m, ep["agent_pose"], gd))
+    base = np.asarray(logits_fn(params, CONFIG, instruction, memory, m, ep["agent_pose"], gd))
     for seed in range(2):
         perm = np.random.default_rng(seed).permutation(CONFIG.max_nodes)
         pm = permute(m, perm)
         pgd = graph_dist_fn(pm)
         np.testing.assert_allclose(pgd, np.asarray(gd)[perm], rtol=1e-6)
-        out = np.asarray(logits_fn(params, CONFIG, instruction, *rest, pm, ep["agent_pose"], pgd))
+        out = np.asarray(logits_fn(params, CONFIG, instruction, memory, pm, ep["agent_pose"], pgd))
         np.testing.assert_allclose(out[0], base[0], rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(out[1:], base[1:][perm], rtol=1e-4, atol=1e-5)
 

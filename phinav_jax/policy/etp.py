@@ -18,8 +18,8 @@ self-attention (no graph-distance attention bias; the distance from the current 
 each token instead), and STOP is its own learned token.
 
 Everything here is for ONE decision of ONE episode (no batch axis): callers `jax.vmap` over
-episodes. The per-decision panorama features are arrays over the D decisions of an episode
-(static D), so the map's `source` field indexes them.
+episodes. The per-decision panorama features are a `Memory` of arrays over the D decisions of
+an episode (static D), which the map's `source` field indexes.
 
 Panorama column order (`angular`, A = 4 * w' columns where w' is the CNN feature map's width):
 the views in the env's order (front, left, back, right: headings 0, 90, 180, 270 deg
@@ -132,6 +132,31 @@ class Instruction:
 
     feats: jax.Array  # [L, hidden] f32, zero at padding
     mask: jax.Array  # [L] bool, True at real tokens
+
+
+@struct.dataclass
+class Memory:
+    """The encoded panoramas of an episode's D decisions (static D), which the map's `source`
+    field indexes: a visited node reads `pano[source]`, a ghost a column of `angular[source]`.
+    Rows of decisions not taken yet are ignored (no map node refers to them)."""
+
+    pano: jax.Array  # [D, hidden] f32, each decision's `encode_panorama` pano
+    angular: jax.Array  # [D, A, hidden] f32, each decision's angular column features
+    yaw: jax.Array  # [D] f32, the agent's yaw at each decision
+
+    @classmethod
+    def empty(cls, config: ETPConfig, max_decisions: int, columns: int) -> Memory:
+        """Zeros for `max_decisions` decisions of `columns` (A) panorama columns."""
+        d, h = max_decisions, config.hidden
+        return cls(pano=jnp.zeros((d, h), jnp.float32),
+                   angular=jnp.zeros((d, columns, h), jnp.float32),
+                   yaw=jnp.zeros((d,), jnp.float32))
+
+    def write(self, d: jax.Array, pano: jax.Array, angular: jax.Array,
+              yaw: jax.Array) -> Memory:
+        """Row `d` set to one decision's pano [hidden], angular [A, hidden] and yaw []."""
+        return Memory(pano=self.pano.at[d].set(pano), angular=self.angular.at[d].set(angular),
+                      yaw=self.yaw.at[d].set(yaw))
 
 
 def column_headings(columns_per_view: int) -> np.ndarray:
@@ -275,20 +300,19 @@ class ETP(nn.Module):
 
     def node_features(
         self,
-        pano: jax.Array,  # [D, d]
-        angular: jax.Array,  # [D, A, d]
-        decision_yaw: jax.Array,  # [D]
+        memory: Memory,  # D decisions
         m: TopoMap,
         agent_pose: jax.Array,  # [3]
         graph_dist: jax.Array,  # [N]
     ) -> jax.Array:  # [N, d]
         n = m.max_nodes
-        src = jnp.clip(m.source, 0, pano.shape[0] - 1)  # [N]
+        src = jnp.clip(m.source, 0, memory.pano.shape[0] - 1)  # [N]
         # A ghost looks up the column of its source panorama nearest its bearing.
-        headings = jnp.asarray(column_headings(angular.shape[-2] // NUM_VIEWS))  # [A]
-        rel = m.angle - decision_yaw[src]  # [N]
+        headings = jnp.asarray(column_headings(memory.angular.shape[-2] // NUM_VIEWS))  # [A]
+        rel = m.angle - memory.yaw[src]  # [N]
         col = jnp.argmin(jnp.abs(_wrap(rel[:, None] - headings[None])), axis=-1)  # [N]
-        visual = jnp.where(m.visited[:, None], pano[src], angular[src, col])  # [N, d]
+        visual = jnp.where(m.visited[:, None], memory.pano[src],
+                           memory.angular[src, col])  # [N, d]
 
         dxy = m.pos - agent_pose[:2]  # [N, 2]
         dist = jnp.sqrt(jnp.sum(dxy**2, axis=-1))  # [N]
@@ -314,9 +338,7 @@ class ETP(nn.Module):
     def logits(
         self,
         instruction: Instruction,
-        pano: jax.Array,
-        angular: jax.Array,
-        decision_yaw: jax.Array,
+        memory: Memory,
         m: TopoMap,
         agent_pose: jax.Array,
         graph_dist: jax.Array,
@@ -326,7 +348,7 @@ class ETP(nn.Module):
                 f"map.pos must have shape [max_nodes={self.config.max_nodes}, 2] (one "
                 f"unbatched map), got {m.pos.shape}"
             )
-        nodes = self.node_features(pano, angular, decision_yaw, m, agent_pose, graph_dist)
+        nodes = self.node_features(memory, m, agent_pose, graph_dist)
         x = jnp.concatenate([self.stop_token[None], nodes], axis=0)  # [N + 1, d]
         mask = jnp.concatenate([jnp.ones((1,), bool), m.valid])  # [N + 1]
         for block in self.graph_blocks:
@@ -345,9 +367,8 @@ class ETP(nn.Module):
     ) -> jax.Array:
         instruction = self.encode_instruction(tokens)
         pano, angular = self.encode_panorama(rgb, depth)  # [D, d], [D, A, d]
-        return self.logits(
-            instruction, pano, angular, decision_yaw, m, agent_pose, current_graph_dist(m)
-        )
+        memory = Memory(pano=pano, angular=angular, yaw=decision_yaw)
+        return self.logits(instruction, memory, m, agent_pose, current_graph_dist(m))
 
 
 # PURE API
@@ -442,24 +463,21 @@ def encode_panorama(
 def node_features(
     params: Params,
     config: ETPConfig,
-    pano: jax.Array,
-    angular: jax.Array,
-    decision_yaw: jax.Array,
+    memory: Memory,
     m: TopoMap,
     agent_pose: jax.Array,
     graph_dist: jax.Array,
 ) -> jax.Array:
     """The node tokens [N, hidden] the graph transformer reads (zero at free slots).
 
-    Visited node: `pano[source]`; ghost: `angular[source, j]` with j the column whose heading
-    (`column_headings` + decision_yaw[source]) is nearest the ghost's `angle`; plus learned
-    embeddings of the visited and is-current flags and of the geometry (distance and sin/cos
-    of the bearing relative to the agent's pose, graph distance from the current node and
-    whether it is reachable). Sources outside [0, D) are clipped. Arguments as in `logits`.
+    Visited node: `memory.pano[source]`; ghost: `memory.angular[source, j]` with j the column
+    whose heading (`column_headings` + memory.yaw[source]) is nearest the ghost's `angle`; plus
+    learned embeddings of the visited and is-current flags and of the geometry (distance and
+    sin/cos of the bearing relative to the agent's pose, graph distance from the current node
+    and whether it is reachable). Sources outside [0, D) are clipped. Arguments as in `logits`.
     """
     return ETP(config).apply(
-        {"params": params}, pano, angular, decision_yaw, m, agent_pose, graph_dist,
-        method=ETP.node_features,
+        {"params": params}, memory, m, agent_pose, graph_dist, method=ETP.node_features
     )
 
 
@@ -467,9 +485,7 @@ def logits(
     params: Params,
     config: ETPConfig,
     instruction: Instruction,
-    pano: jax.Array,
-    angular: jax.Array,
-    decision_yaw: jax.Array,
+    memory: Memory,
     m: TopoMap,
     agent_pose: jax.Array,
     graph_dist: jax.Array,
@@ -480,10 +496,8 @@ def logits(
       params: from `init`.
       config: the config `params` were made with.
       instruction: from `encode_instruction`.
-      pano: [D, hidden] f32 each decision's `encode_panorama` pano (rows never referenced by
-        the map's `source` are ignored).
-      angular: [D, A, hidden] f32 each decision's angular features.
-      decision_yaw: [D] f32 the agent's yaw at each decision.
+      memory: the encoded panoramas and yaws of the episode's D decisions (`Memory`; rows
+        never referenced by the map's `source` are ignored).
       m: the map (`config.max_nodes` slots, unbatched).
       agent_pose: [3] f32 (x, y, yaw) now.
       graph_dist: [N] f32 shortest-path length from the current node (`current_graph_dist`).
@@ -493,8 +507,7 @@ def logits(
       ghost (`choosable`) are MASKED (-1e9).
     """
     return ETP(config).apply(
-        {"params": params}, instruction, pano, angular, decision_yaw, m, agent_pose, graph_dist,
-        method=ETP.logits,
+        {"params": params}, instruction, memory, m, agent_pose, graph_dist, method=ETP.logits
     )
 
 

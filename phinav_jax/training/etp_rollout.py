@@ -223,9 +223,7 @@ class ETPAgent:
         n_cols = 4 * (self.env.config.camera.width // pc.total_stride)
         carry0 = dict(
             state=state, map=topo_map.empty(pc.max_nodes),
-            pano=jnp.zeros((d_max, pc.hidden), jnp.float32),
-            ang=jnp.zeros((d_max, n_cols, pc.hidden), jnp.float32),
-            yaw=jnp.zeros((d_max,), jnp.float32),
+            memory=etp.Memory.empty(pc, d_max, n_cols),
             visited=jnp.zeros((d_max + 1, 2), jnp.float32))
 
         def body(c, x):
@@ -234,14 +232,13 @@ class ETPAgent:
             pose = st.data.qpos
             active = ~st.done
             pano, ang, cand_xy, cand_mask, heading = self.observe(params, ep.scene, pose)
-            c_pano, c_ang = c["pano"].at[d].set(pano), c["ang"].at[d].set(ang)
-            c_yaw = c["yaw"].at[d].set(pose[2])
+            memory = c["memory"].write(d, pano, ang, pose[2])
             m_new = topo_map.localize(m, pose[:2], d)
             m_new = topo_map.add_ghosts(m_new, cand_xy, cand_mask, d, heading)
             m = jax.tree.map(lambda a, b: jnp.where(active, b, a), m, m_new)
             visited = c["visited"].at[d].set(pose[:2])
             dist, next_hop = topo_map.shortest_paths(m)  # once per decision: policy and walk
-            logits = etp.logits(params, pc, instruction, c_pano, c_ang, c_yaw, m, pose,
+            logits = etp.logits(params, pc, instruction, memory, m, pose,
                                 etp.current_graph_dist(m, dist))
             teach = self.teacher(ep, m, pose[:2], visited, d + 1, reference, reference_len)
             k_sample, k_mix = jax.random.split(k)
@@ -257,8 +254,7 @@ class ETPAgent:
             nxt = jax.tree.map(lambda a, b: jnp.where(active, b, a), st, nxt)
             rec = dict(pose=pose, map=m, teacher=teach, action=choice,
                        mask=active & ~no_ghost, no_candidates=active & no_ghost)
-            return dict(state=nxt, map=m, pano=c_pano, ang=c_ang, yaw=c_yaw,
-                        visited=visited), rec
+            return dict(state=nxt, map=m, memory=memory, visited=visited), rec
 
         keys = jax.random.split(k_steps, d_max)
         c, rec = jax.lax.scan(body, carry0, (jnp.arange(d_max, dtype=jnp.int32), keys))
@@ -281,10 +277,11 @@ class ETPAgent:
         pc = self.policy_cfg
         obs = jax.lax.stop_gradient(jax.vmap(lambda q: self.env.render_pose(scene, q))(dec.pose))
         pano, ang = etp.encode_panorama(params, pc, obs["rgb"], obs["depth"])  # [D, d], [D, A, d]
+        memory = etp.Memory(pano=pano, angular=ang, yaw=dec.pose[:, 2])
         instruction = etp.encode_instruction(params, pc, tokens)
         return jax.vmap(lambda m, pose: etp.logits(
-            params, pc, instruction, pano, ang, dec.pose[:, 2], m, pose,
-            etp.current_graph_dist(m)))(dec.map, dec.pose)
+            params, pc, instruction, memory, m, pose, etp.current_graph_dist(m)))(
+                dec.map, dec.pose)
 
 
 def etp_loss(agent: ETPAgent, params, batch: ETPBatch):
