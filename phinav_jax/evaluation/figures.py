@@ -497,9 +497,10 @@ def qualitative(run: str | os.PathLike, split, out_png: str | os.PathLike,
             goal=goal["position"], start=ep["start_position"],
             start_yaw=float(split.start_yaw[i]),
             success_radius=float(goal.get("radius", SUCCESS_RADIUS)),
-            title=(f"({label}) {Path(str(ep['scene_id'])).stem}, "
-                   + ("executed (blue) and expert path" if executed is not None
-                      else "expert path")),
+            # with the executed path drawn, the legend (reference, agent, goal) names the lines
+            # and a longer title would run into it
+            title=(f"({label}) {Path(str(ep['scene_id'])).stem}"
+                   + ("" if executed is not None else ", expert path")),
             width_px=column_px)
         header = (f"({label}) seed {rec['seed']}, step [{step}], train episode index {i} "
                   f"(id {ep['episode_id']}), {float(split.geodesic_distance[i]):.1f} m")
