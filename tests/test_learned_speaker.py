@@ -113,6 +113,22 @@ def test_loss_decreases(params, config, batch):
     assert float(aux["token_acc"]) > 0.5
 
 
+def test_fit_logs_every_kth_step_and_the_last(params, config, batch):
+    data = learned.SpeakerData(
+        split="train", frames=batch["frames"], actions=batch["actions"],
+        step_mask=batch["step_mask"], episode_path=np.arange(B, dtype=np.int32),
+        tokens=batch["tokens"], num_words=(batch["tokens"] > 0).sum(1).astype(np.int32),
+        texts=["a"] * B)
+    lines = []
+    tc = learned.TrainConfig(steps=5, batch_size=B, lr=1e-2, warmup=1)
+    p, history = learned.fit(data, config, tc, seed=0, params=params, log=lines.append,
+                             log_every=2)
+    assert [row["step"] for row in history] == [0, 2, 4]
+    assert len(lines) == 3 and lines[0].startswith("step     0  loss ")
+    assert all(np.isfinite(row["loss"]) for row in history)
+    assert jax.tree.structure(p) == jax.tree.structure(params)
+
+
 def test_pano_and_dropout(vocab, batch):
     config = learned.SpeakerConfig.preset("tiny", len(vocab), image_shape=(HW, HW), max_len=4,
                                           max_frames=2, views="pano", dropout=0.5)

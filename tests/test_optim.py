@@ -1,5 +1,5 @@
-"""The shared encoder optimiser (`phinav_jax.training.optim`): its schedule's guards and that both
-encoders' `optimizer(tc)` are that one transformation."""
+"""The shared encoder optimiser (`phinav_jax.training.optim`): its schedule's guards, the log
+rows, and that both encoders' `optimizer(tc)` are that one transformation."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -7,7 +7,7 @@ import pytest
 
 from phinav_jax.scoring import navclip
 from phinav_jax.speakers import learned
-from phinav_jax.training.optim import warmup_cosine_adamw
+from phinav_jax.training.optim import log_row, warmup_cosine_adamw
 
 
 def _rates(opt, steps):
@@ -43,3 +43,11 @@ def test_both_encoders_use_the_shared_optimiser(module):
     ours = _rates(module.optimizer(tc), 3)
     shared = _rates(warmup_cosine_adamw(tc.lr, tc.warmup, tc.steps, tc.weight_decay), 3)
     np.testing.assert_array_equal(ours, shared)
+
+
+def test_log_row_appends_floats_and_prints_one_line():
+    history, lines = [], []
+    log_row(history, 7, {"loss": jnp.asarray(1.25), "acc": np.float32(0.5)}, lines.append)
+    assert history == [{"step": 7, "loss": 1.25, "acc": 0.5}]
+    assert all(type(v) is float for k, v in history[0].items() if k != "step")
+    assert lines == ["step     7  loss 1.250  acc 0.500"]

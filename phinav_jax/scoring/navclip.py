@@ -42,7 +42,7 @@ from phinav_jax.serialization import (
     save_model,
 )
 from phinav_jax.sim.env import TURN_LEFT, TURN_RIGHT, EnvConfig, NavEnv
-from phinav_jax.training.optim import warmup_cosine_adamw
+from phinav_jax.training.optim import log_row, warmup_cosine_adamw
 
 PAD = 0  # token id of padding (`phinav_jax.data.vocab.Vocab.PAD`)
 PARAMS_FILE = "navclip.msgpack"
@@ -907,10 +907,7 @@ def fit(data: FramePhraseData, config: NavCLIPConfig, tc: TrainConfig = TrainCon
         params, opt_state, metrics = train_step(params, opt_state, sample_batch(data, rng, tc),
                                                 config, tc)
         if step % log_every == 0 or step == tc.steps - 1:
-            row = {"step": step, **{k: float(v) for k, v in metrics.items()}}
-            history.append(row)
-            log(f"step {step:5d}  " + "  ".join(f"{k} {v:.3f}" for k, v in row.items()
-                                                 if k != "step"))
+            log_row(history, step, metrics, log)
     return params, history
 
 

@@ -56,7 +56,7 @@ from phinav_jax.scoring.navclip import conv_kernel_init, padded_size, path_poses
 from phinav_jax.serialization import config_from_json, config_to_json, restore_params
 from phinav_jax.sim.env import NUM_ACTIONS, NavEnv
 from phinav_jax.speakers.base import Request
-from phinav_jax.training.optim import warmup_cosine_adamw
+from phinav_jax.training.optim import log_row, warmup_cosine_adamw
 
 PAD, UNK, BOS, EOS = Vocab.PAD, Vocab.UNK, Vocab.BOS, Vocab.EOS
 PARAMS_FILE = "speaker.msgpack"
@@ -883,10 +883,7 @@ def fit(data: SpeakerData, config: SpeakerConfig, tc: TrainConfig = TrainConfig(
                                                 make_batch(data, rng, tc.batch_size, config),
                                                 config, tc, sub)
         if step % log_every == 0 or step == tc.steps - 1:
-            row = {"step": step, **{k: float(v) for k, v in metrics.items()}}
-            history.append(row)
-            log(f"step {step:5d}  " + "  ".join(f"{k} {v:.3f}" for k, v in row.items()
-                                                 if k != "step"))
+            log_row(history, step, metrics, log)
     return params, history
 
 

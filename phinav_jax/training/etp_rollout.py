@@ -220,7 +220,7 @@ class ETPAgent:
         k_reset, k_steps = jax.random.split(key)
         state = self.env.reset(k_reset, ep)
         instruction = etp.encode_instruction(params, pc, tokens)
-        n_cols = 4 * (self.env.config.camera.width // pc.total_stride)
+        n_cols = etp.NUM_VIEWS * (self.env.config.camera.width // pc.total_stride)  # A
         carry0 = dict(
             state=state, map=topo_map.empty(pc.max_nodes),
             memory=etp.Memory.empty(pc, d_max, n_cols),
