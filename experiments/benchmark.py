@@ -25,7 +25,6 @@ import datetime
 import json
 import os
 import shlex
-import subprocess
 import sys
 import tempfile
 import time
@@ -36,6 +35,7 @@ import jax
 import numpy as np
 from absl import app, flags
 
+from phinav_jax import provenance
 from phinav_jax.data.presets import PRESETS, get_preset
 from phinav_jax.data.r2r_format import atomic_write_bytes, write_report
 from phinav_jax.scenes.mjcf import CameraConfig
@@ -107,29 +107,13 @@ def select_device(device: str) -> None:
 
 def run_metadata(cfg: BenchConfig, pool: bench.EpisodePool) -> dict:
     """What produced the numbers: device, versions, commit, date, command and workload."""
-    try:
-        root = Path(__file__).resolve().parent.parent
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, check=True,
-                                capture_output=True, text=True).stdout.strip() or "unknown"
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root, check=True,
-                               capture_output=True, text=True).stdout.strip()
-        commit += "+dirty" if dirty else ""
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
-    # A copied tree whose .git is stale (the device machine): gpu_run.sh names the commit.
-    commit = os.environ.get("PHINAV_COMMIT") or commit
     dev = jax.devices()[0]
-    host = "unknown"
-    if Path("/proc/cpuinfo").exists():
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                host = line.split(":", 1)[1].strip()
-                break
     return {
         "device": dev.device_kind, "platform": dev.platform, "num_devices": jax.device_count(),
-        "host_cpu": host, "cpu_count": os.cpu_count(), "jax_version": jax.__version__,
-        "commit": commit, "date": datetime.datetime.now(datetime.timezone.utc).isoformat(
-            timespec="seconds"), "command": cfg.command, "preset": cfg.preset,
+        **provenance.host(), "jax_version": jax.__version__,
+        "commit": provenance.commit(dirty=True),
+        "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "command": cfg.command, "preset": cfg.preset,
         "houses": len(pool.houses), "budget": dataclasses.asdict(pool.budget),
         "geoms": pool.budget.total, "grid_shape": list(pool.grid_shape), "steps": cfg.steps,
         "repeats": cfg.repeats, "resolution": cfg.resolution, "views": cfg.views,

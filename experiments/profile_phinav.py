@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
-import os
 import shlex
 import shutil
 import sys
@@ -40,6 +39,7 @@ import numpy as np
 from absl import app, flags
 
 from experiments.benchmark import SECTION_MARK, select_device, update_json, update_markdown
+from phinav_jax import provenance
 from phinav_jax.data.dataset import load_split
 from phinav_jax.data.r2r_format import write_report
 from phinav_jax.evaluation.profile import find_trace, idle_profile, load_events, track_summary
@@ -234,8 +234,8 @@ def metadata(cfg: ProfileConfig, trainer, config: dict, compile_s: float,
              other_cores: float | None) -> dict:
     dev = jax.devices()[0]
     cam = trainer.env.config.camera
-    return {"device": dev.device_kind, "platform": dev.platform, "cpu_count": os.cpu_count(),
-            "jax_version": jax.__version__, "commit": run_lib.commit(),
+    return {"device": dev.device_kind, "platform": dev.platform, **provenance.host(),
+            "jax_version": jax.__version__, "commit": provenance.commit(dirty=True),
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "command": cfg.command, "data_dir": cfg.data_dir, "size": cfg.size,
             "speaker": cfg.speaker, "collect_batch": cfg.collect_batch, "chunks": cfg.chunks,

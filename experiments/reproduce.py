@@ -46,7 +46,6 @@ import hashlib
 import json
 import math
 import os
-import platform
 import shlex
 import shutil
 import subprocess
@@ -57,6 +56,7 @@ from typing import Callable, Sequence
 
 from absl import app, flags
 
+from phinav_jax import provenance
 from phinav_jax.data.r2r_format import atomic_write_bytes, write_report
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -855,17 +855,6 @@ def render_results(experiments: list[Experiment], results: dict, header: str = "
 
 # --- the runner ----------------------------------------------------------------------------------
 
-def commit() -> str:
-    """The checkout's short commit ($PHINAV_COMMIT overrides it, as in training/run.py)."""
-    if os.environ.get("PHINAV_COMMIT"):
-        return os.environ["PHINAV_COMMIT"]
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True, cwd=ROOT).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def device_name(workdir: Path) -> str:
     """The device the run used: the trainer's run.json where it wrote one, else the GPU that
     nvidia-smi names, else the CPU. (Not jax.devices(): the runner must not take the GPU.)"""
@@ -877,7 +866,7 @@ def device_name(workdir: Path) -> str:
                            capture_output=True, text=True)
         if q.returncode == 0 and q.stdout.strip():
             return q.stdout.strip().splitlines()[0]
-    return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
+    return f"cpu ({provenance.host_cpu()}, {os.cpu_count()} cores)"
 
 
 @dataclasses.dataclass
@@ -957,7 +946,7 @@ def run_suite(experiments: list[Experiment], out_dir: str | Path, *, dry_run: bo
     None} of the selected runs."""
     out_dir = Path(out_dir)
     runs_dir = out_dir / "runs"
-    this_commit = commit()
+    this_commit = provenance.commit()
     folders: dict[str, Path] = {}
     results: dict = {}
     failed = None
@@ -1023,7 +1012,8 @@ def _execute(run: Run, folder: Path, cmd: list[str], this_commit: str) -> tuple[
     wall = time.time() - t0
     if rc == 0:
         write_report(folder / DONE, rec | {"wall_s": wall, "device": device_name(folder),
-                                           "finished": time.time()}, sort_keys=True)
+                                           **provenance.host(), "finished": time.time()},
+                     sort_keys=True)
     return rc, wall
 
 

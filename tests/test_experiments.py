@@ -76,6 +76,7 @@ def test_train_writes_checkpoints_metrics_and_evaluations(trained):
         assert f"{split} (2 seeds)" in proc.stdout and "cma_pm_dagger_aug std" in proc.stdout
     run_info = json.loads((workdir / "run.json").read_text())
     assert run_info["seeds"] == [0, 1] and run_info["updates"] > 0
+    assert run_info["host_cpu"] and run_info["cpu_count"] >= 1
 
 
 def test_train_records_the_learning_curve_on_its_share_of_the_expert_data(trained):

@@ -175,6 +175,7 @@ def test_skip_other_commit_and_resume(tmp_path, monkeypatch):
     assert res["fake/a"] == {"value": 1.5}
     done = json.loads((a / "done.json").read_text())
     assert done["commit"] == "aaaa111" and done["wall_s"] >= 0 and done["device"]
+    assert done["host_cpu"] and done["cpu_count"] >= 1
     assert done["config_hash"] == fake_suite()[0].runs[0].config_hash() and "-c" in done["argv"]
     md = (out / "RESULTS.md").read_text()
     assert "value 1.5" in md and "**Missing thing** (missing): not built" in md

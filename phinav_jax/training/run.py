@@ -4,15 +4,14 @@ of `experiments/train.py` and `experiments/evaluate.py`."""
 from __future__ import annotations
 
 import json
-import os
 import platform
-import subprocess
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
+from phinav_jax import provenance
 from phinav_jax.data.builder import build_augmentation
 from phinav_jax.data.dataset import SplitData, load_split, merge_splits, subset_split
 from phinav_jax.data.r2r_format import AUG_SPLIT, write_report
@@ -116,18 +115,6 @@ def training_pool(config: dict, log=print) -> SplitData:
     return pool
 
 
-def commit() -> str:
-    """The checkout's short commit; $PHINAV_COMMIT overrides it (a copied tree whose .git is stale,
-    as on the device machine: scripts/gpu_run.sh sets it from .gpu/commit)."""
-    if os.environ.get("PHINAV_COMMIT"):
-        return os.environ["PHINAV_COMMIT"]
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True, cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     """Trains (or resumes) the run in `workdir`, then evaluates it on the config's eval splits."""
     # The config's names first (agent, phinav's speaker, scorer, modes): a typo fails before
@@ -164,7 +151,8 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
                                          evaluate=evaluator(split))
     record = {"train_wall_s": wall, "device": jax.devices()[0].device_kind,
               "mesh_devices": sharding.mesh_size(getattr(trainer, "mesh", None)),
-              "platform": platform.platform(), "commit": commit(),
+              "platform": platform.platform(), "commit": provenance.commit(),
+              **provenance.host(),
               "updates": int(state.step[0]), "seeds": tc.seeds,
               "stopped_by_time_budget": trainer.stopped_by_time_budget}
     write_report(workdir / "run.json", record, sort_keys=True)
