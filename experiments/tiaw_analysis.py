@@ -96,6 +96,9 @@ def main(argv):
         "reference": refs,
         "narrator h=0": narrator(NarratorConfig(style=m.style)),
         "narrator h=0.5": narrator(NarratorConfig(style=m.style, hallucination_rate=0.5)),
+        # The same swaps, then one more where they left the text faithful (narrator.corrupt).
+        "narrator h=0.5 >=1": narrator(NarratorConfig(style=m.style, hallucination_rate=0.5,
+                                                      min_hallucinations=1)),
         "zero-shot": narrator(NarratorConfig(mode="zero_shot", style=m.style)),
         "template": narrator(NarratorConfig(mode="template", style=m.style)),
         "mismatched": [refs[j] for j in shift],
@@ -119,12 +122,12 @@ def main(argv):
     summary = {}
     print(f"TIAW on {n} {_SPLIT.value} paths of {_DATA.value} (navclip {_CLIP.value})")
     for mode, per in results.items():
-        print(f"\n{mode}:  {'source':<16} {'lambda':>8} {'coarse':>8} {'fine':>8} {'|M|':>6}")
+        print(f"\n{mode}:  {'source':<19} {'lambda':>8} {'coarse':>8} {'fine':>8} {'|M|':>6}")
         summary[mode] = {}
         for name, r in per.items():
             row = {k: float(np.mean(r[k])) for k in ("lambda", "coarse", "fine", "landmarks")}
             summary[mode][name] = row
-            print(f"{'':<{len(mode) + 3}}{name:<16} {row['lambda']:>8.4f} {row['coarse']:>8.4f} "
+            print(f"{'':<{len(mode) + 3}}{name:<19} {row['lambda']:>8.4f} {row['coarse']:>8.4f} "
                   f"{row['fine']:>8.4f} {row['landmarks']:>6.2f}")
         a_h = auroc(per["narrator h=0"]["lambda"], per["narrator h=0.5"]["lambda"])
         a_m = auroc(per["reference"]["lambda"], per["mismatched"]["lambda"])
@@ -140,14 +143,22 @@ def main(argv):
         # often keeps its faithful text: those "hallucinated" texts are faithful ones. Against
         # the h = 0.5 texts that do hold a swapped landmark, the comparison is the one asked.
         a_c = auroc(h0, h5[changed])
+        # With min_hallucinations=1 every text that names a landmark holds a swapped one.
+        a_1 = auroc(h0, per["narrator h=0.5 >=1"]["lambda"])
+        changed_1 = int(sum(a != b for a, b in zip(sources["narrator h=0"],
+                                                   sources["narrator h=0.5 >=1"])))
         summary[mode]["auroc"] = {"h0_vs_h0.5": a_h, "h0_vs_h0.5_swapped": a_c,
+                                  "h0_vs_h0.5_at_least_one": a_1,
                                   "reference_vs_mismatched": a_m, "reference_vs_zero_shot": a_z}
+        summary[mode]["paths_changed_by_h0.5_at_least_one"] = changed_1
         summary[mode]["paired_h0_over_h0.5"] = paired
         summary[mode]["paths_changed_by_h0.5"] = int(changed.sum())
         print(f"{'':<{len(mode) + 3}}AUROC narrator h=0 vs h=0.5: {a_h:.3f}; reference vs "
               f"mismatched: {a_m:.3f}; reference vs zero-shot: {a_z:.3f}")
         print(f"{'':<{len(mode) + 3}}AUROC narrator h=0 vs the {int(changed.sum())} h=0.5 texts "
               f"with a swapped landmark: {a_c:.3f}")
+        print(f"{'':<{len(mode) + 3}}AUROC narrator h=0 vs h=0.5 with at least one swap "
+              f"({changed_1} of {n} texts changed): {a_1:.3f}")
         print(f"{'':<{len(mode) + 3}}paired, same path: h=0 above h=0.5 on {paired:.3f} of the "
               f"{int(changed.sum())} paths whose text h=0.5 changed")
     out = _OUT.value or f"{_CLIP.value}/tiaw_analysis_{_SPLIT.value}.json"

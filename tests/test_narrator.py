@@ -70,6 +70,37 @@ def test_hallucination_swaps_and_omission_drops_landmarks(paths):
     assert some > 0  # the paths do pass landmarks
 
 
+def test_min_hallucinations_swaps_at_least_that_many(paths):
+    """At a low rate most texts keep every landmark; `min_hallucinations` swaps the fewest asked
+    (of the mentions there are), and a description that already holds enough swaps is the one
+    the independent pass alone gives (its draws come first)."""
+    plain = forced = 0
+    for k, (house, loc, yaw, actions, _) in enumerate(paths):
+        desc = describe_path(house, loc, yaw, actions)
+        seen = {lm.category for lm in desc.all_landmarks()}
+        n = len(list(desc.all_landmarks()))
+        for need in (1, 2):
+            free = corrupt(desc, np.random.default_rng(k), 0.05, 0.0)
+            out = corrupt(desc, np.random.default_rng(k), 0.05, 0.0, min_hallucinations=need)
+            wrong = [lm.category not in seen for lm in out.all_landmarks()]
+            assert len(wrong) == n and sum(wrong) >= min(need, n)
+            free_wrong = sum(lm.category not in seen for lm in free.all_landmarks())
+            plain += free_wrong < min(need, n)
+            if free_wrong >= need:
+                assert out == free
+            else:
+                forced += 1
+                # only faithful mentions were replaced: the swapped ones of the free pass stay
+                assert [a.category for a, b in zip(free.all_landmarks(), out.all_landmarks())
+                        if a.category not in seen] == [
+                        b.category for a, b in zip(free.all_landmarks(), out.all_landmarks())
+                        if a.category not in seen]
+        assert corrupt(desc, np.random.default_rng(k), 0.0, 0.0, min_hallucinations=2) == desc
+    assert plain > 0 and forced > 0  # the independent pass alone left texts faithful
+    with pytest.raises(ValueError, match="min_hallucinations"):
+        NarratorConfig(min_hallucinations=-1)
+
+
 def test_narrate_trajectory_and_errors(paths):
     house, loc, yaw, actions, ep = paths[0]
     n = len(loc)

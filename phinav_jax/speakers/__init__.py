@@ -2,7 +2,8 @@
 
 `make_speaker(name, mode, style, **options)` builds a backend of `speakers.base.Backend`:
   narrator  privileged, reads the simulator's truth (`speakers.narrator`); options
-            hallucination_rate, omission_rate, workers (processes; 0: in this one)
+            hallucination_rate, omission_rate, min_hallucinations, workers (processes; 0:
+            in this one)
   learned   a Speaker-Follower encoder-decoder trained in-project (`speakers.learned`,
             `python -m experiments.train_speaker`); option directory
   lvlm      Qwen2.5-VL / Qwen3-VL through transformers with the paper's prompt (`speakers.lvlm`);

@@ -8,6 +8,10 @@ Modes, matching the LVLM speaker's (paper Sec. 3.3 and Table 4):
   template    one fixed template, the same sentence frames for every path.
 `hallucination_rate` swaps each landmark mention for a category never seen on the path and
 `omission_rate` leaves landmarks out, to make speakers of known faithfulness for TIAW's tests.
+Each mention is swapped independently, so at a rate of 0.5 a path that names one or two
+landmarks often keeps its faithful text; `min_hallucinations` (the fewest mentions swapped when
+the rate is above 0) makes every corrupted text hold a hallucination, as the landmark-swap hard
+negatives of `scoring.navclip.swap_landmarks` do.
 """
 
 from __future__ import annotations
@@ -35,29 +39,52 @@ class NarratorConfig:
     style: str = "r2r"  # the training set's instruction style
     hallucination_rate: float = 0.0
     omission_rate: float = 0.0
+    min_hallucinations: int = 0  # with hallucination_rate > 0: the fewest mentions swapped
 
     def __post_init__(self):
         if self.mode not in MODES:
             raise ValueError(f"unknown speaker mode {self.mode!r}; expected one of {MODES}")
+        if self.min_hallucinations < 0:
+            raise ValueError("NarratorConfig.min_hallucinations must be >= 0, got "
+                             f"{self.min_hallucinations}")
         for name in ("hallucination_rate", "omission_rate"):
             v = getattr(self, name)
             if not 0.0 <= v <= 1.0:
                 raise ValueError(f"NarratorConfig.{name} must be in [0, 1], got {v}")
 
 
+def _map_landmarks(desc: PathDescription,
+                  fn: Callable[[Landmark], Landmark]) -> PathDescription:
+    """`desc` with `fn` applied to every landmark mention, called in `all_landmarks` order."""
+    start = tuple(fn(lm) for lm in desc.start_landmarks)
+    segments = tuple(dataclasses.replace(s, landmarks=tuple(fn(lm) for lm in s.landmarks),
+                                         anchor=None if s.anchor is None else fn(s.anchor))
+                     for s in desc.segments)
+    st = desc.stop
+    stop_lm = None if st.landmark is None else fn(st.landmark)
+    stop = dataclasses.replace(st, landmark=stop_lm, landmarks=tuple(fn(lm) for lm in st.landmarks))
+    return dataclasses.replace(desc, start_landmarks=start, segments=segments, stop=stop)
+
+
 def corrupt(desc: PathDescription, rng: np.random.Generator, hallucination_rate: float,
-            omission_rate: float) -> PathDescription:
+            omission_rate: float, min_hallucinations: int = 0) -> PathDescription:
     """The description with landmarks left out (omission) or swapped for categories that appear
-    nowhere along the path (hallucination), each landmark independently."""
+    nowhere along the path (hallucination), each landmark independently; then, while fewer than
+    `min_hallucinations` mentions are swapped (and the rate is above 0), swaps mentions chosen
+    uniformly among those still true. The draws of the independent pass come first, so a text
+    that already holds enough swaps is the one `min_hallucinations=0` gives."""
     seen = {lm.category for lm in desc.all_landmarks()}
     unseen = [c for c in CATEGORIES if c.name not in seen]
+
+    def replace(lm: Landmark) -> Landmark:
+        cat = unseen[int(rng.integers(len(unseen)))]
+        return dataclasses.replace(lm, category=cat.name,
+                                   colour=cat.colours[int(rng.integers(len(cat.colours)))])
 
     def swap(lm: Landmark | None) -> Landmark | None:
         if lm is None or not unseen or rng.random() >= hallucination_rate:
             return lm
-        cat = unseen[int(rng.integers(len(unseen)))]
-        return dataclasses.replace(lm, category=cat.name,
-                                   colour=cat.colours[int(rng.integers(len(cat.colours)))])
+        return replace(lm)
 
     def keep(lms: tuple[Landmark, ...]) -> tuple[Landmark, ...]:
         return tuple(swap(lm) for lm in lms if rng.random() >= omission_rate)
@@ -71,8 +98,17 @@ def corrupt(desc: PathDescription, rng: np.random.Generator, hallucination_rate:
     stop = dataclasses.replace(desc.stop, landmark=stop_lm,
                                relation=desc.stop.relation if stop_lm is not None else None,
                                landmarks=keep(desc.stop.landmarks))
-    return dataclasses.replace(desc, start_landmarks=keep(desc.start_landmarks),
-                               segments=segments, stop=stop)
+    out = dataclasses.replace(desc, start_landmarks=keep(desc.start_landmarks),
+                              segments=segments, stop=stop)
+    if hallucination_rate <= 0.0 or not unseen:
+        return out
+    true = [lm.category in seen for lm in out.all_landmarks()]  # the mentions still faithful
+    need = min(min_hallucinations - (len(true) - sum(true)), sum(true))
+    if need <= 0:
+        return out
+    picked = set(rng.choice(np.flatnonzero(true), size=need, replace=False).tolist())
+    order = iter(range(len(true)))
+    return _map_landmarks(out, lambda lm: replace(lm) if next(order) in picked else lm)
 
 
 def template_text(desc: PathDescription) -> str:
@@ -100,7 +136,8 @@ def narrate(desc: PathDescription, rng: np.random.Generator, config: NarratorCon
     rates: the same `rng` state gives the same wording at every hallucination rate, so texts at
     rates 0 and 0.5 differ only in the landmarks swapped."""
     own = np.random.default_rng(int(rng.integers(2**63)))
-    desc = corrupt(desc, own, config.hallucination_rate, config.omission_rate)
+    desc = corrupt(desc, own, config.hallucination_rate, config.omission_rate,
+                   config.min_hallucinations)
     if config.mode == "template":
         return template_text(desc)
     if config.mode == "zero_shot":
