@@ -9,7 +9,7 @@ import pytest
 from phinav_jax.data.dataset import load_split
 from phinav_jax.data.path_facts import describe_path
 from phinav_jax.data.vocab import tokenize
-from phinav_jax.speakers.narrator import NarratorConfig, corrupt, narrate, narrate_trajectory
+from phinav_jax.speakers.narrator import NarratorConfig, _word, corrupt, narrate, narrate_trajectory
 from tests.conftest import build_tiny
 
 
@@ -70,33 +70,33 @@ def test_hallucination_swaps_and_omission_drops_landmarks(paths):
     assert some > 0  # the paths do pass landmarks
 
 
-def test_min_hallucinations_swaps_at_least_that_many(paths):
-    """At a low rate most texts keep every landmark; `min_hallucinations` swaps the fewest asked
-    (of the mentions there are), and a description that already holds enough swaps is the one
-    the independent pass alone gives (its draws come first)."""
-    plain = forced = 0
-    for k, (house, loc, yaw, actions, _) in enumerate(paths):
+def test_min_hallucinations_puts_a_swapped_landmark_in_the_text(paths):
+    """At a low rate most texts come out faithful; with `min_hallucinations=1` every text that
+    names a landmark names a swapped one, worded as at rate 0 otherwise."""
+    kept = forced = 0
+    for k, (house, loc, yaw, actions, ep) in enumerate(paths):
         desc = describe_path(house, loc, yaw, actions)
         seen = {lm.category for lm in desc.all_landmarks()}
-        n = len(list(desc.all_landmarks()))
-        for need in (1, 2):
-            free = corrupt(desc, np.random.default_rng(k), 0.05, 0.0)
-            out = corrupt(desc, np.random.default_rng(k), 0.05, 0.0, min_hallucinations=need)
-            wrong = [lm.category not in seen for lm in out.all_landmarks()]
-            assert len(wrong) == n and sum(wrong) >= min(need, n)
-            free_wrong = sum(lm.category not in seen for lm in free.all_landmarks())
-            plain += free_wrong < min(need, n)
-            if free_wrong >= need:
-                assert out == free
+        example = ep["instruction"]["instruction_text"]
+        for mode in ("in_context", "zero_shot", "template"):
+            def text(**kw):
+                cfg = NarratorConfig(mode=mode, **kw)
+                return narrate(desc, np.random.default_rng(k), cfg, example)
+
+            faithful, free = text(), text(hallucination_rate=0.05)
+            one = text(hallucination_rate=0.05, min_hallucinations=1)
+            rng = np.random.default_rng(k)
+            rng.integers(2**63)  # narrate's draw for the corruption
+            names = _word(desc, rng, NarratorConfig(mode=mode), example)[1]
+            assert {c for _, c in names} <= seen
+            assert text(min_hallucinations=3) == faithful  # rate 0: nothing to force
+            if names:
+                assert one != faithful
+                kept += free == faithful
+                forced += free == faithful and one != faithful
             else:
-                forced += 1
-                # only faithful mentions were replaced: the swapped ones of the free pass stay
-                assert [a.category for a, b in zip(free.all_landmarks(), out.all_landmarks())
-                        if a.category not in seen] == [
-                        b.category for a, b in zip(free.all_landmarks(), out.all_landmarks())
-                        if a.category not in seen]
-        assert corrupt(desc, np.random.default_rng(k), 0.0, 0.0, min_hallucinations=2) == desc
-    assert plain > 0 and forced > 0  # the independent pass alone left texts faithful
+                assert one == faithful
+    assert kept > 0 and forced == kept  # the independent pass alone left texts faithful
     with pytest.raises(ValueError, match="min_hallucinations"):
         NarratorConfig(min_hallucinations=-1)
 

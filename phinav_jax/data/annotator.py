@@ -75,6 +75,8 @@ class Annotation:
     persona: str
     style: str  # r2r | rxr
     notes: dict[str, int]  # counts: turns, lr_slip, ordinals, ordinal_slip, loose_name, ...
+    # The landmarks the text names: (object index, category when first named), in that order.
+    named: tuple[tuple[int, str], ...] = ()
 
 
 def word_count(text: str) -> int:
@@ -203,22 +205,23 @@ def _write(desc: PathDescription, p: Persona, style: str, seed: int) -> Annotati
     keep.sort(key=lambda x: x[0])
     keys = [k for _, k in keep]
 
-    def realise(m: int) -> tuple[str, Counter]:
+    def realise(m: int) -> Writer:
         return _realise(desc, p, style, fixed | set(keys[m:]), seed)
 
     # Always leave room for a few details beyond the bare turns and doorways.
-    target = max(target, word_count(realise(len(keys))[0]) + (8 if style == "r2r" else 20))
-    text, notes = realise(0)
-    if word_count(text) > target:
+    target = max(target, word_count(realise(len(keys)).text) + (8 if style == "r2r" else 20))
+    ctx = realise(0)
+    if word_count(ctx.text) > target:
         a, b = 0, len(keys)  # find the fewest drops that fit
         while a < b:
             m = (a + b) // 2
-            if word_count(realise(m)[0]) <= target:
+            if word_count(realise(m).text) <= target:
                 b = m
             else:
                 a = m + 1
-        text, notes = realise(a)
-    return Annotation(text, p.name, style, dict(sorted(notes.items())))
+        ctx = realise(a)
+    return Annotation(ctx.text, p.name, style, dict(sorted(ctx.notes.items())),
+                      tuple(ctx.named.items()))
 
 
 # REALISATION
@@ -238,6 +241,8 @@ class Writer:
         self.notes: Counter = Counter()
         self.clauses: list[tuple[str, str]] = []
         self.names: dict[int, str] = {}
+        self.named: dict[int, str] = {}  # object index -> its category when first named
+        self.text = ""  # the assembled instruction (`_realise`)
         self.room_names: dict[str, str] = {}
         self.mentioned: set[int] = set()
         self.last_exit = False  # the last main left a room ("walk out of the bedroom")
@@ -281,6 +286,7 @@ class Writer:
             if r.random() < self.p.colour_rate:
                 name = f"{lm.colour} {name}"
             self.names[lm.object_index] = name
+            self.named[lm.object_index] = lm.category
         self.mentioned.add(lm.object_index)
         self.notes["landmarks"] += 1
         return self.names[lm.object_index]
@@ -339,12 +345,14 @@ class Writer:
         return sorted(lms, key=lambda lm: 0 if lm.passed else (2 if lm.side == "ahead" else 1))
 
 
-def _realise(desc: PathDescription, p: Persona, style: str, enabled: set, seed: int):
+def _realise(desc: PathDescription, p: Persona, style: str, enabled: set, seed: int) -> Writer:
+    """The writer of one realisation, its `text` assembled."""
     ctx = Writer(desc, p, style, enabled, seed)
     (ph.r2r_clauses if style == "r2r" else ph.rxr_clauses)(ctx)
     ctx.notes["skipped_segments"] = sum(
         ("seg", i) not in enabled for i in range(len(desc.segments)))
-    return _assemble(ctx), ctx.notes
+    ctx.text = _assemble(ctx)
+    return ctx
 
 
 def _assemble(ctx: Writer) -> str:

@@ -8,10 +8,10 @@ Modes, matching the LVLM speaker's (paper Sec. 3.3 and Table 4):
   template    one fixed template, the same sentence frames for every path.
 `hallucination_rate` swaps each landmark mention for a category never seen on the path and
 `omission_rate` leaves landmarks out, to make speakers of known faithfulness for TIAW's tests.
-Each mention is swapped independently, so at a rate of 0.5 a path that names one or two
-landmarks often keeps its faithful text; `min_hallucinations` (the fewest mentions swapped when
-the rate is above 0) makes every corrupted text hold a hallucination, as the landmark-swap hard
-negatives of `scoring.navclip.swap_landmarks` do.
+Each mention is swapped independently, and a text names only some of the path's landmarks, so
+at a rate of 0.5 a third of the texts on `small` come out word for word faithful;
+`min_hallucinations` (with a rate above 0) rewords such a text, one more landmark it names
+swapped each time, until it names that many hallucinated landmarks (or names no faithful one).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ class NarratorConfig:
     style: str = "r2r"  # the training set's instruction style
     hallucination_rate: float = 0.0
     omission_rate: float = 0.0
-    min_hallucinations: int = 0  # with hallucination_rate > 0: the fewest mentions swapped
+    min_hallucinations: int = 0  # with hallucination_rate > 0: the fewest the text names
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -53,38 +53,17 @@ class NarratorConfig:
                 raise ValueError(f"NarratorConfig.{name} must be in [0, 1], got {v}")
 
 
-def _map_landmarks(desc: PathDescription,
-                  fn: Callable[[Landmark], Landmark]) -> PathDescription:
-    """`desc` with `fn` applied to every landmark mention, called in `all_landmarks` order."""
-    start = tuple(fn(lm) for lm in desc.start_landmarks)
-    segments = tuple(dataclasses.replace(s, landmarks=tuple(fn(lm) for lm in s.landmarks),
-                                         anchor=None if s.anchor is None else fn(s.anchor))
-                     for s in desc.segments)
-    st = desc.stop
-    stop_lm = None if st.landmark is None else fn(st.landmark)
-    stop = dataclasses.replace(st, landmark=stop_lm, landmarks=tuple(fn(lm) for lm in st.landmarks))
-    return dataclasses.replace(desc, start_landmarks=start, segments=segments, stop=stop)
-
-
 def corrupt(desc: PathDescription, rng: np.random.Generator, hallucination_rate: float,
-            omission_rate: float, min_hallucinations: int = 0) -> PathDescription:
+            omission_rate: float) -> PathDescription:
     """The description with landmarks left out (omission) or swapped for categories that appear
-    nowhere along the path (hallucination), each landmark independently; then, while fewer than
-    `min_hallucinations` mentions are swapped (and the rate is above 0), swaps mentions chosen
-    uniformly among those still true. The draws of the independent pass come first, so a text
-    that already holds enough swaps is the one `min_hallucinations=0` gives."""
+    nowhere along the path (hallucination), each landmark independently."""
     seen = {lm.category for lm in desc.all_landmarks()}
     unseen = [c for c in CATEGORIES if c.name not in seen]
-
-    def replace(lm: Landmark) -> Landmark:
-        cat = unseen[int(rng.integers(len(unseen)))]
-        return dataclasses.replace(lm, category=cat.name,
-                                   colour=cat.colours[int(rng.integers(len(cat.colours)))])
 
     def swap(lm: Landmark | None) -> Landmark | None:
         if lm is None or not unseen or rng.random() >= hallucination_rate:
             return lm
-        return replace(lm)
+        return _recolour(lm, unseen, rng)
 
     def keep(lms: tuple[Landmark, ...]) -> tuple[Landmark, ...]:
         return tuple(swap(lm) for lm in lms if rng.random() >= omission_rate)
@@ -98,17 +77,36 @@ def corrupt(desc: PathDescription, rng: np.random.Generator, hallucination_rate:
     stop = dataclasses.replace(desc.stop, landmark=stop_lm,
                                relation=desc.stop.relation if stop_lm is not None else None,
                                landmarks=keep(desc.stop.landmarks))
-    out = dataclasses.replace(desc, start_landmarks=keep(desc.start_landmarks),
-                              segments=segments, stop=stop)
-    if hallucination_rate <= 0.0 or not unseen:
-        return out
-    true = [lm.category in seen for lm in out.all_landmarks()]  # the mentions still faithful
-    need = min(min_hallucinations - (len(true) - sum(true)), sum(true))
-    if need <= 0:
-        return out
-    picked = set(rng.choice(np.flatnonzero(true), size=need, replace=False).tolist())
-    order = iter(range(len(true)))
-    return _map_landmarks(out, lambda lm: replace(lm) if next(order) in picked else lm)
+    return dataclasses.replace(desc, start_landmarks=keep(desc.start_landmarks),
+                               segments=segments, stop=stop)
+
+
+def _recolour(lm: Landmark, unseen: list, rng: np.random.Generator) -> Landmark:
+    """`lm` as a category drawn from `unseen`, in one of its colours."""
+    cat = unseen[int(rng.integers(len(unseen)))]
+    return dataclasses.replace(lm, category=cat.name,
+                               colour=cat.colours[int(rng.integers(len(cat.colours)))])
+
+
+def swap_object(desc: PathDescription, index: int, unseen: list,
+                rng: np.random.Generator) -> PathDescription:
+    """`desc` with every mention of object `index` swapped for one category drawn from
+    `unseen`."""
+    new = {}
+
+    def f(lm: Landmark | None) -> Landmark | None:
+        if lm is None or lm.object_index != index:
+            return lm
+        if not new:
+            new["lm"] = _recolour(lm, unseen, rng)
+        return dataclasses.replace(lm, category=new["lm"].category, colour=new["lm"].colour)
+
+    segments = tuple(dataclasses.replace(s, landmarks=tuple(map(f, s.landmarks)),
+                                         anchor=f(s.anchor)) for s in desc.segments)
+    stop = dataclasses.replace(desc.stop, landmark=f(desc.stop.landmark),
+                               landmarks=tuple(map(f, desc.stop.landmarks)))
+    return dataclasses.replace(desc, start_landmarks=tuple(map(f, desc.start_landmarks)),
+                               segments=segments, stop=stop)
 
 
 def template_text(desc: PathDescription) -> str:
@@ -127,6 +125,32 @@ def template_text(desc: PathDescription) -> str:
     return " ".join(out)
 
 
+def template_named(desc: PathDescription) -> tuple[tuple[int, str], ...]:
+    """The landmarks `template_text` names: (object index, category)."""
+    lms = [s.landmarks[0] for s in desc.segments if s.landmarks]
+    if desc.stop.landmark is not None and desc.stop.relation:
+        lms.append(desc.stop.landmark)
+    return tuple(dict.fromkeys((lm.object_index, lm.category) for lm in lms))
+
+
+def _word(desc: PathDescription, rng: np.random.Generator, config: NarratorConfig,
+          example: str | None) -> tuple[str, tuple[tuple[int, str], ...]]:
+    """The text of `narrate` for an already corrupted `desc`, and the landmarks it names."""
+    if config.mode == "template":
+        return template_text(desc), template_named(desc)
+    if config.mode == "zero_shot":
+        other = "rxr" if config.style == "r2r" else "r2r"
+        ann = annotator.annotate_detailed(desc, rng, style=other, num=1)[0]
+        return ann.text, ann.named
+    if example is None:
+        raise ValueError("the in_context narrator needs the expert example's instruction")
+    target = len(tokenize(example))
+    candidates = annotator.annotate_detailed(desc, rng, style=config.style,
+                                             num=len(annotator.ANNOTATOR_STYLES))
+    best = min(candidates, key=lambda a: abs(len(tokenize(a.text)) - target))
+    return best.text, best.named
+
+
 def narrate(desc: PathDescription, rng: np.random.Generator, config: NarratorConfig,
             example: str | None = None) -> str:
     """One instruction for a described path; `example` is the expert example's instruction
@@ -134,21 +158,25 @@ def narrate(desc: PathDescription, rng: np.random.Generator, config: NarratorCon
 
     The corruption draws from a generator of its own, seeded by one draw of `rng` whatever the
     rates: the same `rng` state gives the same wording at every hallucination rate, so texts at
-    rates 0 and 0.5 differ only in the landmarks swapped."""
+    rates 0 and 0.5 differ only in the landmarks swapped. With `config.min_hallucinations` > 0
+    (and a rate above 0) a text naming fewer hallucinated landmarks than that is written again
+    from the same state with one more of the faithful landmarks it names swapped (every
+    mention of that object), until it names enough or names no faithful landmark."""
     own = np.random.default_rng(int(rng.integers(2**63)))
-    desc = corrupt(desc, own, config.hallucination_rate, config.omission_rate,
-                   config.min_hallucinations)
-    if config.mode == "template":
-        return template_text(desc)
-    if config.mode == "zero_shot":
-        other = "rxr" if config.style == "r2r" else "r2r"
-        return annotator.annotate(desc, rng, style=other, num=1)[0]
-    if example is None:
-        raise ValueError("the in_context narrator needs the expert example's instruction")
-    target = len(tokenize(example))
-    candidates = annotator.annotate(desc, rng, style=config.style,
-                                    num=len(annotator.ANNOTATOR_STYLES))
-    return min(candidates, key=lambda t: abs(len(tokenize(t)) - target))
+    seen = {lm.category for lm in desc.all_landmarks()}
+    desc = corrupt(desc, own, config.hallucination_rate, config.omission_rate)
+    if config.min_hallucinations <= 0 or config.hallucination_rate <= 0.0:
+        return _word(desc, rng, config, example)[0]
+    # Reworded from the same state each time, so only the swapped names change the text.
+    unseen = [c for c in CATEGORIES if c.name not in seen]
+    state = rng.bit_generator.state
+    while True:
+        text, named = _word(desc, rng, config, example)
+        faithful = [i for i, c in named if c in seen]
+        if len(named) - len(faithful) >= config.min_hallucinations or not faithful or not unseen:
+            return text
+        rng.bit_generator.state = state
+        desc = swap_object(desc, faithful[int(own.integers(len(faithful)))], unseen, own)
 
 
 def narrate_trajectory(house: House, pose: np.ndarray, actions: np.ndarray, n: int,
