@@ -200,7 +200,9 @@ def test_expert_reaches_the_goal_and_progress_rises(world):
     for _ in range(3):
         s, yaw, g = world.random_pose(rng)
         st = world.reset(jax.random.key(0), world.episode(s, yaw, g))
-        assert float(world.env.progress(st)) == 0.0
+        # Zero up to rounding: on a GPU the recomputed distance may differ from the stored one in
+        # the last bits (on an H200, 2026-12-21, an exact == 0.0 here failed).
+        assert float(world.env.progress(st)) == pytest.approx(0.0, abs=1e-5)
         progress = []
         for _ in range(200):
             st = world.step(st, world.expert(st))
