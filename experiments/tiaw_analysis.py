@@ -96,7 +96,7 @@ def main(argv):
         "reference": refs,
         "narrator h=0": narrator(NarratorConfig(style=m.style)),
         "narrator h=0.5": narrator(NarratorConfig(style=m.style, hallucination_rate=0.5)),
-        # The same swaps, then one more where they left the text faithful (narrator.corrupt).
+        # The same swaps, reworded with one more where they left the text faithful (narrate).
         "narrator h=0.5 >=1": narrator(NarratorConfig(style=m.style, hallucination_rate=0.5,
                                                       min_hallucinations=1)),
         "zero-shot": narrator(NarratorConfig(mode="zero_shot", style=m.style)),
