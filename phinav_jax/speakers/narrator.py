@@ -92,14 +92,13 @@ def swap_object(desc: PathDescription, index: int, unseen: list,
                 rng: np.random.Generator) -> PathDescription:
     """`desc` with every mention of object `index` swapped for one category drawn from
     `unseen`."""
-    new = {}
+    first = next(lm for lm in desc.all_landmarks() if lm.object_index == index)
+    new = _recolour(first, unseen, rng)
 
     def f(lm: Landmark | None) -> Landmark | None:
         if lm is None or lm.object_index != index:
             return lm
-        if not new:
-            new["lm"] = _recolour(lm, unseen, rng)
-        return dataclasses.replace(lm, category=new["lm"].category, colour=new["lm"].colour)
+        return dataclasses.replace(lm, category=new.category, colour=new.colour)
 
     segments = tuple(dataclasses.replace(s, landmarks=tuple(map(f, s.landmarks)),
                                          anchor=f(s.anchor)) for s in desc.segments)
@@ -111,33 +110,35 @@ def swap_object(desc: PathDescription, index: int, unseen: list,
 
 def template_text(desc: PathDescription) -> str:
     """The fixed template: one sentence frame per part of the path."""
-    out = [f"Start in the {desc.start_room}."]
+    return _template(desc)[0]
+
+
+def _template(desc: PathDescription) -> tuple[str, tuple[tuple[int, str], ...]]:
+    """`template_text` and the landmarks it names: (object index, category), first first."""
+    out, named = [f"Start in the {desc.start_room}."], []
     for seg in desc.segments:
         move = f"walk {seg.length:.0f} meters" if seg.length >= 0.5 else "wait"
         turn = "Go straight and" if seg.turn == "none" else f"Turn {seg.turn} and"
         room = f" into the {seg.room_entered}" if seg.room_entered else ""
-        mark = f" past the {seg.landmarks[0].category}" if seg.landmarks else ""
+        mark = ""
+        if seg.landmarks:
+            mark = f" past the {seg.landmarks[0].category}"
+            named.append(seg.landmarks[0])
         out.append(f"{turn} {move}{room}{mark}.")
     stop = desc.stop
-    near = (f" {stop.relation} the {stop.landmark.category}" if stop.landmark is not None
-            and stop.relation else "")
+    near = ""
+    if stop.landmark is not None and stop.relation:
+        near = f" {stop.relation} the {stop.landmark.category}"
+        named.append(stop.landmark)
     out.append(f"Stop in the {stop.room}{near}.")
-    return " ".join(out)
-
-
-def template_named(desc: PathDescription) -> tuple[tuple[int, str], ...]:
-    """The landmarks `template_text` names: (object index, category)."""
-    lms = [s.landmarks[0] for s in desc.segments if s.landmarks]
-    if desc.stop.landmark is not None and desc.stop.relation:
-        lms.append(desc.stop.landmark)
-    return tuple(dict.fromkeys((lm.object_index, lm.category) for lm in lms))
+    return " ".join(out), tuple(dict.fromkeys((lm.object_index, lm.category) for lm in named))
 
 
 def _word(desc: PathDescription, rng: np.random.Generator, config: NarratorConfig,
           example: str | None) -> tuple[str, tuple[tuple[int, str], ...]]:
     """The text of `narrate` for an already corrupted `desc`, and the landmarks it names."""
     if config.mode == "template":
-        return template_text(desc), template_named(desc)
+        return _template(desc)
     if config.mode == "zero_shot":
         other = "rxr" if config.style == "r2r" else "r2r"
         ann = annotator.annotate_detailed(desc, rng, style=other, num=1)[0]
