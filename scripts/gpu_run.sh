@@ -165,9 +165,11 @@ if has render; then  # the bench houses come from the preset: no data/r2r needed
 fi
 if has stages; then  # two processes (each builds the bench houses once); about 6 minutes
   R2R_ASSETS="--data_dir=data/r2r --speaker_dir=runs/speaker_r2r --navclip_dir=runs/navclip_r2r"
-  bench --what=render,tiaw $R2R_ASSETS --render_casters=house,fast \
-    --batch_sizes=${STAGES_BATCHES:-64,1024,4096} --repeats=2 | tee "$OUT"/gpu_render_tiaw.log
-  bench --what=speaker,phinav $R2R_ASSETS --speakers=narrator,learned --rollout_steps=200 \
+  if [[ -z ${STAGES_SKIP_RENDER:-} ]]; then  # STAGES_SKIP_RENDER=1: the speakers' half only
+    bench --what=render,tiaw $R2R_ASSETS --render_casters=house,fast \
+      --batch_sizes=${STAGES_BATCHES:-64,1024,4096} --repeats=2 | tee "$OUT"/gpu_render_tiaw.log
+  fi
+  bench --what=speaker,phinav $R2R_ASSETS --speakers=${STAGES_SPEAKERS:-narrator,learned} --rollout_steps=200 \
     --batch_sizes=${PHINAV_BATCHES:-128} --repeats=2 --iterations=2 \
     --updates=${PHINAV_UPDATES:-8} | tee "$OUT"/gpu_phinav.log
 fi
