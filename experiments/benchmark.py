@@ -78,6 +78,7 @@ class BenchConfig:
     speaker_dir: str = "runs/speaker"  # the learned speaker (experiments/train_speaker.py)
     lvlm_model: str = ""  # the lvlm speaker's checkpoint (a local directory or hub id)
     speaker_workers: int = 0  # the narrator's processes (phinav.speaker_workers)
+    landmark_workers: int = 0  # spaCy's processes (phinav.landmark_workers)
     updates: int = 8  # the phinav stage: updates per DAgger iteration
     iterations: int = 2  # the phinav stage: timed DAgger iterations (after a compiling one)
     rollout_steps: int = 0  # the phinav stage: longest rollout (0: the preset config's)
@@ -419,6 +420,7 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                                 navclip_dir=cfg.navclip_dir, speaker_dir=cfg.speaker_dir,
                                 lvlm_model=cfg.lvlm_model or "unused",
                                 speaker_workers=cfg.speaker_workers,
+                                landmark_workers=cfg.landmark_workers,
                                 **({} if have_clip else {"scorer": "none",
                                                          "lambda_mode": "fixed"}))
         for b in _batches(cfg):
@@ -544,6 +546,7 @@ def _hindsight_stage(cfg: BenchConfig, train, env, speaker: str, speaker_dir: st
     pc = PhiNavConfig(enabled=True, speaker=speaker, speaker_dir=speaker_dir,
                       navclip_dir=cfg.navclip_dir, lvlm_model=cfg.lvlm_model or "unused",
                       speaker_workers=cfg.speaker_workers,
+                      landmark_workers=cfg.landmark_workers,
                       **({} if score else {"scorer": "none", "lambda_mode": "fixed"}))
     return HindsightStage(pc, train, env, train.instruction_tokens.shape[1], log=lambda s: None)
 
@@ -659,7 +662,7 @@ def bench_tiaw(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
 
     train, env = _split(cfg)
     params, config, label = _navclip(cfg, len(train.vocab))
-    extractor = LandmarkExtractor()
+    extractor = LandmarkExtractor(workers=cfg.landmark_workers)
     renderer = make_path_renderer(env, 16)
     max_landmarks, landmark_tokens = 8, 6  # PhiNavConfig's defaults
     lam_fn = tiaw_lambda("tiaw_landmark")
@@ -703,7 +706,9 @@ def bench_tiaw(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
         med = lambda x: float(np.median(x))  # noqa: E731
         base = {"stage": "tiaw", "views": cfg.views, "batch": b, "resolution": cfg.resolution,
                 "frames": t, "status": "ok", "unit": "pairs/s"}
-        pipeline = {**base, "scorer": f"{label} + spaCy", "rate_median": r["median"],
+        spacy_label = ("spaCy" if cfg.landmark_workers <= 1
+                       else f"spaCy x{cfg.landmark_workers} processes")
+        pipeline = {**base, "scorer": f"{label} + {spacy_label}", "rate_median": r["median"],
                     "rate_min": r["min"], "render_s": med(render_t), "spacy_s": med(spacy_t),
                     "encode_s": med(encode_t), "tiaw_s": med(tiaw_t),
                     "with_render_per_s": b / (med(per_run) + med(render_t)),
@@ -1197,6 +1202,8 @@ def define_flags() -> None:
     flags.DEFINE_string("speaker_dir", "runs/speaker", "The learned speaker of the pairs stage.")
     flags.DEFINE_string("lvlm_model", "", "The lvlm speaker's checkpoint (pairs stage).")
     flags.DEFINE_integer("speaker_workers", 0, "The narrator's processes (0: in this one).")
+    flags.DEFINE_integer("landmark_workers", 0, "spaCy's processes parsing the landmarks (tiaw, "
+                         "pairs, phinav; 0: in this one).")
     flags.DEFINE_integer("updates", 8, "Updates per DAgger iteration (phinav stage).")
     flags.DEFINE_integer("iterations", 2, "Timed DAgger iterations (phinav stage).")
     flags.DEFINE_integer("rollout_steps", 0, "Longest rollout of the phinav stage (0: the "
@@ -1219,6 +1226,7 @@ def main(argv):
         data_dir=f.data_dir, budget_s=f.budget_s,
         navclip_dir=f.navclip_dir, speakers=tuple(f.speakers), speaker_dir=f.speaker_dir,
         lvlm_model=f.lvlm_model, speaker_workers=f.speaker_workers,
+        landmark_workers=f.landmark_workers,
         command=shlex.join(["python", "-m", "experiments.benchmark"] + sys.argv[1:]),
     )
     cfg = dataclasses.replace(cfg, updates=f.updates, iterations=f.iterations,

@@ -11,7 +11,8 @@
 #   seeds   both of them again for more seeds (DAGGER_SEEDS, PHINAV_SEEDS: default seeds 1 and 2
 #           in one program each), the two programs side by side on the GPU
 #   pairs   TPS/APS (paper Appendix C) of the baseline and Phi-Nav (narrator, learned) on data/r2r
-#           with runs/*_r2r, PAIRS_BUDGET seconds per method
+#           with runs/*_r2r, PAIRS_BUDGET seconds per method; spaCy in LANDMARK_WORKERS processes
+#           (default 8; also in stages)
 #   profile the device's idle fraction in Phi-Nav's collect (overlap of the host's Stage 2 on and
 #           off; experiments/profile_phinav.py) on data/r2r with runs/*_r2r, for the learned
 #           speaker and the narrator: PROFILE_CHUNKS chunks of PROFILE_BATCH episodes; brings back
@@ -141,6 +142,7 @@ fi
 if has pairs; then
   bench --what=pairs --data_dir=data/r2r --speaker_dir=runs/speaker_r2r \
     --navclip_dir=runs/navclip_r2r --speakers=narrator,learned --budget_s=${PAIRS_BUDGET:-90} \
+    --landmark_workers=${LANDMARK_WORKERS:-8} \
     --batch_sizes=${PAIRS_BATCHES:-256} | tee "$OUT"/gpu_pairs.log
 fi
 if has profile; then  # traces in /tmp (hundreds of MB); the learned speaker's perfetto JSONs back
@@ -164,7 +166,7 @@ if has render; then  # the bench houses come from the preset: no data/r2r needed
     --repeats=2 | tee "$OUT"/gpu_render.log
 fi
 if has stages; then  # two processes (each builds the bench houses once); about 6 minutes
-  R2R_ASSETS="--data_dir=data/r2r --speaker_dir=runs/speaker_r2r --navclip_dir=runs/navclip_r2r"
+  R2R_ASSETS="--data_dir=data/r2r --speaker_dir=runs/speaker_r2r --navclip_dir=runs/navclip_r2r --landmark_workers=${LANDMARK_WORKERS:-8}"
   if [[ -z ${STAGES_SKIP_RENDER:-} ]]; then  # STAGES_SKIP_RENDER=1: the speakers' half only
     bench --what=render,tiaw $R2R_ASSETS --render_casters=house,fast \
       --batch_sizes=${STAGES_BATCHES:-64,1024,4096} --repeats=2 | tee "$OUT"/gpu_render_tiaw.log

@@ -43,3 +43,21 @@ def test_a_u_turn_holds_no_landmark(extractor):
     text = ("Make a u-turn and turn around again into the washroom. Walk into the hallway and go "
             "left.")
     assert extractor.landmarks(text) == ("washroom", "hallway")
+
+
+def test_worker_processes_parse_as_this_one(extractor):
+    from phinav_jax.scoring import landmarks as lm
+
+    objects = ["red armchair", "potted plant", "kitchen counter", "grey sofa", "white bed",
+               "washing machine", "wooden desk", "green painting"]
+    verbs = ["Walk past the {} and turn left.", "Go 2 meters toward the {}, then stop.",
+             "Exit the hallway by the {} and wait beside its lamp.", "Make a u-turn at the {}."]
+    texts = [v.format(o) + f" Stop at door {i}." for i, (v, o) in
+             enumerate((v, o) for v in verbs for o in objects)]  # 32 unique texts
+    pooled = LandmarkExtractor(workers=2, min_parallel=8)
+    for mode in ("tiaw_landmark", "tiaw"):
+        assert pooled.batch(texts, mode) == extractor.batch(texts, mode)
+    assert pooled.calls == len(texts)
+    assert (lm.SPACY_MODEL, 2) in lm._POOLS  # the batch went to the processes
+    with pytest.raises(ValueError, match="landmark_workers must be >= 0, got -1"):
+        LandmarkExtractor(workers=-1)

@@ -23,9 +23,10 @@ class ConfigMismatch(ValueError):
 # Keys that say how a run is carried out, not what it computes: a resumed run may change them
 # (a longer time budget, more speaker processes, no progress bar).
 RUNTIME_KEYS = frozenset({"trainer.time_budget_s", "trainer.progress_bar",
-                          "phinav.speaker_workers"})
+                          "phinav.speaker_workers", "phinav.landmark_workers"})
 # Keys added to the configs after runs were made: a saved config without one ran with this value.
 ADDED_DEFAULTS = {"trainer.time_budget_s": 0.0, "phinav.speaker_workers": 0,
+                  "phinav.landmark_workers": 0,
                   "eval.every": 0, "eval.curve_split": "val_unseen", "expert.fraction": 1.0,
                   "expert.subset_seed": 0}
 

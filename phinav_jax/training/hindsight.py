@@ -51,6 +51,7 @@ class PhiNavConfig:
     omission_rate: float = 0.0  # narrator only
     speaker_timeout_s: float = 0.0  # > 0: a speaker call slower than this counts as failed
     speaker_workers: int = 0  # speaker narrator: processes writing the texts (0: this one)
+    landmark_workers: int = 0  # processes parsing I_H's landmarks with spaCy (0: this one)
     score_chunk: int = 16  # trajectories re-rendered and embedded at once
     # The path I_H describes ends at the last visited pose, so a hindsight entry's target there
     # is STOP, also where the rollout was cut at `rollout_steps` before the agent stopped (else
@@ -175,7 +176,7 @@ class HindsightStage:
         if cfg.lambda_mode != "fixed":
             from phinav_jax.scoring.landmarks import LandmarkExtractor
 
-            self.landmarks = LandmarkExtractor()
+            self.landmarks = LandmarkExtractor(workers=cfg.landmark_workers)
             if cfg.scorer == "hf_clip":
                 from phinav_jax.scoring import hf_clip
 
