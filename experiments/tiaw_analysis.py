@@ -12,6 +12,10 @@ with AUROCs: narrator h=0 against h=0.5 (all of its texts, and only those in whi
 swapped), reference against mismatched and against zero-shot; and the paired rate at which the
 faithful text outscores its corrupted twin on the same path.
 
+The frames of the paths are rendered and embedded once (f of Eq. 2), then every source's texts
+are embedded (g) and scored against them; `--landmark_workers` parses the texts' landmarks in
+that many processes.
+
   python -m experiments.train_navclip --data_dir=data/small --out=runs/navclip
   python -m experiments.tiaw_analysis --data_dir=data/small --navclip_dir=runs/navclip
 """
@@ -32,7 +36,7 @@ from phinav_jax.scoring import navclip
 from phinav_jax.scoring.landmarks import LandmarkExtractor
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.speakers.narrator import NarratorConfig, narrate_trajectory
-from phinav_jax.training.hindsight import encode_landmarks, make_scorer
+from phinav_jax.training.hindsight import encode_landmarks, make_path_embedder, make_text_scorer
 
 _DATA = flags.DEFINE_string("data_dir", "data/small", "Dataset folder.")
 _CLIP = flags.DEFINE_string("navclip_dir", "runs/navclip", "A trained navclip.")
@@ -40,6 +44,7 @@ _SPLIT = flags.DEFINE_string("split", "val_unseen", "Split whose paths are score
 _NUM = flags.DEFINE_integer("num", 0, "Episodes to score (0: all).")
 _WIDTH = flags.DEFINE_integer("width", 32, "Frame width (and height) rendered for navclip.")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of the narrator and the examples.")
+_WORKERS = flags.DEFINE_integer("landmark_workers", 0, "spaCy's processes (0: this one).")
 _OUT = flags.DEFINE_string("out", None, "JSON file for the figures (default: navclip_dir/"
                            "tiaw_analysis_<split>.json).")
 
@@ -103,9 +108,10 @@ def main(argv):
         "template": narrator(NarratorConfig(mode="template", style=m.style)),
         "mismatched": [refs[j] for j in shift],
     }
-    scorer = make_scorer(env, navclip, config, 16)
-    extractor = LandmarkExtractor()
+    extractor = LandmarkExtractor(workers=_WORKERS.value)
     scenes = jax.tree.map(lambda x: x[split.scene_index[:n]], split.scenes)
+    frame_emb = make_path_embedder(env, navclip, config, 16)(params, scenes, pose)  # [n,T,D]
+    score = make_text_scorer(navclip, config, 64)
     vocab = split.vocab
     width = split.instruction_tokens.shape[1]
     results: dict = {}
@@ -115,8 +121,8 @@ def main(argv):
             tokens = np.array([vocab.encode(t, width) for t in texts], np.int32)
             marks, mark_mask = encode_landmarks(vocab, extractor.batch(texts, mode),
                                                 MAX_LANDMARKS, LANDMARK_TOKENS)
-            lam, coarse, fine = (np.asarray(x) for x in scorer(params, scenes, pose, mask, tokens,
-                                                               marks, mark_mask))
+            lam, coarse, fine = (np.asarray(x) for x in score(params, frame_emb, mask, tokens,
+                                                              marks, mark_mask))  # [n] each
             results[mode][name] = {"lambda": lam.tolist(), "coarse": coarse.tolist(),
                                    "fine": fine.tolist(), "landmarks": mark_mask.sum(1).tolist()}
     summary = {}

@@ -379,3 +379,32 @@ def test_sentence_sigmoid_loss_on_a_hand_example_and_in_the_training_loss(kit):
     assert float(m["sigmoid_loss"]) > 0
     with pytest.raises(ValueError, match="sigmoid_weight"):
         navclip.TrainConfig(sigmoid_weight=-1.0)
+
+
+def test_frames_once_then_texts_scores_as_the_trainers_scorer(kit):
+    # experiments/tiaw_analysis.py embeds the paths' frames once and scores each source's texts
+    # against them: the same (lambda, coarse, fine) as the trainer's fused `make_scorer`.
+    from phinav_jax.training.hindsight import (
+        encode_landmarks,
+        make_path_embedder,
+        make_scorer,
+        make_text_scorer,
+    )
+
+    split, c = kit.split, kit.config
+    idx = [0, 1, 2]
+    poses = [navclip.path_poses(split, i) for i in idx]
+    t = max(len(p) for p in poses)
+    pose = np.stack([np.concatenate([p, np.repeat(p[-1:], t - len(p), 0)]) for p in poses])
+    mask = np.arange(t)[None] < np.array([len(p) for p in poses])[:, None]
+    scenes = jax.tree.map(lambda x: x[split.scene_index[idx]], split.scenes)
+    tokens = split.instruction_tokens[idx]
+    marks, mark_mask = encode_landmarks(split.vocab, [("bed",), (), ("sofa", "table")], 4, 3)
+    fused = make_scorer(kit.env, navclip, c, 2)(kit.params, scenes, pose, mask, tokens, marks,
+                                                mark_mask)
+    frames = make_path_embedder(kit.env, navclip, c, 2)(kit.params, scenes, pose)
+    assert frames.shape == (3, t, c.embed_dim)
+    split_ = make_text_scorer(navclip, c, 2)(kit.params, frames, mask, tokens, marks, mark_mask)
+    for a, b in zip(fused, split_):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+    assert float(split_[2][1]) == 0.0 and float(split_[2][0]) > 0  # path 1 has M = 0: fine = 0

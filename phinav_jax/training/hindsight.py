@@ -119,6 +119,37 @@ def make_scorer(env: NavEnv, navclip_module, config, chunk: int) -> Callable:
     return jax.jit(run)
 
 
+def make_path_embedder(env: NavEnv, navclip_module, config, chunk: int) -> Callable:
+    """jit `(params, scenes [B], pose [B,T,3]) -> frame_emb [B,T,D]` (mono env): f of Eq. 2 for
+    every pose of whole paths, `chunk` paths at a time. With `make_text_scorer`, the two halves
+    of `make_scorer`, for scoring many texts against the same paths (their frames once)."""
+
+    def one(p, a):
+        scene, pose = a
+        rgb = jax.vmap(lambda q: env.render_pose(scene, q)["rgb"])(pose)  # [T, H, W, 3]
+        return navclip_module.embed_frames(p, config, rgb)  # [T, D]
+
+    return jax.jit(lambda p, scenes, pose: jax.lax.map(lambda a: one(p, a), (scenes, pose),
+                                                       batch_size=chunk))
+
+
+def make_text_scorer(navclip_module, config, chunk: int) -> Callable:
+    """jit `(params, frame_emb [B,T,D], mask [B,T], sentence [B,L], marks [B,M,Lp], mark_mask
+    [B,M]) -> (lambda, coarse, fine) [B]`: `make_scorer` on frames already embedded."""
+
+    def one(p, a):
+        frames, mask, sentence, marks, mark_mask = a
+        sent = navclip_module.embed_text(p, config, sentence)  # [D]
+        lms = navclip_module.embed_text(p, config, marks)  # [M, D]
+        return jnp.stack(tiaw(frames, mask, sent, lms, mark_mask))
+
+    def run(p, *args):
+        out = jax.lax.map(lambda a: one(p, a), args, batch_size=chunk)  # [B, 3]
+        return out[:, 0], out[:, 1], out[:, 2]
+
+    return jax.jit(run)
+
+
 def hindsight_targets(traj, stop_at_end: bool):
     """The executed trajectories as Stage 3's targets (Eq. 6): the executed actions, with STOP at
     each path's last visited step where `stop_at_end` (numpy leaves, [B, T])."""
