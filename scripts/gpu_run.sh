@@ -20,7 +20,9 @@
 #   stages  the Phi-Nav stages and the render roofline (experiments/benchmark.py): render
 #           (house, fast) and tiaw up to batch 4096, the speakers (narrator, learned) and whole
 #           DAgger iterations (baseline, Phi-Nav narrator/learned) in chunks of 128, on data/r2r
-#           with runs/*_r2r (estimated 6 minutes on an H100)
+#           with runs/*_r2r (estimated 6 minutes on an H100; 8 minutes did not finish on one
+#           on 2026-12-21); STAGES_SKIP_RENDER=1 skips render and tiaw, STAGES_SPEAKERS names
+#           the speakers (default narrator,learned)
 #   render  the render stage and its roofline alone (house and fast casters, batch up to
 #           RENDER_BATCHES, default 64,1024,4096): needs no dataset, only mujoco (about 2 minutes)
 #   etp     the panoramic topological agent with scheduled sampling on data/r2r, without and with
