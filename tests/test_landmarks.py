@@ -46,6 +46,7 @@ def test_a_u_turn_holds_no_landmark(extractor):
 
 
 def test_worker_processes_parse_as_this_one(extractor):
+    from phinav_jax import processes
     from phinav_jax.scoring import landmarks as lm
 
     objects = ["red armchair", "potted plant", "kitchen counter", "grey sofa", "white bed",
@@ -58,6 +59,6 @@ def test_worker_processes_parse_as_this_one(extractor):
     for mode in ("tiaw_landmark", "tiaw"):
         assert pooled.batch(texts, mode) == extractor.batch(texts, mode)
     assert pooled.calls == len(texts)
-    assert (lm.SPACY_MODEL, 2) in lm._POOLS  # the batch went to the processes
+    assert (2, lm._init_worker, (lm.SPACY_MODEL,)) in processes._POOLS  # parsed in processes
     with pytest.raises(ValueError, match="landmark_workers must be >= 0, got -1"):
         LandmarkExtractor(workers=-1)

@@ -16,10 +16,8 @@ swapped each time, until it names that many hallucinated landmarks (or names no 
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import functools
-import multiprocessing
 from collections.abc import Callable
 
 import numpy as np
@@ -27,6 +25,7 @@ import numpy as np
 from phinav_jax.data import annotator
 from phinav_jax.data.path_facts import Landmark, PathDescription, describe_path
 from phinav_jax.data.vocab import tokenize
+from phinav_jax.processes import spawn_pool
 from phinav_jax.scenes.catalogue import CATEGORIES
 from phinav_jax.scenes.house import House
 
@@ -197,17 +196,6 @@ def _narrate_job(config: NarratorConfig, job: tuple) -> str:
                               config, example)
 
 
-_POOLS: dict[int, concurrent.futures.ProcessPoolExecutor] = {}
-
-
-def _pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
-    """A process pool of `workers` (spawned, not forked: the parent runs JAX), made once."""
-    if workers not in _POOLS:
-        _POOLS[workers] = concurrent.futures.ProcessPoolExecutor(
-            workers, mp_context=multiprocessing.get_context("spawn"))
-    return _POOLS[workers]
-
-
 def narrator_backend(config: NarratorConfig, workers: int = 0) -> Callable:
     """The narrator as a `speakers.base.Backend`. Each request draws its text from a generator
     of its own, seeded by one draw of the call's `rng` per request, so that `workers` > 1 (that
@@ -224,7 +212,7 @@ def narrator_backend(config: NarratorConfig, workers: int = 0) -> Callable:
         if workers <= 1 or len(jobs) < 2:
             return [_narrate_job(config, j) for j in jobs]
         chunk = -(-len(jobs) // workers)
-        return list(_pool(workers).map(functools.partial(_narrate_job, config), jobs,
+        return list(spawn_pool(workers).map(functools.partial(_narrate_job, config), jobs,
                                        chunksize=chunk))
 
     return backend
