@@ -110,7 +110,8 @@ def main(argv):
     }
     extractor = LandmarkExtractor(workers=_WORKERS.value)
     scenes = jax.tree.map(lambda x: x[split.scene_index[:n]], split.scenes)
-    frame_emb = make_path_embedder(env, navclip, config, 16)(params, scenes, pose)  # [n,T,D]
+    frame_emb, mask = make_path_embedder(env, navclip, config, 16)(params, scenes, pose,
+                                                                   mask)  # [n, T, D], [n, T]
     score = make_text_scorer(navclip, config, 64)
     vocab = split.vocab
     width = split.instruction_tokens.shape[1]

@@ -402,9 +402,12 @@ def test_frames_once_then_texts_scores_as_the_trainers_scorer(kit):
     marks, mark_mask = encode_landmarks(split.vocab, [("bed",), (), ("sofa", "table")], 4, 3)
     fused = make_scorer(kit.env, navclip, c, 2)(kit.params, scenes, pose, mask, tokens, marks,
                                                 mark_mask)
-    frames = make_path_embedder(kit.env, navclip, c, 2)(kit.params, scenes, pose)
+    frames, frame_mask = make_path_embedder(kit.env, navclip, c, 2)(kit.params, scenes, pose,
+                                                                    mask)
     assert frames.shape == (3, t, c.embed_dim)
-    split_ = make_text_scorer(navclip, c, 2)(kit.params, frames, mask, tokens, marks, mark_mask)
+    np.testing.assert_array_equal(frame_mask, mask)
+    split_ = make_text_scorer(navclip, c, 2)(kit.params, frames, frame_mask, tokens, marks,
+                                             mark_mask)
     for a, b in zip(fused, split_):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
     assert float(split_[2][1]) == 0.0 and float(split_[2][0]) > 0  # path 1 has M = 0: fine = 0

@@ -95,59 +95,62 @@ def encode_landmarks(vocab, words: list[tuple[str, ...]], max_landmarks: int,
     return marks, mask
 
 
+def _embed_path(env: NavEnv, navclip_module, config, p, scene, pose, mask):
+    """f of Eq. 2 for one path: frames re-rendered at pose [T,3] -> (frame_emb [T(*4),D], mask
+    [T(*4)]); with a panoramic env the 4 views of each pose are 4 frames of the path's video."""
+    rgb = jax.vmap(lambda q: env.render_pose(scene, q)["rgb"])(pose)  # [T, (4,) H, W, 3]
+    if env.config.views == "pano":  # every view of every step is a frame of the video
+        rgb = rgb.reshape((-1,) + rgb.shape[2:])  # [T * 4, H, W, 3]
+        mask = jnp.repeat(mask, 4)
+    return navclip_module.embed_frames(p, config, rgb), mask
+
+
+def _score_text(navclip_module, config, p, frames, mask, sentence, marks, mark_mask):
+    """[3] (lambda, coarse, fine) of one path's frames [T,D] and one text (Eqs. 2-5)."""
+    sent = navclip_module.embed_text(p, config, sentence)  # [D]
+    lms = navclip_module.embed_text(p, config, marks)  # [M, D]
+    return jnp.stack(tiaw(frames, mask, sent, lms, mark_mask))
+
+
+def _mapped(one: Callable, chunk: int) -> Callable:
+    """jit `(p, *per-path arrays [B, ...]) -> (lambda, coarse, fine) [B]`, `chunk` paths at a
+    time, of `one(p, *one path's arrays) -> [3]`."""
+
+    def run(p, *args):
+        out = jax.lax.map(lambda a: one(p, *a), args, batch_size=chunk)  # [B, 3]
+        return out[:, 0], out[:, 1], out[:, 2]
+
+    return jax.jit(run)
+
+
 def make_scorer(env: NavEnv, navclip_module, config, chunk: int) -> Callable:
     """jit `(params, scenes [B], pose [B,T,3], mask [B,T], sentence [B,L], marks [B,M,Lp],
     mark_mask [B,M]) -> (lambda, coarse, fine) [B]`: frames re-rendered on the device (with a
     panoramic env, the 4 views of each pose are 4 frames of the path's video)."""
 
     def one(p, scene, pose, mask, sentence, marks, mark_mask):
-        rgb = jax.vmap(lambda q: env.render_pose(scene, q)["rgb"])(pose)  # [T, (4,) H, W, 3]
-        if env.config.views == "pano":  # every view of every step is a frame of the video
-            rgb = rgb.reshape((-1,) + rgb.shape[2:])  # [T * 4, H, W, 3]
-            mask = jnp.repeat(mask, 4)
-        frames = navclip_module.embed_frames(p, config, rgb)  # [T(*4), D]
-        sent = navclip_module.embed_text(p, config, sentence)  # [D]
-        lms = navclip_module.embed_text(p, config, marks)  # [M, D]
-        lam, coarse, fine = tiaw(frames, mask, sent, lms, mark_mask)
-        return jnp.stack([lam, coarse, fine])
+        frames, mask = _embed_path(env, navclip_module, config, p, scene, pose, mask)
+        return _score_text(navclip_module, config, p, frames, mask, sentence, marks, mark_mask)
 
-    def run(p, scenes, pose, mask, sentence, marks, mark_mask):
-        out = jax.lax.map(lambda a: one(p, *a), (scenes, pose, mask, sentence, marks, mark_mask),
-                          batch_size=chunk)  # [B, 3]
-        return out[:, 0], out[:, 1], out[:, 2]
-
-    return jax.jit(run)
+    return _mapped(one, chunk)
 
 
 def make_path_embedder(env: NavEnv, navclip_module, config, chunk: int) -> Callable:
-    """jit `(params, scenes [B], pose [B,T,3]) -> frame_emb [B,T,D]` (mono env): f of Eq. 2 for
-    every pose of whole paths, `chunk` paths at a time. With `make_text_scorer`, the two halves
-    of `make_scorer`, for scoring many texts against the same paths (their frames once)."""
+    """jit `(params, scenes [B], pose [B,T,3], mask [B,T]) -> (frame_emb [B,T(*4),D], mask
+    [B,T(*4)])`: the first half of `make_scorer`, `chunk` paths at a time; with
+    `make_text_scorer`, for scoring many texts against the same paths (their frames once)."""
 
-    def one(p, a):
-        scene, pose = a
-        rgb = jax.vmap(lambda q: env.render_pose(scene, q)["rgb"])(pose)  # [T, H, W, 3]
-        return navclip_module.embed_frames(p, config, rgb)  # [T, D]
+    def run(p, scenes, pose, mask):
+        return jax.lax.map(lambda a: _embed_path(env, navclip_module, config, p, *a),
+                           (scenes, pose, mask), batch_size=chunk)
 
-    return jax.jit(lambda p, scenes, pose: jax.lax.map(lambda a: one(p, a), (scenes, pose),
-                                                       batch_size=chunk))
+    return jax.jit(run)
 
 
 def make_text_scorer(navclip_module, config, chunk: int) -> Callable:
     """jit `(params, frame_emb [B,T,D], mask [B,T], sentence [B,L], marks [B,M,Lp], mark_mask
-    [B,M]) -> (lambda, coarse, fine) [B]`: `make_scorer` on frames already embedded."""
-
-    def one(p, a):
-        frames, mask, sentence, marks, mark_mask = a
-        sent = navclip_module.embed_text(p, config, sentence)  # [D]
-        lms = navclip_module.embed_text(p, config, marks)  # [M, D]
-        return jnp.stack(tiaw(frames, mask, sent, lms, mark_mask))
-
-    def run(p, *args):
-        out = jax.lax.map(lambda a: one(p, a), args, batch_size=chunk)  # [B, 3]
-        return out[:, 0], out[:, 1], out[:, 2]
-
-    return jax.jit(run)
+    [B,M]) -> (lambda, coarse, fine) [B]`: the second half of `make_scorer`."""
+    return _mapped(lambda p, *a: _score_text(navclip_module, config, p, *a), chunk)
 
 
 def hindsight_targets(traj, stop_at_end: bool):
