@@ -1051,11 +1051,27 @@ def format_table(what: str, rows: list[dict], meta: dict) -> str:
     return "\n".join(lines)
 
 
+# Stages whose host work includes spaCy's landmark parses: with `--landmark_workers` > 1 their
+# section is a separate one (key suffix /spacy-xN), so both measurements stay side by side.
+LANDMARK_STAGES = ("tiaw", "pairs", "phinav")
+
+
 def section_key(device: str, what: str, views: str = "mono", caster: str = "house") -> str:
     """Sections and JSON keys: device/stage, plus the env's views and caster when not the
     default."""
     variant = "" if what != "env" or (views, caster) == ("mono", "house") else f"/{views}-{caster}"
     return f"{device}/{what}{variant}"
+
+
+def stage_key(cfg: BenchConfig, device: str, what: str) -> str:
+    """The section/JSON key of one stage run with `cfg`: `section_key`, plus the policy and
+    resolution of a non-default rollout/train run and the spaCy processes of a landmark stage."""
+    key = section_key(device, what, cfg.views, cfg.caster)
+    if what in ("rollout", "train") and (cfg.policy, cfg.resolution) != ("full", "64x64"):
+        key += f"/{cfg.policy}-{cfg.resolution}"
+    if what in LANDMARK_STAGES and cfg.landmark_workers > 1:  # beside the one-process rows
+        key += f"/spacy-x{cfg.landmark_workers}"
+    return key
 
 
 def format_section(what: str, rows: list[dict], meta: dict, key: str | None = None) -> str:
@@ -1156,9 +1172,7 @@ def run(cfg: BenchConfig) -> dict[str, dict]:
         print(f"{w}:")
         other = bench.OtherLoad()
         rows = STAGE_FNS[w](cfg, pool)
-        key = section_key(meta["device"], w, cfg.views, cfg.caster)
-        if w in ("rollout", "train") and (cfg.policy, cfg.resolution) != ("full", "64x64"):
-            key += f"/{cfg.policy}-{cfg.resolution}"
+        key = stage_key(cfg, meta["device"], w)
         stage_meta = {**meta, "other_cores": other.cores(), "caster": cfg.caster,
                       "policy": cfg.policy, "train_steps": cfg.train_steps,
                       "data_dir": cfg.data_dir, "budget_s": cfg.budget_s,

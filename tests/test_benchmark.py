@@ -249,3 +249,14 @@ def test_table_cells_keep_small_rates_visible():
     assert benchmark._num(0.0046, 2) == "0.0046" and _positive(benchmark._num(0.0046, 2))
     assert benchmark._num(0.0, 2) == "0.00" and benchmark._num(None) == "-"
     assert benchmark._num(12345.6) == "12,346" and benchmark._num(3.14159, 2) == "3.14"
+
+
+def test_spacy_processes_get_a_section_of_their_own():
+    # a --landmark_workers run must not overwrite the one-process rows of the same stage
+    one, eight = benchmark.BenchConfig(), benchmark.BenchConfig(landmark_workers=8)
+    assert benchmark.stage_key(one, "GPU", "tiaw") == "GPU/tiaw"
+    assert benchmark.stage_key(eight, "GPU", "tiaw") == "GPU/tiaw/spacy-x8"
+    assert benchmark.stage_key(eight, "GPU", "phinav") == "GPU/phinav/spacy-x8"
+    assert benchmark.stage_key(eight, "GPU", "render") == "GPU/render"  # parses nothing
+    small = benchmark.BenchConfig(policy="tiny", camera=TINY_CAMERA)
+    assert benchmark.stage_key(small, "GPU", "train") == "GPU/train/tiny-16x16"
