@@ -10,7 +10,11 @@ compiles everything with one untimed collect, then captures a `jax.profiler.trac
 collect of `--chunks` chunks of `--collect_batch` episodes in each order, and reads from each
 trace (phinav_jax/evaluation/profile.py) the wall time, the device's busy time (the union of its
 compute events) and idle fraction = 1 - busy / wall, and the host's Stage 2 time. Both orders
-must give the same trajectories and buffers (checked, reported as `identical`).
+must give the same trajectories and buffers (checked, reported as `identical`). With
+`--landmark_workers=0,8` both orders run again with spaCy's landmark parses in 8 processes
+(`phinav.landmark_workers`); every traced collect parses its texts afresh. Stage 2's parts
+(frames, speaker, landmarks, scorer: `phinav/stage2/<part>` annotations in
+training/hindsight.py) are reported with their host time and the device's busy time within.
 
   python -m experiments.profile_phinav --device=cpu --size=small --data_dir=data/small \
       --speaker=narrator --navclip_dir=runs/navclip --collect_batch=16 --chunks=4
@@ -46,6 +50,7 @@ from phinav_jax.evaluation.profile import find_trace, idle_profile, load_events,
 from phinav_jax.sim.bench import OtherLoad
 from phinav_jax.training import run as run_lib
 from phinav_jax.training.buffer import Buffer
+from phinav_jax.training.hindsight import STAGE2_PHASES
 
 WINDOW = "phinav/collect"  # the annotation around one collect: the measured window
 HOST = "phinav/stage2"  # the annotation around each chunk's Stage 2 on the host
@@ -63,6 +68,7 @@ class ProfileConfig:
     rollout_steps: int = 0  # 0: the size's
     beta: float = 1.0  # DAgger's first iteration (p^0: the expert drives)
     overlap: str = "both"  # both (on, then off) | off_on (off first) | on | off
+    landmark_workers: tuple[int, ...] = (0,)  # spaCy's processes: each order for each count
     seed: int = 0
     out_dir: str = "/tmp/phinav_profile"
     keep_trace: bool = False  # each perfetto trace (gzipped) to out_dir/perfetto_<mode>.json.gz
@@ -153,6 +159,26 @@ def collect_once(trainer, params, idx, keys, beta: float, overlap: bool,
     return out
 
 
+def landmark_parser(trainer, workers: int):
+    """The trainer's spaCy landmark parser, now with `workers` processes (their pool spawned
+    and warmed here, outside any trace); None where Stage 2 parses nothing (a fixed lambda)."""
+    from phinav_jax.scoring.landmarks import LandmarkExtractor
+
+    hind = trainer.hindsight
+    if hind is None or not hasattr(hind, "landmarks"):
+        return None
+    if hind.landmarks.workers != workers:
+        hind.landmarks = LandmarkExtractor(workers=workers)
+    hind.landmarks.batch([f"walk to the chair number {i}" for i in range(4 * max(workers, 8))])
+    return hind.landmarks
+
+
+def format_phases(phases: dict) -> str:
+    """Stage 2's parts as `name host s (device busy s)`."""
+    return ", ".join(f"{k} {v['host_s']:.2f} s ({v['device_busy_s']:.2f} s device busy)"
+                     for k, v in phases.items()) or "no Stage 2 parts traced"
+
+
 def same(a, b) -> bool:
     """Whether two pytrees of arrays are equal leaf by leaf (NaNs equal)."""
     la, lb = jax.tree.leaves(a), jax.tree.leaves(b)
@@ -180,35 +206,47 @@ def run(cfg: ProfileConfig, log=print) -> dict:
             collect_once(trainer, state.params, idx, keys, cfg.beta, True)  # compiles it all
             compile_s = time.perf_counter() - t0
             log(f"warm-up collect (compiles) {compile_s:.1f} s")
-            runs = {}
-            for overlap in modes:
-                name = "on" if overlap else "off"
-                runs[name] = collect_once(trainer, state.params, idx, keys, cfg.beta, overlap,
-                                          out_dir / f"overlap_{name}", cfg.python_trace)
-                p = runs[name]["profile"]
-                if not p["device_events"]:  # device tracks named otherwise than expected
-                    raise RuntimeError(f"{runs[name]['source']}: no device compute event in the "
-                                       f"window; its tracks: {runs[name]['trace_tracks']}")
-                if p["host_spans"] != cfg.chunks:  # an incomplete trace undercounts
-                    raise RuntimeError(f"{runs[name]['source']}: {p['host_spans']} {HOST} "
-                                       f"spans for {cfg.chunks} chunks: the trace is incomplete")
-                log(f"overlap {name}: wall {p['wall_s']:.2f} s, device busy "
-                    f"{p['device_busy_s']:.2f} s, idle {p['idle_fraction']:.3f}, host Stage 2 "
-                    f"{p['host_s']:.2f} s ({p['host_device_busy_s']:.2f} s of it with the "
-                    "device busy)")
-                if cfg.keep_trace:
-                    shutil.copyfile(runs[name]["trace"], out_dir / f"perfetto_{name}.json.gz")
+            runs, workers_of = {}, {}
+            for workers in cfg.landmark_workers:
+                parser = landmark_parser(trainer, workers)
+                for overlap in modes:
+                    name = ("on" if overlap else "off") + (f", spaCy x{workers}"
+                                                           if workers > 1 else "")
+                    if parser is not None:
+                        parser._cache.clear()  # parse afresh: a run does not reuse the warm-up's
+                    workers_of[name] = workers if parser is not None else 0
+                    runs[name] = collect_once(
+                        trainer, state.params, idx, keys, cfg.beta, overlap,
+                        out_dir / f"overlap_{name.replace(', spaCy x', '_spacy')}",
+                        cfg.python_trace)
+                    p = runs[name]["profile"]
+                    if not p["device_events"]:  # device tracks named otherwise than expected
+                        raise RuntimeError(f"{runs[name]['source']}: no device compute event in "
+                                           f"the window; its tracks: {runs[name]['trace_tracks']}")
+                    if p["host_spans"] != cfg.chunks:  # an incomplete trace undercounts
+                        raise RuntimeError(f"{runs[name]['source']}: {p['host_spans']} {HOST} "
+                                           f"spans for {cfg.chunks} chunks: the trace is "
+                                           "incomplete")
+                    log(f"overlap {name}: wall {p['wall_s']:.2f} s, device busy "
+                        f"{p['device_busy_s']:.2f} s, idle {p['idle_fraction']:.3f}, host Stage "
+                        f"2 {p['host_s']:.2f} s ({p['host_device_busy_s']:.2f} s of it with the "
+                        "device busy); " + format_phases(p["phases"]))
+                    if cfg.keep_trace:
+                        shutil.copyfile(runs[name]["trace"], out_dir / (
+                            f"perfetto_{name.replace(', spaCy x', '_spacy')}.json.gz"))
             hind = trainer.hindsight
             scorer = ("navclip" if hind.scorer is not None else
                       f"none (fixed lambda {trainer.cfg.phinav.fixed_lambda})")
         finally:
             trainer.ckpt.close()
     identical = None
-    if len(runs) == 2:
-        identical = (same(runs["on"]["traj"], runs["off"]["traj"])
-                     and all(same(a.state_dict(), b.state_dict())
-                             for a, b in zip(runs["on"]["buffers"], runs["off"]["buffers"])))
-    rows = [{"overlap": name, **{k: v for k, v in r["profile"].items() if k != "tracks"},
+    if len(runs) >= 2:
+        first, *rest = runs.values()
+        identical = all(same(first["traj"], r["traj"])
+                        and all(same(a.state_dict(), b.state_dict())
+                                for a, b in zip(first["buffers"], r["buffers"])) for r in rest)
+    rows = [{"overlap": name, "landmark_workers": workers_of[name],
+             **{k: v for k, v in r["profile"].items() if k != "tracks"},
              "collect_s": r["collect_s"], "stage2_timer_s": r["stage2_s"],
              "steps": int(np.asarray(r["traj"].mask).sum()),
              "trace_mb": r["trace"].stat().st_size / 2**20, "source": r["source"].name}
@@ -246,13 +284,17 @@ def metadata(cfg: ProfileConfig, trainer, config: dict, compile_s: float,
 
 def format_table(rows: list[dict]) -> str:
     cols = ("overlap", "wall s", "device busy s", "device idle", "host Stage 2 s",
-            "Stage 2 with device busy", "executed steps", "collect s (timer)")
+            "Stage 2 with device busy", f"Stage 2 parts s: {' / '.join(STAGE2_PHASES)}",
+            "executed steps", "collect s (timer)")
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
         share = r["host_device_busy_s"] / r["host_s"] if r["host_s"] > 0 else 0.0
+        parts = r.get("phases", {})
         lines.append("| " + " | ".join([
             r["overlap"], f"{r['wall_s']:.2f}", f"{r['device_busy_s']:.2f}",
             f"{100 * r['idle_fraction']:.1f}%", f"{r['host_s']:.2f}", f"{100 * share:.1f}%",
+            " / ".join(f"{parts[k]['host_s']:.2f}" if k in parts else "-"
+                       for k in STAGE2_PHASES),
             f"{r['steps']:,}", f"{r['collect_s']:.2f}"]) + " |")
     return "\n".join(lines)
 
@@ -274,8 +316,8 @@ def format_section(key: str, result: dict) -> str:
         f"{m['size']}, {m['resolution']}), {m['chunks']} chunks of {m['collect_batch']} "
         f"episodes, rollouts of {m['rollout_steps']} steps at beta = {m['beta']}, the "
         f"{m['speaker']} speaker in context, scorer {m['scorer']}; compiled by an untimed "
-        f"collect first ({m['compile_s']:.0f} s){other}. Trajectories and buffers of the two "
-        f"orders identical: {m['identical']}.",
+        f"collect first ({m['compile_s']:.0f} s){other}. Trajectories and buffers of all the "
+        f"rows identical: {m['identical']}.",
         "",
         format_table(rows),
         "",
@@ -285,7 +327,12 @@ def format_section(key: str, result: dict) -> str:
         f"`{HOST}` annotations (speaker, landmarks, TIAW, buffer), of which `with device busy` "
         "overlapped device work. `on`: Stage 2 of chunk c while the device rolls out c + 1 "
         "(the trainer's default); `off`: `--config.trainer.overlap_host=False`, one after the "
-        f"other. Device tracks counted: {', '.join(m['tracks']) or 'none'}.",
+        "other. `spaCy xN`: I_H's landmarks parsed in N processes (`phinav.landmark_workers`); "
+        "each row parses afresh (no parse cached from another). Stage 2's parts, each a "
+        "`phinav/stage2/<part>` annotation (host seconds): the executed path's frames "
+        "re-rendered, the speaker (the example's frames, the requests, the generation), spaCy's "
+        "landmarks, the TIAW scorer (navclip's re-render and embedding, the jitted tiaw). "
+        f"Device tracks counted: {', '.join(m['tracks']) or 'none'}.",
     ]
     if on_cpu:
         lines += ["", "On the CPU there is no separate device: the \"device\" is the host "
@@ -313,6 +360,8 @@ def define_flags() -> None:
     flags.DEFINE_float("beta", 1.0, "DAgger's expert mixing (1: the first iteration).")
     flags.DEFINE_enum("overlap", "both", ["both", "off_on", "on", "off"],
                       "Orders to profile: both (on, then off), off_on (off first), on, off.")
+    flags.DEFINE_list("landmark_workers", ["0"], "spaCy's process counts: both orders for "
+                      "each (0: in this process).")
     flags.DEFINE_integer("seed", 0, "Seed of the policy, the episodes and the rollouts.")
     flags.DEFINE_string("out_dir", "/tmp/phinav_profile", "Traces and profile.json.")
     flags.DEFINE_bool("keep_trace", False, "Also copy each perfetto trace into --out_dir.")
@@ -325,10 +374,17 @@ def main(argv):
     del argv
     f = flags.FLAGS
     select_device(f.device)
+    try:
+        workers = tuple(int(w) for w in f.landmark_workers)
+    except ValueError:
+        print(f"error: --landmark_workers: {f.landmark_workers} are not whole numbers",
+              file=sys.stderr)
+        sys.exit(1)
     cfg = ProfileConfig(
         data_dir=f.data_dir, size=f.size, speaker=f.speaker, speaker_dir=f.speaker_dir,
         navclip_dir=f.navclip_dir, collect_batch=f.collect_batch, chunks=f.chunks,
         rollout_steps=f.rollout_steps, beta=f.beta, overlap=f.overlap, seed=f.seed,
+        landmark_workers=workers,
         out_dir=f.out_dir, keep_trace=f.keep_trace, python_trace=f.python_trace, out=f.out,
         json=f.json,
         command=shlex.join(["python", "-m", "experiments.profile_phinav"] + sys.argv[1:]))

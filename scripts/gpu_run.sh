@@ -16,7 +16,8 @@
 #   profile the device's idle fraction in Phi-Nav's collect (overlap of the host's Stage 2 on and
 #           off; experiments/profile_phinav.py) on data/r2r with runs/*_r2r, for the learned
 #           speaker and the narrator: PROFILE_CHUNKS chunks of PROFILE_BATCH episodes; brings back
-#           the sections, the logs and the learned speaker's gzipped perfetto traces (< 10 MB)
+#           the sections, the logs and the learned speaker's gzipped perfetto traces (< 10 MB);
+#           each order with spaCy in this process and in LANDMARK_WORKERS (PROFILE_WORKERS=0,8)
 #   stages  the Phi-Nav stages and the render roofline (experiments/benchmark.py): render
 #           (house, fast) and tiaw up to batch 4096, the speakers (narrator, learned) and whole
 #           DAgger iterations (baseline, Phi-Nav narrator/learned) in chunks of 128, on data/r2r
@@ -156,6 +157,7 @@ if has profile; then  # traces in /tmp (hundreds of MB); the learned speaker's p
       --data_dir=data/r2r --speaker=$sp --speaker_dir=runs/speaker_r2r \
       --navclip_dir=runs/navclip_r2r --collect_batch=${PROFILE_BATCH:-500} \
       --chunks=${PROFILE_CHUNKS:-4} --rollout_steps=200 --out_dir=/tmp/profile_$sp --keep_trace \
+      --landmark_workers=${PROFILE_WORKERS:-0,${LANDMARK_WORKERS:-8}} \
       --out="$OUT"/benchmarks.md --json="$OUT"/benchmarks.json 2>&1 | grep --line-buffered -v "^I1\|^W1" \
       | tee "$OUT"/gpu_profile_$sp.log
     if [[ $sp == learned ]]; then

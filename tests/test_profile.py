@@ -119,13 +119,17 @@ def test_collect_dispatches_ahead_only_with_the_overlap(overlap, order):
 @pytest.fixture(scope="module")
 def profiled(tmp_path_factory):
     from experiments import profile_phinav
+    from phinav_jax.data.dataset import load_split
+    from phinav_jax.scoring import navclip
 
     root = tmp_path_factory.mktemp("profile")
     build_tiny(root / "data")
-    cfg = profile_phinav.ProfileConfig(
+    clip_cfg = navclip.NavCLIPConfig.tiny(len(load_split(root / "data", "train").vocab))
+    navclip.save(root / "clip", navclip.init(clip_cfg, jax.random.key(0), (16, 16)), clip_cfg)
+    cfg = profile_phinav.ProfileConfig(  # a random navclip: TIAW's parts run, lambda is noise
         data_dir=str(root / "data"), size="tiny", speaker="narrator",
-        navclip_dir=str(root / "no_navclip"), collect_batch=3, chunks=2, rollout_steps=24,
-        out_dir=str(root / "out"), out=str(root / "benchmarks.md"),
+        navclip_dir=str(root / "clip"), collect_batch=3, chunks=2, rollout_steps=24,
+        landmark_workers=(0, 2), out_dir=str(root / "out"), out=str(root / "benchmarks.md"),
         json=str(root / "benchmarks.json"), command="test")
     return root, profile_phinav.run(cfg, log=lambda s: None)
 
@@ -133,29 +137,40 @@ def profiled(tmp_path_factory):
 def test_the_script_profiles_both_orders_and_writes_its_section(profiled):
     root, result = profiled
     rows = {r["overlap"]: r for r in result["rows"]}
-    assert set(rows) == {"on", "off"}
+    names = ["on", "off", "on, spaCy x2", "off, spaCy x2"]  # each order, each process count
+    assert list(rows) == names
+    assert [r["landmark_workers"] for r in rows.values()] == [0, 0, 2, 2]
     for r in rows.values():
         assert 0 < r["device_busy_s"] <= r["wall_s"] and 0 <= r["idle_fraction"] < 1
         assert 0 < r["host_s"] < r["wall_s"] and r["device_events"] > 0
+        parts = r["phases"]  # Stage 2's annotated parts, within its own time
+        assert set(parts) == {"frames", "speaker", "landmarks", "scorer"}
+        assert all(p["device_busy_s"] <= p["host_s"] for p in parts.values())
+        assert sum(p["host_s"] for p in parts.values()) <= r["host_s"] + 1e-6
+        assert parts["landmarks"]["host_s"] > 0 and parts["scorer"]["device_busy_s"] > 0
     assert rows["off"]["host_device_busy_s"] < rows["off"]["host_s"]
     assert result["meta"]["tracks"] and result["meta"]["identical"] is True
     saved = json.loads((root / "out" / "profile.json").read_text())
-    assert [r["overlap"] for r in saved["rows"]] == ["on", "off"]
+    assert [r["overlap"] for r in saved["rows"]] == names
     key = "cpu/profile/narrator"
     assert json.loads((root / "benchmarks.json").read_text())[key]["rows"] == saved["rows"]
     md = (root / "benchmarks.md").read_text()
-    assert f"<!-- benchmark: {key} -->" in md and "| on |" in md and "| off |" in md
+    assert f"<!-- benchmark: {key} -->" in md and "| on |" in md and "| off, spaCy x2 |" in md
+    assert "Stage 2 parts s: frames / speaker / landmarks / scorer" in md
 
 
 def test_both_orders_give_the_same_trajectories_and_buffers(profiled):
     _, result = profiled
-    on, off = result["runs"]["on"], result["runs"]["off"]
-    for a, b in zip(jax.tree.leaves(on["traj"]), jax.tree.leaves(off["traj"])):
-        np.testing.assert_array_equal(a, b)
-    (buf_on,), (buf_off,) = on["buffers"], off["buffers"]
-    assert buf_on.size == buf_off.size == 2 * 6  # every rollout and its hindsight pair
-    for k, v in buf_on.state_dict().items():
-        np.testing.assert_array_equal(v, buf_off.state_dict()[k], err_msg=k)
+    on = result["runs"]["on"]
+    for name in ("off", "on, spaCy x2"):  # the order and spaCy's processes change nothing
+        other = result["runs"][name]
+        for a, b in zip(jax.tree.leaves(on["traj"]), jax.tree.leaves(other["traj"])):
+            np.testing.assert_array_equal(a, b)
+        (buf_on,), (buf_other,) = on["buffers"], other["buffers"]
+        # every rollout, and the hindsight pairs whose (random navclip's) lambda is > 0
+        assert 6 <= buf_on.size == buf_other.size <= 2 * 6
+        for k, v in buf_on.state_dict().items():
+            np.testing.assert_array_equal(v, buf_other.state_dict()[k], err_msg=f"{name}: {k}")
 
 
 def test_a_real_capture_reads_the_same_from_the_xplane_and_the_perfetto_json(tmp_path):

@@ -195,8 +195,9 @@ def idle_profile(events: Sequence[dict], window: str = "phinav/collect",
 
     Returns wall_s, device_busy_s, idle_fraction (1 - busy / wall), host_s (the union of the
     `host` spans), host_device_busy_s (the part of it during which the device was busy),
-    host_spans (how many `host` annotations), device_events (how many within the window) and
-    tracks (the tracks they ran on).
+    host_spans (how many `host` annotations), device_events (how many within the window),
+    tracks (the tracks they ran on) and phases: for each annotation named `host`/<part> (Stage
+    2's frames, speaker, landmarks, scorer), its host_s and the device_busy_s within it.
     """
     win = spans(events, window)
     if not win:
@@ -207,8 +208,14 @@ def idle_profile(events: Sequence[dict], window: str = "phinav/collect",
     busy = clip(((float(e["ts"]), float(e["ts"]) + float(e["dur"])) for e in inside), start, end)
     stage2 = clip(spans(events, host), start, end)
     wall, busy_us = end - start, total(busy)
+    phases = {}
+    for name in sorted({e["name"] for e in _complete(events)
+                        if str(e.get("name", "")).startswith(host + "/")}):
+        part = clip(spans(events, name), start, end)
+        phases[name[len(host) + 1:]] = {"host_s": total(part) / 1e6,
+                                        "device_busy_s": intersection(part, busy) / 1e6}
     return {"wall_s": wall / 1e6, "device_busy_s": busy_us / 1e6,
             "idle_fraction": 1.0 - busy_us / wall if wall > 0 else 0.0,
             "host_s": total(stage2) / 1e6, "host_device_busy_s": intersection(stage2, busy) / 1e6,
             "host_spans": len(stage2), "device_events": len(inside),
-            "tracks": track_labels(events, inside)}
+            "tracks": track_labels(events, inside), "phases": phases}

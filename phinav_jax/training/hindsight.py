@@ -26,6 +26,13 @@ from phinav_jax.speakers import SPEAKERS, make_speaker
 from phinav_jax.speakers.base import Request, SpeakStats, speak
 
 SCORERS = ("navclip", "hf_clip", "none")
+STAGE2_PHASES = ("frames", "speaker", "landmarks", "scorer")  # traced as phinav/stage2/<phase>
+
+
+def phase(name: str) -> jax.profiler.TraceAnnotation:
+    """A profiler annotation around one part of Stage 2 (free when no trace is captured):
+    experiments/profile_phinav.py reads each part's host time and device overlap from it."""
+    return jax.profiler.TraceAnnotation(f"phinav/stage2/{name}")
 SPEAKER_MODES = ("in_context", "zero_shot", "template")
 
 
@@ -270,10 +277,12 @@ class HindsightStage:
         cfg = self.cfg
         # Rendered once, for the speaker and for a host scorer alike, up to the longest path.
         t_max = int(max(traj.mask.sum(-1).max(), 1))
-        frames = (self.frames(idx, traj.pose[:, :t_max])
-                  if self.needs_frames or self.hf_clip is not None else None)
-        texts = speak(self.speaker, self.requests(traj, idx, rng, frames), rng, self.stats,
-                      cfg.speaker_timeout_s or None)
+        with phase("frames"):
+            frames = (self.frames(idx, traj.pose[:, :t_max])
+                      if self.needs_frames or self.hf_clip is not None else None)
+        with phase("speaker"):  # the example's frames, the requests and the generation
+            texts = speak(self.speaker, self.requests(traj, idx, rng, frames), rng, self.stats,
+                          cfg.speaker_timeout_s or None)
         vocab = self.train.vocab
         tokens = np.zeros((len(idx), self.max_tokens), np.int32)
         truncated = 0
@@ -291,21 +300,23 @@ class HindsightStage:
             self.last = [{"text": t, "lambda": float(w), "path": p}
                          for t, w, p in zip(texts, weight, _paths(traj))]
             return tokens, weight, stats, texts
-        words = self.landmarks.batch([t or "" for t in texts], cfg.lambda_mode)
+        with phase("landmarks"):
+            words = self.landmarks.batch([t or "" for t in texts], cfg.lambda_mode)
         m = cfg.max_landmarks
         mask = traj.mask.copy()
         mask[:, 0] = True  # at least one frame
-        if self.hf_clip is not None:  # frames rendered on the device, CLIP on the host
-            scored = self.hf_clip.score(frames, mask[:, :t_max],
-                                        [t or "" for t in texts], words, m)
-            lam, coarse, fine = scored["lambda"], scored["coarse"], scored["fine"]
-            stats["clip_truncated"] = int(scored["truncated"])  # past CLIP's text length
-            mark_mask = np.array([[j < len(ws) for j in range(m)] for ws in words])
-        else:
-            marks, mark_mask = encode_landmarks(vocab, words, m, cfg.landmark_tokens)
-            lam, coarse, fine = (np.asarray(x) for x in self.scorer(
-                self.navclip_params, self.scenes_of(idx), traj.pose, mask, tokens, marks,
-                mark_mask))
+        with phase("scorer"):
+            if self.hf_clip is not None:  # frames rendered on the device, CLIP on the host
+                scored = self.hf_clip.score(frames, mask[:, :t_max],
+                                            [t or "" for t in texts], words, m)
+                lam, coarse, fine = scored["lambda"], scored["coarse"], scored["fine"]
+                stats["clip_truncated"] = int(scored["truncated"])  # past CLIP's text length
+                mark_mask = np.array([[j < len(ws) for j in range(m)] for ws in words])
+            else:
+                marks, mark_mask = encode_landmarks(vocab, words, m, cfg.landmark_tokens)
+                lam, coarse, fine = (np.asarray(x) for x in self.scorer(
+                    self.navclip_params, self.scenes_of(idx), traj.pose, mask, tokens, marks,
+                    mark_mask))
         bad = ~np.isfinite(lam)
         # lambda < 0 (a negative coarse cosine) would push the executed actions away: clip at 0.
         weight = np.where(ok & ~bad, np.maximum(lam, 0.0), 0.0).astype(np.float32)
