@@ -863,6 +863,14 @@ def test_one_phinav_iteration_with_each_speaker_backend(kit, tmp_path, backend):
     name = f"phinav_{backend}"
     tr = kit.trainer(name, iterations=1, epochs=1, phinav=phinav)
     seen = []
+    if backend == "learned":  # its requests: the path's frames, not the example's (unread)
+        speak = tr.hindsight.speaker.__call__
+
+        def spy_learned(requests, rng):
+            seen.extend(requests)
+            return speak(requests, rng)
+
+        tr.hindsight.speaker = spy_learned
     if backend == "lvlm":  # what the LVLM is shown: the prompt and the parsed videos
         original = tr.hindsight.speaker.prompt
 
@@ -890,6 +898,10 @@ def test_one_phinav_iteration_with_each_speaker_backend(kit, tmp_path, backend):
     assert collect["hindsight_pairs"] == n and collect["speaker_failures"] == 0
     epoch = next(r for r in read_metrics(kit.root / name) if "epoch" in r)
     assert epoch["expert_loss"] > 0 and (epoch["hindsight_loss"] > 0) == bool(kept)
+    if backend == "learned":
+        assert len(seen) == n and all(r.example for r in seen)  # in context
+        assert all(r.frames.shape == (len(r.pose), 16, 16, 3) for r in seen)
+        assert all(r.example_frames is None for r in seen)
     if backend == "lvlm":
         assert len(seen) == n
         for req, text, videos in seen:

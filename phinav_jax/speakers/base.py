@@ -27,7 +27,9 @@ class Request:
     example_pose: np.ndarray | None = None  # [m, 3] (x, y, yaw) along the example's path tau*
     # Pixels, only for a backend whose `needs_frames` attribute is True (lvlm, learned): the
     # executed path's observations [n, H, W, 3] u8 (mono) or [n, 4, H, W, 3] u8 (pano, views at
-    # 0/90/180/270 deg), and the expert example's along tau* (None in zero-shot mode).
+    # 0/90/180/270 deg); the expert example's along tau* only for one whose
+    # `needs_example_frames` is True too (lvlm; None in zero-shot mode; the learned speaker reads
+    # only the example's length).
     frames: np.ndarray | None = None
     example_frames: np.ndarray | None = None
 

@@ -385,6 +385,7 @@ class LVLMBackend:
     """`speakers.base.Backend` of an LVLM; loads the model on first use."""
 
     needs_frames = True
+    needs_example_frames = True  # in context, the expert example's video is in the prompt
 
     def __init__(self, config: LVLMConfig):
         self.config = config

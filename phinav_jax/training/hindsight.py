@@ -210,6 +210,9 @@ class HindsightStage:
             options["vocab"] = train.vocab  # a speaker trained on another dataset is refused
         self.speaker = make_speaker(cfg.speaker, cfg.mode, train.manifest.style, **options)
         self.needs_frames = bool(getattr(self.speaker, "needs_frames", False))
+        # the example path's frames: a second render (and copy) of a whole chunk, for lvlm only
+        self.needs_example_frames = self.needs_frames and bool(
+            getattr(self.speaker, "needs_example_frames", False))
         self.stats = SpeakStats()
         self.scorer = self.hf_clip = None
         if self.needs_frames or (cfg.scorer == "hf_clip" and cfg.lambda_mode != "fixed"):
@@ -256,7 +259,7 @@ class HindsightStage:
         in_context = self.cfg.mode == "in_context"
         ex_pose = [path_poses(self.train, int(x)) for x in examples]  # tau*: [m, 3] each
         ex_frames = None
-        if self.needs_frames and in_context:
+        if self.needs_example_frames and in_context:
             m = max(len(p) for p in ex_pose)
             stacked = np.stack([np.concatenate([p, np.repeat(p[-1:], m - len(p), 0)])
                                 for p in ex_pose])
