@@ -1,10 +1,11 @@
 """The device's idle fraction during Phi-Nav's collection (issue 5: "no idle device during
 Phi-Nav"), with the host's Stage 2 overlapped with the device's rollouts and without.
 
-`Trainer.collect` dispatches the rollout (Stage 1) of chunk c + 1 before it runs the host's
-Stage 2 of chunk c (the speaker, spaCy's landmarks and TIAW: training/hindsight.py), so the
-device rolls out while the host speaks (`--config.trainer.overlap_host=True`, the default); with
-the overlap off it waits for chunk c, runs its Stage 2, and only then dispatches c + 1. This
+`Trainer.collect` dispatches the rollout (Stage 1) of chunk c + 1 during the host's Stage 2 of
+chunk c (the speaker, spaCy's landmarks and TIAW: training/hindsight.py), where Stage 2 stops
+needing the device, so the device rolls out while the host works
+(`--config.trainer.overlap_host=True`, the default); with the overlap off it waits for chunk c,
+runs its Stage 2, and only then dispatches c + 1. This
 script builds the CMA-DAgger + Phi-Nav trainer (experiments/configs/cma_dagger_phinav.py),
 compiles everything with one untimed collect, then captures a `jax.profiler.trace` around a
 collect of `--chunks` chunks of `--collect_batch` episodes in each order, and reads from each
@@ -325,9 +326,10 @@ def format_section(key: str, result: dict) -> str:
         f"(`{WINDOW}` annotation: wall): device busy = the union of the intervals of the "
         f"device's compute events within it, device idle = 1 - busy / wall; host Stage 2 = the "
         f"`{HOST}` annotations (speaker, landmarks, TIAW, buffer), of which `with device busy` "
-        "overlapped device work. `on`: Stage 2 of chunk c while the device rolls out c + 1 "
-        "(the trainer's default); `off`: `--config.trainer.overlap_host=False`, one after the "
-        "other. `spaCy xN`: I_H's landmarks parsed in N processes (`phinav.landmark_workers`); "
+        "overlapped device work. `on`: Stage 2 of chunk c while the device rolls out c + 1, "
+        "dispatched where Stage 2 reaches its host-only part (the trainer's default); `off`: "
+        "`--config.trainer.overlap_host=False`, one after the other. `spaCy xN`: I_H's "
+        "landmarks parsed in N processes (`phinav.landmark_workers`); "
         "each row parses afresh (no parse cached from another). Stage 2's parts, each a "
         "`phinav/stage2/<part>` annotation (host seconds): the executed path's frames "
         "re-rendered, the speaker (the example's frames, the requests, the generation), spaCy's "

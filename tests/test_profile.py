@@ -116,6 +116,44 @@ def test_collect_dispatches_ahead_only_with_the_overlap(overlap, order):
     np.testing.assert_array_equal(out["x"], idx)
 
 
+def test_with_phinav_the_next_rollout_is_dispatched_at_stage2s_host_phase():
+    # Stage 2's own device work (frames, the learned speaker) must not queue behind the next
+    # rollout: that is dispatched where the stage calls its host_phase hook
+    calls = []
+    stage = types.SimpleNamespace(host_phase=None)
+
+    def rollout(params, episodes, tokens, beta, keys):
+        calls.append(f"rollout {episodes[0, 0] // 2}")
+        return {"x": episodes.astype(np.float32)}, None
+
+    def on_chunk(rows, traj):
+        c = rows[0] // 2
+        calls.append(f"device part {c}")
+        stage.host_phase()
+        stage.host_phase()  # a second call dispatches nothing more
+        calls.append(f"host part {c}")
+
+    for overlap, order in [
+        (True, ["rollout 0", "device part 0", "rollout 1", "host part 0", "device part 1",
+                "rollout 2", "host part 1", "device part 2", "host part 2"]),
+        (False, ["rollout 0", "device part 0", "host part 0", "rollout 1", "device part 1",
+                 "host part 1", "rollout 2", "device part 2", "host part 2"]),
+    ]:
+        calls.clear()
+        if not overlap:
+            stage.host_phase = lambda: None  # what a Stage 2 outside collect calls
+        fake = types.SimpleNamespace(
+            cfg=TrainerConfig(collect_batch=2, overlap_host=overlap), rollout=rollout,
+            hindsight=stage, replicate=lambda tree: tree, on_mesh=lambda tree: tree,
+            train=types.SimpleNamespace(episode_batch=lambda i: i,
+                                        instruction_tokens=np.zeros((6, 3))))
+        out = Trainer.collect(fake, {}, np.arange(6)[None], 1.0, jax.random.key(0)[None],
+                              on_chunk)
+        assert calls == order, overlap
+        np.testing.assert_array_equal(out["x"], np.arange(6)[None])
+        assert overlap is False or stage.host_phase is None  # unhooked after the collect
+
+
 @pytest.fixture(scope="module")
 def profiled(tmp_path_factory):
     from experiments import profile_phinav

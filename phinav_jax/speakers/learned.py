@@ -631,6 +631,7 @@ class LearnedSpeaker:
     """
 
     needs_frames = True
+    runs_on_device = True  # its generation is a JAX program: Stage 2 holds the device till done
 
     def __init__(self, params: Params, config: SpeakerConfig, vocab: Vocab,
                  mode: str = "in_context", batch_size: int = 32, greedy: bool = False,

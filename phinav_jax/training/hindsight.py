@@ -236,6 +236,15 @@ class HindsightStage:
                 self.scorer = make_scorer(env, navclip, self.navclip_config, cfg.score_chunk)
         self.houses = train.houses
         self.last: list[dict] = []  # per pair of the latest call: text, lambda (and TIAW parts)
+        # Called (once per call) where this stage stops needing the JAX device for a while: after
+        # the frames for a speaker on the host (narrator, lvlm), after the generation for one
+        # on the device (learned). Trainer.collect dispatches the next rollout there.
+        self.host_phase: Callable[[], None] | None = None
+        self.speaker_on_device = bool(getattr(self.speaker, "runs_on_device", False))
+
+    def _release(self) -> None:
+        if self.host_phase is not None:
+            self.host_phase()
 
     def scenes_of(self, episodes: np.ndarray):
         """The train scenes of `episodes` [B] (leaves [B, ...])."""
@@ -283,9 +292,12 @@ class HindsightStage:
         with phase("frames"):
             frames = (self.frames(idx, traj.pose[:, :t_max])
                       if self.needs_frames or self.hf_clip is not None else None)
+        if not self.speaker_on_device:
+            self._release()
         with phase("speaker"):  # the example's frames, the requests and the generation
             texts = speak(self.speaker, self.requests(traj, idx, rng, frames), rng, self.stats,
                           cfg.speaker_timeout_s or None)
+        self._release()
         vocab = self.train.vocab
         tokens = np.zeros((len(idx), self.max_tokens), np.int32)
         truncated = 0

@@ -298,10 +298,26 @@ class Trainer(RunLog):
         The chunks of `collect_batch` episodes are dispatched one ahead: `on_chunk(rows, traj)`
         (the host's Stage 2 for chunk c, with its episode positions `rows` and its numpy
         trajectories [K, len(rows), T]) runs while the device rolls out chunk c + 1. With
+        Phi-Nav, whose Stage 2 also runs device programs (the frames' re-render, the learned
+        speaker, navclip) that the device would run behind that rollout, in order, chunk c + 1
+        is dispatched once Stage 2 reaches its host-only part (`HindsightStage.host_phase`), so
+        the rollout runs beside the host's work, not before Stage 2's first device call. With
         `overlap_host` off, chunk c is waited for and its Stage 2 run before chunk c + 1 is
         dispatched (the same results, the device idle during Stage 2).
         """
-        parts, pending = [], None
+        chunks = list(padded_chunks(idx.shape[1], self.cfg.collect_batch))
+        stage = getattr(self, "hindsight", None)
+        at_host_phase = self.cfg.overlap_host and stage is not None
+        parts = []
+
+        def dispatch(pos, padded_pos):
+            padded = idx[:, padded_pos]
+            chunk_keys = self.replicate(
+                jax.vmap(lambda k: jax.random.fold_in(k, int(pos[0])))(keys))
+            episodes, tokens = self.on_mesh((self.train.episode_batch(padded),
+                                             self.train.instruction_tokens[padded]))
+            traj, _ = self.rollout(params, episodes, tokens, beta, chunk_keys)
+            return pos, traj
 
         def finish(job):
             rows, traj = job
@@ -310,21 +326,25 @@ class Trainer(RunLog):
                 on_chunk(rows, traj)
             parts.append(traj)
 
-        for pos, padded_pos in padded_chunks(idx.shape[1], self.cfg.collect_batch):
-            padded = idx[:, padded_pos]
-            chunk_keys = self.replicate(
-                jax.vmap(lambda k: jax.random.fold_in(k, int(pos[0])))(keys))
-            episodes, tokens = self.on_mesh((self.train.episode_batch(padded),
-                                             self.train.instruction_tokens[padded]))
-            traj, _ = self.rollout(params, episodes, tokens, beta, chunk_keys)
-            if pending is not None:
-                finish(pending)  # on the host, while this chunk runs on the device
-            pending = (pos, traj)
-            if not self.cfg.overlap_host:
-                finish(pending)  # blocks on this chunk; the next is dispatched only after
-                pending = None
-        if pending is not None:
-            finish(pending)
+        current = dispatch(*chunks[0])
+        for c in range(len(chunks)):
+            following = []
+
+            def dispatch_next(c=c, following=following):  # at most once per chunk
+                if not following and c + 1 < len(chunks):
+                    following.append(dispatch(*chunks[c + 1]))
+
+            if self.cfg.overlap_host and not at_host_phase:
+                dispatch_next()  # on the device while the host runs chunk c's Stage 2
+            if at_host_phase:
+                stage.host_phase = dispatch_next
+            try:
+                finish(current)
+            finally:
+                if at_host_phase:
+                    stage.host_phase = None
+            dispatch_next()  # overlap off (or a Stage 2 that never reached its host part)
+            current = following[0] if following else None
         return jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *parts)
 
     def device_batch(self, entries: list[dict]) -> Batch:
