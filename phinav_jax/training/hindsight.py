@@ -26,6 +26,7 @@ from phinav_jax.speakers import SPEAKERS, make_speaker
 from phinav_jax.speakers.base import Request, SpeakStats, speak
 
 SCORERS = ("navclip", "hf_clip", "none")
+SPEAKER_MODES = ("in_context", "zero_shot", "template")
 STAGE2_PHASES = ("frames", "speaker", "landmarks", "scorer")  # traced as phinav/stage2/<phase>
 
 
@@ -33,7 +34,6 @@ def phase(name: str) -> jax.profiler.TraceAnnotation:
     """A profiler annotation around one part of Stage 2 (free when no trace is captured):
     experiments/profile_phinav.py reads each part's host time and device overlap from it."""
     return jax.profiler.TraceAnnotation(f"phinav/stage2/{name}")
-SPEAKER_MODES = ("in_context", "zero_shot", "template")
 
 
 @dataclasses.dataclass(frozen=True)
