@@ -681,7 +681,7 @@ def bench_tiaw(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
         render_t = bench.time_runs(rnd, (scenes, jax.device_put(pose)), cfg.repeats)
 
         def landmarks():
-            extractor._cache.clear()  # parse afresh: no run reuses another's parses
+            extractor.clear()  # parse afresh: no run reuses another's parses
             words = extractor.batch(texts, "tiaw_landmark")
             return encode_landmarks(train.vocab, words, max_landmarks, landmark_tokens)
 

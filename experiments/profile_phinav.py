@@ -214,7 +214,7 @@ def run(cfg: ProfileConfig, log=print) -> dict:
                     name = ("on" if overlap else "off") + (f", spaCy x{workers}"
                                                            if workers > 1 else "")
                     if parser is not None:
-                        parser._cache.clear()  # parse afresh: a run does not reuse the warm-up's
+                        parser.clear()  # parse afresh: a run does not reuse the warm-up's
                     workers_of[name] = workers if parser is not None else 0
                     runs[name] = collect_once(
                         trainer, state.params, idx, keys, cfg.beta, overlap,

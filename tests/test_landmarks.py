@@ -31,6 +31,8 @@ def test_cache_and_no_landmarks(extractor):
     assert extractor.calls == before + 2  # one parse per unique text
     extractor.batch(texts, mode="tiaw")
     assert extractor.calls == before + 2
+    extractor.clear()  # forgotten: parsed again, to the same result
+    assert extractor.batch(texts) == out and extractor.calls == before + 4
 
 
 def test_a_missing_model_names_the_package():

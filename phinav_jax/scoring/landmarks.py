@@ -116,6 +116,12 @@ class LandmarkExtractor:
             self._cache.update(zip(new, parses))
             self.calls += len(new)
 
+    def clear(self) -> None:
+        """Forgets every parse, so the next texts are parsed afresh (timings that must include
+        spaCy's work: the benchmark's tiaw stage, the collect profile)."""
+        with self._lock:
+            self._cache.clear()
+
     def landmarks(self, text: str) -> tuple[str, ...]:
         self._parse([text])
         return self._cache[text][0]
