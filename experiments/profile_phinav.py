@@ -211,14 +211,15 @@ def run(cfg: ProfileConfig, log=print) -> dict:
             for workers in cfg.landmark_workers:
                 parser = landmark_parser(trainer, workers)
                 for overlap in modes:
-                    name = ("on" if overlap else "off") + (f", spaCy x{workers}"
-                                                           if workers > 1 else "")
+                    order = "on" if overlap else "off"
+                    name = order + (f", spaCy x{workers}" if workers > 1 else "")
+                    trace_name = order + (f"_spacy{workers}" if workers > 1 else "")  # files
                     if parser is not None:
                         parser.clear()  # parse afresh: a run does not reuse the warm-up's
                     workers_of[name] = workers if parser is not None else 0
                     runs[name] = collect_once(
                         trainer, state.params, idx, keys, cfg.beta, overlap,
-                        out_dir / f"overlap_{name.replace(', spaCy x', '_spacy')}",
+                        out_dir / f"overlap_{trace_name}",
                         cfg.python_trace)
                     p = runs[name]["profile"]
                     if not p["device_events"]:  # device tracks named otherwise than expected
@@ -233,8 +234,8 @@ def run(cfg: ProfileConfig, log=print) -> dict:
                         f"2 {p['host_s']:.2f} s ({p['host_device_busy_s']:.2f} s of it with the "
                         "device busy); " + format_phases(p["phases"]))
                     if cfg.keep_trace:
-                        shutil.copyfile(runs[name]["trace"], out_dir / (
-                            f"perfetto_{name.replace(', spaCy x', '_spacy')}.json.gz"))
+                        shutil.copyfile(runs[name]["trace"],
+                                        out_dir / f"perfetto_{trace_name}.json.gz")
             hind = trainer.hindsight
             scorer = ("navclip" if hind.scorer is not None else
                       f"none (fixed lambda {trainer.cfg.phinav.fixed_lambda})")

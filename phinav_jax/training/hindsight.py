@@ -297,7 +297,8 @@ class HindsightStage:
         with phase("speaker"):  # the example's frames, the requests and the generation
             texts = speak(self.speaker, self.requests(traj, idx, rng, frames), rng, self.stats,
                           cfg.speaker_timeout_s or None)
-        self._release()
+        if self.speaker_on_device:
+            self._release()
         vocab = self.train.vocab
         tokens = np.zeros((len(idx), self.max_tokens), np.int32)
         truncated = 0
