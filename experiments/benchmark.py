@@ -79,6 +79,7 @@ class BenchConfig:
     lvlm_model: str = ""  # the lvlm speaker's checkpoint (a local directory or hub id)
     speaker_workers: int = 0  # the narrator's processes (phinav.speaker_workers)
     landmark_workers: int = 0  # spaCy's processes (phinav.landmark_workers)
+    speaker_batch: int = 32  # the learned speaker's requests per generation (phinav.speaker_batch)
     updates: int = 8  # the phinav stage: updates per DAgger iteration
     iterations: int = 2  # the phinav stage: timed DAgger iterations (after a compiling one)
     rollout_steps: int = 0  # the phinav stage: longest rollout (0: the preset config's)
@@ -421,6 +422,7 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                                 lvlm_model=cfg.lvlm_model or "unused",
                                 speaker_workers=cfg.speaker_workers,
                                 landmark_workers=cfg.landmark_workers,
+                                speaker_batch=cfg.speaker_batch,
                                 **({} if have_clip else {"scorer": "none",
                                                          "lambda_mode": "fixed"}))
         for b in _batches(cfg):
@@ -547,6 +549,7 @@ def _hindsight_stage(cfg: BenchConfig, train, env, speaker: str, speaker_dir: st
                       navclip_dir=cfg.navclip_dir, lvlm_model=cfg.lvlm_model or "unused",
                       speaker_workers=cfg.speaker_workers,
                       landmark_workers=cfg.landmark_workers,
+                      speaker_batch=cfg.speaker_batch,
                       **({} if score else {"scorer": "none", "lambda_mode": "fixed"}))
     return HindsightStage(pc, train, env, train.instruction_tokens.shape[1], log=lambda s: None)
 
@@ -584,8 +587,8 @@ def bench_speaker(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                 def once(k: int):
                     rng = np.random.default_rng([cfg.seed, k])
                     t0 = time.perf_counter()
-                    frames = stage.frames(idx, traj.pose) if stage.needs_frames else None
-                    requests = stage.requests(traj, idx, rng, frames)
+                    frames, steps = stage.speaker_frames(traj, idx)
+                    requests = stage.requests(traj, idx, rng, frames, steps)
                     t1 = time.perf_counter()
                     texts = speak(stage.speaker, requests, rng, stats)
                     return t1 - t0, time.perf_counter() - t1, texts
@@ -1054,6 +1057,8 @@ def format_table(what: str, rows: list[dict], meta: dict) -> str:
 # Stages whose host work includes spaCy's landmark parses: with `--landmark_workers` > 1 their
 # section is a separate one (key suffix /spacy-xN), so both measurements stay side by side.
 LANDMARK_STAGES = ("tiaw", "pairs", "phinav")
+# Stages that run the learned speaker: a non-default `--speaker_batch` gets its own section too.
+SPEAKER_STAGES = ("speaker", "pairs", "phinav")
 
 
 def section_key(device: str, what: str, views: str = "mono", caster: str = "house") -> str:
@@ -1071,6 +1076,8 @@ def stage_key(cfg: BenchConfig, device: str, what: str) -> str:
         key += f"/{cfg.policy}-{cfg.resolution}"
     if what in LANDMARK_STAGES and cfg.landmark_workers > 1:  # beside the one-process rows
         key += f"/spacy-x{cfg.landmark_workers}"
+    if what in SPEAKER_STAGES and cfg.speaker_batch != BenchConfig.speaker_batch:
+        key += f"/speaker-b{cfg.speaker_batch}"  # beside the default batch's rows
     return key
 
 
@@ -1218,6 +1225,8 @@ def define_flags() -> None:
     flags.DEFINE_integer("speaker_workers", 0, "The narrator's processes (0: in this one).")
     flags.DEFINE_integer("landmark_workers", 0, "spaCy's processes parsing the landmarks (tiaw, "
                          "pairs, phinav; 0: in this one).")
+    flags.DEFINE_integer("speaker_batch", 32, "The learned speaker's requests generated at once "
+                         "(speaker, pairs, phinav; phinav.speaker_batch).")
     flags.DEFINE_integer("updates", 8, "Updates per DAgger iteration (phinav stage).")
     flags.DEFINE_integer("iterations", 2, "Timed DAgger iterations (phinav stage).")
     flags.DEFINE_integer("rollout_steps", 0, "Longest rollout of the phinav stage (0: the "
@@ -1240,7 +1249,7 @@ def main(argv):
         data_dir=f.data_dir, budget_s=f.budget_s,
         navclip_dir=f.navclip_dir, speakers=tuple(f.speakers), speaker_dir=f.speaker_dir,
         lvlm_model=f.lvlm_model, speaker_workers=f.speaker_workers,
-        landmark_workers=f.landmark_workers,
+        landmark_workers=f.landmark_workers, speaker_batch=f.speaker_batch,
         command=shlex.join(["python", "-m", "experiments.benchmark"] + sys.argv[1:]),
     )
     cfg = dataclasses.replace(cfg, updates=f.updates, iterations=f.iterations,

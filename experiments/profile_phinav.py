@@ -70,6 +70,7 @@ class ProfileConfig:
     beta: float = 1.0  # DAgger's first iteration (p^0: the expert drives)
     overlap: str = "both"  # both (on, then off) | off_on (off first) | on | off
     landmark_workers: tuple[int, ...] = (0,)  # spaCy's processes: each order for each count
+    speaker_batch: int = 0  # the learned speaker's requests per generation (0: the config's)
     seed: int = 0
     out_dir: str = "/tmp/phinav_profile"
     keep_trace: bool = False  # each perfetto trace (gzipped) to out_dir/perfetto_<mode>.json.gz
@@ -104,7 +105,8 @@ def build_trainer(cfg: ProfileConfig, workdir: Path, log=print):
     have_clip = (Path(cfg.navclip_dir) / "navclip.msgpack").exists()
     config["phinav"].update(speaker=cfg.speaker, speaker_dir=cfg.speaker_dir,
                             navclip_dir=cfg.navclip_dir,
-                            **({} if have_clip else {"scorer": "none", "lambda_mode": "fixed"}))
+                            **({} if have_clip else {"scorer": "none", "lambda_mode": "fixed"}),
+                            **({"speaker_batch": cfg.speaker_batch} if cfg.speaker_batch else {}))
     config["trainer"].update(collect_batch=cfg.collect_batch, iterations=1, progress_bar=False,
                              update_size=cfg.collect_batch * cfg.chunks,
                              **({"rollout_steps": cfg.rollout_steps} if cfg.rollout_steps else {}))
@@ -259,7 +261,7 @@ def run(cfg: ProfileConfig, log=print) -> dict:
                 trace_tracks=first["trace_tracks"])  # all tracks of the trace, events each
     result = {"meta": meta, "rows": rows}
     write_report(out_dir / "profile.json", result, sort_keys=True)
-    key = f"{meta['device']}/profile/{cfg.speaker}"
+    key = profile_key(meta)
     if cfg.out:
         update_markdown(cfg.out, key, format_section(key, result))
     if cfg.json:
@@ -268,6 +270,18 @@ def run(cfg: ProfileConfig, log=print) -> dict:
     log(f"identical trajectories and buffers (on vs off): {identical}; device tracks: "
         f"{', '.join(meta['tracks'])}")
     return {**result, "identical": identical, "runs": runs}
+
+
+def profile_key(meta: dict) -> str:
+    """The section/JSON key: device/profile/speaker, plus the learned speaker's generation batch
+    where it is not the config default (so both stay side by side)."""
+    from experiments.configs.common import base_config
+
+    key = f"{meta['device']}/profile/{meta['speaker']}"
+    default = base_config().phinav.speaker_batch
+    if meta["speaker"] == "learned" and meta.get("speaker_batch", default) != default:
+        key += f"/speaker-b{meta['speaker_batch']}"
+    return key
 
 
 def metadata(cfg: ProfileConfig, trainer, config: dict, compile_s: float,
@@ -280,6 +294,7 @@ def metadata(cfg: ProfileConfig, trainer, config: dict, compile_s: float,
             "command": cfg.command, "data_dir": cfg.data_dir, "size": cfg.size,
             "speaker": cfg.speaker, "collect_batch": cfg.collect_batch, "chunks": cfg.chunks,
             "rollout_steps": trainer.cfg.rollout_steps, "beta": cfg.beta,
+            "speaker_batch": config["phinav"]["speaker_batch"],
             "resolution": f"{cam.width}x{cam.height}", "policy": config["size"],
             "compile_s": compile_s, "other_cores": other_cores}
 
@@ -317,7 +332,9 @@ def format_section(key: str, result: dict) -> str:
         f"jax {m['jax_version']}, commit {m['commit']}, data {m['data_dir']} (config size "
         f"{m['size']}, {m['resolution']}), {m['chunks']} chunks of {m['collect_batch']} "
         f"episodes, rollouts of {m['rollout_steps']} steps at beta = {m['beta']}, the "
-        f"{m['speaker']} speaker in context, scorer {m['scorer']}; compiled by an untimed "
+        f"{m['speaker']} speaker in context"
+        + (f" ({m['speaker_batch']} requests per generation)" if m["speaker"] == "learned"
+           else "") + f", scorer {m['scorer']}; compiled by an untimed "
         f"collect first ({m['compile_s']:.0f} s){other}. Trajectories and buffers of all the "
         f"rows identical: {m['identical']}.",
         "",
@@ -365,6 +382,8 @@ def define_flags() -> None:
                       "Orders to profile: both (on, then off), off_on (off first), on, off.")
     flags.DEFINE_list("landmark_workers", ["0"], "spaCy's process counts: both orders for "
                       "each (0: in this process).")
+    flags.DEFINE_integer("speaker_batch", 0, "The learned speaker's requests generated at "
+                         "once (phinav.speaker_batch; 0: the config's).")
     flags.DEFINE_integer("seed", 0, "Seed of the policy, the episodes and the rollouts.")
     flags.DEFINE_string("out_dir", "/tmp/phinav_profile", "Traces and profile.json.")
     flags.DEFINE_bool("keep_trace", False, "Also copy each perfetto trace into --out_dir.")
@@ -387,7 +406,7 @@ def main(argv):
         data_dir=f.data_dir, size=f.size, speaker=f.speaker, speaker_dir=f.speaker_dir,
         navclip_dir=f.navclip_dir, collect_batch=f.collect_batch, chunks=f.chunks,
         rollout_steps=f.rollout_steps, beta=f.beta, overlap=f.overlap, seed=f.seed,
-        landmark_workers=workers,
+        landmark_workers=workers, speaker_batch=f.speaker_batch,
         out_dir=f.out_dir, keep_trace=f.keep_trace, python_trace=f.python_trace, out=f.out,
         json=f.json,
         command=shlex.join(["python", "-m", "experiments.profile_phinav"] + sys.argv[1:]))

@@ -17,7 +17,9 @@
 #           off; experiments/profile_phinav.py) on data/r2r with runs/*_r2r, for the learned
 #           speaker and the narrator: PROFILE_CHUNKS chunks of PROFILE_BATCH episodes; brings back
 #           the sections, the logs and the learned speaker's gzipped perfetto traces (< 10 MB);
-#           each order with spaCy in this process and in LANDMARK_WORKERS (PROFILE_WORKERS=0,8)
+#           each order with spaCy in this process and in LANDMARK_WORKERS (PROFILE_WORKERS=0,8);
+#           SPEAKER_BATCH (also in stages): the learned speaker's requests per generation
+#           (phinav.speaker_batch; default the config's 32), a section of its own otherwise
 #   stages  the Phi-Nav stages and the render roofline (experiments/benchmark.py): render
 #           (house, fast) and tiaw up to batch 4096, the speakers (narrator, learned) and whole
 #           DAgger iterations (baseline, Phi-Nav narrator/learned) in chunks of 128, on data/r2r
@@ -158,6 +160,7 @@ if has profile; then  # traces in /tmp (hundreds of MB); the learned speaker's p
       --navclip_dir=runs/navclip_r2r --collect_batch=${PROFILE_BATCH:-500} \
       --chunks=${PROFILE_CHUNKS:-4} --rollout_steps=200 --out_dir=/tmp/profile_$sp --keep_trace \
       --landmark_workers=${PROFILE_WORKERS:-0,${LANDMARK_WORKERS:-8}} \
+      --speaker_batch=${SPEAKER_BATCH:-0} \
       --out="$OUT"/benchmarks.md --json="$OUT"/benchmarks.json 2>&1 | grep --line-buffered -v "^I1\|^W1" \
       | tee "$OUT"/gpu_profile_$sp.log
     if [[ $sp == learned ]]; then
@@ -173,7 +176,7 @@ if has render; then  # the bench houses come from the preset: no data/r2r needed
     --repeats=2 | tee "$OUT"/gpu_render.log
 fi
 if has stages; then  # two processes (each builds the bench houses once); about 6 minutes
-  R2R_ASSETS="--data_dir=data/r2r --speaker_dir=runs/speaker_r2r --navclip_dir=runs/navclip_r2r --landmark_workers=${LANDMARK_WORKERS:-8}"
+  R2R_ASSETS="--data_dir=data/r2r --speaker_dir=runs/speaker_r2r --navclip_dir=runs/navclip_r2r --landmark_workers=${LANDMARK_WORKERS:-8} --speaker_batch=${SPEAKER_BATCH:-32}"
   if [[ -z ${STAGES_SKIP_RENDER:-} ]]; then  # STAGES_SKIP_RENDER=1: the speakers' half only
     bench --what=render,tiaw $R2R_ASSETS --render_casters=house,fast \
       --batch_sizes=${STAGES_BATCHES:-64,1024,4096} --repeats=2 | tee "$OUT"/gpu_render_tiaw.log

@@ -258,5 +258,9 @@ def test_spacy_processes_get_a_section_of_their_own():
     assert benchmark.stage_key(eight, "GPU", "tiaw") == "GPU/tiaw/spacy-x8"
     assert benchmark.stage_key(eight, "GPU", "phinav") == "GPU/phinav/spacy-x8"
     assert benchmark.stage_key(eight, "GPU", "render") == "GPU/render"  # parses nothing
+    big = benchmark.BenchConfig(speaker_batch=512, landmark_workers=8)  # the learned speaker's
+    assert benchmark.stage_key(big, "GPU", "speaker") == "GPU/speaker/speaker-b512"
+    assert benchmark.stage_key(big, "GPU", "phinav") == "GPU/phinav/spacy-x8/speaker-b512"
+    assert benchmark.stage_key(big, "GPU", "tiaw") == "GPU/tiaw/spacy-x8"  # no speaker there
     small = benchmark.BenchConfig(policy="tiny", camera=TINY_CAMERA)
     assert benchmark.stage_key(small, "GPU", "train") == "GPU/train/tiny-16x16"

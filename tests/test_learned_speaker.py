@@ -3,6 +3,7 @@ config and synthetic frames."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -282,6 +283,32 @@ def test_backend(tmp_path, params, config, vocab):
                   frames=np.zeros((2, 16, 16, 3), np.uint8))
     with pytest.raises(ValueError, match="image_shape"):
         backend([bad], rng)
+
+
+def test_backend_reads_only_its_frame_steps(tmp_path, params, config, vocab):
+    """A caller may render only the steps the encoder reads (`frame_steps`) and pass them with
+    Request.frame_steps: the same texts as passing every frame, with the same rng."""
+    learned.save(tmp_path / "speaker", params, config, vocab)
+    backend = learned.learned_backend(tmp_path / "speaker", batch_size=4)
+    rng = np.random.default_rng(3)
+    full, kept = [], []
+    for n in (1, 4, 9, 23):  # 23 steps: every 2nd and the last, thinned to max_frames (8)
+        frames = rng.integers(0, 256, (n, HW, HW, 3)).astype(np.uint8)
+        actions = rng.integers(0, 4, n).astype(np.int32)
+        steps = backend.frame_steps(n)
+        np.testing.assert_array_equal(steps, learned.select_steps(n, config))
+        base = dict(house=None, pose=np.zeros((n, 3), np.float32), actions=actions,
+                    example="turn left")
+        full.append(Request(**base, frames=frames))
+        kept.append(Request(**base, frames=frames[steps], frame_steps=steps))
+    assert len(kept[-1].frames) == config.max_frames < 23
+    assert backend(kept, np.random.default_rng(5)) == backend(full, np.random.default_rng(5))
+    wrong = dataclasses.replace(kept[2], frame_steps=kept[2].frame_steps[:-1])
+    with pytest.raises(ValueError, match="request 0: frame_steps .* are not the steps"):
+        backend([wrong], rng)
+    short = dataclasses.replace(kept[2], frames=kept[2].frames[:-1])
+    with pytest.raises(ValueError, match="request 0: 4 frames for 5 frame_steps"):
+        backend([short], rng)
 
 
 # LANGUAGE METRICS

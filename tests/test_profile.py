@@ -197,6 +197,20 @@ def test_the_script_profiles_both_orders_and_writes_its_section(profiled):
     assert "Stage 2 parts s: frames / speaker / landmarks / scorer" in md
 
 
+def test_a_non_default_speaker_batch_gets_a_section_of_its_own(profiled):
+    from experiments import profile_phinav
+
+    _, result = profiled
+    assert result["meta"]["speaker_batch"] == 32  # the config's, recorded
+    key = profile_phinav.profile_key
+    assert key({"device": "H100", "speaker": "learned", "speaker_batch": 32}) == \
+        "H100/profile/learned"
+    assert key({"device": "H100", "speaker": "learned", "speaker_batch": 512}) == \
+        "H100/profile/learned/speaker-b512"
+    assert key({"device": "H100", "speaker": "narrator", "speaker_batch": 512}) == \
+        "H100/profile/narrator"  # the narrator has no batch
+
+
 def test_both_orders_give_the_same_trajectories_and_buffers(profiled):
     _, result = profiled
     on = result["runs"]["on"]

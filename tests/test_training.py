@@ -834,7 +834,7 @@ def test_phinav_tiaw_lambda_is_eqs_2_to_5_on_the_executed_frames(kit, tmp_path):
 
 
 @pytest.mark.parametrize("backend", ["learned", "lvlm"])
-def test_one_phinav_iteration_with_each_speaker_backend(kit, tmp_path, backend):
+def test_one_phinav_iteration_with_each_speaker_backend(kit, rollouts_expert, tmp_path, backend):
     """The whole cycle on tiny with a real backend: Stage 1 rollouts, the executed paths'
     frames re-rendered for the speaker (and the sampled expert example's for its context), text
     decoded, TIAW scored (navclip for learned; transformers' CLIP for lvlm, on the host), and
@@ -852,7 +852,9 @@ def test_one_phinav_iteration_with_each_speaker_backend(kit, tmp_path, backend):
                      clip_cfg)
         phinav = PhiNavConfig(enabled=True, speaker="learned",
                               speaker_dir=str(tmp_path / "speaker"),
-                              navclip_dir=str(tmp_path / "clip"))
+                              navclip_dir=str(tmp_path / "clip"), speaker_batch=4)
+        with pytest.raises(ValueError, match="phinav.speaker_batch must be >= 1, got 0"):
+            dataclasses.replace(phinav, speaker_batch=0)
     else:
         from tests.tiny_clip import make_tiny_clip
         from tests.tiny_qwen import make_tiny_qwen
@@ -864,6 +866,7 @@ def test_one_phinav_iteration_with_each_speaker_backend(kit, tmp_path, backend):
     tr = kit.trainer(name, iterations=1, epochs=1, phinav=phinav)
     seen = []
     if backend == "learned":  # its requests: the path's frames, not the example's (unread)
+        assert tr.hindsight.speaker.batch_size == 4  # phinav.speaker_batch: chunks of 4
         speak = tr.hindsight.speaker.__call__
 
         def spy_learned(requests, rng):
@@ -900,8 +903,16 @@ def test_one_phinav_iteration_with_each_speaker_backend(kit, tmp_path, backend):
     assert epoch["expert_loss"] > 0 and (epoch["hindsight_loss"] > 0) == bool(kept)
     if backend == "learned":
         assert len(seen) == n and all(r.example for r in seen)  # in context
-        assert all(r.frames.shape == (len(r.pose), 16, 16, 3) for r in seen)
+        # only the steps its encoder reads are rendered: every 2nd and the last
+        assert all(np.array_equal(r.frame_steps, learned.select_steps(len(r.pose), cfg))
+                   and r.frames.shape == (len(r.frame_steps), 16, 16, 3) for r in seen)
         assert all(r.example_frames is None for r in seen)
+        traj, _ = rollouts_expert  # those steps' frames are the full render's at those steps
+        frames, steps = tr.hindsight.speaker_frames(traj, EPISODES)
+        full = tr.hindsight.frames(EPISODES, traj.pose)
+        assert len(steps) == len(EPISODES) and frames.shape[1] == max(map(len, steps))
+        for i, s in enumerate(steps):
+            np.testing.assert_array_equal(frames[i, :len(s)], full[i, s])
     if backend == "lvlm":
         assert len(seen) == n
         for req, text, videos in seen:

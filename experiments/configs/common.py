@@ -55,7 +55,8 @@ def base_config(size: str = "small") -> ml_collections.ConfigDict:
         enabled=False, speaker="narrator", mode="in_context", scorer="navclip",
         lambda_mode="tiaw_landmark", fixed_lambda=1.0, navclip_dir="runs/navclip",
         max_landmarks=8, landmark_tokens=6, hallucination_rate=0.0, omission_rate=0.0,
-        speaker_timeout_s=0.0, speaker_workers=0, landmark_workers=0, score_chunk=16,
+        speaker_timeout_s=0.0, speaker_workers=0, landmark_workers=0, speaker_batch=32,
+        score_chunk=16,
         hf_clip_dir="", speaker_dir="runs/speaker",
         lvlm_model="Qwen/Qwen2.5-VL-7B-Instruct", lvlm_max_new_tokens=160, hf_device="cpu",
         stop_at_end=True))

@@ -32,6 +32,10 @@ class Request:
     # only the example's length).
     frames: np.ndarray | None = None
     example_frames: np.ndarray | None = None
+    # The steps `frames` are of ([k] increasing indices into pose/actions), for a backend with a
+    # `frame_steps(n)` method (learned): only the steps it reads are rendered and copied. None:
+    # `frames` holds every step.
+    frame_steps: np.ndarray | None = None
 
 
 Backend = Callable[[Sequence[Request], np.random.Generator], list[str | None]]

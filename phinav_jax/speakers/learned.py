@@ -657,6 +657,11 @@ class LearnedSpeaker:
             return self.config.no_example_bucket
         return int(length_bucket(len(tokenize(request.example)), self.config))
 
+    def frame_steps(self, n: int) -> np.ndarray:
+        """The steps of an n-step path whose frames the encoder reads (`select_steps`): a
+        caller may render only these and pass them with `Request.frame_steps`."""
+        return select_steps(n, self.config)
+
     def _steps(self, i: int, r: Request) -> tuple[np.ndarray, np.ndarray]:
         c = self.config
         if r.frames is None:
@@ -669,11 +674,21 @@ class LearnedSpeaker:
                              f"[n >= 1, {', '.join(map(str, shape))}] (views={c.views!r}, "
                              f"image_shape={c.image_shape} as trained)")
         actions = np.asarray(r.actions).reshape(-1)
-        if len(actions) != len(frames):
-            raise ValueError(f"request {i}: {len(actions)} actions for {len(frames)} frames")
         if frames.dtype != np.uint8:
             frames = np.clip(frames, 0, 255).astype(np.uint8)
-        return prepare_steps(frames, actions, c)
+        if r.frame_steps is None:
+            if len(actions) != len(frames):
+                raise ValueError(f"request {i}: {len(actions)} actions for {len(frames)} "
+                                 "frames")
+            return prepare_steps(frames, actions, c)
+        keep = self.frame_steps(len(actions))
+        if not np.array_equal(np.asarray(r.frame_steps), keep):
+            raise ValueError(f"request {i}: frame_steps {np.asarray(r.frame_steps).tolist()} "
+                             f"are not the steps the speaker reads of a {len(actions)}-step "
+                             f"path ({keep.tolist()}; LearnedSpeaker.frame_steps)")
+        if len(frames) != len(keep):
+            raise ValueError(f"request {i}: {len(frames)} frames for {len(keep)} frame_steps")
+        return frames, action_counts(actions, keep)
 
     def __call__(self, requests: Sequence[Request], rng: np.random.Generator) -> list[str | None]:
         c = self.config

@@ -26,7 +26,7 @@ RUNTIME_KEYS = frozenset({"trainer.time_budget_s", "trainer.progress_bar",
                           "phinav.speaker_workers", "phinav.landmark_workers"})
 # Keys added to the configs after runs were made: a saved config without one ran with this value.
 ADDED_DEFAULTS = {"trainer.time_budget_s": 0.0, "phinav.speaker_workers": 0,
-                  "phinav.landmark_workers": 0,
+                  "phinav.landmark_workers": 0, "phinav.speaker_batch": 32,
                   "eval.every": 0, "eval.curve_split": "val_unseen", "expert.fraction": 1.0,
                   "expert.subset_seed": 0}
 

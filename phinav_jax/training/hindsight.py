@@ -59,6 +59,9 @@ class PhiNavConfig:
     speaker_timeout_s: float = 0.0  # > 0: a speaker call slower than this counts as failed
     speaker_workers: int = 0  # speaker narrator: processes writing the texts (0: this one)
     landmark_workers: int = 0  # processes parsing I_H's landmarks with spaCy (0: this one)
+    # speaker learned: requests generated at once (one device program each; fewer round trips
+    # with more, but a smaller Stage 2 pads up to the next power of two below it)
+    speaker_batch: int = 32
     score_chunk: int = 16  # trajectories re-rendered and embedded at once
     # The path I_H describes ends at the last visited pose, so a hindsight entry's target there
     # is STOP, also where the rollout was cut at `rollout_steps` before the agent stopped (else
@@ -72,6 +75,8 @@ class PhiNavConfig:
             if getattr(self, field) not in allowed:
                 raise ValueError(f"phinav.{field}: unknown value {getattr(self, field)!r}; "
                                  f"expected one of {allowed}")
+        if self.speaker_batch < 1:
+            raise ValueError(f"phinav.speaker_batch must be >= 1, got {self.speaker_batch}")
         if self.lambda_mode != "fixed" and self.scorer == "none":
             raise ValueError(f"phinav.lambda_mode {self.lambda_mode!r} needs a scorer "
                              "(phinav.scorer='navclip' or 'hf_clip')")
@@ -85,7 +90,7 @@ class PhiNavConfig:
             return dict(hallucination_rate=self.hallucination_rate,
                         omission_rate=self.omission_rate, workers=self.speaker_workers)
         if self.speaker == "learned":
-            return dict(directory=self.speaker_dir, views=views)
+            return dict(directory=self.speaker_dir, views=views, batch_size=self.speaker_batch)
         return dict(model=self.lvlm_model, max_new_tokens=self.lvlm_max_new_tokens,
                     device=self.hf_device, views=views)
 
@@ -234,6 +239,10 @@ class HindsightStage:
                                      f"{self.navclip_config.vocab_size} != the dataset's "
                                      f"{len(train.vocab)}; train it on this dataset")
                 self.scorer = make_scorer(env, navclip, self.navclip_config, cfg.score_chunk)
+        # A speaker that reads only some steps of a path (the learned one's `frame_steps`) gets
+        # those steps' frames alone, unless a host scorer needs every frame.
+        self.frame_steps = (getattr(self.speaker, "frame_steps", None)
+                            if self.hf_clip is None else None)
         self.houses = train.houses
         self.last: list[dict] = []  # per pair of the latest call: text, lambda (and TIAW parts)
         # Called (once per call) where this stage stops needing the JAX device for a while: after
@@ -257,10 +266,29 @@ class HindsightStage:
         padded = np.concatenate([pose, np.repeat(pose[:, -1:], _round_up(t) - t, 1)], 1)
         return np.asarray(self.render_paths(self.scenes_of(episodes), padded))[:, :t]
 
+    def speaker_frames(self, traj, idx: np.ndarray
+                       ) -> tuple[np.ndarray | None, list[np.ndarray] | None]:
+        """The executed paths' frames for the speaker (and a host scorer): (frames [B, T, ...]
+        u8, None) of every valid step; or, for a speaker with `frame_steps`, (frames [B, K,
+        ...], steps) of only the steps [k_i <= K] it reads of each row, about half of them and
+        at most its `max_frames` (rendered and copied to the host that much less); (None,
+        None) where nothing reads pixels."""
+        if not (self.needs_frames or self.hf_clip is not None):
+            return None, None
+        n_valid = np.maximum(np.asarray(traj.mask).sum(-1), 1)  # [B]
+        if self.frame_steps is None:
+            return self.frames(idx, np.asarray(traj.pose)[:, :int(n_valid.max())]), None
+        steps = [np.asarray(self.frame_steps(int(n)), np.int64) for n in n_valid]
+        k = max(len(s) for s in steps)
+        index = np.stack([np.r_[s, np.repeat(s[-1:], k - len(s))] for s in steps])  # [B, K]
+        pose = np.take_along_axis(np.asarray(traj.pose), index[..., None], 1)  # [B, K, 3]
+        return self.frames(idx, pose), steps
+
     def requests(self, traj, idx: np.ndarray, rng: np.random.Generator,
-                 frames: np.ndarray | None = None) -> list[Request]:
-        """One Request per episode; `frames` [B, T, ...] the executed paths' (`self.frames`),
-        needed where the speaker reads pixels."""
+                 frames: np.ndarray | None = None,
+                 steps: list[np.ndarray] | None = None) -> list[Request]:
+        """One Request per episode; `frames` and `steps` those of `speaker_frames`, needed where
+        the speaker reads pixels."""
         from phinav_jax.scoring.navclip import path_poses
 
         n_valid = np.maximum(traj.mask.sum(-1), 1)
@@ -281,8 +309,10 @@ class HindsightStage:
                 house=self.houses[int(self.train.scene_index[e])], pose=traj.pose[i, :n],
                 actions=traj.action[i, :n], example=ex["instruction"]["instruction_text"],
                 example_pose=ex_pose[i],
-                frames=None if frames is None else frames[i, :n],
-                example_frames=None if ex_frames is None else ex_frames[i, : len(ex_pose[i])]))
+                frames=None if frames is None else frames[i, :n if steps is None
+                                                           else len(steps[i])],
+                example_frames=None if ex_frames is None else ex_frames[i, : len(ex_pose[i])],
+                frame_steps=None if steps is None else steps[i]))
         return out
 
     def __call__(self, traj, idx: np.ndarray, rng: np.random.Generator):
@@ -290,13 +320,12 @@ class HindsightStage:
         # Rendered once, for the speaker and for a host scorer alike, up to the longest path.
         t_max = int(max(traj.mask.sum(-1).max(), 1))
         with phase("frames"):
-            frames = (self.frames(idx, traj.pose[:, :t_max])
-                      if self.needs_frames or self.hf_clip is not None else None)
+            frames, steps = self.speaker_frames(traj, idx)
         if not self.speaker_on_device:
             self._release()
         with phase("speaker"):  # the example's frames, the requests and the generation
-            texts = speak(self.speaker, self.requests(traj, idx, rng, frames), rng, self.stats,
-                          cfg.speaker_timeout_s or None)
+            texts = speak(self.speaker, self.requests(traj, idx, rng, frames, steps), rng,
+                          self.stats, cfg.speaker_timeout_s or None)
         if self.speaker_on_device:
             self._release()
         vocab = self.train.vocab
