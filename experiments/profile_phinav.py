@@ -51,7 +51,7 @@ from phinav_jax.evaluation.profile import find_trace, idle_profile, load_events,
 from phinav_jax.sim.bench import OtherLoad
 from phinav_jax.training import run as run_lib
 from phinav_jax.training.buffer import Buffer
-from phinav_jax.training.hindsight import STAGE2_PHASES
+from phinav_jax.training.hindsight import STAGE2_PHASES, PhiNavConfig
 
 WINDOW = "phinav/collect"  # the annotation around one collect: the measured window
 HOST = "phinav/stage2"  # the annotation around each chunk's Stage 2 on the host
@@ -274,11 +274,9 @@ def run(cfg: ProfileConfig, log=print) -> dict:
 
 def profile_key(meta: dict) -> str:
     """The section/JSON key: device/profile/speaker, plus the learned speaker's generation batch
-    where it is not the config default (so both stay side by side)."""
-    from experiments.configs.common import base_config
-
+    where it is not the default (so both stay side by side)."""
     key = f"{meta['device']}/profile/{meta['speaker']}"
-    default = base_config().phinav.speaker_batch
+    default = PhiNavConfig.speaker_batch
     if meta["speaker"] == "learned" and meta.get("speaker_batch", default) != default:
         key += f"/speaker-b{meta['speaker_batch']}"
     return key
