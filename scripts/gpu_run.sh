@@ -26,7 +26,8 @@
 #           with runs/*_r2r (estimated 6 minutes on an H100; 8 minutes did not finish on one
 #           on 2026-12-21); STAGES_SKIP_RENDER=1 skips render and tiaw, STAGES_SPEAKERS names
 #           the speakers (default narrator,learned), STAGES_WHAT the stages of that half
-#           (default speaker,phinav)
+#           (default speaker,phinav), STAGES_SPEAKER_BATCH the learned speaker's batch there
+#           (default SPEAKER_BATCH's)
 #   landmarks TIAW's scoring stage (tiaw) with spaCy in this process and in LANDMARK_WORKERS
 #           processes, batches LANDMARK_BATCHES (default 1024,4096), on data/r2r with navclip_r2r
 #   render  the render stage and its roofline alone (house and fast casters, batch up to
@@ -176,7 +177,7 @@ if has render; then  # the bench houses come from the preset: no data/r2r needed
     --repeats=2 | tee "$OUT"/gpu_render.log
 fi
 if has stages; then  # two processes (each builds the bench houses once); about 6 minutes
-  R2R_ASSETS="--data_dir=data/r2r --speaker_dir=runs/speaker_r2r --navclip_dir=runs/navclip_r2r --landmark_workers=${LANDMARK_WORKERS:-8} --speaker_batch=${SPEAKER_BATCH:-32}"
+  R2R_ASSETS="--data_dir=data/r2r --speaker_dir=runs/speaker_r2r --navclip_dir=runs/navclip_r2r --landmark_workers=${LANDMARK_WORKERS:-8} --speaker_batch=${STAGES_SPEAKER_BATCH:-${SPEAKER_BATCH:-32}}"
   if [[ -z ${STAGES_SKIP_RENDER:-} ]]; then  # STAGES_SKIP_RENDER=1: the speakers' half only
     bench --what=render,tiaw $R2R_ASSETS --render_casters=house,fast \
       --batch_sizes=${STAGES_BATCHES:-64,1024,4096} --repeats=2 | tee "$OUT"/gpu_render_tiaw.log
