@@ -25,13 +25,16 @@ training/hindsight.py) are reported with their host time and the device's busy t
 
 Traces go to `--out_dir/overlap_{on,off}` (TensorBoard/XProf log dirs; the perfetto JSON opens
 at ui.perfetto.dev), the numbers to `--out_dir/profile.json` and to the section
-"<device>/profile/<speaker>" of `--out` (docs/benchmarks.md) and `--json`.
+"<device>/profile/<speaker>" of `--out` (docs/benchmarks.md) and `--json` (a non-default
+`--speaker_batch` adds `/speaker-b<N>` and `--variant=V` adds `/V`, so that such a run, e.g. with
+larger chunks, stays beside the default one).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import datetime
+import re
 import shlex
 import shutil
 import sys
@@ -77,6 +80,7 @@ class ProfileConfig:
     python_trace: bool = False  # the Python tracer's call events too (a much larger trace)
     out: str = "docs/benchmarks.md"  # "" = no Markdown
     json: str = "docs/benchmarks.json"  # "" = no JSON
+    variant: str = ""  # a suffix of the section key: a run kept beside the default one
     command: str = ""
 
     @property
@@ -194,6 +198,9 @@ def run(cfg: ProfileConfig, log=print) -> dict:
     """Profiles the collect in each of `cfg.modes`; writes profile.json (and the Markdown/JSON
     section). Returns {meta, rows, identical, runs: {mode: collect_once's dict}}."""
     modes = cfg.modes
+    if cfg.variant and not re.fullmatch(r"[A-Za-z0-9_-]+", cfg.variant):
+        raise ValueError(f"variant: {cfg.variant!r} is not a key suffix (letters, digits, '-' "
+                         "and '_' only)")
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     other = OtherLoad()
@@ -274,11 +281,14 @@ def run(cfg: ProfileConfig, log=print) -> dict:
 
 def profile_key(meta: dict) -> str:
     """The section/JSON key: device/profile/speaker, plus the learned speaker's generation batch
-    where it is not the default (so both stay side by side)."""
+    where it is not the default and the run's `variant` where it has one (so each stays beside
+    the default run's section instead of replacing it)."""
     key = f"{meta['device']}/profile/{meta['speaker']}"
     default = PhiNavConfig.speaker_batch
     if meta["speaker"] == "learned" and meta.get("speaker_batch", default) != default:
         key += f"/speaker-b{meta['speaker_batch']}"
+    if meta.get("variant"):
+        key += f"/{meta['variant']}"
     return key
 
 
@@ -294,7 +304,7 @@ def metadata(cfg: ProfileConfig, trainer, config: dict, compile_s: float,
             "rollout_steps": trainer.cfg.rollout_steps, "beta": cfg.beta,
             "speaker_batch": config["phinav"]["speaker_batch"],
             "resolution": f"{cam.width}x{cam.height}", "policy": config["size"],
-            "compile_s": compile_s, "other_cores": other_cores}
+            "compile_s": compile_s, "other_cores": other_cores, "variant": cfg.variant}
 
 
 def format_table(rows: list[dict]) -> str:
@@ -388,6 +398,9 @@ def define_flags() -> None:
     flags.DEFINE_bool("python_trace", False, "Trace Python calls too (a much larger trace).")
     flags.DEFINE_string("out", "docs/benchmarks.md", "Markdown to update ('' for none).")
     flags.DEFINE_string("json", "docs/benchmarks.json", "JSON to update ('' for none).")
+    flags.DEFINE_string("variant", "", "A suffix of the section's key (letters, digits, '-', "
+                        "'_'), so that a run with other chunks or batches stays beside the "
+                        "default run's section instead of replacing it.")
 
 
 def main(argv):
@@ -406,7 +419,7 @@ def main(argv):
         rollout_steps=f.rollout_steps, beta=f.beta, overlap=f.overlap, seed=f.seed,
         landmark_workers=workers, speaker_batch=f.speaker_batch,
         out_dir=f.out_dir, keep_trace=f.keep_trace, python_trace=f.python_trace, out=f.out,
-        json=f.json,
+        json=f.json, variant=f.variant,
         command=shlex.join(["python", "-m", "experiments.profile_phinav"] + sys.argv[1:]))
     try:
         run(cfg)

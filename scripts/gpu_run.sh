@@ -19,7 +19,8 @@
 #           the sections, the logs and the learned speaker's gzipped perfetto traces (< 10 MB);
 #           each order with spaCy in this process and in LANDMARK_WORKERS (PROFILE_WORKERS=0,8);
 #           SPEAKER_BATCH (also in stages): the learned speaker's requests per generation
-#           (phinav.speaker_batch; default the config's 32), a section of its own otherwise
+#           (phinav.speaker_batch; default the config's 32), a section of its own otherwise;
+#           PROFILE_VARIANT a key suffix for a run kept beside the default one (other chunks)
 #   stages  the Phi-Nav stages and the render roofline (experiments/benchmark.py): render
 #           (house, fast) and tiaw up to batch 4096, the speakers (narrator, learned) and whole
 #           DAgger iterations (baseline, Phi-Nav narrator/learned) in chunks of 128, on data/r2r
@@ -161,7 +162,7 @@ if has profile; then  # traces in /tmp (hundreds of MB); the learned speaker's p
       --navclip_dir=runs/navclip_r2r --collect_batch=${PROFILE_BATCH:-500} \
       --chunks=${PROFILE_CHUNKS:-4} --rollout_steps=200 --out_dir=/tmp/profile_$sp --keep_trace \
       --landmark_workers=${PROFILE_WORKERS:-0,${LANDMARK_WORKERS:-8}} \
-      --speaker_batch=${SPEAKER_BATCH:-0} \
+      --speaker_batch=${SPEAKER_BATCH:-0} --variant=${PROFILE_VARIANT:-} \
       --out="$OUT"/benchmarks.md --json="$OUT"/benchmarks.json 2>&1 | grep --line-buffered -v "^I1\|^W1" \
       | tee "$OUT"/gpu_profile_$sp.log
     if [[ $sp == learned ]]; then

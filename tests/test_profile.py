@@ -209,6 +209,17 @@ def test_a_non_default_speaker_batch_gets_a_section_of_its_own(profiled):
         "H100/profile/learned/speaker-b512"
     assert key({"device": "H100", "speaker": "narrator", "speaker_batch": 512}) == \
         "H100/profile/narrator"  # the narrator has no batch
+    assert key({"device": "H100", "speaker": "learned", "speaker_batch": 32,
+                "variant": "batch-2048"}) == "H100/profile/learned/batch-2048"
+    assert result["meta"]["variant"] == ""  # none asked: the default key
+
+
+def test_a_variant_that_is_no_key_suffix_is_refused(tmp_path):
+    from experiments import profile_phinav
+
+    cfg = profile_phinav.ProfileConfig(variant="a/b", out_dir=str(tmp_path))
+    with pytest.raises(ValueError, match=r"variant: 'a/b' is not a key suffix"):
+        profile_phinav.run(cfg)
 
 
 def test_both_orders_give_the_same_trajectories_and_buffers(profiled):
