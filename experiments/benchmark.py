@@ -477,8 +477,8 @@ SPEAKER_COLUMNS = ("stage", "views", "speaker", "batch", "resolution", "instr/s 
 TIAW_COLUMNS = ("stage", "views", "scorer", "batch", "resolution", "frames", "items/s (median)",
                 "min", "render s", "spaCy s", "encode s", "tiaw s", "compile s", "device", "commit")
 PHINAV_COLUMNS = ("stage", "views", "method", "chunk", "resolution", "rollout steps",
-                  "env-steps/s", "updates/s", "TPS", "APS", "collect %", "host %", "update %",
-                  "vs target (GPU)", "compile s", "device", "commit")
+                  "env-steps/s", "updates/s", "TPS", "APS", "steps/episode", "collect %",
+                  "host %", "update %", "vs target (GPU)", "compile s", "device", "commit")
 ROOFLINE_COLUMNS = ("caster", "batch", "geoms tested/ray", "FLOP/ray", "bytes/ray", "FLOP/byte",
                     "GFLOP/s", "% peak FP32", "GB/s", "% peak BW", "device", "commit")
 # Issue 5's GPU targets: CMA-DAgger rollouts plus updates end to end; Phi-Nav with the learned
@@ -936,8 +936,9 @@ def format_stage_table(what: str, rows: list[dict], meta: dict) -> str:
             mid = [_num(r["rate_median"]), _num(r["rate_min"]), sec("render_s"),
                    sec("spacy_s"), sec("encode_s"), sec("tiaw_s"), _num(r["compile_s"])]
         else:
+            per_episode = r["env_steps"] / r["episodes"] if r.get("episodes") else None
             mid = [_num(r["env_steps_per_s"]), _num(r["updates_per_s"], 2), _num(r["tps"], 2),
-                   _num(r["aps"]), f"{100 * r['collect_share']:.0f}",
+                   _num(r["aps"]), _num(per_episode, 1), f"{100 * r['collect_share']:.0f}",
                    f"{100 * r['host_share']:.0f}", f"{100 * r['update_share']:.0f}",
                    "; ".join(r["targets"]) or "-", _num(r["compile_s"])]
         lines.append("| " + " | ".join(head + mid + tail) + " |")
@@ -975,7 +976,10 @@ def stage_notes(what: str, rows: list[dict], meta: dict) -> list[str]:
                 f"{meta['updates']} updates from the buffer; {meta['iterations']} timed "
                 "iterations after a compiling one (shapes first met later compile within the "
                 "timing). env-steps/s = executed steps / wall of the iterations; TPS / APS as "
-                "in the pairs stage, over the same wall (updates included); collect % = "
+                "in the pairs stage, over the same wall (updates included); steps/episode = "
+                "executed steps per rollout of the timed iterations (each method's own policy "
+                "after the compiling iteration's updates: a policy that stops sooner executes "
+                "fewer steps, so APS follows its episodes' length); collect % = "
                 "collection wall less the host stage, host % = inside `Trainer.add_chunk`, "
                 "update % = the updates. Targets (issue 5, for the GPU): CMA-DAgger rollouts "
                 "plus updates >= 30,000 env-steps/s; Phi-Nav with the learned speaker APS >= "

@@ -241,6 +241,8 @@ def test_speaker_tiaw_and_phinav_stages(tmp_path, tiny_data):
     assert phi["targets"] == []  # the targets name the baseline and the learned speaker
     table = _table_rows(text, benchmark.PHINAV_COLUMNS)
     assert [r["method"] for r in table] == ["baseline", "phinav/narrator"]
+    for r, cells in zip(rows.values(), table):  # executed steps per rollout, as counted
+        assert float(cells["steps/episode"]) == pytest.approx(r["env_steps"] / 4, abs=0.05)
     assert "missed by" in table[0]["vs target (GPU)"] or "met" in table[0]["vs target (GPU)"]
 
 
