@@ -23,7 +23,8 @@
 #           PROFILE_VARIANT a key suffix for a run kept beside the default one (other chunks)
 #   stages  the Phi-Nav stages and the render roofline (experiments/benchmark.py): render
 #           (house, fast) and tiaw up to batch 4096, the speakers (narrator, learned) and whole
-#           DAgger iterations (baseline, Phi-Nav narrator/learned) in chunks of 128, on data/r2r
+#           DAgger iterations (baseline, Phi-Nav narrator/learned) in chunks of PHINAV_BATCHES
+#           (default 128; the GPU targets are met only from 512 on), on data/r2r
 #           with runs/*_r2r (estimated 6 minutes on an H100; 8 minutes did not finish on one
 #           on 2026-12-21); STAGES_SKIP_RENDER=1 skips render and tiaw, STAGES_SPEAKERS names
 #           the speakers (default narrator,learned), STAGES_WHAT the stages of that half
