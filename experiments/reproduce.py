@@ -4,16 +4,24 @@ OUT/RESULTS.md with the Findings, the tables in the paper's layout and the list 
   python -m experiments.reproduce --suite=paper --preset=small --out_dir=repro/small
   python -m experiments.reproduce --suite=paper --preset=r2r --out_dir=repro/r2r --device=gpu
   python -m experiments.reproduce ... --only=assets,table1 --dry_run     # print the plan only
+  python -m experiments.reproduce ... --only=table1 --runs='table1/*/seed0'  # one seed of it
 
 Each run is a command line of an existing script (`experiments.train` with a config and its
 overrides, `train_speaker`, `train_navclip`, `tiaw_analysis`, `instruction_alignment`,
 `benchmark --what=pairs`), run as a
 subprocess in its own folder OUT/runs/<run name>; the same command runs it alone. A run that
-succeeds gets OUT/runs/<name>/done.json (device, wall time, commit, the exact command, the config
-hash), written atomically; a run whose done.json matches the command and commit is skipped; one
-whose folder holds an interrupted run (started.json, no done.json) of the same command is resumed
-by running the command again (the trainers resume from their checkpoints). A folder written by
-another commit or config is kept: the run warns and goes to a sibling folder `<name>.2` (`.3`...).
+succeeds gets OUT/runs/<name>/done.json (device, wall time, commit, the code's fingerprint, the
+exact command, the config hash), written atomically; a run whose done.json matches the command and
+the code is skipped; one whose folder holds an interrupted run (started.json, no done.json) of the
+same command is resumed by running the command again (the trainers resume from their checkpoints).
+A folder written by other code or another config is kept: the run warns and goes to a sibling
+folder `<name>.2` (`.3`...). "The code" is `provenance.code_version()`, a hash of phinav_jax/,
+experiments/ and pyproject.toml, not the commit: a commit of docs alone (the partial RESULTS.md of
+a suite run in parts) keeps the finished runs; a done.json of before the fingerprint is matched on
+its commit. The command's paths inside the checkout are hashed relative to it, so a suite also
+resumes in another copy of the checkout (the device machine's). `--runs` narrows the selected
+experiments to the runs whose names match its patterns (`--runs='table3/alignment/*'`), with
+the runs they reference.
 
 Experiments (paper Sec. 4): `assets` (the dataset, navclip, the learned speaker and the waypoint
 predictor of the panoramic agent), `table1` (CMA-D and CMA-D-P-A with and without Phi-Nav, Table 1),
@@ -42,6 +50,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime
+import fnmatch
 import hashlib
 import json
 import math
@@ -103,7 +112,10 @@ class Run:
     parse: Callable[[Path], dict] | None = None  # the run's result files -> a record
 
     def config_hash(self) -> str:
-        text = json.dumps({"args": self.args, "refs": self.refs})
+        # a path inside the checkout counts relative to it: the same run in another copy (the
+        # device machine's) has the same hash
+        args = [a.replace(str(ROOT), "{root}") for a in self.args]
+        text = json.dumps({"args": args, "refs": self.refs})
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -493,13 +505,26 @@ def build_suite(suite: str, setup: Setup) -> list[Experiment]:
     return SUITE_BUILDERS[suite](setup)
 
 
-def select(experiments: list[Experiment], only: Sequence[str]) -> list[Experiment]:
-    """The experiments named in `only` (all when empty), with the runs they reference kept."""
+def select(experiments: list[Experiment], only: Sequence[str],
+           runs: Sequence[str] = ()) -> list[Experiment]:
+    """The experiments named in `only` (all when empty); with `runs` (fnmatch patterns of run
+    names), only their runs that match one of them. The runs these reference are kept by the
+    runner (`_all_runs`), and RESULTS.md still covers the whole suite."""
     known = [e.name for e in experiments]
     bad = [n for n in only if n not in known]
     if bad:
         raise SuiteError(f"unknown experiment(s) {', '.join(bad)}; known: {', '.join(known)}")
-    return [e for e in experiments if not only or e.name in only]
+    chosen = [e for e in experiments if not only or e.name in only]
+    if not runs:
+        return chosen
+    names = [r.name for e in chosen for r in e.runs]
+    idle = [p for p in runs if not any(fnmatch.fnmatchcase(n, p) for n in names)]
+    if idle:
+        raise SuiteError(f"--runs: {', '.join(repr(p) for p in idle)} matches no run of "
+                         f"{', '.join(e.name for e in chosen)} (runs are named like "
+                         f"{names[0] if names else 'table1/cma_d/seed0'})")
+    return [dataclasses.replace(e, runs=tuple(r for r in e.runs if any(
+        fnmatch.fnmatchcase(r.name, p) for p in runs))) for e in chosen]
 
 
 # --- rendering -----------------------------------------------------------------------------------
@@ -876,11 +901,11 @@ class Located:
     warnings: list[str]
 
 
-def locate(run: Run, runs_dir: Path, this_commit: str) -> Located:
-    """The folder of `run`: its own, or the first sibling `<name>.N` not written by another commit
-    or config."""
+def locate(run: Run, runs_dir: Path, this_commit: str, this_code: str) -> Located:
+    """The folder of `run`: its own, or the first sibling `<name>.N` not written by other code or
+    another config. A record without a code fingerprint (written before there was one) is
+    matched on its commit instead."""
     base = runs_dir / run.name
-    want = {"config_hash": run.config_hash(), "commit": this_commit}
     warnings = []
     for n in range(1, 1000):
         folder = base if n == 1 else base.with_name(f"{base.name}.{n}")
@@ -888,6 +913,8 @@ def locate(run: Run, runs_dir: Path, this_commit: str) -> Located:
             rec = _read_json(folder / marker)
             if rec is None:
                 continue
+            want = {"config_hash": run.config_hash()}
+            want |= {"code": this_code} if "code" in rec else {"commit": this_commit}
             got = {k: rec.get(k) for k in want}
             if got == want:
                 return Located(folder, state, warnings)
@@ -941,17 +968,17 @@ def run_suite(experiments: list[Experiment], out_dir: str | Path, *, dry_run: bo
     """Runs (or resumes, or skips) every run of `experiments`, then writes OUT/RESULTS.md.
     `full`: the whole suite, so that runs referenced from other experiments (the assets) are
     found, and so that RESULTS.md covers all of it: a suite run in parts (`--only=...` one call
-    at a time) keeps the results of the parts finished before, read from the runs of this commit
+    at a time) keeps the results of the parts finished before, read from the runs of this code
     and config already done in OUT, and shows what is not run yet. Returns {run name: record or
     None} of the selected runs."""
     out_dir = Path(out_dir)
     runs_dir = out_dir / "runs"
-    this_commit = provenance.commit()
+    this_commit, this_code = provenance.commit(), provenance.code_version()
     folders: dict[str, Path] = {}
     results: dict = {}
     failed = None
     for run in _all_runs(experiments, full):
-        loc = locate(run, runs_dir, this_commit)
+        loc = locate(run, runs_dir, this_commit, this_code)
         folders[run.name] = loc.folder
         for w in loc.warnings:
             log(w)
@@ -964,7 +991,7 @@ def run_suite(experiments: list[Experiment], out_dir: str | Path, *, dry_run: bo
             continue
         if failed is None and loc.state != "done":
             log(f"[{'resume' if loc.state == 'resume' else 'run'}] {run.name}: {shown}")
-            rc, wall = _execute(run, loc.folder, cmd, this_commit)
+            rc, wall = _execute(run, loc.folder, cmd, this_commit, this_code)
             if rc != 0:
                 failed = f"{run.name} failed (exit {rc}); see {loc.folder / 'log.txt'}"
                 log(f"error: {failed}; the runs after it are not started")
@@ -976,16 +1003,23 @@ def run_suite(experiments: list[Experiment], out_dir: str | Path, *, dry_run: bo
             if e.skipped:
                 log(f"[skipped] {e.name}: {e.skipped}")
     else:
-        header = header or (f"Written by commit {this_commit} on "
-                            f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC"
-                            + (f"; {failed}" if failed else "") + ".")
         shown = dict(results)
         for e in full or ():  # earlier parts of the suite, finished in OUT
             for run in e.runs:
                 if run.name not in shown and run.parse:
-                    loc = locate(run, runs_dir, this_commit)
+                    loc = locate(run, runs_dir, this_commit, this_code)
                     if loc.state == "done":
+                        folders[run.name] = loc.folder
                         shown[run.name] = run.parse(loc.folder)
+        # the commits of the finished runs read, where other than this one (the same code)
+        others = sorted({c for n in shown if n in folders
+                         for c in [(_read_json(folders[n] / DONE) or {}).get("commit")]
+                         if c and c != this_commit})
+        header = header or (
+            f"Written by commit {this_commit} (code {this_code}) on "
+            f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC"
+            + (f"; with runs of commits {', '.join(others)}, the same code" if others else "")
+            + (f"; {failed}" if failed else "") + ".")
         path = out_dir / "RESULTS.md"
         atomic_write_bytes(path, render_results(full or experiments, shown, header).encode())
         log(f"wrote {path}")
@@ -994,10 +1028,11 @@ def run_suite(experiments: list[Experiment], out_dir: str | Path, *, dry_run: bo
     return results
 
 
-def _execute(run: Run, folder: Path, cmd: list[str], this_commit: str) -> tuple[int, float]:
+def _execute(run: Run, folder: Path, cmd: list[str], this_commit: str,
+             this_code: str) -> tuple[int, float]:
     folder.mkdir(parents=True, exist_ok=True)
     rec = {"name": run.name, "command": shlex.join(cmd), "argv": cmd, "cwd": str(ROOT),
-           "config_hash": run.config_hash(), "commit": this_commit}
+           "config_hash": run.config_hash(), "commit": this_commit, "code": this_code}
     if (folder / DONE).exists():  # a done.json of another run cannot be here (locate)
         raise RuntimeError(f"{folder / DONE} exists")
     write_report(folder / STARTED, rec | {"started": time.time()}, sort_keys=True)
@@ -1026,6 +1061,8 @@ def define_flags() -> None:
     flags.DEFINE_string("preset", "small", f"Size, of {', '.join(PRESETS)}.")
     flags.DEFINE_string("out_dir", None, "Folder of the runs and RESULTS.md.")
     flags.DEFINE_list("only", [], "Experiments to run (default: all).")
+    flags.DEFINE_list("runs", [], "Of those, only the runs whose names match one of these "
+                      "fnmatch patterns (e.g. 'table3/alignment/*'), and the runs they need.")
     flags.DEFINE_bool("dry_run", False, "Print the plan (each run's state and command) only.")
     flags.DEFINE_string("data_dir", "", "A built dataset to use (default: build one into "
                         "OUT/runs/assets/data/data, as the run assets/data).")
@@ -1064,7 +1101,7 @@ def main(argv):
                       os.path.abspath(f.data_dir) if f.data_dir else "", f.device,
                       lvlm_models(f.lvlm_models))
         full = build_suite(f.suite, setup)
-        chosen = select(full, f.only)
+        chosen = select(full, f.only, f.runs)
         run_suite(chosen, os.path.abspath(f.out_dir), dry_run=f.dry_run, full=full)
     except (SuiteError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -1,5 +1,5 @@
-"""Where a figure came from: the commit and the host CPU, recorded in every run's `run.json`,
-the suite's `done.json` files and the benchmark's metadata.
+"""Where a figure came from: the commit, the code's fingerprint and the host CPU, recorded in
+every run's `run.json`, the suite's `done.json` files and the benchmark's metadata.
 
 The host matters on the CPU: the same stage measured ~20% apart on two 2-core hosts (an Intel Xeon
 and an AMD EPYC; docs/results.md, Table 7), so a rate without its host cannot be compared. Only
@@ -8,6 +8,7 @@ the standard library here: `experiments/reproduce.py` imports this without start
 
 from __future__ import annotations
 
+import hashlib
 import os
 import platform
 import subprocess
@@ -15,6 +16,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 CPUINFO = Path("/proc/cpuinfo")
+# What makes a run's result: the library, the experiment scripts and their configs, and the
+# pinned packages. README, docs and results are not in it.
+CODE_DIRS = ("phinav_jax", "experiments")
+CODE_FILES = ("pyproject.toml",)
 
 
 def commit(dirty: bool = False, root: Path = ROOT) -> str:
@@ -34,6 +39,23 @@ def commit(dirty: bool = False, root: Path = ROOT) -> str:
         return out
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def code_version(root: Path = ROOT) -> str:
+    """A fingerprint of the code: 16 hex digits of a SHA-256 over the path and bytes of every
+    `*.py` under CODE_DIRS and of CODE_FILES. Two checkouts with the same fingerprint run the same
+    experiments whatever their commits, so a suite resumes across commits that change only docs
+    or results (committing a partial RESULTS.md, say), and in a copied tree without .git (the
+    device machine's). A file outside git (a scratch `.py` under experiments/) counts too."""
+    h = hashlib.sha256()
+    files = [root / f for f in CODE_FILES if (root / f).is_file()]
+    for d in CODE_DIRS:
+        files += sorted((root / d).rglob("*.py"))
+    for f in files:
+        rel = f.relative_to(root).as_posix()
+        h.update(f"{rel}\0{f.stat().st_size}\0".encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def host_cpu(cpuinfo: Path = CPUINFO) -> str:

@@ -1,4 +1,5 @@
-"""provenance: the commit (with its override and dirty mark) and the host CPU that runs record."""
+"""provenance: the commit (with its override and dirty mark), the code fingerprint and the host
+CPU that runs record."""
 
 import subprocess
 
@@ -34,3 +35,25 @@ def test_commit_override_dirty_mark_and_outside_git(tmp_path, monkeypatch):
     assert provenance.commit(dirty=True, root=tmp_path) == head + "+dirty"
     monkeypatch.setenv("PHINAV_COMMIT", "abc1234")
     assert provenance.commit(dirty=True, root=tmp_path) == "abc1234"
+
+
+def test_code_version_follows_the_code_not_the_docs(tmp_path):
+    for rel, text in (("phinav_jax/a.py", "x = 1\n"), ("phinav_jax/sub/b.py", "y = 2\n"),
+                      ("experiments/c.py", "z = 3\n"), ("pyproject.toml", "[project]\n"),
+                      ("README.md", "read me\n"), ("docs/results/r.md", "results\n")):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    v = provenance.code_version(tmp_path)
+    assert len(v) == 16 and v == provenance.code_version(tmp_path)
+    (tmp_path / "README.md").write_text("changed\n")
+    (tmp_path / "docs/results/r.md").write_text("more results\n")
+    (tmp_path / "phinav_jax/notes.txt").write_text("not code\n")
+    assert provenance.code_version(tmp_path) == v
+    for rel in ("phinav_jax/sub/b.py", "experiments/c.py", "pyproject.toml"):
+        old = (tmp_path / rel).read_text()
+        (tmp_path / rel).write_text(old + "# changed\n")
+        assert provenance.code_version(tmp_path) != v, rel
+        (tmp_path / rel).write_text(old)
+    assert provenance.code_version(tmp_path) == v
+    (tmp_path / "experiments/c.py").rename(tmp_path / "experiments/d.py")  # a rename counts
+    assert provenance.code_version(tmp_path) != v

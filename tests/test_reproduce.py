@@ -1,8 +1,9 @@
 """experiments/reproduce.py, the suite orchestrator (issue 7): the paper suite's plan for both
 presets, the clear errors for an unknown suite or experiment, and the runner's bookkeeping (skip a
-done run, keep another commit's folder and run into a sibling, resume an interrupted run) on a fake
-experiment whose run is a `python -c` that writes a small result file, not real training; and
-RESULTS.md's Findings from synthetic rows (held, did not hold, inconclusive)."""
+done run of the same code, keep other code's folder and run into a sibling, resume an interrupted
+run, `--runs` patterns) on a fake experiment whose run is a `python -c` that writes a small result
+file, not real training; and RESULTS.md's Findings from synthetic rows (held, did not hold,
+inconclusive)."""
 
 from __future__ import annotations
 
@@ -167,29 +168,45 @@ def calls(folder: Path) -> int:
     return len((folder / "calls.txt").read_text())
 
 
-def test_skip_other_commit_and_resume(tmp_path, monkeypatch):
+def _code(monkeypatch, version: str) -> None:
+    """Pretends the checkout's code fingerprint is `version` (as if phinav_jax/ had changed)."""
+    monkeypatch.setattr(rp.provenance, "code_version", lambda root=None: version)
+
+
+def test_skip_other_code_and_resume(tmp_path, monkeypatch):
     monkeypatch.setenv("PHINAV_COMMIT", "aaaa111")
+    _code(monkeypatch, "c0de000000000001")
     monkeypatch.delenv("FAIL_ONCE", raising=False)
     out, a = tmp_path / "out", tmp_path / "out" / "runs" / "fake" / "a"
     res = rp.run_suite(fake_suite(), out, log=lambda s: None)
     assert res["fake/a"] == {"value": 1.5}
     done = json.loads((a / "done.json").read_text())
     assert done["commit"] == "aaaa111" and done["wall_s"] >= 0 and done["device"]
+    assert done["code"] == "c0de000000000001"
     assert done["host_cpu"] and done["cpu_count"] >= 1
     assert done["config_hash"] == fake_suite()[0].runs[0].config_hash() and "-c" in done["argv"]
     md = (out / "RESULTS.md").read_text()
     assert "value 1.5" in md and "**Missing thing** (missing): not built" in md
-    # done with the same command and commit: skipped
+    assert "Written by commit aaaa111 (code c0de000000000001)" in md and "the same code" not in md
+    # done with the same command and code: skipped
     log: list[str] = []
     rp.run_suite(fake_suite(), out, log=log.append)
     assert calls(a) == 1 and any(s.startswith("[done] fake/a") for s in log)
-    # another commit: a warning, a sibling folder, both kept
+    # another commit of the same code (a commit of docs alone): still skipped, and said so
     monkeypatch.setenv("PHINAV_COMMIT", "bbbb222")
     log = []
     rp.run_suite(fake_suite(), out, log=log.append)
-    assert any("another commit aaaa111 (here bbbb222)" in s for s in log)
+    assert calls(a) == 1 and not any("warning" in s for s in log)
+    md = (out / "RESULTS.md").read_text()
+    assert "Written by commit bbbb222" in md and "with runs of commits aaaa111, the same code" in md
+    assert "value 1.5" in md
+    # other code: a warning, a sibling folder, both kept
+    _code(monkeypatch, "c0de000000000002")
+    log = []
+    rp.run_suite(fake_suite(), out, log=log.append)
+    assert any("another code c0de000000000001 (here c0de000000000002)" in s for s in log)
     a2 = a.with_name("a.2")
-    assert json.loads((a2 / "done.json").read_text())["commit"] == "bbbb222"
+    assert json.loads((a2 / "done.json").read_text())["code"] == "c0de000000000002"
     assert json.loads((a / "done.json").read_text())["commit"] == "aaaa111" and calls(a) == 1
     # another config (the command's value): a third folder, the others kept
     res = rp.run_suite(fake_suite("2.5"), out, log=log.append)
@@ -209,10 +226,74 @@ def test_skip_other_commit_and_resume(tmp_path, monkeypatch):
     assert not a.with_name("a.5").exists()
 
 
+def test_record_without_code_is_matched_on_its_commit(tmp_path, monkeypatch):
+    """A done.json from before the code fingerprint (docs/results' older runs) counts as this
+    code's only when its commit is this one."""
+    monkeypatch.delenv("FAIL_ONCE", raising=False)
+    monkeypatch.setenv("PHINAV_COMMIT", "eeee555")
+    _code(monkeypatch, "c0de000000000003")
+    out, a = tmp_path / "out", tmp_path / "out" / "runs" / "fake" / "a"
+    rp.run_suite(fake_suite(), out, log=lambda s: None)
+    done = json.loads((a / "done.json").read_text())
+    del done["code"]
+    (a / "done.json").write_text(json.dumps(done))
+    _code(monkeypatch, "c0de000000000004")
+    log: list[str] = []
+    rp.run_suite(fake_suite(), out, log=log.append)  # same commit: skipped
+    assert calls(a) == 1 and any(s.startswith("[done] fake/a") for s in log)
+    monkeypatch.setenv("PHINAV_COMMIT", "ffff666")
+    log = []
+    rp.run_suite(fake_suite(), out, log=log.append)
+    assert any("another commit eeee555 (here ffff666)" in s for s in log)
+    assert json.loads((a.with_name("a.2") / "done.json").read_text())["code"] == \
+        "c0de000000000004"
+
+
+def test_config_hash_is_relative_to_the_checkout(monkeypatch):
+    """The same run in another copy of the checkout (the device machine's) hashes the same; a
+    dataset outside the checkout, or another dataset, does not."""
+    here = rp.Run("x", (f"--data_dir={rp.ROOT}/data/r2r", "--seed=0")).config_hash()
+    monkeypatch.setattr(rp, "ROOT", Path("/elsewhere/phinav"))
+    assert rp.Run("x", ("--data_dir=/elsewhere/phinav/data/r2r", "--seed=0")).config_hash() == here
+    assert rp.Run("x", ("--data_dir=/elsewhere/phinav/data/r2r_b",
+                        "--seed=0")).config_hash() != here
+    assert rp.Run("x", ("--data_dir=/other/data/r2r", "--seed=0")).config_hash() != here
+
+
+def test_runs_patterns(tmp_path):
+    """--runs narrows the selected experiments to matching runs; their references still run
+    first, and a pattern that matches nothing is an error naming it."""
+    suite = rp.build_suite("paper", rp.Setup("small"))
+    chosen = rp.select(suite, ["table3", "table4"], ["table3/alignment/*", "table4/*"])
+    assert [r.name for e in chosen for r in e.runs] == [
+        "table3/alignment/seed0", "table3/alignment/seed1", "table3/alignment/seed2",
+        "table4/tiaw"]
+    log: list[str] = []
+    rp.run_suite(chosen, tmp_path / "o", dry_run=True, full=suite, log=log.append)
+    assert [s.split(":")[0] for s in log if s.startswith("[new]")] == [
+        "[new] assets/data", "[new] assets/speaker", "[new] table3/alignment/seed0",
+        "[new] table3/alignment/seed1", "[new] table3/alignment/seed2", "[new] assets/navclip",
+        "[new] table4/tiaw"]
+    one = rp.select(suite, ["table1"], ["table1/*/seed0"])
+    assert [r.name for r in one[0].runs] == [
+        "table1/cma_d/seed0", "table1/cma_d_phinav/seed0", "table1/cma_d_p_a/seed0",
+        "table1/cma_d_p_a_phinav/seed0"]
+    assert len(rp.select(suite, [], ["assets/*"])) == len(suite)  # every experiment, few runs
+    with pytest.raises(rp.SuiteError, match=r"--runs: 'table9/\*' matches no run of table1 "
+                       r"\(runs are named like table1/cma_d/seed0\)"):
+        rp.select(suite, ["table1"], ["table1/*/seed0", "table9/*"])
+    proc = subprocess.run([sys.executable, "-m", "experiments.reproduce", "--only=table4",
+                           "--runs=table3/*", "--out_dir=/nonexistent/x"], cwd=ROOT,
+                          capture_output=True, text=True,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert proc.returncode == 2 and "--runs: 'table3/*' matches no run of table4" in proc.stderr
+
+
 def test_suite_in_parts(tmp_path, monkeypatch):
     """`--only` one experiment at a time: RESULTS.md keeps the parts finished before (same
-    commit and config), shows the ones not run yet, and drops a part of another commit."""
+    code and config), shows the ones not run yet, and drops a part of other code."""
     monkeypatch.setenv("PHINAV_COMMIT", "cccc333")
+    _code(monkeypatch, "c0de000000000005")
     monkeypatch.delenv("FAIL_ONCE", raising=False)
     parse = lambda w: rp._read_json(w / "result.json")  # noqa: E731
     suite = [rp.Experiment(name, name.upper(), (rp.Run(f"{name}/r", ("-c", FAKE, "{workdir}", v),
@@ -225,11 +306,13 @@ def test_suite_in_parts(tmp_path, monkeypatch):
     assert list(res) == ["one/r"]
     md = (out / "RESULTS.md").read_text()
     assert "one value 1.25" in md and "two value not run yet" in md
+    monkeypatch.setenv("PHINAV_COMMIT", "cccc334")  # RESULTS.md committed: the same code
     rp.run_suite(rp.select(suite, ["two"]), out, full=suite, log=lambda s: None)
     md = (out / "RESULTS.md").read_text()
     assert "one value 1.25" in md and "two value 2.75" in md
+    assert "with runs of commits cccc333, the same code" in md
     assert calls(out / "runs" / "one" / "r") == 1  # read, not run again
-    monkeypatch.setenv("PHINAV_COMMIT", "dddd444")  # another commit: its results are not mixed in
+    _code(monkeypatch, "c0de000000000006")  # other code: its results are not mixed in
     rp.run_suite(rp.select(suite, ["two"]), out, full=suite, log=lambda s: None)
     md = (out / "RESULTS.md").read_text()
     assert "one value not run yet" in md and "two value 2.75" in md
