@@ -55,6 +55,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import shlex
 import shutil
 import subprocess
@@ -812,7 +813,10 @@ def findings_table7(results: dict) -> list[str]:
 
 
 def _png(rec: dict, title: str) -> str:
-    """The figure as Markdown, its path relative to RESULTS.md (OUT/runs/... -> runs/...)."""
+    """The figure as Markdown, its path relative to RESULTS.md (OUT/runs/... -> runs/...; a
+    relative path, as `collect` writes them, is kept)."""
+    if not Path(rec["png_path"]).is_absolute():
+        return f"![{title}]({Path(rec['png_path']).as_posix()})"
     parts = Path(rec["png_path"]).parts
     # OUT's own "runs" is the last one (OUT itself may lie under a folder of that name)
     last = len(parts) - 1 - parts[::-1].index("runs") if "runs" in parts else 0
@@ -857,24 +861,32 @@ def findings_sample(results: dict) -> list[str]:
                   (q["baseline_100_mean"], q["baseline_100_std"]), "best SR")]
 
 
-def render_results(experiments: list[Experiment], results: dict, header: str = "") -> str:
-    """RESULTS.md: Findings, then the tables, then what is skipped and why."""
+def render_results(experiments: list[Experiment], results: dict, header: str = "",
+                   per_experiment: dict[str, dict] | None = None, tail: str = "") -> str:
+    """RESULTS.md: Findings, then the tables, then what is skipped and why, then `tail`.
+    `per_experiment`: {experiment name: its own results} where they differ from `results`
+    (`collect`)."""
+    def res(e: Experiment) -> dict:
+        return (per_experiment or {}).get(e.name, results)
+
     parts = ["# Reproducing Φ-Nav", ""]
     if header:
         parts += [header, ""]
     parts += ["## Findings", ""]
     for e in experiments:
         if e.findings and not e.skipped:
-            parts += [f"- {f}" for f in e.findings(results)]
+            parts += [f"- {f}" for f in e.findings(res(e))]
     parts += ["", "A claim *held* when the means differ in the paper's direction with the mean ± "
               "std intervals apart, *did not hold* when they differ the other way with the "
               "intervals apart, and is *inconclusive* when the intervals overlap.", ""]
     for e in experiments:
         if e.render and not e.skipped:
-            parts += [f"## {e.title}", "", e.render(results), ""]
+            parts += [f"## {e.title}", "", e.render(res(e)), ""]
     skipped = [e for e in experiments if e.skipped]
     if skipped:
         parts += ["## Skipped", ""] + [f"- **{e.title}** ({e.name}): {e.skipped}" for e in skipped]
+    if tail:
+        parts += ["", tail]
     return "\n".join(parts) + "\n"
 
 
@@ -1028,6 +1040,101 @@ def run_suite(experiments: list[Experiment], out_dir: str | Path, *, dry_run: bo
     return results
 
 
+# --- collecting finished runs from several suite folders ----------------------------------------
+
+SEED = re.compile(r"/seed(\d+)$")
+
+
+def _finished(source: Path, run: Run) -> tuple[Path, dict] | None:
+    """The folder of `source` holding `run` finished with this suite's command (its own or a
+    sibling `<name>.N`; the one finished last where several are), and its done.json."""
+    base, found = source / "runs" / run.name, []
+    for n in range(1, 1000):
+        folder = base if n == 1 else base.with_name(f"{base.name}.{n}")
+        if not folder.exists():
+            break
+        rec = _read_json(folder / DONE)
+        if rec and rec.get("config_hash") == run.config_hash():
+            found.append((rec.get("finished", 0.0), folder, rec))
+    if not found:
+        return None
+    _, folder, rec = max(found, key=lambda t: t[0])
+    return folder, rec
+
+
+def collect(full: list[Experiment], sources: Sequence[str | Path], out_dir: str | Path,
+            log=print) -> dict:
+    """Writes OUT/RESULTS.md from runs already finished in the suite folders `sources` (runs
+    nothing). A suite run in parts at several commits leaves one folder per part; this puts
+    them in one report. A run is read only where its done.json holds this suite's command
+    (config hash); its commit and code may be any. For each experiment, each of its own runs is
+    read from the first source (in the order given) that has it; a run it shares with another
+    experiment (Table 5's TIAW-dagger row is Table 1's ETP-SS w/ Phi-Nav run) is read from the
+    source of the experiment's own runs of the same seed where that source has it, so a table's
+    rows of one seed come from one folder, else from the first source. Cross-experiment reads
+    (the ETP-vs-CMA finding, the figures) take the first source's. RESULTS.md ends with where
+    each experiment's runs came from (folder, commits). Returns {run name: folder}."""
+    out_dir = Path(out_dir)
+    srcs = [Path(d) for d in sources]
+    for d in srcs:
+        if not (d / "runs").is_dir():
+            raise SuiteError(f"--collect: {d} is not a suite folder (no {d / 'runs'})")
+    runs = {r.name: r for e in full for r in e.runs}
+    found = {name: [(i, *hit) for i, d in enumerate(srcs) if (hit := _finished(d, r))]
+             for name, r in runs.items()}
+    for name, r in runs.items():
+        for d in srcs:
+            rec = _read_json(d / "runs" / name / DONE)
+            if rec and not any(f == d / "runs" / name for _, f, _ in found[name]) and \
+                    rec.get("config_hash") != r.config_hash():
+                log(f"warning: {d / 'runs' / name / DONE} is of another config "
+                    f"({rec.get('config_hash')}, this suite's {r.config_hash()}): not read")
+
+    def parsed(name: str, folder: Path) -> dict | None:
+        rec = runs[name].parse(folder) if runs[name].parse else None
+        if rec and "png_path" in rec:  # a figure: its path relative to RESULTS.md
+            rec = rec | {"png_path": os.path.relpath(rec["png_path"], out_dir)}
+        return rec
+
+    first = {name: hits[0] for name, hits in found.items() if hits}
+    results = {name: parsed(name, f) for name, (_, f, _) in first.items()}
+    per_experiment, picked, lines = {}, {}, []
+    for e in full:
+        if e.skipped:
+            continue
+        own = [r for r in e.runs if r.name.startswith(e.name + "/")]
+        chosen = {r.name: first[r.name] for r in own if r.name in first}
+        for r in e.runs:
+            if r in own or not found[r.name]:
+                continue
+            seed = SEED.search(r.name)
+            mates = {chosen[o.name][0] for o in own if o.name in chosen and seed
+                     and SEED.search(o.name) and SEED.search(o.name)[1] == seed[1]}
+            chosen[r.name] = next((h for h in found[r.name] if h[0] in mates), first[r.name])
+        per_experiment[e.name] = results | {n: parsed(n, f) for n, (_, f, _) in chosen.items()}
+        picked |= {n: f for n, (_, f, _) in chosen.items()}
+        by_src: dict[int, set] = {}
+        for _, (i, _, rec) in chosen.items():
+            by_src.setdefault(i, set()).add(str(rec.get("commit")))
+        where = "; ".join(f"`{srcs[i]}` (commit {', '.join(sorted(c))})"
+                          for i, c in sorted(by_src.items())) or "none"
+        lines.append(f"| {e.name} | {len(chosen)}/{len(e.runs)} | {where} |")
+    commit = provenance.commit()
+    header = (f"Collected by commit {commit} on "
+              f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC from the "
+              f"runs finished in {len(srcs)} suite folders (`reproduce --collect`; no run was "
+              "made): each was run with this suite's command, but the parts ran at different "
+              "commits (Sources, at the end), so compare rows within a table.")
+    tail = "\n".join(["## Sources", "", "| experiment | runs read | from (commit) |",
+                      "| --- | --- | --- |", *lines])
+    path = out_dir / "RESULTS.md"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, render_results(full, results, header, per_experiment,
+                                            tail).encode())
+    log(f"wrote {path}")
+    return picked
+
+
 def _execute(run: Run, folder: Path, cmd: list[str], this_commit: str,
              this_code: str) -> tuple[int, float]:
     folder.mkdir(parents=True, exist_ok=True)
@@ -1061,6 +1168,8 @@ def define_flags() -> None:
     flags.DEFINE_string("preset", "small", f"Size, of {', '.join(PRESETS)}.")
     flags.DEFINE_string("out_dir", None, "Folder of the runs and RESULTS.md.")
     flags.DEFINE_list("only", [], "Experiments to run (default: all).")
+    flags.DEFINE_list("collect", [], "Write OUT/RESULTS.md from the runs finished in these "
+                      "suite folders (run in parts at several commits), running nothing.")
     flags.DEFINE_list("runs", [], "Of those, only the runs whose names match one of these "
                       "fnmatch patterns (e.g. 'table3/alignment/*'), and the runs they need.")
     flags.DEFINE_bool("dry_run", False, "Print the plan (each run's state and command) only.")
@@ -1101,6 +1210,12 @@ def main(argv):
                       os.path.abspath(f.data_dir) if f.data_dir else "", f.device,
                       lvlm_models(f.lvlm_models))
         full = build_suite(f.suite, setup)
+        if f.collect:
+            if f.only or f.runs or f.dry_run:
+                raise SuiteError("--collect runs nothing: it takes no --only, --runs or "
+                                 "--dry_run")
+            collect(full, f.collect, os.path.abspath(f.out_dir))
+            return
         chosen = select(full, f.only, f.runs)
         run_suite(chosen, os.path.abspath(f.out_dir), dry_run=f.dry_run, full=full)
     except (SuiteError, RuntimeError) as e:

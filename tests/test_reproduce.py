@@ -578,3 +578,75 @@ def test_table6_plan_render_findings(tmp_path):
     md = with_lvlm.render(res)
     assert "| lvlm Qwen3-VL-8B (0/2 seeds) | - | - | - | - |" in md and "No Qwen-VL" not in md
     assert "**not run**" in plain.findings({})[0]
+
+
+def test_collect_from_parts_run_at_several_commits(tmp_path, monkeypatch):
+    """`collect` reads finished runs from several suite folders (parts run at other commits) into
+    one RESULTS.md, running nothing: an experiment's own runs from the first folder that has
+    them, a run it shares from the folder of its own runs of that seed, a record of another
+    config not read (with a warning), figures linked relative to RESULTS.md, and the sources
+    listed."""
+    monkeypatch.delenv("FAIL_ONCE", raising=False)
+    parse = lambda w: rp._read_json(w / "result.json")  # noqa: E731
+    fig_parse = rp.parse_figure("fig")
+
+    def run(name, v):
+        return rp.Run(name, ("-c", FAKE, "{workdir}", v), parse=parse)
+
+    base = tuple(run(f"base/r/seed{k}", "1.0") for k in (0, 1))
+    abl = tuple(run(f"abl/r/seed{k}", "2.0") for k in (0, 1)) + base
+    figure = rp.Run("fig/figure", ("-c", "pass"), parse=fig_parse)
+
+    def show(r, prefix):
+        return " ".join(f"{k}={v['value']}" for k, v in sorted(r.items())
+                        if k.startswith(prefix) and v and "value" in v)
+
+    suite = [rp.Experiment("base", "Base", base, lambda r: "base: " + show(r, "base/")),
+             rp.Experiment("abl", "Ablation", abl,
+                           lambda r: "abl: " + show(r, "abl/") + " | shared: " + show(r, "base/")),
+             rp.Experiment("fig", "Figure", (figure,),
+                           lambda r: rp.render_figure(r, "fig/figure", "fig"))]
+
+    def finish(src: Path, r: rp.Run, value: float, commit: str, config_hash=None):
+        folder = src / "runs" / r.name
+        folder.mkdir(parents=True)
+        (folder / "result.json").write_text(json.dumps({"value": value}))
+        (folder / "done.json").write_text(json.dumps(
+            {"name": r.name, "config_hash": config_hash or r.config_hash(), "commit": commit,
+             "finished": 1.0}))
+
+    one, two, three = tmp_path / "one", tmp_path / "two", tmp_path / "three"
+    for k in (0, 1):  # the base table at commit 1111111
+        finish(one, base[k], 10.0 + k, "1111111")
+    finish(two, abl[0], 20.0, "2222222")  # the ablation's seed 0, with its own base seed-0 run
+    finish(two, base[0], 30.0, "2222222")
+    finish(three, abl[1], 21.0, "3333333")  # seed 1: its base run is missing there
+    finish(three, base[1], 99.0, "3333333", config_hash="0" * 16)  # another command: not read
+    finish(one, figure, 0.0, "1111111", config_hash="1" * 16)  # an older figure command...
+    (one / "runs" / "fig" / "figure.2").mkdir(parents=True)  # ...and this suite's, beside it
+    (one / "runs" / "fig" / "figure.2" / "fig_small.json").write_text(json.dumps({"x": 1}))
+    (one / "runs" / "fig" / "figure.2" / "done.json").write_text(json.dumps(
+        {"name": "fig/figure", "config_hash": figure.config_hash(), "commit": "1111111"}))
+    out = tmp_path / "collected"
+    log: list[str] = []
+    picked = rp.collect(suite, [one, two, three], out, log=log.append)
+    md = (out / "RESULTS.md").read_text()
+    assert "base: base/r/seed0=10.0 base/r/seed1=11.0" in md  # its own runs: the first folder
+    # the ablation's seed-0 base row from its own folder (two), seed 1 from the first (one)
+    assert "abl: abl/r/seed0=20.0 abl/r/seed1=21.0 | shared: base/r/seed0=30.0 " \
+        "base/r/seed1=11.0" in md
+    assert picked["abl/r/seed0"] == two / "runs" / "abl/r/seed0"
+    assert any("three/runs/base/r/seed1/done.json is of another config" in s for s in log)
+    assert "![fig](../one/runs/fig/figure.2/fig_small.png)" in md
+    sources = md.split("## Sources")[1]
+    assert f"| base | 2/2 | `{one}` (commit 1111111) |" in sources
+    assert f"| abl | 4/4 | `{one}` (commit 1111111); `{two}` (commit 2222222); `{three}` " \
+        "(commit 3333333) |" in sources
+    assert "Collected by commit" in md and "no run was made" in md
+    assert not (one / "runs" / "base" / "r" / "seed0" / "calls.txt").exists()  # nothing ran
+    with pytest.raises(rp.SuiteError, match="is not a suite folder"):
+        rp.collect(suite, [tmp_path / "nope"], out)
+    proc = subprocess.run([sys.executable, "-m", "experiments.reproduce", f"--collect={one}",
+                           "--only=table4", f"--out_dir={out}"], cwd=ROOT, capture_output=True,
+                          text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert proc.returncode == 2 and "--collect runs nothing" in proc.stderr
