@@ -1023,14 +1023,14 @@ def run_suite(experiments: list[Experiment], out_dir: str | Path, *, dry_run: bo
                     if loc.state == "done":
                         folders[run.name] = loc.folder
                         shown[run.name] = run.parse(loc.folder)
+        done = [rec for n in shown if n in folders if (rec := _read_json(folders[n] / DONE))]
         # the commits of the finished runs read, where other than this one (the same code)
-        others = sorted({c for n in shown if n in folders
-                         for c in [(_read_json(folders[n] / DONE) or {}).get("commit")]
-                         if c and c != this_commit})
+        others = sorted({c for rec in done if (c := rec.get("commit")) and c != this_commit})
         header = header or (
             f"Written by commit {this_commit} (code {this_code}) on "
             f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC"
             + (f"; with runs of commits {', '.join(others)}, the same code" if others else "")
+            + (f"; runs on {devices_text(done)}" if done else "")
             + (f"; {failed}" if failed else "") + ".")
         path = out_dir / "RESULTS.md"
         atomic_write_bytes(path, render_results(full or experiments, shown, header).encode())
@@ -1038,6 +1038,16 @@ def run_suite(experiments: list[Experiment], out_dir: str | Path, *, dry_run: bo
     if failed:
         raise RuntimeError(failed)
     return results
+
+
+def devices_text(records: Sequence[dict]) -> str:
+    """The devices of these done.json records, most runs first: 'H100 (5 runs), cpu (1 run)'."""
+    counts: dict[str, int] = {}
+    for rec in records:
+        name = str(rec.get("device") or "unknown device")
+        counts[name] = counts.get(name, 0) + 1
+    return ", ".join(f"{d} ({k} run{'s' if k > 1 else ''})"
+                     for d, k in sorted(counts.items(), key=lambda t: (-t[1], t[0])))
 
 
 # --- collecting finished runs from several suite folders ----------------------------------------
@@ -1118,15 +1128,16 @@ def collect(full: list[Experiment], sources: Sequence[str | Path], out_dir: str 
             by_src.setdefault(i, set()).add(str(rec.get("commit")))
         where = "; ".join(f"`{srcs[i]}` (commit {', '.join(sorted(c))})"
                           for i, c in sorted(by_src.items())) or "none"
-        lines.append(f"| {e.name} | {len(chosen)}/{len(e.runs)} | {where} |")
+        devices = devices_text([rec for _, _, rec in chosen.values()]) or "-"
+        lines.append(f"| {e.name} | {len(chosen)}/{len(e.runs)} | {where} | {devices} |")
     commit = provenance.commit()
     header = (f"Collected by commit {commit} on "
               f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC from the "
               f"runs finished in {len(srcs)} suite folders (`reproduce --collect`; no run was "
               "made): each was run with this suite's command, but the parts ran at different "
               "commits (Sources, at the end), so compare rows within a table.")
-    tail = "\n".join(["## Sources", "", "| experiment | runs read | from (commit) |",
-                      "| --- | --- | --- |", *lines])
+    tail = "\n".join(["## Sources", "", "| experiment | runs read | from (commit) | devices |",
+                      "| --- | --- | --- | --- |", *lines])
     path = out_dir / "RESULTS.md"
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, render_results(full, results, header, per_experiment,

@@ -188,6 +188,7 @@ def test_skip_other_code_and_resume(tmp_path, monkeypatch):
     md = (out / "RESULTS.md").read_text()
     assert "value 1.5" in md and "**Missing thing** (missing): not built" in md
     assert "Written by commit aaaa111 (code c0de000000000001)" in md and "the same code" not in md
+    assert f"runs on {done['device']} (1 run)." in md
     # done with the same command and code: skipped
     log: list[str] = []
     rp.run_suite(fake_suite(), out, log=log.append)
@@ -607,20 +608,21 @@ def test_collect_from_parts_run_at_several_commits(tmp_path, monkeypatch):
              rp.Experiment("fig", "Figure", (figure,),
                            lambda r: rp.render_figure(r, "fig/figure", "fig"))]
 
-    def finish(src: Path, r: rp.Run, value: float, commit: str, config_hash=None):
+    def finish(src: Path, r: rp.Run, value: float, commit: str, config_hash=None,
+               device="GPU X"):
         folder = src / "runs" / r.name
         folder.mkdir(parents=True)
         (folder / "result.json").write_text(json.dumps({"value": value}))
         (folder / "done.json").write_text(json.dumps(
             {"name": r.name, "config_hash": config_hash or r.config_hash(), "commit": commit,
-             "finished": 1.0}))
+             "finished": 1.0, "device": device}))
 
     one, two, three = tmp_path / "one", tmp_path / "two", tmp_path / "three"
     for k in (0, 1):  # the base table at commit 1111111
         finish(one, base[k], 10.0 + k, "1111111")
     finish(two, abl[0], 20.0, "2222222")  # the ablation's seed 0, with its own base seed-0 run
     finish(two, base[0], 30.0, "2222222")
-    finish(three, abl[1], 21.0, "3333333")  # seed 1: its base run is missing there
+    finish(three, abl[1], 21.0, "3333333", device="cpu Y")  # seed 1: no base run there
     finish(three, base[1], 99.0, "3333333", config_hash="0" * 16)  # another command: not read
     finish(one, figure, 0.0, "1111111", config_hash="1" * 16)  # an older figure command...
     (one / "runs" / "fig" / "figure.2").mkdir(parents=True)  # ...and this suite's, beside it
@@ -639,9 +641,9 @@ def test_collect_from_parts_run_at_several_commits(tmp_path, monkeypatch):
     assert any("three/runs/base/r/seed1/done.json is of another config" in s for s in log)
     assert "![fig](../one/runs/fig/figure.2/fig_small.png)" in md
     sources = md.split("## Sources")[1]
-    assert f"| base | 2/2 | `{one}` (commit 1111111) |" in sources
+    assert f"| base | 2/2 | `{one}` (commit 1111111) | GPU X (2 runs) |" in sources
     assert f"| abl | 4/4 | `{one}` (commit 1111111); `{two}` (commit 2222222); `{three}` " \
-        "(commit 3333333) |" in sources
+        "(commit 3333333) | GPU X (3 runs), cpu Y (1 run) |" in sources
     assert "Collected by commit" in md and "no run was made" in md
     assert not (one / "runs" / "base" / "r" / "seed0" / "calls.txt").exists()  # nothing ran
     with pytest.raises(rp.SuiteError, match="is not a suite folder"):
