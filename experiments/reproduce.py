@@ -18,10 +18,12 @@ A folder written by other code or another config is kept: the run warns and goes
 folder `<name>.2` (`.3`...). "The code" is `provenance.code_version()`, a hash of phinav_jax/,
 experiments/ and pyproject.toml, not the commit: a commit of docs alone (the partial RESULTS.md of
 a suite run in parts) keeps the finished runs; a done.json of before the fingerprint is matched on
-its commit. The command's paths inside the checkout are hashed relative to it, so a suite also
-resumes in another copy of the checkout (the device machine's). `--runs` narrows the selected
-experiments to the runs whose names match its patterns (`--runs='table3/alignment/*'`), with
-the runs they reference.
+its commit. This file is left out of the hash (RUNNER_FILES): it writes the commands, which the
+config hash covers, and renders the report, so a change to the report keeps the runs. The
+command's paths inside the checkout are hashed relative to it, so a suite also resumes in another
+copy of the checkout (the device machine's). `--runs` narrows the selected experiments to the
+runs whose names match its patterns (`--runs='table3/alignment/*'`), with the runs they
+reference.
 
 Experiments (paper Sec. 4): `assets` (the dataset, navclip, the learned speaker and the waypoint
 predictor of the panoramic agent), `table1` (CMA-D and CMA-D-P-A with and without Phi-Nav, Table 1),
@@ -73,6 +75,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SUITES = ("paper",)
 PRESETS = ("small", "r2r")
 DONE, STARTED = "done.json", "started.json"
+# what the code fingerprint leaves out: the runner, whose commands are in the config hash
+RUNNER_FILES = ("experiments/reproduce.py",)
 
 # scripts/gpu_run.sh's r2r sizes (R2R_DAGGER, R2R_SPEAKER, R2R_NAVCLIP), sized for one 10-minute
 # device call per run.
@@ -985,7 +989,7 @@ def run_suite(experiments: list[Experiment], out_dir: str | Path, *, dry_run: bo
     None} of the selected runs."""
     out_dir = Path(out_dir)
     runs_dir = out_dir / "runs"
-    this_commit, this_code = provenance.commit(), provenance.code_version()
+    this_commit, this_code = provenance.commit(), provenance.code_version(exclude=RUNNER_FILES)
     folders: dict[str, Path] = {}
     results: dict = {}
     failed = None

@@ -12,6 +12,7 @@ import hashlib
 import os
 import platform
 import subprocess
+from collections.abc import Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -41,18 +42,21 @@ def commit(dirty: bool = False, root: Path = ROOT) -> str:
         return "unknown"
 
 
-def code_version(root: Path = ROOT) -> str:
+def code_version(root: Path = ROOT, exclude: Sequence[str] = ()) -> str:
     """A fingerprint of the code: 16 hex digits of a SHA-256 over the path and bytes of every
-    `*.py` under CODE_DIRS and of CODE_FILES. Two checkouts with the same fingerprint run the same
-    experiments whatever their commits, so a suite resumes across commits that change only docs
-    or results (committing a partial RESULTS.md, say), and in a copied tree without .git (the
-    device machine's). A file outside git (a scratch `.py` under experiments/) counts too."""
+    `*.py` under CODE_DIRS and of CODE_FILES, but the paths (relative, as `experiments/x.py`) in
+    `exclude`. Two checkouts with the same fingerprint run the same experiments whatever their
+    commits, so a suite resumes across commits that change only docs or results (committing a
+    partial RESULTS.md, say), and in a copied tree without .git (the device machine's). A file
+    outside git (a scratch `.py` under experiments/) counts too."""
     h = hashlib.sha256()
     files = [root / f for f in CODE_FILES if (root / f).is_file()]
     for d in CODE_DIRS:
         files += sorted((root / d).rglob("*.py"))
     for f in files:
         rel = f.relative_to(root).as_posix()
+        if rel in exclude:
+            continue
         h.update(f"{rel}\0{f.stat().st_size}\0".encode())
         h.update(f.read_bytes())
     return h.hexdigest()[:16]

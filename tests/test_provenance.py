@@ -55,5 +55,12 @@ def test_code_version_follows_the_code_not_the_docs(tmp_path):
         assert provenance.code_version(tmp_path) != v, rel
         (tmp_path / rel).write_text(old)
     assert provenance.code_version(tmp_path) == v
+    # a file left out (the suite's runner) does not count
+    left_out = provenance.code_version(tmp_path, exclude=("experiments/c.py",))
+    assert left_out != v
+    (tmp_path / "experiments/c.py").write_text("z = 4\n")
+    assert provenance.code_version(tmp_path, exclude=("experiments/c.py",)) == left_out
+    assert provenance.code_version(tmp_path) != v
+    (tmp_path / "experiments/c.py").write_text("z = 3\n")
     (tmp_path / "experiments/c.py").rename(tmp_path / "experiments/d.py")  # a rename counts
     assert provenance.code_version(tmp_path) != v

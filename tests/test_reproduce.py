@@ -170,7 +170,7 @@ def calls(folder: Path) -> int:
 
 def _code(monkeypatch, version: str) -> None:
     """Pretends the checkout's code fingerprint is `version` (as if phinav_jax/ had changed)."""
-    monkeypatch.setattr(rp.provenance, "code_version", lambda root=None: version)
+    monkeypatch.setattr(rp.provenance, "code_version", lambda *a, **k: version)
 
 
 def test_skip_other_code_and_resume(tmp_path, monkeypatch):
@@ -225,6 +225,17 @@ def test_skip_other_code_and_resume(tmp_path, monkeypatch):
     assert any(s.startswith("[resume] fake/a") for s in log)
     assert res["fake/a"] == {"value": 7.0} and calls(a4) == 2 and (a4 / "done.json").exists()
     assert not a.with_name("a.5").exists()
+
+
+def test_the_runner_is_left_out_of_the_code_fingerprint(tmp_path, monkeypatch):
+    """A change to reproduce.py (how the report is rendered) keeps the finished runs: the
+    fingerprint the runner records leaves it out."""
+    monkeypatch.delenv("FAIL_ONCE", raising=False)
+    monkeypatch.setattr(rp.provenance, "code_version",
+                        lambda root=None, exclude=(): "code-but-" + ",".join(exclude))
+    rp.run_suite(fake_suite(), tmp_path / "out", log=lambda s: None)
+    done = json.loads((tmp_path / "out" / "runs" / "fake" / "a" / "done.json").read_text())
+    assert done["code"] == "code-but-experiments/reproduce.py"
 
 
 def test_record_without_code_is_matched_on_its_commit(tmp_path, monkeypatch):
