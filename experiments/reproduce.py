@@ -50,6 +50,7 @@ missing in the table's note).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import datetime
 import fnmatch
@@ -917,14 +918,21 @@ class Located:
     warnings: list[str]
 
 
+def _run_folders(base: Path):
+    """`base`, then its siblings `<name>.2` to `<name>.999`: where a run of `base`'s name may
+    be (a folder of other code or another config is kept, and the run goes to the next)."""
+    yield base
+    for n in range(2, 1000):
+        yield base.with_name(f"{base.name}.{n}")
+
+
 def locate(run: Run, runs_dir: Path, this_commit: str, this_code: str) -> Located:
     """The folder of `run`: its own, or the first sibling `<name>.N` not written by other code or
     another config. A record without a code fingerprint (written before there was one) is
     matched on its commit instead."""
     base = runs_dir / run.name
     warnings = []
-    for n in range(1, 1000):
-        folder = base if n == 1 else base.with_name(f"{base.name}.{n}")
+    for folder in _run_folders(base):
         for marker, state in ((DONE, "done"), (STARTED, "resume")):
             rec = _read_json(folder / marker)
             if rec is None:
@@ -1046,10 +1054,7 @@ def run_suite(experiments: list[Experiment], out_dir: str | Path, *, dry_run: bo
 
 def devices_text(records: Sequence[dict]) -> str:
     """The devices of these done.json records, most runs first: 'H100 (5 runs), cpu (1 run)'."""
-    counts: dict[str, int] = {}
-    for rec in records:
-        name = str(rec.get("device") or "unknown device")
-        counts[name] = counts.get(name, 0) + 1
+    counts = collections.Counter(str(rec.get("device") or "unknown device") for rec in records)
     return ", ".join(f"{d} ({k} run{'s' if k > 1 else ''})"
                      for d, k in sorted(counts.items(), key=lambda t: (-t[1], t[0])))
 
@@ -1062,9 +1067,8 @@ SEED = re.compile(r"/seed(\d+)$")
 def _finished(source: Path, run: Run) -> tuple[Path, dict] | None:
     """The folder of `source` holding `run` finished with this suite's command (its own or a
     sibling `<name>.N`; the one finished last where several are), and its done.json."""
-    base, found = source / "runs" / run.name, []
-    for n in range(1, 1000):
-        folder = base if n == 1 else base.with_name(f"{base.name}.{n}")
+    found = []
+    for folder in _run_folders(source / "runs" / run.name):
         if not folder.exists():
             break
         rec = _read_json(folder / DONE)

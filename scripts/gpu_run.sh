@@ -42,7 +42,8 @@
 #           ETP_LIMIT s
 #   reproduce experiments.reproduce --suite=paper --preset=r2r --device=gpu on data/r2r into
 #           REPRO_OUT (default runs/repro_r2r: kept while the machine stays warm; a later call
-#           resumes it) with REPRO_ARGS (e.g. --only=table3,table4 --runs='assets/*,table4/*'),
+#           resumes it) with REPRO_ARGS (e.g. --only=table3,table4 --runs=table3/alignment/*,table4/*, bare:
+#           split on spaces, not globbed, no quotes removed),
 #           stopped at REPRO_LIMIT s (default 540; the run it stops resumes next time); brings
 #           back its log and REPRO_OUT without checkpoints as repro_r2r.tar.xz
 #   tests   the env/render/metric tests
