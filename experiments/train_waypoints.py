@@ -1,5 +1,5 @@
 """Trains the waypoint predictor of the panoramic topological agent (ETPNav, An et al. 2024;
-`phinav_jax.sim.waypoints`) on random navigable poses of a dataset's train houses.
+`phinav_jax.policy.waypoints`) on random navigable poses of a dataset's train houses.
 
   python -m experiments.train_waypoints --data_dir=data/small --out=runs/waypoints \
       [--width=32 --height=32 --steps=2000 --batch_size=32 --lr=3e-3 --seed=0]
@@ -10,7 +10,7 @@ free distances, then renders `--eval_poses` random poses of the val_unseen house
 recall and precision of the candidates (NMS of the heatmap) of the trained predictor, of the
 untrained one and of the depth-only heuristic (the same target rule and NMS on free distances
 estimated geometrically from the depth, no learning). Writes OUT/waypoints.msgpack,
-OUT/waypoints_config.json (`phinav_jax.sim.waypoints.load` reads them back) and OUT/metrics.json.
+OUT/waypoints_config.json (`phinav_jax.policy.waypoints.load` reads them back) and OUT/metrics.json.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from experiments.cli import main_for
 from phinav_jax.data.dataset import load_split
 from phinav_jax.data.r2r_format import DatasetError, write_report
 from phinav_jax.scenes.mjcf import CameraConfig
-from phinav_jax.sim import waypoints
+from phinav_jax.policy import waypoints
 from phinav_jax.sim.env import EnvConfig, NavEnv
 
 _DATA = flags.DEFINE_string("data_dir", None, "A dataset built by experiments.build_dataset.")

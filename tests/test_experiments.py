@@ -80,7 +80,7 @@ def test_train_writes_checkpoints_metrics_and_evaluations(trained):
 
 
 def test_train_records_the_learning_curve_on_its_share_of_the_expert_data(trained):
-    from phinav_jax.training.run import read_curve
+    from phinav_jax.evaluation.curve import read_curve
 
     workdir, proc, data = trained
     n = len(load_split(data, "train"))

@@ -1,4 +1,4 @@
-"""The shared encoder optimiser (`phinav_jax.training.optim`): its schedule's guards, the log
+"""The shared encoder optimiser (`phinav_jax.optim`): its schedule's guards, the log
 rows, and that both encoders' `optimizer(tc)` are that one transformation."""
 
 import jax.numpy as jnp
@@ -7,7 +7,7 @@ import pytest
 
 from phinav_jax.scoring import navclip
 from phinav_jax.speakers import learned
-from phinav_jax.training.optim import log_row, warmup_cosine_adamw
+from phinav_jax.optim import log_row, warmup_cosine_adamw
 
 
 def _rates(opt, steps):

@@ -1,4 +1,4 @@
-"""The waypoint predictor (`phinav_jax.sim.waypoints`, ETPNav's): free distances against a numpy
+"""The waypoint predictor (`phinav_jax.policy.waypoints`, ETPNav's): free distances against a numpy
 march on a hand corridor, the targets of a T-junction, NMS (k, suppression, threshold, vmap), the
 panorama's angle mapping, recall/precision on hand cases, a short training run on the tiny dataset
 that must beat the untrained predictor on held-out (val_unseen) houses, and save/load with its
@@ -20,7 +20,7 @@ import pytest
 
 from phinav_jax.data.dataset import load_split
 from phinav_jax.scenes.mjcf import CameraConfig
-from phinav_jax.sim import waypoints as wp
+from phinav_jax.policy import waypoints as wp
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from tests.conftest import build_tiny
 

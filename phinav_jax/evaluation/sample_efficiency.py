@@ -28,7 +28,7 @@ from matplotlib.figure import Figure
 
 from phinav_jax.data.r2r_format import write_report
 from phinav_jax.evaluation.figures import FigureError, _save
-from phinav_jax.training.run import read_curve
+from phinav_jax.evaluation.curve import read_curve
 
 METHODS = ("baseline", "Φ-Nav")
 COLOURS = {"baseline": "tab:blue", "Φ-Nav": "tab:orange"}

@@ -42,7 +42,7 @@ from phinav_jax.serialization import (
     save_model,
 )
 from phinav_jax.sim.env import TURN_LEFT, TURN_RIGHT, EnvConfig, NavEnv
-from phinav_jax.training.optim import log_row, warmup_cosine_adamw
+from phinav_jax.optim import log_row, warmup_cosine_adamw
 
 PAD = 0  # token id of padding (`phinav_jax.data.vocab.Vocab.PAD`)
 PARAMS_FILE = "navclip.msgpack"
@@ -783,7 +783,7 @@ def loss(params: Params, config: NavCLIPConfig, batch: dict[str, jax.Array],
 
 
 def optimizer(tc: TrainConfig) -> optax.GradientTransformation:
-    """`training.optim.warmup_cosine_adamw` with `tc`'s rate, warm-up, steps and decay."""
+    """`phinav_jax.optim.warmup_cosine_adamw` with `tc`'s rate, warm-up, steps and decay."""
     return warmup_cosine_adamw(tc.lr, tc.warmup, tc.steps, tc.weight_decay)
 
 

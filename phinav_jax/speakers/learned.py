@@ -56,7 +56,7 @@ from phinav_jax.scoring.navclip import conv_kernel_init, padded_size, path_poses
 from phinav_jax.serialization import config_from_json, config_to_json, restore_params
 from phinav_jax.sim.env import NUM_ACTIONS, NavEnv
 from phinav_jax.speakers.base import Request
-from phinav_jax.training.optim import log_row, warmup_cosine_adamw
+from phinav_jax.optim import log_row, warmup_cosine_adamw
 
 PAD, UNK, BOS, EOS = Vocab.PAD, Vocab.UNK, Vocab.BOS, Vocab.EOS
 PARAMS_FILE = "speaker.msgpack"
@@ -866,7 +866,7 @@ class TrainConfig:
 
 
 def optimizer(tc: TrainConfig) -> optax.GradientTransformation:
-    """`training.optim.warmup_cosine_adamw` with `tc`'s rate, warm-up, steps and decay."""
+    """`phinav_jax.optim.warmup_cosine_adamw` with `tc`'s rate, warm-up, steps and decay."""
     return warmup_cosine_adamw(tc.lr, tc.warmup, tc.steps, tc.weight_decay)
 
 

@@ -2,7 +2,7 @@
 decision-level rollouts with low-level control, the teachers, and the jitted update.
 
 At each decision step the agent renders its 4-view panorama, predicts candidate waypoints
-(`sim.waypoints`), updates its topological map (`policy.topo_map`: the current position becomes a
+(`policy.waypoints`), updates its topological map (`policy.topo_map`: the current position becomes a
 visited node, the candidates ghosts) and the graph policy (`policy.etp`) chooses a ghost or STOP.
 The chosen ghost is then reached with the env's own FORWARD / TURN actions along the map's
 shortest path (turn towards the next node, step when facing it), so the low-level steps happen in
@@ -37,9 +37,9 @@ import optax
 from flax import struct
 
 from phinav_jax.evaluation import metrics
-from phinav_jax.policy import etp, topo_map
+from phinav_jax.policy import etp, topo_map, waypoints
 from phinav_jax.policy.topo_map import TopoMap
-from phinav_jax.sim import geodesic, waypoints
+from phinav_jax.sim import geodesic
 from phinav_jax.sim.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, Episode, NavEnv, State
 
 WAYPOINT_SOURCES = ("learned", "heuristic", "oracle")
@@ -56,7 +56,7 @@ class ETPAgentConfig:
     arrive_distance: float = 0.2  # a node of the path counts as reached this close (metres)
     turn_tolerance_deg: float = 7.5  # step FORWARD once the heading error is below this
     no_candidate_turns: int = 6  # TURN_LEFT actions when no ghost is left (6 x 15 = 90 deg)
-    waypoints: str = "learned"  # learned (sim.waypoints, trained) | heuristic (depth) | oracle
+    waypoints: str = "learned"  # learned (policy.waypoints, trained) | heuristic (depth) | oracle
     waypoint_threshold: float = 0.5
     teacher: str = "geodesic"  # geodesic (R2R) | ndtw (RxR)
     stop_distance: float = 1.0  # the teacher stops within this geodesic distance of the goal

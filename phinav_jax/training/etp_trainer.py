@@ -31,7 +31,7 @@ from tqdm.auto import tqdm
 
 from phinav_jax.data.dataset import SplitData
 from phinav_jax.policy import etp
-from phinav_jax.sim import waypoints
+from phinav_jax.policy import waypoints
 from phinav_jax.sim.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EnvConfig
 from phinav_jax.training.etp_rollout import (
     Decisions,

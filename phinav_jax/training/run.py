@@ -16,6 +16,7 @@ from phinav_jax.data.builder import build_augmentation
 from phinav_jax.data.dataset import SplitData, load_split, merge_splits, subset_split
 from phinav_jax.data.r2r_format import AUG_SPLIT, write_report
 from phinav_jax.evaluation import metrics, rollouts
+from phinav_jax.evaluation.curve import CURVE_FILE
 from phinav_jax.policy import cma, etp
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim.env import EnvConfig, NavEnv
@@ -159,9 +160,6 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     return results
 
 
-CURVE_FILE = "curve.jsonl"
-
-
 def learning_curve(evaluate, workdir: Path, log=print):
     """`curve(step, state)`: the greedy SR, SPL and NE of every seed on the split of `evaluate`
     (`make_evaluator`'s, compiled once), one line of `workdir/curve.jsonl` per point."""
@@ -177,20 +175,6 @@ def learning_curve(evaluate, workdir: Path, log=print):
             + ", ".join(f"{100 * v:.1f}" for v in rec["sr"]))
 
     return curve
-
-
-def read_curve(workdir: str | Path) -> list[dict]:
-    """curve.jsonl's points in step order, the last record of a repeated step kept (a resumed
-    run may evaluate a point twice)."""
-    path = Path(workdir) / CURVE_FILE
-    if not path.exists():
-        return []
-    points = {}
-    for line in path.read_text().splitlines():
-        if line.strip():
-            rec = json.loads(line)
-            points[rec["step"]] = rec
-    return [points[k] for k in sorted(points)]
 
 
 def make_evaluator(config: dict, split_name: str):
