@@ -7,12 +7,39 @@ All wording is the project's own. The first word of each table is the plain one,
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from phinav_jax.data.annotator import Writer
+from phinav_jax.data.path_facts import Landmark, PathDescription
+
+
+class Writer(Protocol):
+    """What the templates below need of the realisation they write into: the annotator's
+    `annotator.Writer` is one. Declared here, so that the templates do not import the annotator
+    that calls them."""
+
+    desc: PathDescription
+    p: Any  # the annotator's Persona
+    clauses: list[tuple[str, str]]
+    role: str
+    last_exit: bool
+    last_turn: str
+    last_room: str | None
+
+    def fresh(self, r: np.random.Generator, key: str, options: tuple[str, ...]) -> str: ...
+    def rng(self, *key: int) -> np.random.Generator: ...
+    def on(self, *key) -> bool: ...
+    def add(self, kind: str, text: str, role: str = "") -> None: ...
+    def obj(self, lm: Landmark, r: np.random.Generator) -> str: ...
+    def room(self, room_type: str, r: np.random.Generator) -> str: ...
+    def direction(self, d: str, r: np.random.Generator) -> str: ...
+    def ordinal(self, k: int, r: np.random.Generator) -> int: ...
+    def verb(self, r: np.random.Generator) -> str: ...
+    def turn(self, turn: str, r: np.random.Generator) -> str: ...
+    def distance(self, metres: float, r: np.random.Generator) -> str: ...
+    def usable(self, lm: Landmark | None) -> bool: ...
+    def segment_landmarks(self, i: int, limit: int) -> list[Landmark]: ...
 
 # ROOMS: the first name is the common one.
 ROOM_NAMES: dict[str, tuple[str, ...]] = {
@@ -160,7 +187,7 @@ def ordinal(k: int) -> str:
     return ORDINALS[k] if 0 < k < len(ORDINALS) else f"{k}th"
 
 
-# TEMPLATES: the clauses of one instruction, written through the annotator's `Writer`.
+# TEMPLATES: the clauses of one instruction, written through a `Writer` (above).
 
 LR = ("left", "right")
 
