@@ -289,3 +289,43 @@ def test_overfits_a_fixed_batch(params):
     losses, accuracy = train(params)
     assert float(accuracy) >= 0.9, (float(losses[0]), float(losses[-1]), float(accuracy))
     assert float(losses[-1]) < 0.5 * float(losses[0])
+
+
+def test_step_is_think_of_observe(params, step_fn, encode_fn):
+    """The split step (`observe` then `think`) is the step, to the bit, and a teacher-forced
+    replay that applies `observe` to all frames before its scan gives the scan-inside replay's
+    logits and gradients (to float rounding: the convolutions run on another batch shape)."""
+    import dataclasses
+
+    from phinav_jax.training.trainer import cma_policy
+    from phinav_jax.training.update import replay
+
+    tokens = random_tokens(np.random.default_rng(3), 9)
+    obs = random_obs(jax.random.key(4))
+    instruction = encode_fn(params, CONFIG, tokens)
+    carry = cma.initial_carry(CONFIG)
+    logits, new_carry, aux = step_fn(params, CONFIG, obs, instruction, carry)
+    split = jax.jit(lambda p, o: cma.think(p, CONFIG, cma.observe(p, CONFIG, o), instruction,
+                                           carry))(params, obs)
+    np.testing.assert_array_equal(split[0], logits)
+    np.testing.assert_array_equal(split[1].h2, new_carry.h2)
+
+    split_policy = cma_policy(CONFIG)
+    scan_policy = dataclasses.replace(split_policy, observe=None, think=None)
+    frames = random_obs(jax.random.key(5), (3, 7))  # [B=3, T=7, ...]
+    batch_tokens = jnp.stack([random_tokens(np.random.default_rng(k), 5 + k) for k in range(3)])
+    actions = jnp.asarray(np.random.default_rng(6).integers(0, 4, (3, 7)), jnp.int32)
+
+    def loss(p, policy):
+        out, _ = jax.vmap(lambda o, t, a: replay(policy, p, o, t, a))(frames, batch_tokens,
+                                                                        actions)
+        return jnp.mean(jax.nn.log_softmax(out)[..., 1]), out
+
+    (l1, out1), g1 = jax.jit(jax.value_and_grad(lambda p: loss(p, split_policy), has_aux=True))(
+        params)
+    (l2, out2), g2 = jax.jit(jax.value_and_grad(lambda p: loss(p, scan_policy), has_aux=True))(
+        params)
+    assert out1.shape == (3, 7, cma.NUM_ACTIONS)
+    np.testing.assert_allclose(out1, out2, rtol=1e-5, atol=1e-6)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2)):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)

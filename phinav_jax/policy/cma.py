@@ -83,6 +83,14 @@ class Instruction:
     mask: jax.Array  # [L] bool, True at real tokens
 
 
+@struct.dataclass
+class Observation:
+    """A frame's CNN features (`observe`), the input of the recurrent half of a step (`think`)."""
+
+    rgb_cells: jax.Array  # [N_rgb, C_rgb] f32, the RGB map's cells
+    depth_cells: jax.Array  # [N_depth, C_depth] f32, the depth map's cells
+
+
 # MODULES
 
 
@@ -195,15 +203,21 @@ class CMA(nn.Module):
         features = self.instruction_lstm(x[None], seq_lengths=length[None])[0]  # [L, 2 * hid]
         return Instruction(features=features * mask[:, None], mask=mask)
 
-    def step(
-        self, obs: dict[str, jax.Array], instruction: Instruction, carry: Carry
-    ) -> tuple[jax.Array, Carry, dict[str, jax.Array]]:
+    def observe(self, obs: dict[str, jax.Array]) -> Observation:
+        """The CNN half of a step: it reads only the frame, so a caller may apply it to every
+        frame of an episode at once, outside the recurrent scan."""
         rgb = obs["rgb"].astype(jnp.float32) / 255.0  # [H, W, 3]
         depth = jnp.clip(obs["depth"] / MAX_DEPTH, 0.0, 1.0)[..., None]  # [H, W, 1]
         rgb_map = self.rgb_cnn(rgb)  # [h', w', C_rgb]
         depth_map = self.depth_cnn(depth)  # [h', w', C_depth]
-        rgb_cells = rgb_map.reshape(-1, rgb_map.shape[-1])  # [N, C_rgb]
-        depth_cells = depth_map.reshape(-1, depth_map.shape[-1])  # [N, C_depth]
+        return Observation(rgb_cells=rgb_map.reshape(-1, rgb_map.shape[-1]),
+                           depth_cells=depth_map.reshape(-1, depth_map.shape[-1]))
+
+    def think(
+        self, features: Observation, instruction: Instruction, carry: Carry
+    ) -> tuple[jax.Array, Carry, dict[str, jax.Array]]:
+        """The recurrent half of a step, on `observe`'s features."""
+        rgb_cells, depth_cells = features.rgb_cells, features.depth_cells  # [N, C_rgb], [N, C_d]
         prev_action = self.prev_action_embedding(carry.prev_action)  # [action_embed_dim]
 
         # STATE ENCODER (GRU 1)
@@ -220,6 +234,11 @@ class CMA(nn.Module):
         logits = self.action_head(h2)  # [NUM_ACTIONS]
         progress = jnp.tanh(self.progress_head(h2))[0]  # []
         return logits, carry.replace(h1=h1, h2=h2), {"progress": progress}
+
+    def step(
+        self, obs: dict[str, jax.Array], instruction: Instruction, carry: Carry
+    ) -> tuple[jax.Array, Carry, dict[str, jax.Array]]:
+        return self.think(self.observe(obs), instruction, carry)
 
     def __call__(
         self, obs: dict[str, jax.Array], tokens: jax.Array, carry: Carry
@@ -326,6 +345,31 @@ def step(
       aux: {"progress": [] f32 in [-1, 1]}, the progress monitor's estimate.
     """
     return CMA(config).apply({"params": params}, obs, instruction, carry, method=CMA.step)
+
+
+def observe(params: Params, config: CMAConfig, obs: dict[str, jax.Array]) -> Observation:
+    """The CNN half of `step`: `step(p, c, obs, i, k) == think(p, c, observe(p, c, obs), i, k)`.
+
+    Args:
+      params: from `init`.
+      config: the config `params` were made with.
+      obs: {"rgb": [H, W, 3] uint8, "depth": [H, W] f32 metres}; other keys are ignored.
+
+    Returns:
+      The RGB and depth maps' cells, [N, C] each.
+    """
+    return CMA(config).apply({"params": params}, obs, method=CMA.observe)
+
+
+def think(
+    params: Params,
+    config: CMAConfig,
+    features: Observation,
+    instruction: Instruction,
+    carry: Carry,
+) -> tuple[jax.Array, Carry, dict[str, jax.Array]]:
+    """The recurrent half of `step` on `observe`'s features; returns as `step` does."""
+    return CMA(config).apply({"params": params}, features, instruction, carry, method=CMA.think)
 
 
 def apply(

@@ -28,11 +28,18 @@ class PolicyFns:
     encode(params, tokens [L]) -> instruction encoding
     init_carry() -> carry with a `prev_action` field
     step(params, obs, instruction, carry) -> (logits [4], carry, aux dict with "progress")
+
+    A policy whose step splits into a per-frame part and a recurrent part may also give
+    observe(params, obs) -> features and think(params, features, instruction, carry) -> as step,
+    with step = think(observe(obs)): the teacher-forced replay of an update then applies
+    `observe` to all B x T frames in one batched call, outside the scan over time.
     """
 
     encode: Callable[[Any, jax.Array], Any]
     init_carry: Callable[[], Any]
     step: Callable[[Any, dict, Any, Any], tuple[jax.Array, Any, dict]]
+    observe: Callable[[Any, dict], Any] | None = None
+    think: Callable[[Any, Any, Any, Any], tuple[jax.Array, Any, dict]] | None = None
 
 
 @struct.dataclass

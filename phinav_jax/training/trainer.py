@@ -57,6 +57,8 @@ def cma_policy(config: cma.CMAConfig) -> PolicyFns:
         encode=lambda p, t: cma.encode_instruction(p, config, t),
         init_carry=lambda: cma.initial_carry(config),
         step=lambda p, o, i, c: cma.step(p, config, o, i, c),
+        observe=lambda p, o: cma.observe(p, config, o),
+        think=lambda p, f, i, c: cma.think(p, config, f, i, c),
     )
 
 

@@ -60,17 +60,24 @@ def render_batch(env: NavEnv, batch: Batch, chunk: int) -> dict[str, jax.Array]:
 
 def replay(policy: PolicyFns, params, obs, tokens, actions):
     """Teacher-forced pass of one episode: logits [T, 4] and progress [T] with the executed
-    actions as the previous-action inputs."""
+    actions as the previous-action inputs. Where the policy splits its step (`observe`,
+    `think`), every frame's features are computed before the scan, in one batched call (under
+    the update's vmap over entries, one call over all B x T frames)."""
     instruction = policy.encode(params, tokens)
     start = policy.init_carry().prev_action
     prev = jnp.concatenate([start[None], actions[:-1]])
+    if policy.observe is not None and policy.think is not None:
+        features = jax.vmap(lambda o: policy.observe(params, o))(obs)  # leaves [T, ...]
+        step = policy.think
+    else:
+        features, step = obs, policy.step
 
     def body(carry, x):
-        o, p = x
-        logits, carry, aux = policy.step(params, o, instruction, carry.replace(prev_action=p))
+        f, p = x
+        logits, carry, aux = step(params, f, instruction, carry.replace(prev_action=p))
         return carry, (logits, aux["progress"])
 
-    _, (logits, progress) = jax.lax.scan(body, policy.init_carry(), (obs, prev))
+    _, (logits, progress) = jax.lax.scan(body, policy.init_carry(), (features, prev))
     return logits, progress
 
 
