@@ -1,6 +1,17 @@
 """VLN-CE navigation metrics (TL, NE, OSR, SR, SPL, nDTW, SDTW), batched over episodes in JAX.
 
-Definitions follow VLN-CE: SPL from Anderson et al. 2018, nDTW and SDTW from Ilharco et al. 2019.
+Definitions follow VLN-CE: SPL from Anderson et al. 2018, nDTW and SDTW from Ilharco et al. 2019
+(nDTW = exp(-DTW(P, R) / (|R| * d_th)), d_th = 3 m; SDTW = SR * nDTW), computed on the agent path
+as VLN-CE's `NDTW` measure (habitat_extensions/measures.py) builds it: a position is appended
+only when it differs from the previous one (exact equality), so turns, STOP and blocked moves add
+no point. The reference R (the `locations` of `{split}_gt.json.gz`) is used as it is, and |R|
+counts its points, as VLN-CE does. VLN-CE computes the DTW with `fastdtw` (approximate, radius 1);
+this module computes it exactly, which can only be lower or equal (tests/test_metrics.py checks
+both and their agreement).
+
+Versions (`METRICS_VERSION`, to be written beside every aggregate, see `tag_version`):
+  1  nDTW/SDTW over every step's position; geodesic from the 16-connected grid.
+  2  nDTW/SDTW on the deduplicated path (VLN-CE); the any-angle geodesic.
 """
 
 from __future__ import annotations
@@ -12,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 SUCCESS_DISTANCE = 3.0
+METRICS_VERSION = 2
 METRIC_KEYS = ("tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw")
 
 # Metres are printed as they are; the rest are fractions printed as percentages.
@@ -43,45 +55,105 @@ def _min_plus_compose(
     return jnp.minimum(e_later, c_later + e_earlier), c_later + c_earlier
 
 
-def dtw(a: jax.Array, a_len: jax.Array, b: jax.Array, b_len: jax.Array) -> jax.Array:
+def vlnce_keep(a: jax.Array, a_len: jax.Array) -> jax.Array:
+    """The agent positions VLN-CE's NDTW measure keeps: the first, then each one that differs
+    (in any coordinate, exactly) from the one before it (jittable).
+
+    Dropping a run of repeats this way equals comparing with the last kept position, as VLN-CE
+    does, since every dropped position equals the kept one before it.
+
+    Args:
+        a: Agent positions, [T, 3]; rows from `a_len` on are padding and are never kept.
+        a_len: Number of valid agent positions, [] int.
+
+    Returns:
+        The mask of kept rows, [T] bool; row 0 is kept whenever `a_len` > 0.
+    """
+    a = jnp.asarray(a)  # [T, 3]
+    valid = jnp.arange(a.shape[0]) < a_len  # [T]
+    changed = jnp.any(a[1:] != a[:-1], axis=-1)  # [T - 1]
+    return valid & jnp.concatenate([jnp.ones((1,), jnp.bool_), changed])
+
+
+def dedup_path(a: jax.Array, a_len: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The path VLN-CE's NDTW measure records, compacted to the front of a padded array
+    (jittable; the slots come from a cumulative sum of `vlnce_keep`).
+
+    Args:
+        a: Agent positions, [T, 3], valid up to `a_len`.
+        a_len: Number of valid agent positions, [] int.
+
+    Returns:
+        (positions [T, 3], valid up to the new length, zeros after it; the new length [] int32).
+    """
+    a = jnp.asarray(a, jnp.float32)  # [T, 3]
+    keep = vlnce_keep(a, a_len)  # [T]
+    slot = jnp.where(keep, jnp.cumsum(keep) - 1, a.shape[0])  # [T], dropped rows out of range
+    out = jnp.zeros_like(a).at[slot].set(a, mode="drop")  # [T, 3]
+    return out, jnp.sum(keep).astype(jnp.int32)
+
+
+def dtw(
+    a: jax.Array,
+    a_len: jax.Array,
+    b: jax.Array,
+    b_len: jax.Array,
+    keep: jax.Array | None = None,
+) -> jax.Array:
     """Exact dynamic time warping between one padded agent path and one padded reference.
 
     D[0, 0] = c(0, 0); D[i, j] = c(i, j) + min(D[i-1, j], D[i, j-1], D[i-1, j-1]), with the
-    Euclidean point cost c; the result is D[a_len - 1, b_len - 1]. A `lax.scan` walks the agent
-    steps (rows); within a row, D[i, j] = min(enter_j, c(i, j) + D[i, j-1]) is a chain of
-    min-plus affine maps, solved for all j at once by `lax.associative_scan` (sums of
-    non-negative costs only, so no cancellation).
+    Euclidean point cost c; the result is D[n - 1, b_len - 1] over the n rows used. A `lax.scan`
+    walks the agent steps (rows); within a row, D[i, j] = min(enter_j, c(i, j) + D[i, j-1]) is a
+    chain of min-plus affine maps, solved for all j at once by `lax.associative_scan` (sums of
+    non-negative costs only, so no cancellation). A row left out by `keep` leaves the table as
+    it was, which is the DTW of the path without that row.
 
     Args:
         a: Agent positions, [T, 3]; rows from `a_len` on are padding and are never read.
         a_len: Number of valid agent positions, [] int.
         b: Reference points, [R, 3]; rows from `b_len` on are padding.
         b_len: Number of valid reference points, [] int, at least 1.
+        keep: Optional [T] bool, the agent rows to use (e.g. `vlnce_keep(a, a_len)`); default
+            every valid row.
 
     Returns:
-        The DTW distance, [] float32; +inf when `a_len` is 0.
+        The DTW distance, [] float32; +inf when no agent row is used.
     """
     a = jnp.asarray(a, jnp.float32)  # [T, 3]
     b = jnp.asarray(b, jnp.float32)  # [R, 3]
     num_ref = b.shape[0]
     ref_valid = jnp.arange(num_ref) < b_len  # [R]
+    used = jnp.arange(a.shape[0]) < a_len  # [T]
+    if keep is not None:
+        used = used & jnp.asarray(keep, jnp.bool_)
     big = jnp.float32(_BIG)
 
-    def row(prev: jax.Array, inputs: tuple[jax.Array, jax.Array]) -> tuple[jax.Array, None]:
-        i, point = inputs
+    def row(
+        carry: tuple[jax.Array, jax.Array], inputs: tuple[jax.Array, jax.Array]
+    ) -> tuple[tuple[jax.Array, jax.Array], None]:
+        prev, started = carry
+        use, point = inputs
         cost = jnp.where(ref_valid, _norm(b - point), 0.0)  # [R]
-        # D[i-1, j-1], with D[-1, -1] = 0 so that the first row starts at c(0, 0).
-        corner = jnp.where(i == 0, 0.0, big)
+        # D[i-1, j-1], with D[-1, -1] = 0 so that the first used row starts at c(0, 0).
+        corner = jnp.where(started, big, 0.0)
         diag = jnp.concatenate([corner[None], prev[:-1]])  # [R]
         enter = cost + jnp.minimum(prev, diag)  # [R] from above or the diagonal
         current, _ = jax.lax.associative_scan(_min_plus_compose, (enter, cost))  # [R]
         current = jnp.minimum(current, big)
-        return jnp.where(i < a_len, current, prev), None
+        return (jnp.where(use, current, prev), started | use), None
 
-    init = jnp.full((num_ref,), big)  # D[-1, :]
-    last_row, _ = jax.lax.scan(row, init, (jnp.arange(a.shape[0]), a))  # [R]
+    init = (jnp.full((num_ref,), big), jnp.bool_(False))  # D[-1, :]
+    (last_row, started), _ = jax.lax.scan(row, init, (used, a))  # [R]
     value = last_row[jnp.clip(b_len - 1, 0, num_ref - 1)]
-    return jnp.where(a_len > 0, value, jnp.inf)
+    return jnp.where(started, value, jnp.inf)
+
+
+def _normalise(
+    distance: jax.Array, nonempty: jax.Array, b_len: jax.Array, success_distance: float
+) -> jax.Array:
+    scale = jnp.maximum(b_len, 1).astype(jnp.float32) * success_distance
+    return jnp.where(nonempty, jnp.exp(-jnp.minimum(distance, _BIG) / scale), 0.0)
 
 
 def ndtw(
@@ -91,7 +163,36 @@ def ndtw(
     b_len: jax.Array,
     success_distance: float = SUCCESS_DISTANCE,
 ) -> jax.Array:
-    """Normalised DTW, exp(-DTW / (b_len * success_distance)), for one pair; 0 for an empty path.
+    """VLN-CE's nDTW, exp(-DTW / (b_len * success_distance)), for one pair; 0 for an empty path.
+
+    The DTW runs over the agent positions that `vlnce_keep` keeps (consecutive repeats dropped),
+    so an agent that turns in place is one point, as in VLN-CE.
+
+    Args:
+        a: Agent positions, [T, 3], valid up to `a_len`.
+        a_len: Number of valid agent positions, [] int.
+        b: Reference points, [R, 3], valid up to `b_len`.
+        b_len: Number of valid reference points, [] int, at least 1.
+        success_distance: The success threshold in metres.
+
+    Returns:
+        nDTW in [0, 1], [] float32.
+    """
+    distance = dtw(a, a_len, b, b_len, keep=vlnce_keep(a, a_len))
+    return _normalise(distance, a_len > 0, b_len, success_distance)
+
+
+def ndtw_every_step(
+    a: jax.Array,
+    a_len: jax.Array,
+    b: jax.Array,
+    b_len: jax.Array,
+    success_distance: float = SUCCESS_DISTANCE,
+) -> jax.Array:
+    """nDTW of metrics version 1: as `ndtw`, but over every step's position (repeats kept).
+
+    Not VLN-CE's number: each repeated position pays its distance again, so this is lower
+    (never higher) than `ndtw`. Kept to compare with results made before version 2.
 
     Args:
         a: Agent positions, [T, 3], valid up to `a_len`.
@@ -104,8 +205,7 @@ def ndtw(
         nDTW in [0, 1], [] float32.
     """
     distance = dtw(a, a_len, b, b_len)
-    scale = jnp.maximum(b_len, 1).astype(jnp.float32) * success_distance
-    return jnp.where(a_len > 0, jnp.exp(-jnp.minimum(distance, _BIG) / scale), 0.0)
+    return _normalise(distance, a_len > 0, b_len, success_distance)
 
 
 def _one_episode(
@@ -117,6 +217,7 @@ def _one_episode(
     reference: jax.Array,  # [R, 3]
     reference_len: jax.Array,  # [] int
     success_distance: float,
+    every_step: bool,
 ) -> dict[str, jax.Array]:
     num_steps = positions.shape[0]
     valid = jnp.arange(num_steps) < path_len  # [T]
@@ -135,7 +236,8 @@ def _one_episode(
     safe_denom = jnp.where(denom > 0, denom, 1.0)
     spl = jnp.where(denom > 0, sr * start_geodesic / safe_denom, sr)
 
-    ndtw_value = ndtw(positions, path_len, reference, reference_len, success_distance)
+    ndtw_fn = ndtw_every_step if every_step else ndtw
+    ndtw_value = ndtw_fn(positions, path_len, reference, reference_len, success_distance)
     out = {
         "tl": tl,
         "ne": ne,
@@ -157,8 +259,9 @@ def episode_metrics(
     reference: jax.Array,
     reference_len: jax.Array,
     success_distance: float = SUCCESS_DISTANCE,
+    every_step_ndtw: bool = False,
 ) -> dict[str, jax.Array]:
-    """VLN-CE metrics of a batch of padded episodes (jittable).
+    """VLN-CE metrics of a batch of padded episodes (jittable), of version `METRICS_VERSION`.
 
     Args:
         positions: Agent positions in world metres, [B, T, 3]; the first valid one is the start.
@@ -169,12 +272,23 @@ def episode_metrics(
         reference: Dense reference path, [B, R, 3].
         reference_len: Number of valid reference points per episode, [B] int, at least 1.
         success_distance: The success threshold in metres.
+        every_step_ndtw: Version 1's nDTW/SDTW (every step's position, `ndtw_every_step`)
+            instead of VLN-CE's; a Python bool (static under `jax.jit`).
 
     Returns:
         A dict of [B] float32 arrays with keys "tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw";
         OSR, SR, SPL, nDTW and SDTW are fractions in [0, 1].
+
+    Raises:
+        ValueError: a concrete (not traced) `reference_len` below 1.
     """
-    batched = jax.vmap(_one_episode, in_axes=(0, 0, 0, 0, 0, 0, 0, None))
+    if not isinstance(reference_len, jax.core.Tracer):
+        lengths = np.asarray(reference_len)  # [B]
+        if lengths.size and int(lengths.min()) < 1:
+            bad = int(np.argmin(lengths))
+            raise ValueError(f"reference_len[{bad}] is {int(lengths[bad])}: every episode needs a "
+                             "reference path of at least one point")
+    batched = jax.vmap(_one_episode, in_axes=(0, 0, 0, 0, 0, 0, 0, None, None))
     return batched(
         jnp.asarray(positions, jnp.float32),
         jnp.asarray(path_len, jnp.int32),
@@ -184,6 +298,7 @@ def episode_metrics(
         jnp.asarray(reference, jnp.float32),
         jnp.asarray(reference_len, jnp.int32),
         success_distance,
+        bool(every_step_ndtw),
     )
 
 
@@ -197,6 +312,19 @@ def aggregate(metrics: Mapping[str, jax.Array]) -> dict[str, float]:
         The mean of each metric over the B episodes.
     """
     return {k: float(np.mean(np.asarray(v, np.float64))) for k, v in metrics.items()}
+
+
+def tag_version(record: Mapping, version: int = METRICS_VERSION) -> dict:
+    """A copy of `record` (e.g. an eval JSON's top level) with "metrics_version" set.
+
+    Args:
+        record: Any mapping; an `aggregate` dict or the report that holds one.
+        version: The metrics version its numbers were computed with.
+
+    Returns:
+        A new dict, `record`'s items and "metrics_version": `version`.
+    """
+    return {**record, "metrics_version": int(version)}
 
 
 def format_table(

@@ -1,6 +1,9 @@
 """A plain-numpy, loop-based reference of the VLN-CE metrics in `metrics.py`, one episode at a time.
 
-Written for reading, not speed; the tests check the JAX implementation against it.
+Written for reading, not speed; the tests check the JAX implementation against it. nDTW follows
+VLN-CE's `NDTW` measure: the agent path is first reduced as VLN-CE records it (`dedup_np`: a
+position is appended only when it differs exactly from the previous one), then
+nDTW = exp(-DTW / (|R| * 3 m)) with the exact DTW, and SDTW = SR * nDTW.
 """
 
 from __future__ import annotations
@@ -10,6 +13,53 @@ import math
 import numpy as np
 
 SUCCESS_DISTANCE = 3.0
+
+
+def dedup_np(path: np.ndarray) -> np.ndarray:
+    """The positions VLN-CE's NDTW measure appends: the first, then each that differs exactly
+    (in some coordinate) from the last one appended.
+
+    Args:
+        path: Agent positions, [n, 3].
+
+    Returns:
+        The kept positions, [k, 3] (k <= n, k = 0 only for an empty path), in order.
+    """
+    path = np.asarray(path)  # [n, 3]
+    kept: list[np.ndarray] = []
+    for point in path:
+        if not kept or not np.array_equal(point, kept[-1]):
+            kept.append(point)
+    return np.asarray(kept, path.dtype).reshape(-1, 3)
+
+
+def ndtw_np(
+    path: np.ndarray,
+    reference: np.ndarray,
+    success_distance: float = SUCCESS_DISTANCE,
+    every_step: bool = False,
+) -> float:
+    """nDTW of one unpadded agent path against its reference; 0 for an empty path.
+
+    Args:
+        path: Agent positions, [n, 3].
+        reference: Reference path, [m, 3], m >= 1 (a single point is a valid reference).
+        success_distance: The success threshold in metres.
+        every_step: Metrics version 1: keep repeated positions (not VLN-CE's definition).
+
+    Returns:
+        nDTW in [0, 1].
+
+    Raises:
+        ValueError: an empty reference.
+    """
+    m = len(reference)
+    if m < 1:
+        raise ValueError("the reference path is empty: it needs at least one point")
+    if len(path) == 0:
+        return 0.0
+    used = path if every_step else dedup_np(path)
+    return math.exp(-dtw_np(used, reference) / (m * success_distance))
 
 
 def dtw_np(a: np.ndarray, b: np.ndarray) -> float:
@@ -54,6 +104,7 @@ def episode_metrics_np(
     reference: np.ndarray,
     reference_len: np.ndarray,
     success_distance: float = SUCCESS_DISTANCE,
+    every_step_ndtw: bool = False,
 ) -> dict[str, np.ndarray]:
     """The same metrics as `metrics.episode_metrics`, same arguments, by a loop over episodes.
 
@@ -66,16 +117,23 @@ def episode_metrics_np(
         reference: [B, R, 3] reference points, valid up to `reference_len`.
         reference_len: [B] number of valid reference points.
         success_distance: The success threshold in metres.
+        every_step_ndtw: Version 1's nDTW (every step's position) instead of VLN-CE's.
 
     Returns:
         A dict of [B] float64 arrays, keys "tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw".
+
+    Raises:
+        ValueError: an episode whose reference has no point.
     """
     keys = ("tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw")
     out = {k: [] for k in keys}
     for ep in range(len(path_len)):
         n = int(path_len[ep])
         m = int(reference_len[ep])
-        path = np.asarray(positions[ep, :n], np.float64)  # [n, 3]
+        if m < 1:
+            raise ValueError(f"reference_len[{ep}] is {m}: every episode needs a reference path "
+                             "of at least one point")
+        path = np.asarray(positions[ep, :n], np.float64)  # [n, 3], float32 -> 64 is exact
         geo = np.asarray(geodesic_to_goal[ep, :n], np.float64)  # [n]
         ref = np.asarray(reference[ep, :m], np.float64)  # [m, 3]
         d_start = float(start_geodesic[ep])
@@ -98,10 +156,7 @@ def episode_metrics_np(
         else:
             spl = sr * d_start / max(d_start, tl)
 
-        if n == 0:
-            ndtw = 0.0
-        else:
-            ndtw = math.exp(-dtw_np(path, ref) / (m * success_distance))
+        ndtw = ndtw_np(path, ref, success_distance, every_step_ndtw)
 
         values = {
             "tl": tl,
