@@ -322,7 +322,9 @@ def test_bleu_rouge():
         assert bleu(hyps, refs, n) == pytest.approx(100.0)
     assert rouge_l(hyps, refs) == pytest.approx(100.0)
     disjoint = [["exit via a red door please"], ["wait near one blue sofa"]]
-    assert bleu(hyps, disjoint, 1) == 0.0 and bleu(hyps, disjoint, 4) == 0.0
+    # The toolkit's BLEU adds 1e-15 to each count, so no overlap reads ~1e-14, not 0.
+    assert bleu(hyps, disjoint, 1) == pytest.approx(0.0, abs=1e-9)
+    assert bleu(hyps, disjoint, 4) == pytest.approx(0.0, abs=1e-9)
     assert rouge_l(hyps, disjoint) == 0.0
     m = language_metrics(["turn left and walk to the door"], [["turn right and walk to the door"]])
     assert 0 < m["bleu4"] < m["bleu1"] < 100 and 0 < m["rouge_l"] < 100 and m["words"] == 7
