@@ -37,14 +37,15 @@ def test_metrics_on_hand_examples(tagger):
     ref = "Walk past the red chair and stop next to the door."
     same = ia.alignment_metrics([ref], [[ref, "Turn left and wait by the sofa."]], tagger)
     for group in ("lexical", "structural"):
-        for k in ia.METRICS:
+        for k in ("bleu1", "bleu4", "rouge_l", "sacrebleu_bleu4"):
             assert same[group][k] == pytest.approx(100.0), (group, k)
+        assert same[group]["cider"] == 0.0  # CIDEr's IDF over a corpus of one path is 0
     # The same parts of speech (VERB ADP DET ADJ NOUN CCONJ VERB ...), other words.
     hyp = "run past the blue table and wait close to the window"
     assert tagger.tags([hyp]) == tagger.tags([ref])
     assert tagger.tags([ref])[0].split()[:5] == ["VERB", "ADP", "DET", "ADJ", "NOUN"]
     m = ia.alignment_metrics([hyp], [[ref]], tagger)
-    for k in ia.METRICS:
+    for k in ("bleu1", "bleu4", "rouge_l"):
         assert m["structural"][k] == pytest.approx(100.0), k
     assert m["lexical"]["bleu4"] < 20.0 and m["lexical"]["bleu1"] < 60.0
     assert m["lexical"]["rouge_l"] < 60.0
@@ -54,6 +55,10 @@ def test_metrics_on_hand_examples(tagger):
     # A failure (None) is scored as an empty text: worse than any text.
     two = ia.alignment_metrics([ref, None], [[ref], [ref]], tagger)
     assert two["lexical"]["bleu1"] < 100.0 and two["structural"]["rouge_l"] == pytest.approx(50.0)
+    # CIDEr over two paths: the copy scores the toolkit's 10 (x100), the empty text 0.
+    other = "Turn left and wait by the sofa."
+    pair = ia.alignment_metrics([ref, None], [[ref], [other]], tagger)
+    assert pair["lexical"]["cider"] == pytest.approx(500.0)
 
 
 def test_in_context_example_never_from_the_path(tiny_data):
@@ -104,8 +109,9 @@ def test_table_and_json_narrator_all_modes(tiny_data, tmp_path):
     for r in rep["rows"]:
         assert r["failures"] == 0 and r["paths"] == 2 and r["words"] > 0
         for group in ("lexical", "structural"):
-            assert set(r[group]) == {"bleu1", "bleu4", "rouge_l"}
-            assert all(0.0 <= v <= 100.0 for v in r[group].values())
+            assert set(r[group]) == {"bleu1", "bleu4", "rouge_l", "cider", "sacrebleu_bleu4"}
+            assert all(0.0 <= r[group][k] <= 100.0 for k in ("bleu1", "bleu4", "rouge_l"))
+            assert r[group]["cider"] >= 0.0
         assert rep["metrics"][f"narrator/{r['mode']}"]["lexical"] == r["lexical"]
     ic = rep["rows"][2]["examples"][0]
     assert ic["example"] and ic["example"] not in ic["references"] and len(ic["references"]) == 3
@@ -113,8 +119,9 @@ def test_table_and_json_narrator_all_modes(tiny_data, tmp_path):
     assert rep["human"] is not None and "lvlm skipped" in rep["notes"][0]
     lines = rep["table"].splitlines()
     assert "Lexical" in lines[0] and "Structural (POS)" in lines[0]
-    assert lines[1].split() == ["speaker", "mode", "|", "BLEU-1", "BLEU-4", "ROUGE-L", "|",
-                                "BLEU-1", "BLEU-4", "ROUGE-L", "|", "failed", "words"]
+    assert lines[1].split() == ["speaker", "mode", "|", "BLEU-1", "BLEU-4", "ROUGE-L", "CIDEr",
+                                "|", "BLEU-1", "BLEU-4", "ROUGE-L", "CIDEr", "|", "failed",
+                                "words"]
     assert [ln.split("|")[0].split()[0] for ln in lines[3:]] == ["narrator"] * 3 + ["human"]
     assert "Expert-In-Context" in lines[5] and "Zero-shot" in lines[3]
     first = [float(x) for x in lines[5].split("|")[1].split()]
