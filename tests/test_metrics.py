@@ -254,6 +254,11 @@ def test_aggregate_and_format_table() -> None:
     assert all(type(v) is float for v in means.values())
     assert means["tl"] == 3.0 and means["sr"] == 0.5
     assert means["ndtw"] == pytest.approx(0.6, abs=1e-7)
+    tagged = metrics.tag_version(means)
+    assert metrics.METRICS_VERSION == 2 and tagged["metrics_version"] == 2
+    assert "metrics_version" not in means and {**means, "metrics_version": 2} == tagged
+    assert metrics.tag_version({"aggregate": means}, 1) == {"aggregate": means,
+                                                           "metrics_version": 1}
 
     table = metrics.format_table({"expert": means, "random": dict(means, tl=10.0, sr=0.0)})
     header, expert, random = table.split("\n")
