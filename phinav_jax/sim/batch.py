@@ -64,10 +64,14 @@ def make_episode(scene: Scene, start_xy, start_yaw: float, goal_xy, field: np.nd
 def goal_fields(house: House, goals_xy: np.ndarray, grid_shape: tuple[int, int],
                 fill: bool = True) -> np.ndarray:
     """[K, 2] goal positions -> [K, *grid_shape] padded geodesic fields, their pockets filled
-    (`geodesic.fill_pockets`) unless `fill` is False."""
-    graph = geodesic.GridGraph(house.grid.navigable, house.grid.resolution)
+    (`geodesic.fill_pockets`) unless `fill` is False.
+
+    The fields are exact any-angle distances from each cell centre to the goal's cell centre
+    (`geodesic.VisibilityField`; the grid's corner visibility is built once and reused).
+    """
+    field = geodesic.visibility_field(house.grid.navigable, house.grid.resolution)
     cells = house.grid.world_to_cell(np.asarray(goals_xy))
-    f = graph.fields(cells)
+    f = field.fields(cells)
     out = np.full((len(f),) + tuple(grid_shape), geodesic.UNREACHABLE, np.float32)
     out[:, : f.shape[1], : f.shape[2]] = f
     if fill:
