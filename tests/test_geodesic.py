@@ -30,21 +30,36 @@ NEAR_CELLS = 3  # starts closer than this many cells (exact distance) to the goa
 
 
 # ---------------------------------------------------------------- the independent reference
+_PREP: dict = {}
+
+
+def _ref_prep(nav: np.ndarray):
+    """The grid padded with a blocked ring, its blocked cells and its pinch corners (doubled)."""
+    key = (nav.shape, nav.tobytes())
+    if key not in _PREP:
+        pad = np.pad(nav, 1)  # outside the grid is blocked; shifts by one cell (2 doubled units)
+        br, bc = np.nonzero(~pad)
+        lat = np.pad(pad, 1)
+        a, b, c, d = lat[:-1, :-1], lat[:-1, 1:], lat[1:, :-1], lat[1:, 1:]
+        pinch = 2 * np.argwhere((a & d & ~b & ~c) | (b & c & ~a & ~d))  # pad's lattice, doubled
+        _PREP[key] = pad, br, bc, pinch
+    return _PREP[key]
+
+
 def _ref_clear(nav: np.ndarray, p, q) -> bool:
     """Whether segment p-q (doubled (row, col)) is clear: brute force over every blocked cell."""
-    pad = np.pad(nav, 1)  # outside the grid is blocked; shift by one cell (2 doubled units)
+    pad, br, bc, pinch = _ref_prep(nav)
     p = np.asarray(p, np.int64) + 2
     q = np.asarray(q, np.int64) + 2
     d = q - p
-    br, bc = np.nonzero(~pad)
     lo, hi = np.minimum(p, q), np.maximum(p, q)
     # Separating axes: the grid's two axes (strict overlap with the open square) and the normal.
     box = (hi[0] > 2 * br) & (lo[0] < 2 * br + 2) & (hi[1] > 2 * bc) & (lo[1] < 2 * bc + 2)
     crosses = []
     for cr, cc in ((0, 0), (0, 2), (2, 0), (2, 2)):
-        crosses.append(d[0] * (2 * bc + cc - p[1]) - d[1] * (2 * br + cr - p[0]))
+        crosses.append(d[0] * (2 * bc[box] + cc - p[1]) - d[1] * (2 * br[box] + cr - p[0]))
     crosses = np.stack(crosses)
-    if np.any(box & (crosses.min(0) < 0) & (crosses.max(0) > 0)):
+    if np.any((crosses.min(0) < 0) & (crosses.max(0) > 0)):
         return False
     for ax in (0, 1):  # along a grid line: each unit edge needs a navigable cell on one side
         if d[ax] == 0 and p[ax] % 2 == 0 and d[1 - ax] != 0:
@@ -54,15 +69,10 @@ def _ref_clear(nav: np.ndarray, p, q) -> bool:
                 if not pad[a] and not pad[b]:
                     return False
     # Through a pinch corner inside the segment.
-    lat = np.pad(pad, 1)
-    quad = lat[:-1, :-1], lat[:-1, 1:], lat[1:, :-1], lat[1:, 1:]
-    pinch = (quad[0] & quad[3] & ~quad[1] & ~quad[2]) | (quad[1] & quad[2] & ~quad[0] & ~quad[3])
-    for i, j in np.argwhere(pinch):  # pinch[i, j] is pad's lattice point (i, j)
-        l_ = np.array([2 * i, 2 * j])
-        if d[0] * (l_[1] - p[1]) - d[1] * (l_[0] - p[0]) == 0 and np.dot(l_ - p, d) > 0 \
-                and np.dot(q - l_, d) > 0:
-            return False
-    return True
+    rel = pinch - p  # [P, 2]
+    on_line = d[0] * rel[:, 1] - d[1] * rel[:, 0] == 0
+    inside = (rel @ d > 0) & ((q - pinch) @ d > 0)
+    return not np.any(on_line & inside)
 
 
 def _ref_corners(nav: np.ndarray) -> np.ndarray:

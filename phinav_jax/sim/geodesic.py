@@ -232,6 +232,8 @@ class VisibilityField:
     line to the cell is tangent to the corner's blocked cell: a path bending there must be).
     """
 
+    GOAL_CHUNK = 8  # goals whose segments go through `segments_clear` together
+
     def __init__(self, navigable: np.ndarray, resolution: float):
         self.navigable = np.asarray(navigable, bool)
         self.shape = self.navigable.shape
@@ -272,18 +274,22 @@ class VisibilityField:
         half = self.resolution / 2
         out = np.full((len(goal_cells),) + self.shape, UNREACHABLE, dtype=np.float32)
         v, n = len(self.corners), len(self.centres)
-        for k, g in enumerate(2 * goal_cells + 1):
-            d_corner = np.full(v, np.inf)
-            if v:
-                seen = segments_clear(self.navigable, np.repeat(g[None], v, 0), self.corners)
-                first = np.where(seen, half * np.hypot(*(self.corners - g).T), np.inf)  # [V]
-                d_corner = np.min(first[:, None] + self.corner_dist, axis=0)  # [V]
-                via = np.min(self.leg + d_corner[:, None].astype(np.float32), axis=0)  # [N]
-            else:
+        goals2 = 2 * goal_cells + 1  # [K, 2] doubled centres
+        for s in range(0, len(goals2), self.GOAL_CHUNK):
+            g = goals2[s : s + self.GOAL_CHUNK]  # [k, 2]
+            k = len(g)
+            direct = segments_clear(self.navigable, np.repeat(g, n, 0),
+                                    np.tile(self.centres, (k, 1))).reshape(k, n)
+            seen = segments_clear(self.navigable, np.repeat(g, v, 0),
+                                  np.tile(self.corners, (k, 1))).reshape(k, v)
+            for j in range(k):
                 via = np.full(n, np.inf, np.float32)
-            direct = segments_clear(self.navigable, np.repeat(g[None], n, 0), self.centres)
-            dist = np.where(direct, half * np.hypot(*(self.centres - g).T), via)  # [N]
-            out[k, self.rows, self.cols] = np.where(np.isfinite(dist), dist, UNREACHABLE)
+                if v:
+                    first = np.where(seen[j], half * np.hypot(*(self.corners - g[j]).T), np.inf)
+                    d_corner = np.min(first[:, None] + self.corner_dist, axis=0)  # [V]
+                    via = np.min(self.leg + d_corner[:, None].astype(np.float32), axis=0)  # [N]
+                dist = np.where(direct[j], half * np.hypot(*(self.centres - g[j]).T), via)  # [N]
+                out[s + j, self.rows, self.cols] = np.where(np.isfinite(dist), dist, UNREACHABLE)
         return out
 
 
