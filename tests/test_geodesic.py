@@ -208,11 +208,12 @@ def _house(preset: str, seed: int):
 
 
 def _errors(house, n_goals: int, n_starts: int, seed: int):
-    """Relative errors [M] of the shipped and the 16-connected field against the reference."""
+    """Relative errors [M] of the shipped and the 16-connected field against the reference, and
+    [M] whether the exact distance is at least 2 m."""
     grid = house.grid
     rng = np.random.default_rng(seed)
     cells = np.argwhere(grid.navigable)
-    new, old = [], []
+    new, old, far = [], [], []
     vf = geodesic.VisibilityField(grid.navigable, grid.resolution)
     gg = geodesic.GridGraph(grid.navigable, grid.resolution)
     for _ in range(n_goals):
@@ -225,12 +226,13 @@ def _errors(house, n_goals: int, n_starts: int, seed: int):
         f_old = gg.fields(goal[None])[0][tuple(starts.T)]
         new.append(f_new / exact - 1)
         old.append(f_old / exact - 1)
-    return np.concatenate(new), np.concatenate(old)
+        far.append(exact >= 2.0)
+    return np.concatenate(new), np.concatenate(old), np.concatenate(far)
 
 
 @pytest.mark.parametrize("preset,seed", [("conftest", 7), ("tiny", 1), ("small", 0), ("r2r", 0)])
 def test_field_within_half_a_percent_of_the_exact_path_and_the_old_graph_is_not(preset, seed):
-    new, old = _errors(_house(preset, seed), n_goals=2, n_starts=40, seed=seed)
+    new, old, _ = _errors(_house(preset, seed), n_goals=2, n_starts=40, seed=seed)
     assert len(new) >= 40
     assert np.abs(new).max() <= 0.005, np.abs(new).max()
     # Contrast: the 16-connected graph the field replaces fails the same check (it is never
@@ -264,6 +266,27 @@ def test_a_pocket_behind_a_pinch_corner_is_filled():
     np.testing.assert_allclose(filled[0, 4, 4], raw[0, 3, 3] + np.sqrt(2) * 0.1, rtol=1e-6)
 
 
+def _cost(house, n_goals: int = 16) -> tuple[float, float, float]:
+    """CPU seconds: the grid's VisibilityField build, then per field it and GridGraph."""
+    import time
+
+    grid = house.grid
+    rng = np.random.default_rng(0)
+    cells = np.argwhere(grid.navigable)
+    goals = cells[rng.choice(len(cells), size=n_goals, replace=False)]
+    t = time.process_time()
+    vf = geodesic.VisibilityField(grid.navigable, grid.resolution)
+    build = time.process_time() - t
+    t = time.process_time()
+    vf.fields(goals)
+    per_new = (time.process_time() - t) / n_goals
+    gg = geodesic.GridGraph(grid.navigable, grid.resolution)
+    t = time.process_time()
+    gg.fields(goals)
+    per_old = (time.process_time() - t) / n_goals
+    return build, per_new, per_old
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--houses", type=int, default=4, help="houses per preset")
@@ -271,15 +294,23 @@ def main() -> None:
     parser.add_argument("--starts", type=int, default=60)
     args = parser.parse_args()
     for preset in ("tiny", "small", "r2r"):
-        new, old = [], []
+        new, old, far, cost = [], [], [], []
         for seed in range(args.houses):
-            n, o = _errors(_house(preset, seed), args.goals, args.starts, seed)
+            house = _house(preset, seed)
+            n, o, f = _errors(house, args.goals, args.starts, seed)
             new.append(n)
             old.append(o)
-        new, old = np.concatenate(new), np.concatenate(old)
+            far.append(f)
+            cost.append(_cost(house))
+        new, old, far = np.concatenate(new), np.concatenate(old), np.concatenate(far)
+        build, per_new, per_old = np.mean(cost, 0)
         print(f"{preset}: {args.houses} houses, {len(new)} starts; any-angle field error "
-              f"mean {100 * new.mean():+.4f}% max |.| {100 * np.abs(new).max():.4f}%; "
-              f"16-connected mean {100 * old.mean():+.2f}% max {100 * old.max():.2f}%")
+              f"mean {100 * new.mean():+.5f}% max |.| {100 * np.abs(new).max():.5f}%; "
+              f"16-connected mean {100 * old.mean():+.2f}% max {100 * old.max():.2f}% "
+              f"(starts >= 2 m: mean {100 * old[far].mean():+.2f}% "
+              f"max {100 * old[far].max():.2f}%); "
+              f"CPU s per grid {build:.2f}, per field {1e3 * per_new:.1f} ms "
+              f"(16-connected {1e3 * per_old:.1f} ms)")
 
 
 if __name__ == "__main__":

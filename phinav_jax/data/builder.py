@@ -60,7 +60,7 @@ def _sample_paths(house: House, n: int, preset: Preset, rng: np.random.Generator
     grid = house.grid
     comp = largest_component(grid.navigable)
     cells = np.argwhere(comp)
-    graph = geodesic.GridGraph(grid.navigable, grid.resolution)
+    graph = geodesic.visibility_field(grid.navigable, grid.resolution)  # the env's geodesic
     lo, hi = preset.path_length
     out = []
     tries = 0

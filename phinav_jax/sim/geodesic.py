@@ -1,8 +1,8 @@
 """Geodesic distance fields on a house's navigable grid, and their lookup in JAX.
 
 A field holds, for every navigable cell, the length of the shortest any-angle path from the cell's
-centre to the goal cell's centre through the navigable cells (`VisibilityField`, exact), or, for
-comparison and for the dataset builder's path sampling, over a 16-connected grid graph
+centre to the goal cell's centre through the navigable cells (`VisibilityField`, exact; the env,
+the dataset builder and loader use it), or, kept for comparison, over a 16-connected grid graph
 (`GridGraph`: straight, diagonal and knight moves, never cutting a blocked corner; 0-4% long).
 
 The navigable region is the union of the closed navigable cells (outside the grid is blocked). A
