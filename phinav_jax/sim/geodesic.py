@@ -315,11 +315,11 @@ def visibility_field(navigable: np.ndarray, resolution: float) -> VisibilityFiel
 
 
 def fill_pockets(fields: np.ndarray, navigable: np.ndarray, resolution: float) -> np.ndarray:
-    """Fields [K, H, W] with each navigable cell the graph left UNREACHABLE set to the value of
+    """Fields [K, H, W] with each navigable cell the field left UNREACHABLE set to the value of
     the nearest reached cell plus the straight-line distance to it (metres).
 
-    Such a pocket touches the reached space only across a blocked corner, which the graph never
-    cuts but the agent's sliding sub-steps can; without a value there, an agent that ends in one
+    Such a pocket touches the reached space only at a pinch corner, which no path of the field
+    passes (nor the old graph's) but the agent's sliding sub-steps can; without a value there, an agent that ends in one
     scores the UNREACHABLE sentinel as its NE. `navigable` is [h, w] with h <= H, w <= W (the
     fields may be padded); blocked cells stay UNREACHABLE.
     """
@@ -347,8 +347,8 @@ def lookup(field: jax.Array, origin: jax.Array, resolution: float, xy: jax.Array
 
     Returns:
       [...] metres. Where none of the four neighbouring cell centres is reachable (the agent's
-      sub-steps can slip past a blocked corner that the 16-connected graph does not cut, into a
-      pocket the field never reaches), the nearest reachable cell within `FALLBACK_CELLS` plus
+      sub-steps can slip through a pinch corner that no path of the field passes, into a pocket
+      the field never reaches), the nearest reachable cell within `FALLBACK_CELLS` plus
       the straight-line distance to it; UNREACHABLE only beyond that.
     """
     h, w = field.shape
