@@ -10,7 +10,7 @@ too). Coordinates are doubled cell units, (row, col): cell (r, c)'s centre is (2
 Relative errors are taken over start cells whose exact distance is at least `NEAR_CELLS` cells
 from the goal (closer, a relative error of a few millimetres is ill-defined).
 
-    python tests/test_geodesic.py [--houses N]   # the error figures of docs/design.md
+    python -m tests.test_geodesic [--houses N]   # docs/design.md's figures, from the repo root
 """
 
 from __future__ import annotations
@@ -125,6 +125,11 @@ def _grid_with_pinches(seed: int, shape=(12, 14)) -> np.ndarray:
     return nav
 
 
+def clear_on(nav, p, q) -> bool:
+    """`segments_clear` of one segment."""
+    return bool(geodesic.segments_clear(nav, np.array([p]), np.array([q]))[0])
+
+
 def test_segment_rule_on_hand_cases():
     nav = np.ones((6, 6), bool)
     nav[2, 2] = False  # doubled rows and cols 4-6
@@ -140,10 +145,6 @@ def test_segment_rule_on_hand_cases():
     pinch[1, 2] = pinch[2, 1] = False  # lattice (2, 2) joins cells (1, 1) and (2, 2) at a point
     assert not clear_on(pinch, (3, 3), (5, 5))  # through the pinch corner
     assert clear_on(pinch, (1, 1), (4, 4))  # ending on it
-
-
-def clear_on(nav, p, q) -> bool:
-    return bool(geodesic.segments_clear(nav, np.array([p]), np.array([q]))[0])
 
 
 def test_segments_clear_matches_the_brute_force_test():
