@@ -150,3 +150,40 @@ def test_bad_input_names_the_arm():
     assert stats.bootstrap_diff(a, two, "sr", paired_seeds=False, resamples=200).seeds == (1, 2)
     with pytest.raises(stats.StatsError, match="no metric 'bleu'"):
         stats.bootstrap_diff(a, two, "bleu", paired_seeds=False)
+
+
+def test_evaluate_params_writes_every_seeds_scalar_records(tmp_path):
+    """`run.evaluate_params` writes episodes_<split>.jsonl.gz beside eval_<split>.json: one
+    scalar record per seed and episode, the input of the bootstrap."""
+    import json
+    import types
+
+    from phinav_jax.training import run
+
+    eps = [{"episode_id": i + 1, "trajectory_id": i // 3 + 1,
+            "scene_id": f"scenes/test_{i // 3:03d}.xml"} for i in range(6)]
+    t = 4
+    raw = {"path": np.zeros((6, t, 3), np.float32), "path_len": np.array([4, 3, 4, 2, 4, 1]),
+           "stop_called": np.array([1, 1, 0, 1, 1, 0], bool),
+           "geodesic_to_goal": np.full((6, t), 2.0, np.float32)}
+
+    def evaluate(params):
+        out = []
+        for k in range(2):
+            sr = np.array([1, 0, 1, 0, 1, 0], np.float32) * (1 - k)
+            per = {"tl": np.full(6, 3.0), "ne": np.full(6, 2.0), "osr": sr, "sr": sr,
+                   "spl": 0.5 * sr, "ndtw": np.full(6, 0.25), "sdtw": 0.25 * sr}
+            out.append(({m: float(np.mean(v)) for m, v in per.items()}, per, raw))
+        return out
+
+    evaluate.split, evaluate.seeds = types.SimpleNamespace(episodes=eps, split="test"), [3, 4]
+    out = run.evaluate_params({"name": "x"}, None, "test", tmp_path, log=lambda s: None,
+                              evaluate=evaluate)
+    assert json.loads((tmp_path / "eval_test.json").read_text())["seeds"] == out["seeds"]
+    recs = stats.read_records(tmp_path / "episodes_test.jsonl.gz")
+    assert len(recs) == 12 and {r["seed"] for r in recs} == {3, 4}
+    assert set(recs[0]) == {"seed", *stats.RECORD_FIELDS}
+    assert [r["steps"] for r in recs[:6]] == [3, 2, 3, 1, 3, 0]
+    arm = stats.arm_from_records("x", recs)
+    np.testing.assert_allclose(arm.values["sr"].mean(1), [out["seed_aggregates"][0]["sr"], 0.0])
+    assert arm.values["spl"][0, 0] == 0.5 and arm.scene_ids[3] == "scenes/test_001.xml"

@@ -15,7 +15,7 @@ from phinav_jax import provenance
 from phinav_jax.data.builder import build_augmentation
 from phinav_jax.data.dataset import SplitData, load_split, merge_splits, subset_split
 from phinav_jax.data.r2r_format import AUG_SPLIT, write_report
-from phinav_jax.evaluation import metrics, rollouts
+from phinav_jax.evaluation import metrics, rollouts, stats
 from phinav_jax.policy import cma, etp
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim.env import EnvConfig, NavEnv
@@ -224,15 +224,18 @@ def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=pr
 
     Writes `workdir/eval_<split>.json`: `aggregate` (the mean over seeds, fractions; the metrics
     of the one seed when K = 1), `aggregate_std` (std over seeds), `seeds` (each seed's
-    aggregate) and `episodes` (per episode of the first seed; `seed_episodes` has all of them).
-    Returns that dict. `evaluate`: `make_evaluator(config, split_name)`'s, where one exists.
+    aggregate) and `episodes` (per episode of the first seed; `seed_episodes` has all of them),
+    and `workdir/episodes_<split>.jsonl.gz`: every seed's per-episode scalar records
+    (`stats.episode_scalars`: success, SPL, NE, nDTW, SDTW, TL, steps, STOP; the input of the
+    paired bootstrap). Returns that dict. `evaluate`: `make_evaluator(config, split_name)`'s, where one exists.
     """
     evaluate = evaluate or make_evaluator(config, split_name)
     split, seeds = evaluate.split, evaluate.seeds
-    per_seed, episodes, forced = [], [], []
-    for agg, per, run in evaluate(params):
+    per_seed, episodes, forced, scalars = [], [], [], []
+    for seed, (agg, per, run) in zip(seeds, evaluate(params)):
         per_seed.append(agg)
         episodes.append(rollouts.episode_records(split, run, per))
+        scalars += stats.episode_scalars(split.episodes, run, per, seed)
         if "forced_stop" in run:
             forced.append(float(np.mean(run["forced_stop"])))
     mean = {k: float(np.mean([a[k] for a in per_seed])) for k in per_seed[0]}
@@ -246,6 +249,7 @@ def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=pr
         log(f"{split_name}: STOP forced at the decision limit in "
             + ", ".join(f"{100 * f:.1f}%" for f in forced) + " of the episodes")
     write_report(workdir / f"eval_{split_name}.json", out, sort_keys=True)
+    stats.write_records(stats.records_path(workdir, split_name), scalars)
     name = config.get("name", "policy")
     if len(seeds) > 1:
         rows = {f"{name} seed {s}": a for s, a in zip(seeds, per_seed)}
