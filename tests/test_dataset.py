@@ -316,3 +316,35 @@ def test_a_share_of_the_expert_episodes_is_a_seeded_subset(tiny):
             expert_subset(train, bad, 0)
     with pytest.raises(ValueError, match="indices must be in"):
         subset_split(train, np.array([len(train)]), "x")
+
+
+def test_split_test_adds_houses_and_leaves_the_other_splits_byte_identical(tiny, tmp_path,
+                                                                           monkeypatch):
+    """The test split (issue 42): its own houses and episodes; a build without it (the three
+    splits of before) gives the same bytes for every other split and scene file."""
+    from phinav_jax.data import builder
+
+    preset = get_preset("tiny")
+    test = load_split(tiny, "test")
+    assert len(test) == preset.episodes["test"]
+    test_scenes = {ep["scene_id"] for ep in test.episodes}
+    assert test_scenes == {f"scenes/test_{i:03d}.xml" for i in range(preset.test_scenes)}
+    seen = {ep["scene_id"] for s in ("train", "val_seen", "val_unseen")
+            for ep in load_split(tiny, s).episodes}
+    assert not test_scenes & seen
+    assert read_manifest(tiny).preset == "tiny"
+    stats = json.loads((tiny / "dataset.json").read_text())
+    assert stats["splits"]["test"]["scenes"] == preset.test_scenes
+    monkeypatch.setattr(builder, "SPLITS", ("train", "val_seen", "val_unseen"))
+    before = tmp_path / "three"
+    build_dataset(preset, before, seed=3, log=lambda s: None)
+    old, new = _digest(before), _digest(tiny)
+    assert not any("test" in k for k in old)
+    kept = {k: v for k, v in new.items() if "test" not in k and k != "dataset.json"}
+    assert kept == {k: v for k, v in old.items() if k != "dataset.json"}
+    assert {k for k in new if "test" in k} >= {"test.json.gz", "test_gt.json.gz",
+                                                 "scenes/test_000.xml"}
+    old_stats = json.loads((before / "dataset.json").read_text())
+    assert stats["splits"] == old_stats["splits"] | {"test": stats["splits"]["test"]}
+    assert {k: v for k, v in stats.items() if k != "splits"} == \
+        {k: v for k, v in old_stats.items() if k != "splits"}

@@ -55,6 +55,33 @@ def write_scene(root: Path, house: House, budget: GeomBudget, camera: CameraConf
     atomic_write_bytes(f"{base}.npz", buf.getvalue())
 
 
+# the houses each split's paths lie in: val_seen's are the train houses (R2R's layout)
+SPLIT_HOUSES = {"train": "train", "val_seen": "train", "val_unseen": "unseen", "test": "test"}
+
+
+def _test_houses(scene_seq: np.random.SeedSequence, preset: Preset, budget: GeomBudget,
+                 grid_shape: tuple[int, ...]) -> list[House]:
+    """The test split's houses (issue 42): the next seeds of the scene stream after the train and
+    unseen ones (which stay what they were), each kept only if it fits the geom budget and grid
+    of those houses, so that their scene files stay byte-identical. Named test_000, ..."""
+    first = preset.train_scenes + preset.unseen_scenes
+    want = preset.test_scenes
+    out: list[House] = []
+    tries = 0
+    while len(out) < want:
+        tries += 1
+        if tries > 50 * want + 50:
+            raise RuntimeError(f"preset {preset.name}: only {len(out)} of {want} test houses "
+                               f"fit the budget {budget} of the other houses in {tries} draws")
+        seed = int(scene_seq.generate_state(first + tries)[-1])
+        house = generate_house(scene_file(f"test_{len(out):03d}"), seed, preset.house)
+        need = GeomBudget.fitting([house]).counts()
+        if all(a <= b for a, b in zip(need, budget.counts())) and all(
+                a <= b for a, b in zip(house.grid.navigable.shape, grid_shape)):
+            out.append(house)
+    return out
+
+
 def _sample_paths(house: House, n: int, preset: Preset, rng: np.random.Generator):
     """n (start_xy, goal_xy, yaw) with geodesic length in the preset's range."""
     grid = house.grid
@@ -128,7 +155,7 @@ def _build_into(root: Path, preset: Preset, style: str, seed: int, log) -> dict:
     ss = np.random.SeedSequence([seed, 0x5EED])
     scene_seq, path_seq, text_seq = ss.spawn(3)
     scene_seeds = scene_seq.generate_state(preset.train_scenes + preset.unseen_scenes)
-    houses = {"train": [], "unseen": []}
+    houses = {"train": [], "unseen": [], "test": []}
     for k, s in enumerate(scene_seeds):
         group = "train" if k < preset.train_scenes else "unseen"
         idx = k if group == "train" else k - preset.train_scenes
@@ -136,6 +163,8 @@ def _build_into(root: Path, preset: Preset, style: str, seed: int, log) -> dict:
     all_houses = houses["train"] + houses["unseen"]
     budget = GeomBudget.fitting(all_houses)
     grid_shape = tuple(int(v) for v in np.max([h.grid.navigable.shape for h in all_houses], axis=0))
+    houses["test"] = _test_houses(scene_seq, preset, budget, grid_shape) if "test" in SPLITS else []
+    all_houses = all_houses + houses["test"]
     camera = CameraConfig()
     for h in all_houses:
         write_scene(root, h, budget, camera)
@@ -147,7 +176,7 @@ def _build_into(root: Path, preset: Preset, style: str, seed: int, log) -> dict:
     text_rng = np.random.default_rng(text_seq)
     split_records: dict[str, list] = {}
     for split in SPLITS:
-        group = houses["unseen" if split == "val_unseen" else "train"]
+        group = houses[SPLIT_HOUSES[split]]
         n_paths = math.ceil(preset.episodes[split] / preset.instructions_per_path)
         per_scene = [n_paths // len(group) + (i < n_paths % len(group)) for i in range(len(group))]
         records = []

@@ -15,7 +15,8 @@ import zlib
 from pathlib import Path
 from typing import Any
 
-SPLITS = ("train", "val_seen", "val_unseen")
+# test last: the builder draws its houses, paths and texts after the others' (issue 42)
+SPLITS = ("train", "val_seen", "val_unseen", "test")
 AUG_SPLIT = "train_aug"  # the augmentation pairs (`builder.build_augmentation`), EnvDrop's place
 
 
