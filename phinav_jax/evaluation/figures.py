@@ -14,6 +14,9 @@ coarse, fine, landmarks):
     TIAW value; here beside a top-down map of the house with the episode's expert reference path.
     The executed on-policy path is not stored in hindsight.jsonl, so it is not drawn.
 
+And `forest_plot` (issue 42) draws the pre-registered claims' analysis (`experiments.protocol`):
+each claim's difference of the arms' mean metric with its 95% bootstrap interval.
+
 Each producer writes a PNG and a JSON beside it (the numbers behind the figure), atomically.
 """
 
@@ -553,3 +556,60 @@ def _caption(width_px: int) -> np.ndarray:
              wrap=True, color=(0.3, 0.3, 0.3))
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+_VERDICT_COLOURS = {"held": "tab:green", "did not hold": "tab:red"}
+
+
+def forest_plot(analysis: dict, out_png: str | os.PathLike, title: str | None = None) -> dict:
+    """A forest plot of `experiments.protocol.analyse`'s result: one row per claim, its
+    difference A - B (percentage points for fractions, metres for NE/TL, raw lambda) with the
+    bootstrap interval, coloured by verdict (green held, red did not hold, grey inconclusive);
+    a claim not evaluated is listed with its reason. Writes the PNG (and returns the rows drawn).
+
+    Args:
+        analysis: {"claims": [{"text", "metric", "verdict", "comparison": {diff, ci_low,
+            ci_high} or None, "margin"}], "split", "protocol"}.
+        out_png: The PNG's path.
+        title: The figure title (default: the protocol and split).
+
+    Returns:
+        {"rows": [{"id", "diff", "ci_low", "ci_high", "scale", "verdict"}], "png_path"}.
+    """
+    claims = analysis.get("claims") or []
+    if not claims:
+        raise ValueError("forest_plot: the analysis has no claims (run experiments.protocol)")
+    rows = []
+    for c in claims:
+        comp = c.get("comparison")
+        scale = 1.0 if c["metric"] in ("tl", "ne", "lambda") else 100.0
+        rows.append({"id": c.get("id", c["text"]), "text": c["text"], "metric": c["metric"],
+                     "verdict": c["verdict"], "scale": scale, "margin": c.get("margin", 0.0),
+                     **({k: scale * comp[k] for k in ("diff", "ci_low", "ci_high")} if comp
+                        else {"diff": math.nan, "ci_low": math.nan, "ci_high": math.nan})})
+    n = len(rows)
+    fig = Figure(figsize=(9.0, 0.45 * n + 1.2), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    for i, r in enumerate(rows):
+        y = n - 1 - i
+        colour = _VERDICT_COLOURS.get(r["verdict"], "tab:gray")
+        if math.isnan(r["diff"]):
+            ax.text(0.0, y, "not evaluated: " + r["verdict"], va="center", ha="center",
+                    fontsize=7, color="tab:gray")
+            continue
+        ax.plot([r["ci_low"], r["ci_high"]], [y, y], color=colour, lw=2)
+        ax.plot([r["diff"]], [y], "o", color=colour, ms=5)
+        if r["margin"]:
+            ax.plot([-r["scale"] * r["margin"]] * 2, [y - 0.35, y + 0.35], ":", color="k", lw=1)
+    ax.axvline(0.0, color="k", lw=0.8)
+    ax.set_yticks(range(n))
+    ax.set_yticklabels([f"{r['id']} ({r['metric']})" for r in reversed(rows)], fontsize=7)
+    ax.set_ylim(-0.7, n - 0.3)
+    ax.set_xlabel("difference A - B with 95% bootstrap CI (SR, SPL, nDTW in points; NE, TL in m)",
+                  fontsize=8)
+    ax.set_title(title or f"{analysis.get('protocol', 'claims')}: {analysis.get('split', '')}",
+                 fontsize=9)
+    fig.tight_layout()
+    _save(fig, out_png)
+    return {"rows": rows, "png_path": str(out_png)}

@@ -1,0 +1,334 @@
+"""The pre-registered protocol of the controlled test (issue 42): loads and validates a protocol
+file (experiments/protocols/phinav_claims.json), reads the arms' per-episode records and
+evaluates every claim with the paired hierarchical bootstrap (`phinav_jax.evaluation.stats`),
+Holm-Bonferroni over the primary claims.
+
+  python -m experiments.protocol --protocol=experiments/protocols/phinav_claims.json  # validate
+  python -m experiments.protocol --arm=B1_cma_d=runs/b1/seed0,runs/b1/seed1 \\
+      --arm=phinav_learned_cma_d=runs/p/seed0,runs/p/seed1 --out=analysis.json --forest=f.png
+
+The protocol is JSON, not Python: a pre-registered file must be data that cannot run code or
+change with an import, its bytes hashable (`Protocol.digest`) to show it was not edited after
+the results, and readable by other tools.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+from phinav_jax.evaluation import metrics, stats
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_PROTOCOL = ROOT / "experiments" / "protocols" / "phinav_claims.json"
+ARM_KINDS = ("policy", "instruction_source")
+# instruction-source arms are measured by TIAW's weight per path, policies by METRIC_KEYS
+KIND_METRICS = {"policy": tuple(metrics.METRIC_KEYS), "instruction_source": ("lambda",)}
+_TOP = ("name", "version", "presets", "split", "primary_metric", "secondary_metrics", "seeds",
+        "arms", "claims", "analysis")
+_ANALYSIS = ("resamples", "level", "alpha", "correction", "pair_seeds")
+
+
+class ProtocolError(ValueError):
+    """A protocol file or an analysis input that does not fit the protocol."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Claim:
+    id: str
+    text: str
+    a: str  # the arm claimed better
+    b: str
+    primary: bool
+    metric: str  # the verdict's metric
+    margin: float  # > 0: non-inferiority ("a reaches b")
+
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    name: str
+    path: str
+    digest: str  # sha256 of the file's bytes, first 16 hex
+    presets: tuple[str, ...]
+    split: str
+    primary_metric: str
+    secondary_metrics: tuple[str, ...]
+    seeds: tuple[int, ...]
+    arms: dict[str, dict]
+    claims: tuple[Claim, ...]
+    analysis: dict
+
+
+def _need(obj: Mapping, key: str, where: str, kind):
+    if key not in obj:
+        raise ProtocolError(f"{where}: missing field {key!r}")
+    if not isinstance(obj[key], kind):
+        raise ProtocolError(f"{where}: field {key!r} must be a {getattr(kind, '__name__', kind)}, "
+                            f"got {obj[key]!r}")
+    return obj[key]
+
+
+def _metric(name: str, where: str, allowed: Sequence[str]) -> str:
+    if name not in allowed:
+        raise ProtocolError(f"{where}: unknown metric {name!r}; expected one of "
+                            f"{', '.join(allowed)}")
+    return name
+
+
+def load_protocol(path: str | os.PathLike = DEFAULT_PROTOCOL) -> Protocol:
+    """Reads and validates a protocol file.
+
+    Args:
+        path: The JSON file.
+
+    Returns:
+        The `Protocol`.
+
+    Raises:
+        ProtocolError: A missing file or field, an unknown metric (not in metrics.METRIC_KEYS)
+            or arm (not in the protocol's own arms), a claim on undeclared arms; one line,
+            naming the file and the field.
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+        doc = json.loads(raw)
+    except OSError as e:
+        raise ProtocolError(f"{path}: cannot read the protocol ({e.strerror})") from e
+    except ValueError as e:
+        raise ProtocolError(f"{path}: not JSON ({e})") from e
+    where = str(path)
+    if not isinstance(doc, dict):
+        raise ProtocolError(f"{where}: the top level must be an object")
+    for key in _TOP:
+        _need(doc, key, where, object)
+    arms = _need(doc, "arms", where, dict)
+    if not arms:
+        raise ProtocolError(f"{where}: field 'arms' declares no arm")
+    for name, arm in arms.items():
+        if not isinstance(arm, dict):
+            raise ProtocolError(f"{where}: arms.{name} must be an object")
+        kind = arm.get("kind", "policy")
+        if kind not in ARM_KINDS:
+            raise ProtocolError(f"{where}: arms.{name}.kind: unknown kind {kind!r}; expected one "
+                                f"of {', '.join(ARM_KINDS)}")
+    nav = KIND_METRICS["policy"]
+    primary = _metric(_need(doc, "primary_metric", where, str), f"{where}: primary_metric", nav)
+    secondary = tuple(_metric(m, f"{where}: secondary_metrics", nav)
+                      for m in _need(doc, "secondary_metrics", where, list))
+    seeds = _need(doc, "seeds", where, list)
+    if not seeds or not all(isinstance(s, int) for s in seeds) or len(set(seeds)) != len(seeds):
+        raise ProtocolError(f"{where}: field 'seeds' must be distinct integers, got {seeds!r}")
+    analysis = _need(doc, "analysis", where, dict)
+    for key in _ANALYSIS:
+        _need(analysis, key, f"{where}: analysis", object)
+    if analysis["correction"] != "holm":
+        raise ProtocolError(f"{where}: analysis.correction: unknown {analysis['correction']!r}; "
+                            "expected 'holm'")
+    if not (isinstance(analysis["resamples"], int) and analysis["resamples"] >= 100):
+        raise ProtocolError(f"{where}: analysis.resamples must be an integer >= 100")
+    claims, ids = [], set()
+    for i, c in enumerate(_need(doc, "claims", where, list)):
+        cw = f"{where}: claims[{i}]"
+        if not isinstance(c, dict):
+            raise ProtocolError(f"{cw} must be an object")
+        cid = _need(c, "id", cw, str)
+        if cid in ids:
+            raise ProtocolError(f"{cw}: claim id {cid!r} appears twice")
+        ids.add(cid)
+        cw = f"{where}: claim {cid!r}"
+        for side in ("a", "b"):
+            arm = _need(c, side, cw, str)
+            if arm not in arms:
+                raise ProtocolError(f"{cw}: unknown arm {arm!r} (field {side!r}); declare it "
+                                    "under 'arms'")
+        kinds = {arms[c["a"]].get("kind", "policy"), arms[c["b"]].get("kind", "policy")}
+        if len(kinds) != 1:
+            raise ProtocolError(f"{cw}: compares a policy with an instruction source")
+        metric = _metric(c.get("metric", primary), f"{cw}: metric", KIND_METRICS[kinds.pop()])
+        margin = c.get("margin", 0.0)
+        if not isinstance(margin, (int, float)) or margin < 0:
+            raise ProtocolError(f"{cw}: margin must be a number >= 0, got {margin!r}")
+        claims.append(Claim(cid, _need(c, "text", cw, str), c["a"], c["b"],
+                            bool(c.get("primary", False)), metric, float(margin)))
+    return Protocol(name=str(doc["name"]), path=str(path),
+                    digest=hashlib.sha256(raw).hexdigest()[:16],
+                    presets=tuple(doc["presets"]), split=str(doc["split"]),
+                    primary_metric=primary, secondary_metrics=secondary, seeds=tuple(seeds),
+                    arms=arms, claims=tuple(claims), analysis=analysis)
+
+
+def load_arm(name: str, run_dirs: Sequence[str | os.PathLike], split: str) -> stats.Arm:
+    """An arm from its runs' per-episode records (`episodes_<split>.jsonl.gz`, one or more seeds
+    each); a seed found in two runs is an error naming the arm."""
+    records = []
+    seen: dict[int, str] = {}
+    for d in run_dirs:
+        recs = stats.read_records(stats.records_path(d, split))
+        for s in sorted({r["seed"] for r in recs}):
+            if s in seen:
+                raise ProtocolError(f"arm {name!r}: seed {s} is in both {seen[s]} and {d}")
+            seen[s] = str(d)
+        records += recs
+    return stats.arm_from_records(name, records)
+
+
+def _missing_seeds(protocol: Protocol, arm: stats.Arm) -> str:
+    missing = sorted(set(protocol.seeds) - set(arm.seeds))
+    if not missing:
+        return ""
+    return (f"arm {arm.name} has {len(protocol.seeds) - len(missing)} of the "
+            f"{len(protocol.seeds)} seeds the protocol names (missing {missing})")
+
+
+def evaluate_claim(protocol: Protocol, claim: Claim, arms: Mapping[str, stats.Arm],
+                   metric: str | None = None) -> dict:
+    """The bootstrap of one claim on one metric, without its verdict (see `analyse`).
+
+    Args:
+        protocol: The protocol (its seeds and analysis settings).
+        claim: One of its claims.
+        arms: Arm name -> `stats.Arm` (per-episode records); an arm may be absent.
+        metric: The metric (default: the claim's).
+
+    Returns:
+        {"metric", "comparison": Comparison.to_json() or None, "missing": why not evaluated}.
+        An arm with fewer seeds than the protocol names is reported in "missing", never
+        averaged; only the protocol's seeds are used.
+    """
+    metric = metric or claim.metric
+    for side in (claim.a, claim.b):
+        if side not in arms:
+            return {"metric": metric, "comparison": None, "missing": f"arm {side} not run"}
+        why = _missing_seeds(protocol, arms[side])
+        if why:
+            return {"metric": metric, "comparison": None, "missing": why}
+    a, b = (_only_seeds(arms[n], protocol.seeds) for n in (claim.a, claim.b))
+    an = protocol.analysis
+    comp = stats.bootstrap_diff(a, b, metric, paired_seeds=bool(an["pair_seeds"]),
+                                resamples=int(an["resamples"]), level=float(an["level"]),
+                                seed=int(an.get("bootstrap_seed", 0)))
+    return {"metric": metric, "comparison": comp.to_json(), "missing": ""}
+
+
+def _only_seeds(arm: stats.Arm, seeds: Sequence[int]) -> stats.Arm:
+    keep = [i for i, s in enumerate(arm.seeds) if s in set(seeds)]
+    return dataclasses.replace(arm, seeds=tuple(arm.seeds[i] for i in keep),
+                               values={k: v[keep] for k, v in arm.values.items()})
+
+
+def analyse(protocol: Protocol, arms: Mapping[str, stats.Arm]) -> dict:
+    """Every claim: its bootstrap on its metric, Holm over the primary claims evaluated, the
+    verdict; the secondary metrics' intervals beside (no verdict).
+
+    Args:
+        protocol: The protocol.
+        arms: Arm name -> `stats.Arm`.
+
+    Returns:
+        {"protocol", "digest", "split", "alpha", "claims": [{id, text, a, b, primary, metric,
+        margin, comparison, p_holm, verdict, secondary}]}, JSON-ready.
+    """
+    unknown = sorted(set(arms) - set(protocol.arms))
+    if unknown:
+        raise ProtocolError(f"unknown arm {unknown[0]!r}: not declared in {protocol.path}")
+    alpha = float(protocol.analysis["alpha"])
+    rows = []
+    for c in protocol.claims:
+        res = evaluate_claim(protocol, c, arms)
+        kind = protocol.arms[c.a].get("kind", "policy")
+        secondary = {m: evaluate_claim(protocol, c, arms, m)["comparison"]
+                     for m in protocol.secondary_metrics
+                     if kind == "policy" and res["comparison"] is not None}
+        rows.append(dataclasses.asdict(c) | {"comparison": res["comparison"],
+                                             "missing": res["missing"], "p_holm": None,
+                                             "secondary": secondary})
+    primary = [r for r in rows if r["primary"] and r["comparison"]]
+    for r, p in zip(primary, stats.holm([r["comparison"]["p_value"] for r in primary])):
+        r["p_holm"] = float(p)
+    for r in rows:
+        if r["comparison"] is None:
+            r["verdict"] = f"inconclusive ({r['missing']})"
+            continue
+        comp = stats.Comparison(**{k: tuple(v) if k == "seeds" else v
+                                   for k, v in r["comparison"].items()})
+        r["verdict"] = stats.verdict(comp, r["metric"] not in stats.LOWER_IS_BETTER,
+                                     r["margin"], r["p_holm"] if r["primary"] else None, alpha)
+    return {"protocol": protocol.name, "digest": protocol.digest, "split": protocol.split,
+            "alpha": alpha, "primary_claims": len(primary), "claims": rows}
+
+
+def format_analysis(result: dict) -> str:
+    """One line per claim: verdict, the difference [CI] and p (Holm-adjusted for primaries)."""
+    lines = [f"protocol {result['protocol']} ({result['digest']}), split {result['split']}"]
+    for r in result["claims"]:
+        comp = r["comparison"]
+        if comp is None:
+            lines.append(f"{r['verdict']}: {r['text']}")
+            continue
+        scale = 1.0 if r["metric"] in ("tl", "ne", "lambda") else 100.0
+        holm = f", Holm p = {r['p_holm']:.3g}" if r["p_holm"] is not None else ""
+        lines.append(f"{r['verdict']}: {r['text']} ({r['metric']} {r['a']} - {r['b']} = "
+                     f"{stats.format_comparison(stats.Comparison(**comp), scale)}{holm})")
+    return "\n".join(lines)
+
+
+def _parse_arm(spec: str) -> tuple[str, list[str]]:
+    name, sep, dirs = spec.partition("=")
+    if not sep or not name or not dirs:
+        raise ProtocolError(f"--arm: {spec!r} is not NAME=DIR[,DIR...]")
+    return name, [d for d in dirs.split(",") if d]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m experiments.protocol",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("--protocol", default=str(DEFAULT_PROTOCOL))
+    ap.add_argument("--arm", action="append", default=[],
+                    help="NAME=DIR[,DIR...]: the run folders of one arm (one per seed)")
+    ap.add_argument("--split", default="", help="default: the protocol's split")
+    ap.add_argument("--out", default="", help="write the analysis JSON here")
+    ap.add_argument("--forest", default="", help="draw the forest plot PNG here")
+    args = ap.parse_args(argv)
+    try:
+        for flag, value in (("--out", args.out), ("--forest", args.forest)):
+            if value and Path(value).exists():  # never overwrite a file this did not write
+                raise ProtocolError(f"{flag}: {value} exists; pick a new path")
+        proto = load_protocol(args.protocol)
+        if not args.arm:
+            print(f"{proto.path}: {len(proto.arms)} arms, {len(proto.claims)} claims "
+                  f"({sum(c.primary for c in proto.claims)} primary), {len(proto.seeds)} seeds, "
+                  f"split {proto.split}, digest {proto.digest}: valid")
+            return 0
+        arms = {}
+        for spec in args.arm:
+            name, dirs = _parse_arm(spec)
+            if name not in proto.arms:
+                raise ProtocolError(f"--arm: unknown arm {name!r}; the protocol declares "
+                                    f"{', '.join(sorted(proto.arms))}")
+            arms[name] = load_arm(name, dirs, args.split or proto.split)
+        result = analyse(proto, arms)
+        print(format_analysis(result))
+        if args.out:
+            from phinav_jax.data.r2r_format import write_report
+
+            write_report(args.out, result, ensure_ascii=False)
+        if args.forest:
+            from phinav_jax.evaluation.figures import forest_plot
+
+            forest_plot(result, args.forest)
+    except (ProtocolError, stats.StatsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
