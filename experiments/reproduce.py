@@ -71,6 +71,7 @@ from absl import app, flags
 
 from phinav_jax import provenance
 from phinav_jax.data.r2r_format import atomic_write_bytes, write_report
+from phinav_jax.evaluation import stats
 
 ROOT = Path(__file__).resolve().parents[1]
 SUITES = ("paper",)
@@ -99,6 +100,9 @@ EXPERT_FRACTIONS = (0.5, 0.7, 0.9)  # and 1.0, Table 1's runs (paper Sec. 4.4)
 METRICS = ("tl", "ne", "osr", "sr", "spl")
 DTW_METRICS = ("ndtw", "sdtw")  # read where the eval records them (Table 2)
 TABLE2_METRICS = ("ne", "sr", "spl", "ndtw", "sdtw")  # the paper's Table 2 columns
+EVAL_SPLITS = ("val_seen", "val_unseen")  # what the Findings read (test: experiments.protocol)
+RESAMPLES = 10000  # the bootstrap's resamples behind each finding
+NO_RECORDS = "inconclusive (no per-episode records)"
 _HEAD = {"tl": "TL", "ne": "NE↓", "osr": "OSR↑", "sr": "SR↑", "spl": "SPL↑", "ndtw": "nDTW↑",
          "sdtw": "SDTW↑"}
 
@@ -147,13 +151,24 @@ def _read_json(path: Path) -> dict | None:
 
 def parse_train(workdir: Path) -> dict | None:
     """`experiments.train`'s eval_<split>.json -> {split: {metric: value}} (fractions, metres);
-    nDTW and SDTW too where the aggregate has them."""
-    out = {}
-    for split in ("val_seen", "val_unseen"):
+    nDTW and SDTW too where the aggregate has them; and "records": {split: the per-episode
+    scalar records of episodes_<split>.jsonl.gz} where the run wrote them (runs of before it
+    did have aggregates only)."""
+    out: dict = {}
+    records = {}
+    for split in EVAL_SPLITS:
         rec = _read_json(workdir / f"eval_{split}.json")
         if rec is not None:
             agg = rec["aggregate"]
             out[split] = {k: float(agg[k]) for k in METRICS + DTW_METRICS if k in agg}
+            path = stats.records_path(workdir, split)
+            if path.exists():
+                try:
+                    records[split] = stats.read_records(path)
+                except stats.StatsError:
+                    pass  # a broken file counts as none: the finding says so
+    if records:
+        out["records"] = records
     return out or None
 
 
@@ -214,18 +229,6 @@ def _mean_std(xs: Sequence[float]) -> tuple[float, float]:
 
 # --- findings ------------------------------------------------------------------------------------
 
-def compare(ours: tuple[float, float], theirs: tuple[float, float],
-            higher_is_better: bool = True) -> str:
-    """'held' when `ours` beats `theirs` with the mean ± std intervals apart, 'did not hold' when
-    it loses with them apart, 'inconclusive (spreads overlap)' otherwise."""
-    (a, sa), (b, sb) = ours, theirs
-    if any(math.isnan(x) for x in (a, sa, b, sb)):
-        return "not run"
-    if abs(a - b) <= sa + sb:
-        return "inconclusive (spreads overlap)"
-    return "held" if (a > b) == higher_is_better else "did not hold"
-
-
 def _fmt(ms: tuple[float, float], scale: float = 1.0, digits: int = 2) -> str:
     m, s = ms
     if math.isnan(m):
@@ -239,15 +242,54 @@ def seed_stats(records: Sequence[dict | None], split: str, key: str) -> tuple[fl
 
 
 def claim(text: str, ours: tuple[float, float], theirs: tuple[float, float], what: str,
-          scale: float = 1.0, digits: int = 2, higher_is_better: bool = True,
-          runs: tuple[int, int] | None = None) -> str:
-    """A finding's line. `runs`: the seeds behind each side; with fewer than two on a side there
-    is no spread to compare, and the verdict is inconclusive."""
-    verdict = compare(ours, theirs, higher_is_better)
-    if runs is not None and verdict != "not run" and min(runs) < 2:
-        verdict = f"inconclusive ({min(runs)} seed(s) on a side: no spread)"
+          scale: float = 1.0, digits: int = 2, **_) -> str:
+    """A finding's line from aggregates only (no per-episode records: BLEU over the paths, TIAW's
+    mean and std, a timing): 'not run', or inconclusive, since no test can be made from a
+    mean and a spread (issue 42); the numbers are shown."""
+    verdict = "not run" if any(math.isnan(x) for x in (*ours, *theirs)) else NO_RECORDS
     return (f"**{verdict}**: {text} ({what} {_fmt(ours, scale, digits)} against "
             f"{_fmt(theirs, scale, digits)})")
+
+
+def _episode_records(runs: Sequence[dict | None], split: str) -> list[dict] | None:
+    """The per-episode records of the runs (seeds) that evaluated `split`; None where one of
+    them has aggregates only."""
+    present = [r for r in runs if r and split in r]
+    if not present or any(split not in r.get("records", {}) for r in present):
+        return None
+    return [x for r in present for x in r["records"][split]]
+
+
+def claim_runs(text: str, ours: Sequence[dict | None], theirs: Sequence[dict | None],
+               split: str, key: str, what: str, scale: float = 100.0, digits: int = 2,
+               names: tuple[str, str] = ("ours", "theirs"), margin: float = 0.0) -> str:
+    """A finding's line from the runs (seeds) of two arms: the paired hierarchical bootstrap
+    of the difference of their mean `key` on `split` (`stats.bootstrap_diff`: seeds, houses,
+    paths within house; seeds paired by index where both arms have the same seeds), its 95%
+    interval deciding held / did not hold / inconclusive. Without per-episode records (runs of
+    before they were written) it is inconclusive; with fewer than two seeds on a side too (no
+    seed variance)."""
+    ms_a, ms_b = seed_stats(ours, split, key), seed_stats(theirs, split, key)
+    shown = f"{what} {_fmt(ms_a, scale, digits)} against {_fmt(ms_b, scale, digits)}"
+    n = (sum(1 for r in ours if r and split in r), sum(1 for r in theirs if r and split in r))
+    if min(n) == 0:
+        return f"**not run**: {text} ({shown})"
+    ra, rb = _episode_records(ours, split), _episode_records(theirs, split)
+    if ra is None or rb is None:
+        return f"**{NO_RECORDS}**: {text} ({shown})"
+    higher = key not in stats.LOWER_IS_BETTER
+    try:
+        a, b = stats.arm_from_records(names[0], ra), stats.arm_from_records(names[1], rb)
+        comp = stats.bootstrap_diff(a, b, key, paired_seeds=a.seeds == b.seeds,
+                                    resamples=RESAMPLES)
+    except stats.StatsError as e:
+        return f"**not compared ({e})**: {text} ({shown})"
+    verdict = stats.verdict(comp, higher, margin)
+    if min(n) < 2 and verdict in ("held", "did not hold"):
+        verdict = f"inconclusive ({min(n)} seed(s) on a side: no seed variance)"
+    scale_diff = 1.0 if key in ("tl", "ne") else 100.0
+    return (f"**{verdict}**: {text} ({shown}; difference "
+            f"{stats.format_comparison(comp, scale_diff, digits)})")
 
 
 # --- the paper suite -----------------------------------------------------------------------------
@@ -583,24 +625,21 @@ def findings_table1(results: dict, seeds) -> list[str]:
         rb = _runs_of(results, f"table1/{_slug(base)}")
         ro = _runs_of(results, f"table1/{_slug(ours)}")
         for split in ("val_unseen", "val_seen"):
-            out.append(claim(f"Φ-Nav raises {base}'s {split} SR (Table 1)",
-                             seed_stats(ro, split, "sr"), seed_stats(rb, split, "sr"),
-                             "SR", 100.0, runs=(_count(ro, split), _count(rb, split))))
+            out.append(claim_runs(f"Φ-Nav raises {base}'s {split} SR (Table 1)", ro, rb, split,
+                                  "sr", "SR", names=(ours, base)))
     return out
 
 
 def findings_table1_etp(results: dict, seeds) -> list[str]:
     base = _runs_of(results, f"table1_etp/{_slug('ETP-SS')}")
     ours = _runs_of(results, f"table1_etp/{_slug('ETP-SS w/ Φ-Nav')}")
-    out = [claim(f"Φ-Nav raises ETP-SS's {split} SR (Table 1)", seed_stats(ours, split, "sr"),
-                 seed_stats(base, split, "sr"), "SR", 100.0,
-                 runs=(_count(ours, split), _count(base, split)))
+    out = [claim_runs(f"Φ-Nav raises ETP-SS's {split} SR (Table 1)", ours, base, split, "sr",
+                      "SR", names=("ETP-SS w/ Φ-Nav", "ETP-SS"))
            for split in ("val_unseen", "val_seen")]
     cma = _runs_of(results, f"table1/{_slug('CMA-D')}")  # "not run" unless table1 ran too
-    out.append(claim("the scheduled-sampling topological agent beats CMA-D on val_unseen SR "
-                     "(ETPNav vs CMA in Table 1)", seed_stats(base, "val_unseen", "sr"),
-                     seed_stats(cma, "val_unseen", "sr"), "SR", 100.0,
-                     runs=(_count(base, "val_unseen"), _count(cma, "val_unseen"))))
+    out.append(claim_runs("the scheduled-sampling topological agent beats CMA-D on val_unseen "
+                          "SR (ETPNav vs CMA in Table 1)", base, cma, "val_unseen", "sr", "SR",
+                          names=("ETP-SS", "CMA-D")))
     return out
 
 
@@ -618,9 +657,9 @@ def render_table2(results: dict, seeds) -> str:
 def findings_table2(results: dict, seeds) -> list[str]:
     base = _runs_of(results, f"table2/{_slug('ETP-SS')}")
     ours = _runs_of(results, f"table2/{_slug('ETP-SS w/ Φ-Nav')}")
-    return [claim(f"Φ-Nav raises ETP-SS's {split} {name} on RxR-style instructions (Table 2)",
-                  seed_stats(ours, split, key), seed_stats(base, split, key), name, 100.0,
-                  runs=(_count(ours, split), _count(base, split)))
+    return [claim_runs(f"Φ-Nav raises ETP-SS's {split} {name} on RxR-style instructions "
+                       "(Table 2)", ours, base, split, key, name,
+                       names=("ETP-SS w/ Φ-Nav", "ETP-SS"))
             for split in ("val_unseen", "val_seen") for key, name in (("sr", "SR"),
                                                                        ("ndtw", "nDTW"))]
 
@@ -685,10 +724,10 @@ def findings_table3(results: dict, seeds) -> list[str]:
                              seed_stats(recs, "val_unseen", base), "BLEU-4",
                              runs=(_count(recs, "val_unseen"),) * 2))
     ours, base = _nav_runs(results, "in_context"), _nav_runs(results, "zero_shot")
-    out.append(claim("Training with expert-in-context hindsight instructions gives a higher "
-                     "val_unseen SPL than with zero-shot ones (Table 3, narrator, ETP-SS + Φ-Nav)",
-                     seed_stats(ours, "val_unseen", "spl"), seed_stats(base, "val_unseen", "spl"),
-                     "SPL", 100.0, runs=(_count(ours, "val_unseen"), _count(base, "val_unseen"))))
+    out.append(claim_runs("Training with expert-in-context hindsight instructions gives a "
+                          "higher val_unseen SPL than with zero-shot ones (Table 3, narrator, "
+                          "ETP-SS + Φ-Nav)", ours, base, "val_unseen", "spl", "SPL",
+                          names=("in context", "zero-shot")))
     return out
 
 
@@ -752,9 +791,8 @@ def render_table5(results: dict, seeds) -> str:
 def findings_table5(results: dict, seeds) -> list[str]:
     recs = {row: _lambda_runs(results, row, extra) for row, extra in TABLE5_LAMBDAS}
     ours = recs.pop("TIAW†")
-    return [claim(f"TIAW† gives a higher val_unseen SR than {row} (Table 5)",
-                  seed_stats(ours, "val_unseen", "sr"), seed_stats(other, "val_unseen", "sr"),
-                  "SR", 100.0, runs=(_count(ours, "val_unseen"), _count(other, "val_unseen")))
+    return [claim_runs(f"TIAW† gives a higher val_unseen SR than {row} (Table 5)", ours, other,
+                       "val_unseen", "sr", "SR", names=("TIAW†", row))
             for row, other in recs.items()]
 
 
@@ -788,12 +826,10 @@ def render_table6(results: dict, seeds, lvlm_models=()) -> str:
 def findings_table6(results: dict) -> list[str]:
     narrator = _runs_of(results, TABLE1_ETP_PHINAV)
     learned = _runs_of(results, TABLE6_LEARNED_RUNS)
-    return [claim("the stronger speaker trains the better navigator: the privileged narrator's "
+    return [claim_runs("the stronger speaker trains the better navigator: the privileged narrator's "
                   "hindsight instructions give a higher val_unseen SR than the learned "
                   "speaker's (Table 6: the weakest backbone is weakest on every metric)",
-                  seed_stats(narrator, "val_unseen", "sr"),
-                  seed_stats(learned, "val_unseen", "sr"), "SR", 100.0,
-                  runs=(_count(narrator, "val_unseen"), _count(learned, "val_unseen")))]
+                  narrator, learned, "val_unseen", "sr", "SR", names=("narrator", "learned"))]
 
 
 def render_table7(results: dict) -> str:
@@ -881,9 +917,16 @@ def render_results(experiments: list[Experiment], results: dict, header: str = "
     for e in experiments:
         if e.findings and not e.skipped:
             parts += [f"- {f}" for f in e.findings(res(e))]
-    parts += ["", "A claim *held* when the means differ in the paper's direction with the mean ± "
-              "std intervals apart, *did not hold* when they differ the other way with the "
-              "intervals apart, and is *inconclusive* when the intervals overlap.", ""]
+    parts += ["", "Each claim compares two arms by a paired hierarchical bootstrap of the "
+              "difference of their mean metric (`phinav_jax.evaluation.stats`, "
+              f"{RESAMPLES} resamples: seeds, then houses and the paths within each house, the "
+              "same episodes for both arms): it *held* when the 95% interval of the difference "
+              "lies above 0 in the paper's direction, *did not hold* when it lies below, and is "
+              "*inconclusive* when it spans 0, or when a run kept aggregates only (no "
+              "per-episode records: no test can be made from a mean and a spread). The intervals "
+              "are per claim on the development splits, not corrected for multiplicity; the "
+              "pre-registered claims on the untouched test split, with Holm over the primary "
+              "ones, are `python -m experiments.protocol`'s.", ""]
     for e in experiments:
         if e.render and not e.skipped:
             parts += [f"## {e.title}", "", e.render(res(e)), ""]
@@ -1091,7 +1134,9 @@ def collect(full: list[Experiment], sources: Sequence[str | Path], out_dir: str 
     source of the experiment's own runs of the same seed where that source has it, so a table's
     rows of one seed come from one folder, else from the first source. Cross-experiment reads
     (the ETP-vs-CMA finding, the figures) take the first source's. RESULTS.md ends with where
-    each experiment's runs came from (folder, commits). Returns {run name: folder}."""
+    each experiment's runs came from (folder, commits). An experiment with findings whose runs
+    were made by different code (fingerprint, else commit) is refused: its claims would compare
+    arms of different code (`SuiteError`). Returns {run name: folder}."""
     out_dir = Path(out_dir)
     srcs = [Path(d) for d in sources]
     for d in srcs:
@@ -1129,6 +1174,8 @@ def collect(full: list[Experiment], sources: Sequence[str | Path], out_dir: str 
             mates = {chosen[o.name][0] for o in own if o.name in chosen and seed
                      and SEED.search(o.name) and SEED.search(o.name)[1] == seed[1]}
             chosen[r.name] = next((h for h in found[r.name] if h[0] in mates), first[r.name])
+        if e.findings:
+            _one_code(e, {n: (f, rec) for n, (_, f, rec) in chosen.items() if runs[n].parse})
         per_experiment[e.name] = results | {n: parsed(n, f) for n, (_, f, _) in chosen.items()}
         picked |= {n: f for n, (_, f, _) in chosen.items()}
         by_src: dict[int, set] = {}
@@ -1143,7 +1190,8 @@ def collect(full: list[Experiment], sources: Sequence[str | Path], out_dir: str 
               f"{datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M} UTC from the "
               f"runs finished in {len(srcs)} suite folders (`reproduce --collect`; no run was "
               "made): each was run with this suite's command, but the parts ran at different "
-              "commits (Sources, at the end), so compare rows within a table.")
+              "commits (Sources, at the end); the runs a table's claims compare share one "
+              "code fingerprint (checked), so compare rows within a table.")
     tail = "\n".join(["## Sources", "", "| experiment | runs read | from (commit) | devices |",
                       "| --- | --- | --- | --- |", *lines])
     path = out_dir / "RESULTS.md"
@@ -1152,6 +1200,25 @@ def collect(full: list[Experiment], sources: Sequence[str | Path], out_dir: str 
                                             tail).encode())
     log(f"wrote {path}")
     return picked
+
+
+def _code_of(rec: dict) -> str:
+    """A done.json's code fingerprint, or its commit where it predates the fingerprint."""
+    return f"code {rec['code']}" if rec.get("code") else f"commit {rec.get('commit')}"
+
+
+def _one_code(e: Experiment, arms: dict[str, tuple[Path, dict]]) -> None:
+    """Refuses an experiment whose claims would compare arms run by different code: every run
+    its findings read must have one code fingerprint (`provenance.code_version()`; the commit
+    for a record of before it). Their configs are this suite's already (`_finished`)."""
+    codes: dict[str, tuple[str, Path]] = {}
+    for name, (folder, rec) in sorted(arms.items()):
+        codes.setdefault(_code_of(rec), (name, folder))
+    if len(codes) > 1:
+        (c1, (n1, f1)), (c2, (n2, f2)) = list(codes.items())[:2]
+        raise SuiteError(f"--collect: {e.name}'s claims would compare arms run by different "
+                         f"code: {n1} ({c1}, {f1}) and {n2} ({c2}, {f2}); rerun one part at the "
+                         "other's code, or collect them into separate reports")
 
 
 def _execute(run: Run, folder: Path, cmd: list[str], this_commit: str,

@@ -7,15 +7,18 @@ inconclusive)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from experiments import reproduce as rp
+from phinav_jax.evaluation import stats
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -330,9 +333,27 @@ def test_suite_in_parts(tmp_path, monkeypatch):
     assert "one value not run yet" in md and "two value 2.75" in md
 
 
-def _train_rec(sr_seen, sr_unseen):
+def _episodes(split, rate, seed, houses=4, paths=25):
+    """Per-episode records (stats.episode_scalars's fields) of one seed: 3 instructions a path,
+    `paths` paths a house, the share `rate` of them successes at seeded places."""
+    n = houses * paths * 3
+    hit = np.zeros(n, bool)
+    hit[np.random.default_rng([seed, len(split), round(1000 * rate)]).permutation(n)[
+        :round(rate * n)]] = True
+    return [{"seed": seed, "episode_id": i + 1, "trajectory_id": i // 3 + 1,
+             "scene_id": f"scenes/{split}_{i // (3 * paths):03d}.xml", "success": int(hit[i]),
+             "spl": 0.5 * hit[i], "ne": 5.0 - 3.0 * hit[i], "ndtw": 0.4, "sdtw": 0.4 * hit[i],
+             "tl": 9.0, "steps": 40, "stop_called": True} for i in range(n)]
+
+
+def _train_rec(sr_seen, sr_unseen, seed=None):
+    """parse_train's record of a run; with `seed`, its per-episode records too."""
     base = {"tl": 9.0, "ne": 5.0, "osr": 0.5, "spl": 0.2}
-    return {"val_seen": base | {"sr": sr_seen}, "val_unseen": base | {"sr": sr_unseen}}
+    rec = {"val_seen": base | {"sr": sr_seen}, "val_unseen": base | {"sr": sr_unseen}}
+    if seed is not None:
+        rec["records"] = {"val_seen": _episodes("val_seen", sr_seen, seed),
+                          "val_unseen": _episodes("val_unseen", sr_unseen, seed)}
+    return rec
 
 
 def test_results_findings():
@@ -340,29 +361,39 @@ def test_results_findings():
     res = {}
     for s, (b, p, ba, pa) in enumerate([(0.20, 0.30, 0.30, 0.31), (0.21, 0.31, 0.30, 0.33),
                                         (0.22, 0.32, 0.30, 0.29)]):
-        res[f"table1/cma_d/seed{s}"] = _train_rec(0.30, b)
-        res[f"table1/cma_d_phinav/seed{s}"] = _train_rec(0.10, p)  # val_seen: lower, apart
-        res[f"table1/cma_d_p_a/seed{s}"] = _train_rec(0.30, ba)
-        res[f"table1/cma_d_p_a_phinav/seed{s}"] = _train_rec(0.30, pa)
-        res[f"table1_etp/etp_ss/seed{s}"] = _train_rec(0.40, 0.30 + b)  # above CMA-D, apart
-        res[f"table1_etp/etp_ss_phinav/seed{s}"] = _train_rec(0.42, 0.40 + b)
+        res[f"table1/cma_d/seed{s}"] = _train_rec(0.30, b, s)
+        res[f"table1/cma_d_phinav/seed{s}"] = _train_rec(0.10, p, s)  # val_seen: lower
+        res[f"table1/cma_d_p_a/seed{s}"] = _train_rec(0.30, ba, s)
+        res[f"table1/cma_d_p_a_phinav/seed{s}"] = _train_rec(0.30, pa, s)
+        res[f"table1_etp/etp_ss/seed{s}"] = _train_rec(0.40, 0.30 + b, s)  # above CMA-D
+        res[f"table1_etp/etp_ss_phinav/seed{s}"] = _train_rec(0.42, 0.40 + b, s)
     res["table7/pairs"] = {"baseline": {"tps": 1.0, "aps": 30.0},
                            "phinav/learned": {"tps": 1.8, "aps": 50.0}}
     md = rp.render_results(suite, res)
     findings = md.split("## Findings")[1].split("\n## ")[0]
     assert "**held**: Φ-Nav raises CMA-D's val_unseen SR (Table 1) (SR 31.00 ± 0.82 against " \
-        "21.00 ± 0.82)" in findings
+        "21.00 ± 0.82; difference +10.00 [" in findings
     assert "**did not hold**: Φ-Nav raises CMA-D's val_seen SR" in findings
-    assert "**inconclusive (spreads overlap)**: Φ-Nav raises CMA-D-P-A's val_unseen SR" in findings
-    assert "**held**: Φ-Nav makes more pairs per second than the baseline (Table 7, one " \
-        "timing each) (TPS 1.80" in findings
+    assert "**inconclusive (CI spans 0)**: Φ-Nav raises CMA-D-P-A's val_unseen SR" in findings
+    assert "**inconclusive (CI spans 0)**: Φ-Nav raises CMA-D-P-A's val_seen SR (Table 1) " \
+        "(SR 30.00 ± 0.00 against 30.00 ± 0.00; difference +0.00 [" in findings
+    # a timing, BLEU, TIAW's mean: aggregates only, no test
+    assert "**inconclusive (no per-episode records)**: Φ-Nav makes more pairs per second than " \
+        "the baseline (Table 7, one timing each) (TPS 1.80" in findings
     assert "**not run**: TIAW† gives a higher val_unseen SR than λ = 0.1" in findings
     assert "**held**: Φ-Nav raises ETP-SS's val_unseen SR (Table 1) (SR 61.00 ± 0.82 against " \
-        "51.00 ± 0.82)" in findings
-    assert "**held**: Φ-Nav raises ETP-SS's val_seen SR (Table 1) (SR 42.00 ± 0.00 against " \
-        "40.00 ± 0.00)" in findings
+        "51.00 ± 0.82; difference +10.00" in findings
+    assert "Φ-Nav raises ETP-SS's val_seen SR (Table 1) (SR 42.00 ± 0.00 against " \
+        "40.00 ± 0.00; difference +2.00" in findings
     assert "**held**: the scheduled-sampling topological agent beats CMA-D on val_unseen SR " \
-        "(ETPNav vs CMA in Table 1) (SR 51.00 ± 0.82 against 21.00 ± 0.82)" in findings
+        "(ETPNav vs CMA in Table 1) (SR 51.00 ± 0.82 against 21.00 ± 0.82; difference +30.00" \
+        in findings
+    assert "spreads overlap" not in md and "paired hierarchical bootstrap" in md
+    # the same aggregates without per-episode records (runs of before them): no verdict
+    old = {k: {s: v for s, v in r.items() if s != "records"} for k, r in res.items()
+           if k.startswith("table1/")}
+    assert "**inconclusive (no per-episode records)**: Φ-Nav raises CMA-D's val_unseen SR " \
+        "(Table 1) (SR 31.00 ± 0.82 against 21.00 ± 0.82)" in rp.render_results(suite, old)
     etp_table = md.split("## Table 1: R2R-CE, scheduled sampling")[1].split("\n## ")[0]
     assert "| ETP-SS w/ Φ-Nav (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | 50.00 ± 0.00 | " \
         "42.00 ± 0.00 | 20.00 ± 0.00 | 9.00 ± 0.00 | 5.00 ± 0.00 | 50.00 ± 0.00 | " \
@@ -374,11 +405,11 @@ def test_results_findings():
     assert "| TIAW† (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | 61.00 ± 0.82 | 20.00 ± 0.00 |" \
         in t5_md and "| λ = 0.1 (0/3 seeds) | - |" in t5_md  # the shared Table 1 runs
     for s in range(3):
-        res[f"table5/lambda0.1/seed{s}"] = _train_rec(0.4, 0.50 + s / 100)
+        res[f"table5/lambda0.1/seed{s}"] = _train_rec(0.4, 0.50 + s / 100, s)
     t5 = next(e for e in suite if e.name == "table5")
-    assert t5.findings(res)[0] == (
+    assert t5.findings(res)[0].startswith(
         "**held**: TIAW† gives a higher val_unseen SR than λ = 0.1 (Table 5) (SR 61.00 ± 0.82 "
-        "against 51.00 ± 0.82)")
+        "against 51.00 ± 0.82; difference +10.00 [")
     assert "## Skipped" not in md  # every experiment runs here (Table 6 without LVLM rows)
     assert "| CMA-D w/ Φ-Nav (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | 50.00 ± 0.00 | " \
         "10.00 ± 0.00 | 20.00 ± 0.00 |" in md
@@ -399,20 +430,23 @@ def test_results_findings():
         "![t](runs/figure_tiaw/figure/t.png)"  # OUT under a folder named runs
     assert "| baseline (3 seeds) | 10.00 ± 1.00 | 20.00 ± 1.00 |" in md
     assert "| Φ-Nav | 25.00 ± 1.00 | - |" in md and "best SR, 90% expert data" in md
-    assert "**held**: Φ-Nav with 90% of the expert data reaches the baseline's best SR" in md
-    one = {"table1/cma_d/seed0": _train_rec(0.3, 0.2), "table1/cma_d_phinav/seed0":
-           _train_rec(0.3, 0.4)}
-    assert "**inconclusive (1 seed(s) on a side: no spread)**: Φ-Nav raises CMA-D's val_unseen" \
-        in rp.render_results(suite, one)
+    assert "**inconclusive (no per-episode records)**: Φ-Nav with 90% of the expert data " \
+        "reaches the baseline's best SR" in md
+    one = {"table1/cma_d/seed0": _train_rec(0.3, 0.2, 0), "table1/cma_d_phinav/seed0":
+           _train_rec(0.3, 0.4, 0)}
+    assert "**inconclusive (1 seed(s) on a side: no seed variance)**: Φ-Nav raises CMA-D's " \
+        "val_unseen" in rp.render_results(suite, one)
+    other = dict(one)  # the two arms on different episode sets: named, not compared
+    other["table1/cma_d/seed0"]["records"]["val_unseen"] = _episodes("val_unseen", 0.2, 0,
+                                                                     paths=5)
+    assert "**not compared (arm 'CMA-D': evaluated on other episodes than arm 'CMA-D w/ Φ-Nav'" \
+        in rp.render_results(suite, other)
     # ETP-SS without the table1 runs: no CMA-D to compare with
     etp_only = {f"table1_etp/etp_ss/seed{s}": _train_rec(0.4, 0.3 + s / 100) for s in range(3)}
     etp = next(e for e in suite if e.name == "table1_etp")
     assert etp.findings(etp_only)[2].startswith("**not run**: the scheduled-sampling topological")
     assert etp.findings(etp_only)[0].startswith("**not run**: Φ-Nav raises ETP-SS's val_unseen")
     assert "| ETP-SS w/ Φ-Nav (0/3 seeds) | - | - |" in etp.render(etp_only)
-    assert rp.compare((0.5, 0.1), (0.2, 0.1)) == "held"
-    assert rp.compare((4.0, 0.1), (5.0, 0.1), higher_is_better=False) == "held"
-    assert rp.compare((0.5, 0.2), (0.2, 0.1)) == "inconclusive (spreads overlap)"
 
 
 def test_table2_parse_render_findings(tmp_path):
@@ -427,23 +461,31 @@ def test_table2_parse_render_findings(tmp_path):
                 agg = {"tl": 12.0, "ne": 6.0, "osr": 0.5, "sr": sr + s / 100, "spl": 0.25,
                        "ndtw": ndtw + (s - 1) * 0.05, "sdtw": 0.2, "steps": 80.0}
                 (work / f"eval_{split}.json").write_text(json.dumps({"aggregate": agg}))
+                recs = _episodes(split, sr + s / 100, s, houses=10, paths=20)
+                for r in recs:
+                    r["ndtw"] = agg["ndtw"]
+                stats.write_records(stats.records_path(work, split), recs)
             res[f"table2/{method}/seed{s}"] = rp.parse_train(work)
     assert set(res["table2/etp_ss/seed0"]["val_unseen"]) == {"tl", "ne", "osr", "sr", "spl",
                                                               "ndtw", "sdtw"}
+    assert len(res["table2/etp_ss/seed0"]["records"]["val_unseen"]) == 600
     old = tmp_path / "old"  # an aggregate without the DTW metrics still parses
     old.mkdir()
     (old / "eval_val_unseen.json").write_text(json.dumps({"aggregate": {
         "tl": 1.0, "ne": 2.0, "osr": 0.1, "sr": 0.1, "spl": 0.1}}))
     assert set(rp.parse_train(old)["val_unseen"]) == set(rp.METRICS)
+    assert "records" not in rp.parse_train(old)
     t2 = next(e for e in rp.build_suite("paper", rp.Setup("small")) if e.name == "table2")
     md = t2.render(res)
     assert "| NE↓ (seen) | SR↑ (seen) | SPL↑ (seen) | nDTW↑ (seen) | SDTW↑ (seen) |" in md
     assert "| ETP-SS w/ Φ-Nav (3/3 seeds) | 6.00 ± 0.00 | 37.00 ± 0.82 | 25.00 ± 0.00 | " \
         "40.00 ± 4.08 | 20.00 ± 0.00 |" in md
     found = t2.findings(res)
-    assert found[0] == ("**held**: Φ-Nav raises ETP-SS's val_unseen SR on RxR-style "
-                        "instructions (Table 2) (SR 37.00 ± 0.82 against 31.00 ± 0.82)")
-    assert found[1].startswith("**inconclusive (spreads overlap)**: Φ-Nav raises ETP-SS's "
+    assert found[0].startswith("**held**: Φ-Nav raises ETP-SS's val_unseen SR on RxR-style "
+                               "instructions (Table 2) (SR 37.00 ± 0.82 against 31.00 ± 0.82; "
+                               "difference +6.00 [")
+    # nDTW the same per seed in both arms: the seeds paired by index, the difference 0
+    assert found[1].startswith("**inconclusive (CI spans 0)**: Φ-Nav raises ETP-SS's "
                                "val_unseen nDTW")
     assert t2.findings({})[0].startswith("**not run**")
 
@@ -516,14 +558,13 @@ def test_table3_plan_parse_render_findings(tmp_path):
     assert "| Learned | Template | n/a | n/a | n/a | n/a | n/a | n/a | n/a |" in table
     assert "3/3 seeds" in table and "Nav. SPL" in table and "0/3 zero-shot" in table
     findings = md.split("## Findings")[1].split("\n## ")[0]
-    assert "**held**: Narrator speaker: expert-in-context instructions are closer to the " \
-        "ground-truth distribution than zero-shot ones, lexical BLEU-4 (Table 3) (BLEU-4 " \
-        "43.50 ± 0.41 against 10.50 ± 0.41)" in findings
-    assert "**did not hold**: Learned speaker: expert-in-context instructions are closer to the " \
-        "ground-truth distribution than zero-shot ones, lexical BLEU-4" in findings
-    assert "**inconclusive (spreads overlap)**: Learned speaker: expert-in-context instructions " \
-        "are closer to the ground-truth distribution than zero-shot ones, structural (POS) " \
-        "BLEU-4" in findings
+    # BLEU over the paths: aggregates only, no test
+    assert "**inconclusive (no per-episode records)**: Narrator speaker: expert-in-context " \
+        "instructions are closer to the ground-truth distribution than zero-shot ones, lexical " \
+        "BLEU-4 (Table 3) (BLEU-4 43.50 ± 0.41 against 10.50 ± 0.41)" in findings
+    assert "**inconclusive (no per-episode records)**: Learned speaker: expert-in-context " \
+        "instructions are closer to the ground-truth distribution than zero-shot ones, " \
+        "structural (POS) BLEU-4" in findings
     assert "## Table 3" in md and "## Skipped" not in md
     t3 = next(e for e in suite if e.name == "table3")
     assert all(f.startswith("**not run**") for f in t3.findings({}))
@@ -535,15 +576,18 @@ def test_table3_plan_parse_render_findings(tmp_path):
                           ("table1_etp/etp_ss_phinav", 0.50)):
             rec = _train_rec(0.3, 0.3)
             rec["val_unseen"]["spl"] = spl + s / 100
+            rec["records"] = {"val_unseen": _episodes("val_unseen", spl + s / 100, s)}
+            for r in rec["records"]["val_unseen"]:
+                r["spl"] = float(r["success"])
             nav[f"{name}/seed{s}"] = rec
     nav_md = t3.render(res | nav)
     assert "| 80.50 ± 0.41 | 51.00 ± 0.82 |" in nav_md  # narrator in context
     assert "| 31.00 ± 0.82 |\n" in nav_md and "| 41.00 ± 0.82 |\n" in nav_md
     assert "3/3 zero-shot, 3/3 template, 3/3 expert-in-context" in nav_md
-    assert t3.findings(res | nav)[-1] == (
+    assert t3.findings(res | nav)[-1].startswith(
         "**held**: Training with expert-in-context hindsight instructions gives a higher "
         "val_unseen SPL than with zero-shot ones (Table 3, narrator, ETP-SS + Φ-Nav) (SPL 51.00 "
-        "± 0.82 against 41.00 ± 0.82)")
+        "± 0.82 against 41.00 ± 0.82; difference +10.00 [")
 
 
 def test_table6_plan_render_findings(tmp_path):
@@ -573,8 +617,8 @@ def test_table6_plan_render_findings(tmp_path):
         assert "--config.seed=1" in lv and "speaker_dir" not in lv
     res = {}
     for s in range(3):
-        res[f"table1_etp/etp_ss_phinav/seed{s}"] = _train_rec(0.4, 0.60 + s / 100)
-        res[f"table6/learned/seed{s}"] = _train_rec(0.4, 0.40 + s / 100)
+        res[f"table1_etp/etp_ss_phinav/seed{s}"] = _train_rec(0.4, 0.60 + s / 100, s)
+        res[f"table6/learned/seed{s}"] = _train_rec(0.4, 0.40 + s / 100, s)
     plain = next(e for e in rp.build_suite("paper", rp.Setup("small")) if e.name == "table6")
     md = plain.render(res)
     assert "| narrator (privileged, in context) (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | " \
@@ -582,10 +626,12 @@ def test_table6_plan_render_findings(tmp_path):
     assert "| learned (in-project, 4 views) (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | " \
         "41.00 ± 0.82 |" in md
     assert "No Qwen-VL rows" in md and "--lvlm_models=DIR,DIR" in md
-    assert plain.findings(res) == [
+    (found,) = plain.findings(res)
+    assert found.startswith(
         "**held**: the stronger speaker trains the better navigator: the privileged narrator's "
         "hindsight instructions give a higher val_unseen SR than the learned speaker's (Table 6: "
-        "the weakest backbone is weakest on every metric) (SR 61.00 ± 0.82 against 41.00 ± 0.82)"]
+        "the weakest backbone is weakest on every metric) (SR 61.00 ± 0.82 against 41.00 ± 0.82; "
+        "difference +20.00 [")
     with_lvlm = next(e for e in suite if e.name == "table6")
     md = with_lvlm.render(res)
     assert "| lvlm Qwen3-VL-8B (0/2 seeds) | - | - | - | - |" in md and "No Qwen-VL" not in md
@@ -663,3 +709,40 @@ def test_collect_from_parts_run_at_several_commits(tmp_path, monkeypatch):
                            "--only=table4", f"--out_dir={out}"], cwd=ROOT, capture_output=True,
                           text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert proc.returncode == 2 and "--collect runs nothing" in proc.stderr
+
+
+def test_collect_refuses_a_claim_over_arms_of_different_code(tmp_path):
+    """An experiment with findings whose arms were run by different code (fingerprint, or the
+    commit of a record of before it) is refused in one line naming both runs; without findings
+    (a table only) the parts may mix, as before."""
+    parse = lambda w: rp._read_json(w / "result.json")  # noqa: E731
+    arms = tuple(rp.Run(f"t/{arm}/seed0", ("-c", "pass", arm), parse=parse)
+                 for arm in ("base", "ours"))
+    claimed = rp.Experiment("t", "T", arms, lambda r: "t", lambda r: ["a finding"])
+
+    def finish(src, run, **rec):
+        folder = src / "runs" / run.name
+        folder.mkdir(parents=True)
+        (folder / "result.json").write_text(json.dumps({"value": 1.0}))
+        (folder / "done.json").write_text(json.dumps(
+            {"name": run.name, "config_hash": run.config_hash(), "finished": 1.0} | rec))
+
+    one, two = tmp_path / "one", tmp_path / "two"
+    finish(one, arms[0], commit="1111111", code="c0de000000000001")
+    finish(two, arms[1], commit="2222222", code="c0de000000000002")
+    with pytest.raises(rp.SuiteError, match=r"t's claims would compare arms run by different "
+                       r"code: t/base/seed0 \(code c0de000000000001, .*\) and t/ours/seed0 "
+                       r"\(code c0de000000000002") as e:
+        rp.collect([claimed], [one, two], tmp_path / "out", log=lambda s: None)
+    assert "\n" not in str(e.value)
+    table_only = dataclasses.replace(claimed, findings=None)
+    rp.collect([table_only], [one, two], tmp_path / "out", log=lambda s: None)
+    # the same code at two commits (a docs-only commit between the parts) is one code
+    three = tmp_path / "three"
+    finish(three, arms[1], commit="3333333", code="c0de000000000001")
+    rp.collect([claimed], [one, three], tmp_path / "out2", log=lambda s: None)
+    assert (tmp_path / "out2" / "RESULTS.md").exists()
+    four = tmp_path / "four"  # a record of before the fingerprint: its commit decides
+    finish(four, arms[1], commit="1111111")
+    with pytest.raises(rp.SuiteError, match=r"\(commit 1111111"):
+        rp.collect([claimed], [one, four], tmp_path / "out3", log=lambda s: None)
