@@ -242,7 +242,7 @@ def seed_stats(records: Sequence[dict | None], split: str, key: str) -> tuple[fl
 
 
 def claim(text: str, ours: tuple[float, float], theirs: tuple[float, float], what: str,
-          scale: float = 1.0, digits: int = 2, **_) -> str:
+          scale: float = 1.0, digits: int = 2) -> str:
     """A finding's line from aggregates only (no per-episode records: BLEU over the paths, TIAW's
     mean and std, a timing): 'not run', or inconclusive, since no test can be made from a
     mean and a spread (issue 42); the numbers are shown."""
@@ -721,8 +721,7 @@ def findings_table3(results: dict, seeds) -> list[str]:
             out.append(claim(f"{name} speaker: expert-in-context instructions are closer to the "
                              f"ground-truth distribution than zero-shot ones, {label} BLEU-4 "
                              "(Table 3)", seed_stats(recs, "val_unseen", ours),
-                             seed_stats(recs, "val_unseen", base), "BLEU-4",
-                             runs=(_count(recs, "val_unseen"),) * 2))
+                             seed_stats(recs, "val_unseen", base), "BLEU-4"))
     ours, base = _nav_runs(results, "in_context"), _nav_runs(results, "zero_shot")
     out.append(claim_runs("Training with expert-in-context hindsight instructions gives a "
                           "higher val_unseen SPL than with zero-shot ones (Table 3, narrator, "
@@ -826,10 +825,11 @@ def render_table6(results: dict, seeds, lvlm_models=()) -> str:
 def findings_table6(results: dict) -> list[str]:
     narrator = _runs_of(results, TABLE1_ETP_PHINAV)
     learned = _runs_of(results, TABLE6_LEARNED_RUNS)
-    return [claim_runs("the stronger speaker trains the better navigator: the privileged narrator's "
-                  "hindsight instructions give a higher val_unseen SR than the learned "
-                  "speaker's (Table 6: the weakest backbone is weakest on every metric)",
-                  narrator, learned, "val_unseen", "sr", "SR", names=("narrator", "learned"))]
+    return [claim_runs("the stronger speaker trains the better navigator: the privileged "
+                       "narrator's hindsight instructions give a higher val_unseen SR than the "
+                       "learned speaker's (Table 6: the weakest backbone is weakest on every "
+                       "metric)", narrator, learned, "val_unseen", "sr", "SR",
+                       names=("narrator", "learned"))]
 
 
 def render_table7(results: dict) -> str:

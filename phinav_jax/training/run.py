@@ -227,7 +227,8 @@ def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=pr
     aggregate) and `episodes` (per episode of the first seed; `seed_episodes` has all of them),
     and `workdir/episodes_<split>.jsonl.gz`: every seed's per-episode scalar records
     (`stats.episode_scalars`: success, SPL, NE, nDTW, SDTW, TL, steps, STOP; the input of the
-    paired bootstrap). Returns that dict. `evaluate`: `make_evaluator(config, split_name)`'s, where one exists.
+    paired bootstrap). Returns that dict. `evaluate`: `make_evaluator(config, split_name)`'s,
+    where one exists.
     """
     evaluate = evaluate or make_evaluator(config, split_name)
     split, seeds = evaluate.split, evaluate.seeds
