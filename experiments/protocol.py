@@ -22,6 +22,8 @@ import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import numpy as np
+
 from phinav_jax.evaluation import metrics, stats
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -278,6 +280,63 @@ def format_analysis(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _std_overlap_held(a: np.ndarray, b: np.ndarray) -> bool:
+    """The rule the bootstrap replaced: held when the means differ by more than the sum of the
+    two ddof-0 stds over seeds, in A's favour."""
+    return bool(a.mean() - b.mean() > a.std() + b.std())
+
+
+def simulate_calibration(houses: int, paths: int, per_path: int, seeds: int, effect: float,
+                         reps: int = 200, resamples: int = 1000, base: float = 0.4,
+                         house_sd: float = 0.1, path_sd: float = 0.15, seed_sd: float = 0.02,
+                         paired_seeds: bool = True, seed: int = 0) -> dict:
+    """How often each rule says "held" for a simulated controlled test.
+
+    Episodes succeed with probability base + house + path + seed effect (+ `effect` for arm A),
+    clipped to [0.01, 0.99]; both arms share the house and path effects (the same episodes),
+    each (arm, seed) has its own seed effect. Per rep: the bootstrap verdict (its CI above 0)
+    and the std-overlap rule on the per-seed SRs.
+
+    Args:
+        houses, paths, per_path: The split's layout (houses, paths a house, episodes a path).
+        seeds: Seeds per arm.
+        effect: The true difference of success probability, A - B.
+        reps: Simulated tests.
+        resamples: The bootstrap's, per test.
+        base, house_sd, path_sd, seed_sd: The simulation's success model.
+        paired_seeds: The bootstrap's seed pairing.
+        seed: The simulation's seed.
+
+    Returns:
+        {"bootstrap_held", "std_overlap_held", "ci_covers_effect", "seed_sr_std"} rates and the
+        mean std of an arm's per-seed SR.
+    """
+    rng = np.random.default_rng([seed, 0xCA1])
+    n = houses * paths * per_path
+    house = np.repeat(np.arange(houses), paths * per_path)  # [E]
+    traj = np.arange(n) // per_path + 1  # [E]
+    scenes = np.array([f"scenes/test_{h:03d}.xml" for h in house])
+    held = overlap = covers = 0
+    spread = []
+    for r in range(reps):
+        p0 = base + rng.normal(0, house_sd, houses)[house] \
+            + rng.normal(0, path_sd, houses * paths)[traj - 1]  # [E]
+        arms = []
+        for eff in (effect, 0.0):
+            prob = np.clip(p0 + eff + rng.normal(0, seed_sd, (seeds, 1)), 0.01, 0.99)  # [K, E]
+            arms.append((rng.random((seeds, n)) < prob).astype(np.float64))
+        a, b = (stats.Arm(name, tuple(range(seeds)), np.arange(n), traj, scenes, {"sr": v})
+                for name, v in zip("AB", arms))
+        comp = stats.bootstrap_diff(a, b, "sr", paired_seeds=paired_seeds, resamples=resamples,
+                                    seed=r)
+        held += comp.ci_low > 0
+        covers += comp.ci_low <= effect <= comp.ci_high
+        overlap += _std_overlap_held(arms[0].mean(1), arms[1].mean(1))
+        spread.append(arms[1].mean(1).std(ddof=1))
+    return {"bootstrap_held": held / reps, "std_overlap_held": overlap / reps,
+            "ci_covers_effect": covers / reps, "seed_sr_std": float(np.mean(spread))}
+
+
 def _parse_arm(spec: str) -> tuple[str, list[str]]:
     name, sep, dirs = spec.partition("=")
     if not sep or not name or not dirs:
@@ -296,12 +355,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--split", default="", help="default: the protocol's split")
     ap.add_argument("--out", default="", help="write the analysis JSON here")
     ap.add_argument("--forest", default="", help="draw the forest plot PNG here")
+    ap.add_argument("--calibrate", default="", metavar="PRESET",
+                    help="simulate how often the bootstrap and the std-overlap rule say held, "
+                    "on PRESET's test layout with the protocol's seeds (--effect, --reps)")
+    ap.add_argument("--effect", type=float, default=0.0, help="--calibrate's true SR difference")
+    ap.add_argument("--reps", type=int, default=200, help="--calibrate's simulated tests")
     args = ap.parse_args(argv)
     try:
         for flag, value in (("--out", args.out), ("--forest", args.forest)):
             if value and Path(value).exists():  # never overwrite a file this did not write
                 raise ProtocolError(f"{flag}: {value} exists; pick a new path")
         proto = load_protocol(args.protocol)
+        if args.calibrate:
+            from phinav_jax.data.presets import get_preset
+
+            try:
+                preset = get_preset(args.calibrate)
+            except ValueError as e:
+                raise ProtocolError(f"--calibrate: {e}") from e
+            paths = -(-preset.episodes["test"] // preset.instructions_per_path)
+            res = simulate_calibration(preset.test_scenes, paths // preset.test_scenes,
+                                       preset.instructions_per_path, len(proto.seeds),
+                                       args.effect, args.reps,
+                                       paired_seeds=bool(proto.analysis["pair_seeds"]))
+            print(json.dumps({"preset": preset.name, "seeds": len(proto.seeds),
+                              "effect": args.effect, "reps": args.reps} | res))
+            return 0
         if not args.arm:
             print(f"{proto.path}: {len(proto.arms)} arms, {len(proto.claims)} claims "
                   f"({sum(c.primary for c in proto.claims)} primary), {len(proto.seeds)} seeds, "

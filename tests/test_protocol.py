@@ -125,3 +125,21 @@ def test_cli_writes_the_analysis_and_the_forest_plot(tmp_path, capsys):
     assert "error: --arm: unknown arm 'B5'" in capsys.readouterr().err
     assert pr.main([f"--arm=B1_cma_d={tmp_path}"]) == 2
     assert "no per-episode records" in capsys.readouterr().err
+
+
+def test_calibration_simulation_separates_the_rules():
+    """No effect: the bootstrap's interval covers 0 and rarely says held; a large effect is
+    found by it."""
+    null = pr.simulate_calibration(4, 6, 3, 5, 0.0, reps=20, resamples=300)
+    assert null["ci_covers_effect"] >= 0.8 and null["bootstrap_held"] <= 0.2
+    big = pr.simulate_calibration(4, 6, 3, 5, 0.3, reps=10, resamples=300)
+    assert big["bootstrap_held"] >= 0.9
+    assert set(null) == {"bootstrap_held", "std_overlap_held", "ci_covers_effect", "seed_sr_std"}
+
+
+def test_cli_calibrate(capsys):
+    assert pr.main(["--calibrate=tiny", "--reps=3"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["preset"] == "tiny" and out["seeds"] == 10 and out["reps"] == 3
+    assert pr.main(["--calibrate=huge"]) == 2
+    assert "error: --calibrate: unknown preset 'huge'" in capsys.readouterr().err
