@@ -3,7 +3,8 @@
   python -m experiments.evaluate --workdir=runs/cma_d --split=val_unseen
 
 Prints the paper's table layout and writes W/eval_<split>.json (aggregates as fractions and,
-per episode, the positions, stop_called and the geodesic distances).
+per episode, the positions, stop_called and the geodesic distances) and W/episodes_<split>.jsonl.gz
+(every seed's per-episode scalar records, the input of `experiments.protocol`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,8 @@ from experiments.cli import main_for
 from phinav_jax.training.run import evaluate_workdir
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training workdir.")
-_SPLIT = flags.DEFINE_enum("split", "val_unseen", ["train", "val_seen", "val_unseen"], "Split.")
+_SPLIT = flags.DEFINE_enum("split", "val_unseen", ["train", "val_seen", "val_unseen", "test"],
+                           "Split (test: the untouched one, only for the protocol's analysis).")
 flags.mark_flag_as_required("workdir")
 
 
