@@ -187,3 +187,31 @@ def test_evaluate_params_writes_every_seeds_scalar_records(tmp_path):
     arm = stats.arm_from_records("x", recs)
     np.testing.assert_allclose(arm.values["sr"].mean(1), [out["seed_aggregates"][0]["sr"], 0.0])
     assert arm.values["spl"][0, 0] == 0.5 and arm.scene_ids[3] == "scenes/test_001.xml"
+
+
+def test_crossed_correction_calibrates_binary_success():
+    """Success is 0/1: the seed x episode noise dominates, and the plain two-factor bootstrap
+    counts it three times (too wide); the corrected interval covers 0 about 95% of the time
+    under no effect and is narrower."""
+    rng = np.random.default_rng(6)
+    houses, paths, k = 6, 10, 10
+    n = houses * paths * 3
+    house = np.repeat(np.arange(houses), paths * 3)
+    traj = np.arange(n) // 3 + 1
+    scenes = np.array([f"h{h}" for h in house])
+    cover, width, width_plain = 0, [], []
+    reps = 80
+    for r in range(reps):
+        p = np.clip(0.4 + rng.normal(0, 0.1, houses)[house]
+                    + rng.normal(0, 0.15, houses * paths)[traj - 1], 0.01, 0.99)
+        a, b = (stats.Arm(name, tuple(range(k)), np.arange(n), traj, scenes, {"sr": (
+            rng.random((k, n)) < np.clip(p + rng.normal(0, 0.02, (k, 1)), 0, 1)).astype(float)})
+            for name in "ab")
+        c = stats.bootstrap_diff(a, b, "sr", resamples=400, seed=r)
+        plain = stats.bootstrap_diff(a, b, "sr", resamples=400, seed=r, crossed_correction=False)
+        assert c.shrink < 1.0 and plain.shrink == 1.0
+        cover += c.ci_low <= 0.0 <= c.ci_high
+        width.append(c.ci_high - c.ci_low)
+        width_plain.append(plain.ci_high - plain.ci_low)
+    assert 0.85 <= cover / reps <= 0.99, cover / reps
+    assert np.mean(width_plain) > 1.15 * np.mean(width)

@@ -15,9 +15,18 @@ paths per house, `scene_id`). One bootstrap resample
    are evaluated on the same split),
 
 and computes mean_A - mean_B, the mean over the drawn seeds of each seed's weighted episode
-mean. The 95% interval is the percentile interval of that difference over the resamples; the
-p-value is the two-sided bootstrap tail probability of 0, 2 min(P*(d <= 0), P*(d >= 0)), with
-the +1 correction of Davison & Hinkley (Eq. 4.11) so that it is never 0.
+mean.
+
+Seeds and episodes are crossed (every seed runs every episode), and resampling both factors
+counts their interaction (seed x episode noise: most of a success's variance) three times
+instead of once (McCullagh 2000, "Resampling and exchangeable arrays"; Owen 2007, "The pigeonhole
+bootstrap"), so the plain two-factor bootstrap is conservative. With V the two-factor bootstrap
+variance, V_S that of seeds alone and V_E that of episodes alone (V ~ A + B + 3I, V_S ~ A + I,
+V_E ~ B + I), the variance A + B + I of the estimate is 2 (V_S + V_E) - V, bounded below by
+max(V_S, V_E); the two-factor draws are shrunk about the estimate to that variance
+(`Comparison.shrink`). The 95% interval is the percentile interval of the shrunk draws; the
+p-value is their two-sided tail probability of 0, 2 min(P*(d <= 0), P*(d >= 0)), with the +1
+correction of Davison & Hinkley (Eq. 4.11) so that it is never 0.
 
 Verdict (`verdict`): held when the interval lies above 0 (above -margin for a non-inferiority
 claim) and, for a primary claim, the Holm-adjusted p-value is below alpha; did not hold when it
@@ -173,6 +182,7 @@ class Comparison:
         seeds: (K_A, K_B).
         episodes, paths, houses: The size of the shared episode set.
         paired_seeds: Whether seeds were resampled with shared indices.
+        shrink: The factor the two-factor draws were shrunk by (1: none; see the module doc).
     """
 
     metric: str
@@ -187,6 +197,7 @@ class Comparison:
     paths: int
     houses: int
     paired_seeds: bool
+    shrink: float = 1.0
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -256,7 +267,7 @@ def _seed_means(values: np.ndarray, path_of_ep: np.ndarray, weights: np.ndarray,
 
 def bootstrap_diff(a: Arm, b: Arm, metric: str, *, paired_seeds: bool = True,
                    resamples: int = 10000, level: float = 0.95, seed: int = 0,
-                   chunk: int = 2000) -> Comparison:
+                   chunk: int = 2000, crossed_correction: bool = True) -> Comparison:
     """The paired hierarchical bootstrap of mean_A(metric) - mean_B(metric).
 
     Args:
@@ -268,6 +279,8 @@ def bootstrap_diff(a: Arm, b: Arm, metric: str, *, paired_seeds: bool = True,
         level: The interval's coverage.
         seed: The bootstrap's random seed (same inputs and seed, same result).
         chunk: Resamples drawn at once (memory B x P).
+        crossed_correction: Shrink the draws to the variance of the crossed design (module
+            doc); False: the plain two-factor bootstrap (conservative).
 
     Returns:
         The `Comparison`.
@@ -282,8 +295,9 @@ def bootstrap_diff(a: Arm, b: Arm, metric: str, *, paired_seeds: bool = True,
     va, vb = a.values[metric], b.values[metric]  # [Ka, E], [Kb, E]
     ka, kb = va.shape[0], vb.shape[0]
     rng = np.random.default_rng([seed, 0xB007])
-    diffs = []
+    both, seeds_only, eps_only = [], [], []
     n_paths = 0
+    full_a, full_b = va.mean(1), vb.mean(1)  # [Ka], [Kb] each seed's mean over all episodes
     for lo in range(0, resamples, chunk):
         nb = min(chunk, resamples - lo)
         weights, path_of_ep = cluster_weights(a.scene_ids, a.trajectory_ids, nb, rng)
@@ -293,16 +307,26 @@ def bootstrap_diff(a: Arm, b: Arm, metric: str, *, paired_seeds: bool = True,
         sa = rng.integers(0, ka, size=(ka, nb))  # [Ka, B]
         sb = sa if paired_seeds else rng.integers(0, kb, size=(kb, nb))
         cols = np.arange(nb)[None, :]
-        diffs.append(ma[sa, cols].mean(0) - mb[sb, cols].mean(0))  # [B]
-    d = np.concatenate(diffs)  # [B]
+        both.append(ma[sa, cols].mean(0) - mb[sb, cols].mean(0))  # [B]
+        seeds_only.append(full_a[sa].mean(0) - full_b[sb].mean(0))  # [B]
+        eps_only.append(ma.mean(0) - mb.mean(0))  # [B]
+    d = np.concatenate(both)  # [B]
+    observed = float(va.mean() - vb.mean())
+    shrink = 1.0
+    v = float(d.var())
+    if crossed_correction and v > 0:
+        v_s, v_e = float(np.concatenate(seeds_only).var()), float(np.concatenate(eps_only).var())
+        target = min(v, max(2.0 * (v_s + v_e) - v, v_s, v_e))
+        shrink = float(np.sqrt(target / v))
+        d = observed + shrink * (d - d.mean())
     alpha = 1.0 - level
     lo_q, hi_q = np.quantile(d, [alpha / 2, 1 - alpha / 2])
     tail = min(np.sum(d <= 0.0) + 1, np.sum(d >= 0.0) + 1) / (resamples + 1)
     return Comparison(
-        metric=metric, diff=float(va.mean() - vb.mean()), ci_low=float(lo_q),
-        ci_high=float(hi_q), p_value=float(min(1.0, 2.0 * tail)), level=level,
-        resamples=resamples, seeds=(ka, kb), episodes=int(va.shape[1]), paths=n_paths,
-        houses=int(len(np.unique(a.scene_ids))), paired_seeds=paired_seeds)
+        metric=metric, diff=observed, ci_low=float(lo_q), ci_high=float(hi_q),
+        p_value=float(min(1.0, 2.0 * tail)), level=level, resamples=resamples, seeds=(ka, kb),
+        episodes=int(va.shape[1]), paths=n_paths, houses=int(len(np.unique(a.scene_ids))),
+        paired_seeds=paired_seeds, shrink=shrink)
 
 
 def holm(p_values: Sequence[float]) -> np.ndarray:
