@@ -143,3 +143,21 @@ def test_cli_calibrate(capsys):
     assert out["preset"] == "tiny" and out["seeds"] == 10 and out["reps"] == 3
     assert pr.main(["--calibrate=huge"]) == 2
     assert "error: --calibrate: unknown preset 'huge'" in capsys.readouterr().err
+
+
+def test_forest_plot_rows_and_bad_input(tmp_path):
+    from phinav_jax.evaluation.figures import forest_plot
+
+    comp = {"diff": 0.05, "ci_low": 0.01, "ci_high": 0.09}
+    analysis = {"protocol": "p", "split": "test", "claims": [
+        {"id": "a", "text": "A", "metric": "sr", "verdict": "held", "comparison": comp},
+        {"id": "b", "text": "B", "metric": "ne", "verdict": "inconclusive (arm X not run)",
+         "comparison": None},
+        {"id": "c", "text": "C", "metric": "sr", "verdict": "held", "comparison": comp,
+         "margin": 0.02}]}
+    out = forest_plot(analysis, tmp_path / "f.png")
+    assert [r["diff"] for r in out["rows"]][0] == pytest.approx(5.0)  # SR in points
+    assert np.isnan(out["rows"][1]["diff"]) and out["rows"][1]["scale"] == 1.0
+    assert (tmp_path / "f.png").read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(ValueError, match="no claims"):
+        forest_plot({"claims": []}, tmp_path / "g.png")
