@@ -6,6 +6,7 @@ Holm-Bonferroni over the primary claims.
   python -m experiments.protocol --protocol=experiments/protocols/phinav_claims.json  # validate
   python -m experiments.protocol --arm=B1_cma_d=runs/b1/seed0,runs/b1/seed1 \\
       --arm=phinav_learned_cma_d=runs/p/seed0,runs/p/seed1 --out=analysis.json --forest=f.png
+  python -m experiments.protocol --calibrate=small --effect=0.02 --reps=300  # the rules' rates
 
 The protocol is JSON, not Python: a pre-registered file must be data that cannot run code or
 change with an import, its bytes hashable (`Protocol.digest`) to show it was not edited after
