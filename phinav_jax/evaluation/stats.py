@@ -23,8 +23,9 @@ instead of once (McCullagh 2000, "Resampling and exchangeable arrays"; Owen 2007
 bootstrap"), so the plain two-factor bootstrap is conservative. With V the two-factor bootstrap
 variance, V_S that of seeds alone and V_E that of episodes alone (V ~ A + B + 3I, V_S ~ A + I,
 V_E ~ B + I), the variance A + B + I of the estimate is 2 (V_S + V_E) - V, bounded below by
-max(V_S, V_E); the two-factor draws are shrunk about the estimate to that variance
-(`Comparison.shrink`). The 95% interval is the percentile interval of the shrunk draws; the
+max(V_S, V_E); V_S and V_E are first scaled by n / (n - 1) of their n units (seeds, houses),
+the bootstrap's small-sample shortfall. The two-factor draws are rescaled about the estimate
+to that variance (`Comparison.shrink`, mostly below 1). The 95% interval is the percentile interval of the shrunk draws; the
 p-value is their two-sided tail probability of 0, 2 min(P*(d <= 0), P*(d >= 0)), with the +1
 correction of Davison & Hinkley (Eq. 4.11) so that it is never 0.
 
@@ -182,7 +183,7 @@ class Comparison:
         seeds: (K_A, K_B).
         episodes, paths, houses: The size of the shared episode set.
         paired_seeds: Whether seeds were resampled with shared indices.
-        shrink: The factor the two-factor draws were shrunk by (1: none; see the module doc).
+        shrink: The factor the two-factor draws were rescaled by (1: none; see the module doc).
     """
 
     metric: str
@@ -279,8 +280,8 @@ def bootstrap_diff(a: Arm, b: Arm, metric: str, *, paired_seeds: bool = True,
         level: The interval's coverage.
         seed: The bootstrap's random seed (same inputs and seed, same result).
         chunk: Resamples drawn at once (memory B x P).
-        crossed_correction: Shrink the draws to the variance of the crossed design (module
-            doc); False: the plain two-factor bootstrap (conservative).
+        crossed_correction: Rescale the draws to the variance of the crossed design (module
+            doc); False: the plain two-factor bootstrap (conservative for 0/1 success).
 
     Returns:
         The `Comparison`.
@@ -315,8 +316,11 @@ def bootstrap_diff(a: Arm, b: Arm, metric: str, *, paired_seeds: bool = True,
     shrink = 1.0
     v = float(d.var())
     if crossed_correction and v > 0:
-        v_s, v_e = float(np.concatenate(seeds_only).var()), float(np.concatenate(eps_only).var())
-        target = min(v, max(2.0 * (v_s + v_e) - v, v_s, v_e))
+        # each factor's bootstrap variance is short by (n - 1) / n of its n units (seeds, houses)
+        k, h = min(ka, kb), len(np.unique(a.scene_ids))
+        v_s = float(np.concatenate(seeds_only).var()) * (k / (k - 1) if k > 1 else 1.0)
+        v_e = float(np.concatenate(eps_only).var()) * (h / (h - 1) if h > 1 else 1.0)
+        target = max(2.0 * (v_s + v_e) - v, v_s, v_e)
         shrink = float(np.sqrt(target / v))
         d = observed + shrink * (d - d.mean())
     alpha = 1.0 - level
