@@ -13,7 +13,7 @@ import numpy as np
 from absl import app, flags
 
 from phinav_jax.data.dataset import load_split
-from phinav_jax.data.r2r_format import DatasetError
+from phinav_jax.data.r2r_format import DatasetError, episodes_file
 from phinav_jax.evaluation import visualize as viz
 
 _DATA = flags.DEFINE_string("data_dir", None, "Dataset folder (from experiments.build_dataset).")
@@ -34,7 +34,7 @@ def find_episode(split, episode_id: str) -> int:
             return i
     ids = [str(ep["episode_id"]) for ep in split.episodes]
     known = ", ".join(ids[:10]) + (", ..." if len(ids) > 10 else "")
-    raise DatasetError(f"{split.data_dir / (split.split + '.json.gz')}: episode {episode_id!r} "
+    raise DatasetError(f"{episodes_file(split.data_dir, split.split)}: episode {episode_id!r} "
                        f"not found (field 'episode_id'; {len(ids)} episodes: {known})")
 
 

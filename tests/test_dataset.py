@@ -1,4 +1,5 @@
-"""Dataset builder and loader: R2R-CE schema, determinism, expert ground truth, bad inputs."""
+"""Dataset builder and loader: R2R-CE schema and VLN-CE's layout, determinism, expert ground truth,
+bad inputs, format version 1 datasets (loaded, refused for writing, converted)."""
 
 from __future__ import annotations
 
@@ -17,7 +18,16 @@ import pytest
 from phinav_jax.data.builder import build_dataset
 from phinav_jax.data.dataset import load_split, read_manifest
 from phinav_jax.data.presets import get_preset
-from phinav_jax.data.r2r_format import SPLITS, DatasetError, read_gt, write_json_gz
+from phinav_jax.data.r2r_format import (
+    SPLITS,
+    DatasetError,
+    drop_repeats,
+    episodes_file,
+    gt_file,
+    per_action_locations,
+    read_gt,
+    write_json_gz,
+)
 from phinav_jax.evaluation import rollouts
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from tests.conftest import optimised_env
@@ -40,7 +50,8 @@ def tiny(tmp_path_factory) -> Path:
 def test_schema(tiny):
     preset = get_preset("tiny")
     for split in SPLITS:
-        blob = json.loads(gzip.decompress((tiny / f"{split}.json.gz").read_bytes()))
+        assert not (tiny / f"{split}.json.gz").exists()  # VLN-CE's layout, not the flat one
+        blob = json.loads(gzip.decompress((tiny / split / f"{split}.json.gz").read_bytes()))
         assert set(blob) == {"episodes", "instruction_vocab"}
         vocab = blob["instruction_vocab"]
         for key in ("word_list", "word2idx_dict", "itos", "stoi", "num_vocab", "UNK_INDEX",
@@ -48,7 +59,8 @@ def test_schema(tiny):
             assert key in vocab
         eps = blob["episodes"]
         assert len(eps) == preset.episodes[split]
-        gt = json.loads(gzip.decompress((tiny / f"{split}_gt.json.gz").read_bytes()))
+        gt = json.loads(gzip.decompress((tiny / split / f"{split}_gt.json.gz").read_bytes()))
+        assert vocab["word_list"][:4] == ["<pad>", "<unk>", "<s>", "</s>"]
         for ep in eps:
             assert set(ep) >= {"episode_id", "trajectory_id", "scene_id", "start_position",
                                "start_rotation", "goals", "instruction", "reference_path", "info"}
@@ -63,8 +75,13 @@ def test_schema(tiny):
             assert len(ep["instruction"]["instruction_text"].split()) >= 5
             g = gt[str(ep["episode_id"])]
             assert g["actions"][-1] == 0 and all(a in (0, 1, 2, 3) for a in g["actions"])
-            assert len(g["locations"]) == len(g["actions"]) + 1
+            assert set(g) == {"actions", "forward_steps", "locations"}
             assert g["forward_steps"] == g["actions"].count(1)
+            # each place once: every expert FORWARD moves, turns and STOP do not
+            assert len(g["locations"]) == g["forward_steps"] + 1
+            assert all(a != b for a, b in zip(g["locations"], g["locations"][1:]))
+            assert drop_repeats(ep["reference_path"]) == ep["reference_path"]
+            assert len(per_action_locations(g)) == len(g["actions"]) + 1
             np.testing.assert_allclose(g["locations"][0], ep["start_position"], atol=1e-4)
             assert np.linalg.norm(np.subtract(g["locations"][-1], ep["goals"][0]["position"])) < 0.5
             assert ep["reference_path"][0] == g["locations"][0]
@@ -73,9 +90,9 @@ def test_schema(tiny):
         tids = [ep["trajectory_id"] for ep in eps]
         assert max(np.bincount(tids)) == 3
     train = {e["scene_id"] for e in json.loads(gzip.decompress(
-        (tiny / "train.json.gz").read_bytes()))["episodes"]}
+        (tiny / "train" / "train.json.gz").read_bytes()))["episodes"]}
     unseen = {e["scene_id"] for e in json.loads(gzip.decompress(
-        (tiny / "val_unseen.json.gz").read_bytes()))["episodes"]}
+        (tiny / "val_unseen" / "val_unseen.json.gz").read_bytes()))["episodes"]}
     assert train and unseen and not train & unseen
     for sid in train | unseen:
         mujoco.MjModel.from_xml_path(str(tiny / sid))  # standalone MJCF
@@ -87,7 +104,7 @@ def test_same_seed_same_bytes(tiny, tmp_path):
     assert _digest(tiny) == _digest(again)
     other = tmp_path / "other"
     build_dataset(get_preset("tiny"), other, seed=4, log=lambda s: None)
-    assert _digest(other)["train.json.gz"] != _digest(tiny)["train.json.gz"]
+    assert _digest(other)["train/train.json.gz"] != _digest(tiny)["train/train.json.gz"]
 
 
 def test_gt_replays_in_the_env(tiny):
@@ -107,7 +124,7 @@ def test_gt_replays_in_the_env(tiny):
         for a in g["actions"]:
             st = step(st, jnp.int32(a))
         n = int(st.path_len)
-        np.testing.assert_allclose(np.asarray(st.path[:n]), g["locations"], atol=2e-3)
+        np.testing.assert_allclose(np.asarray(st.path[:n]), per_action_locations(g), atol=2e-3)
         assert bool(st.stop_called)
 
 
@@ -129,14 +146,15 @@ def _copy(src: Path, dst: Path) -> Path:
 
 def test_missing_split_and_truncated_files(tiny, tmp_path):
     d = _copy(tiny, tmp_path / "d")
-    (d / "val_seen.json.gz").unlink()
-    with pytest.raises(DatasetError, match=r"val_seen\.json\.gz.*missing"):
+    (d / "val_seen" / "val_seen.json.gz").unlink()
+    with pytest.raises(DatasetError, match=r"val_seen/val_seen\.json\.gz.*missing"):
         load_split(d, "val_seen")
-    raw = (d / "train.json.gz").read_bytes()
-    (d / "train.json.gz").write_bytes(raw[: len(raw) // 2])
+    train = d / "train" / "train.json.gz"
+    raw = train.read_bytes()
+    train.write_bytes(raw[: len(raw) // 2])
     with pytest.raises(DatasetError, match=r"train\.json\.gz: not a complete gzip file"):
         load_split(d, "train")
-    (d / "train.json.gz").write_bytes(gzip.compress(b'{"episodes": [1, 2'))
+    train.write_bytes(gzip.compress(b'{"episodes": [1, 2'))
     with pytest.raises(DatasetError, match=r"train\.json\.gz: malformed JSON"):
         load_split(d, "train")
     with pytest.raises(DatasetError, match="unknown split"):
@@ -146,7 +164,7 @@ def test_missing_split_and_truncated_files(tiny, tmp_path):
 
 
 def _edit_episode(d: Path, split: str, fn) -> int:
-    path = d / f"{split}.json.gz"
+    path = episodes_file(d, split)
     blob = json.loads(gzip.decompress(path.read_bytes()))
     fn(blob["episodes"][1])
     write_json_gz(path, blob)
@@ -214,7 +232,7 @@ def test_bad_gt_action(tiny, tmp_path):
     gt = read_gt(d, "train")
     eid = next(iter(gt))
     gt[eid]["actions"][0] = 7
-    write_json_gz(d / "train_gt.json.gz", gt)
+    write_json_gz(gt_file(d, "train"), gt)
     with pytest.raises(DatasetError, match=rf"episode {eid}: field 'actions' holds 7"):
         load_split(d, "train")
 
@@ -316,3 +334,132 @@ def test_a_share_of_the_expert_episodes_is_a_seeded_subset(tiny):
             expert_subset(train, bad, 0)
     with pytest.raises(ValueError, match="indices must be in"):
         subset_split(train, np.array([len(train)]), "x")
+
+
+# FORMAT VERSION 1: the flat layout, upper-case special tokens, a gt position per action
+
+
+def to_version_1(src: Path, dst: Path) -> Path:
+    """A copy of the version 2 dataset `src` as version 1's writer left it: flat files, the
+    vocabulary's old spellings, dense gt locations and the reference corners as sampled."""
+    from phinav_jax.data.builder import _corners
+    from phinav_jax.data.r2r_format import AUG_SPLIT, dumps_json, read_json_gz
+    from phinav_jax.data.vocab import Vocab
+
+    shutil.copytree(src, dst)
+    legacy = dict(zip(Vocab.SPECIALS, Vocab.LEGACY_SPECIALS))
+    for split in SPLITS + (AUG_SPLIT,):
+        if not (dst / split).is_dir():
+            continue
+        blob = read_json_gz(dst / split / f"{split}.json.gz")
+        gt = read_json_gz(dst / split / f"{split}_gt.json.gz")
+        v = blob["instruction_vocab"]
+        v["word_list"] = v["itos"] = [legacy.get(w, w) for w in v["word_list"]]
+        v["word2idx_dict"] = v["stoi"] = {w: i for i, w in enumerate(v["word_list"])}
+        for ep in blob["episodes"]:
+            g = gt[str(ep["episode_id"])]
+            g["locations"] = per_action_locations(g)
+            ep["reference_path"] = _corners(np.asarray(g["locations"]),
+                                            np.asarray(g["actions"])).tolist()
+        shutil.rmtree(dst / split)
+        write_json_gz(dst / f"{split}.json.gz", blob)
+        write_json_gz(dst / f"{split}_gt.json.gz", gt)
+    m = json.loads((dst / "dataset.json").read_text())
+    (dst / "dataset.json").write_bytes(dumps_json({**m, "format_version": 1}))
+    return dst
+
+
+@pytest.fixture(scope="module")
+def tiny_v1(tiny, tmp_path_factory) -> Path:
+    return to_version_1(tiny, tmp_path_factory.mktemp("v1") / "tiny_v1")
+
+
+def test_version_1_files_are_what_the_old_writer_wrote(tiny_v1):
+    blob = json.loads(gzip.decompress((tiny_v1 / "train.json.gz").read_bytes()))
+    assert blob["instruction_vocab"]["word_list"][:4] == ["<PAD>", "<UNK>", "<BOS>", "<EOS>"]
+    gt = read_gt(tiny_v1, "train")
+    repeats = [a == b for g in gt.values() for a, b in zip(g["locations"], g["locations"][1:])]
+    assert 0.2 < np.mean(repeats) < 0.7  # the issue's "about 41%" of repeated entries
+    assert not (tiny_v1 / "train").exists()
+
+
+def test_version_1_dataset_loads_as_version_2(tiny, tiny_v1):
+    for split in SPLITS:
+        old, new = load_split(tiny_v1, split), load_split(tiny, split)
+        assert old.manifest.format_version == 1 and new.manifest.format_version == 2
+        assert old.vocab == new.vocab and old.vocab.itos[:2] == ["<pad>", "<unk>"]
+        for f in ("instruction_tokens", "reference", "reference_len", "start_position",
+                  "start_yaw", "goal_position", "geodesic_distance", "scene_index"):
+            np.testing.assert_array_equal(getattr(old, f), getattr(new, f), err_msg=f)
+        for eid, g in new.gt.items():
+            assert old.gt[eid]["actions"] == g["actions"]
+            assert per_action_locations(old.gt[eid]) == per_action_locations(g)
+
+
+def test_version_1_is_refused_for_writing_with_the_convert_command(tiny_v1, tmp_path):
+    from phinav_jax.data.builder import build_augmentation
+
+    d = _copy(tiny_v1, tmp_path / "d")
+    with pytest.raises(DatasetError) as e:
+        build_augmentation(d, 0.5, log=lambda s: None)
+    msg = str(e.value)
+    assert "\n" not in msg and "format_version" in msg
+    assert f"python -m experiments.convert_dataset --data_dir={d} --out_dir=" in msg
+    assert sorted(p.name for p in d.iterdir()) == sorted(p.name for p in tiny_v1.iterdir())
+
+
+@pytest.mark.parametrize("version, match", [(3, "newer than this code reads"),
+                                            ("2", "not a version number"),
+                                            (0, "not a version number")])
+def test_unknown_format_versions(tiny, tmp_path, version, match):
+    d = _copy(tiny, tmp_path / "d")
+    m = json.loads((d / "dataset.json").read_text())
+    (d / "dataset.json").write_text(json.dumps({**m, "format_version": version}))
+    with pytest.raises(DatasetError, match=rf"dataset\.json: field 'format_version'.*{match}"):
+        load_split(d, "train")
+    del m["format_version"]
+    (d / "dataset.json").write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match="malformed manifest.*format_version"):
+        read_manifest(d)
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "experiments.convert_dataset", *args], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_convert_dataset(tiny, tmp_path):
+    """Version 2 -> version 1 (with a train_aug) -> convert_dataset gives back the same bytes;
+    the input is left as it was, an existing out_dir and a version 2 input are refused."""
+    from phinav_jax.data.builder import build_augmentation
+
+    v2 = _copy(tiny, tmp_path / "v2")
+    build_augmentation(v2, 0.3, log=lambda s: None)
+    v1 = to_version_1(v2, tmp_path / "v1")
+    (v1 / "notes.txt").write_text("a user's file\n")
+    before = _digest(v1)
+    proc = _cli(f"--data_dir={v1}", f"--out_dir={tmp_path / 'out'}")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "format_version 2" in proc.stdout
+    assert _digest(v1) == before  # the input is never modified
+    after = _digest(tmp_path / "out")
+    assert after.pop("notes.txt") == before["notes.txt"]
+    assert after == _digest(v2)  # byte for byte what the version 2 builder writes
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "v1", "v2"]  # no partial left
+    assert len(load_split(tmp_path / "out", "train_aug")) == len(load_split(v2, "train_aug"))
+
+    proc = _cli(f"--data_dir={v1}", f"--out_dir={tmp_path / 'out'}")  # exists
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().startswith("error: ") and "already exists" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert _digest(tmp_path / "out") == _digest(v2) | {"notes.txt": before["notes.txt"]}
+
+    from experiments.convert_dataset import convert_dataset
+
+    with pytest.raises(DatasetError, match="already 2, nothing to convert"):
+        convert_dataset(v2, tmp_path / "out2", log=lambda s: None)
+    with pytest.raises(DatasetError, match="is inside --data_dir"):
+        convert_dataset(v1, v1 / "sub", log=lambda s: None)
+    with pytest.raises(DatasetError, match="dataset.json: not found"):
+        convert_dataset(tmp_path / "nowhere", tmp_path / "out3", log=lambda s: None)
+    assert not (tmp_path / "out2").exists() and not (v1 / "sub").exists()

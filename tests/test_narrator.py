@@ -8,6 +8,7 @@ import pytest
 
 from phinav_jax.data.dataset import load_split
 from phinav_jax.data.path_facts import describe_path
+from phinav_jax.data.r2r_format import per_action_locations
 from phinav_jax.data.vocab import tokenize
 from phinav_jax.speakers.narrator import NarratorConfig, _word, corrupt, narrate, narrate_trajectory
 from tests.conftest import build_tiny
@@ -22,7 +23,7 @@ def paths(tmp_path_factory):
     out = []
     for ep in split.episodes[::3]:
         gt = split.gt[str(ep["episode_id"])]
-        loc = np.asarray(gt["locations"])
+        loc = np.asarray(per_action_locations(gt))  # [T + 1, 3] one per action
         house = houses[ep["scene_id"]]
         # Headings from the actions: the dataset's start yaw, then +-15 degrees per turn.
         yaw = [split.start_yaw[split.episodes.index(ep)]]

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from phinav_jax.data.dataset import SplitData, load_split
+from phinav_jax.data.r2r_format import per_action_locations
 from phinav_jax.evaluation.rollouts import episode_records, evaluate_policy
 from phinav_jax.policy import cma
 from phinav_jax.scenes.mjcf import CameraConfig
@@ -321,7 +322,7 @@ def test_beta_one_executes_the_expert_to_the_goal(kit, rollouts):
         gt = kit.train.gt[str(kit.train.episodes[e]["episode_id"])]
         np.testing.assert_array_equal(traj.action[i, : n[i]], gt["actions"])
         np.testing.assert_allclose(
-            traj.pose[i, : n[i], :2], np.asarray(gt["locations"])[: n[i], :2], atol=2e-4
+            traj.pose[i, : n[i], :2], np.asarray(per_action_locations(gt))[: n[i], :2], atol=2e-4
         )
 
 

@@ -12,7 +12,7 @@ import pytest
 from PIL import Image
 
 from experiments import visualize as script
-from phinav_jax.data.r2r_format import DatasetError, read_episodes, read_gt
+from phinav_jax.data.r2r_format import DatasetError, per_action_locations, read_episodes, read_gt
 from phinav_jax.evaluation import visualize as viz
 from phinav_jax.sim.env import quat_xyzw_to_yaw
 from tests.conftest import build_tiny
@@ -56,7 +56,7 @@ def test_files_written(outputs, episode):
 
 def test_npz_follows_the_gt_path(outputs, episode):
     ep, gt = episode
-    locations = np.asarray(gt["locations"], np.float32)  # [T, 3]
+    locations = np.asarray(per_action_locations(gt), np.float32)  # [T, 3] one per frame
     t = len(locations)
     with np.load(outputs["npz"]) as z:
         assert z["rgb"].shape == (t, CAM, CAM, 3) and z["rgb"].dtype == np.uint8
@@ -81,7 +81,7 @@ def test_map_png_is_a_drawing(outputs):
 
 
 def test_video_frames(outputs, episode):
-    t = len(episode[1]["locations"])
+    t = len(per_action_locations(episode[1]))
     if outputs["video"].suffix == ".gif":
         with Image.open(outputs["video"]) as gif:  # pillow merges repeated frames (the STOP)
             assert min(gif.size) >= 256 and gif.n_frames <= t

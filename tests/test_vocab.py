@@ -1,4 +1,5 @@
-"""Tokenisation, the vocabulary round trip, VLN-CE's JSON layout and its validation."""
+"""Tokenisation, the vocabulary round trip, VLN-CE's JSON layout and its validation, habitat's
+spelling of the special tokens and format version 1's."""
 
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ def test_tokenize():
 
 def test_build_order_and_specials():
     v = Vocab.build(TEXTS)
-    assert v.itos[:4] == ["<PAD>", "<UNK>", "<BOS>", "<EOS>"]
+    assert v.itos[:4] == ["<pad>", "<unk>", "<s>", "</s>"]  # habitat's VocabFromText order
     assert (v.PAD, v.UNK, v.BOS, v.EOS) == (0, 1, 2, 3)
     assert v.itos[4:7] == ["the", "go", "left"]  # "the" 3 times, then A-Z among the 2s
     counts = [sum(tokenize(t).count(w) for t in TEXTS) for w in v.words]
@@ -65,6 +66,54 @@ def test_json_layout_and_round_trip():
     assert d["word2idx_dict"] == d["stoi"] == {w: i for i, w in enumerate(v.itos)}
     assert (d["UNK_INDEX"], d["PAD_INDEX"]) == (1, 0)
     assert Vocab.from_json(d) == v
+
+
+def habitat_indices(word_list: list[str]) -> tuple[list[str], int | None, int | None]:
+    """What habitat-lab's VocabDict._build (habitat/datasets/utils.py) makes of a word list: it
+    puts "<unk>" in front when the list lacks it; (its word list, UNK_INDEX, PAD_INDEX)."""
+    words = word_list if "<unk>" in word_list else ["<unk>"] + word_list
+    index = {w: i for i, w in enumerate(words)}
+    return words, index.get("<unk>"), index.get("<pad>")
+
+
+def test_habitat_reads_the_same_indices():
+    d = Vocab.build(TEXTS).to_json()
+    words, unk, pad = habitat_indices(d["word_list"])
+    assert words == d["word_list"] and (unk, pad) == (d["UNK_INDEX"], d["PAD_INDEX"]) == (1, 0)
+    # version 1's spelling: habitat prepends its own <unk>, every index one off
+    legacy = ["<PAD>", "<UNK>", "<BOS>", "<EOS>"] + d["word_list"][4:]
+    words, unk, pad = habitat_indices(legacy)
+    assert words[1:] == legacy and (unk, pad) == (0, None)
+
+
+def test_version_1_spelling_is_read_as_habitat_spells_it():
+    v = Vocab.build(TEXTS)
+    d = v.to_json()
+    old = dict(zip(Vocab.SPECIALS, Vocab.LEGACY_SPECIALS))
+    d["word_list"] = d["itos"] = [old.get(w, w) for w in d["word_list"]]
+    d["word2idx_dict"] = d["stoi"] = {w: i for i, w in enumerate(d["word_list"])}
+    assert d["word_list"][:2] == ["<PAD>", "<UNK>"]
+    back = Vocab.from_json(d)
+    assert back == v and back.itos[:4] == list(Vocab.SPECIALS)
+    assert back.encode(TEXTS[0]) == v.encode(TEXTS[0])  # the same ids
+    assert back.to_json() == v.to_json()
+    mixed = dict(d, word_list=["<pad>", "<UNK>"] + d["word_list"][2:])
+    with pytest.raises(ValueError, match="word_list' must start with"):
+        Vocab.from_json(mixed)
+    dup = v.to_json()
+    dup["word_list"] = dup["itos"] = dup["word_list"] + ["<PAD>"]  # not an error: a word
+    dup["word2idx_dict"] = dup["stoi"] = {w: i for i, w in enumerate(dup["word_list"])}
+    dup["num_vocab"] += 1
+    assert Vocab.from_json(dup).itos[-1] == "<PAD>"
+    clash = v.to_json()
+    clash["word_list"] = clash["itos"] = clash["word_list"] + ["<unk>"]
+    with pytest.raises(ValueError, match="repeated words"):
+        Vocab.from_json(clash)
+    d["word_list"] = d["itos"] = d["word_list"] + ["<pad>"]  # old head, a new spelling later
+    d["word2idx_dict"] = d["stoi"] = {w: i for i, w in enumerate(d["word_list"])}
+    d["num_vocab"] += 1
+    with pytest.raises(ValueError, match="holds '<pad>' after the special tokens"):
+        Vocab.from_json(d)
 
 
 @pytest.mark.parametrize("key", JSON_KEYS)

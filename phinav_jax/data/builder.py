@@ -18,10 +18,13 @@ from phinav_jax.data import annotator, path_facts
 from phinav_jax.data.presets import Preset, get_preset
 from phinav_jax.data.r2r_format import (
     AUG_SPLIT,
+    FORMAT_VERSION,
     SPLITS,
     DatasetError,
     atomic_write_bytes,
+    drop_repeats,
     dumps_json,
+    episodes_file,
     read_episodes,
     write_json_gz,
 )
@@ -34,7 +37,6 @@ from phinav_jax.sim import batch, geodesic
 from phinav_jax.sim.env import FORWARD, EnvConfig, NavEnv, quat_xyzw_to_yaw, yaw_to_quat_xyzw
 from phinav_jax.sim.expert import expert_rollout
 
-FORMAT_VERSION = 1
 MAX_INSTRUCTION_TOKENS = 200  # VLN-CE pads instruction_tokens to 200
 
 
@@ -183,9 +185,7 @@ def _build_into(root: Path, preset: Preset, style: str, seed: int, log) -> dict:
                 eid += 1
                 episodes.append(_episode_json(eid, tid, rec, text, vocab))
                 gt[str(eid)] = rec["gt"]
-        write_json_gz(root / f"{split}.json.gz",
-                      {"episodes": episodes, "instruction_vocab": vocab.to_json()})
-        write_json_gz(root / f"{split}_gt.json.gz", gt)
+        write_split(root, split, episodes, vocab, gt)
         lengths = np.array([e["info"]["geodesic_distance"] for e in episodes])
         words = np.array([len(tokenize(e["instruction"]["instruction_text"])) for e in episodes])
         stats["splits"][split] = {
@@ -202,6 +202,23 @@ def _build_into(root: Path, preset: Preset, style: str, seed: int, log) -> dict:
     stats["vocab_size"] = len(vocab)
     atomic_write_bytes(root / "dataset.json", dumps_json(stats))
     return stats
+
+
+def write_split(root: Path, split: str, episodes: list[dict], vocab: Vocab,
+                gt: dict[str, dict]) -> None:
+    """Writes a split in VLN-CE's layout: `root/{split}/{split}_gt.json.gz`, then
+    `root/{split}/{split}.json.gz` (the episodes last: a split exists once they do).
+
+    Args:
+      root: the dataset folder.
+      split: the split's name.
+      episodes: R2R-CE episode objects.
+      vocab: the vocabulary stored as `instruction_vocab`.
+      gt: `{episode_id: {actions, forward_steps, locations}}`.
+    """
+    write_json_gz(root / split / f"{split}_gt.json.gz", gt)
+    write_json_gz(root / split / f"{split}.json.gz",
+                  {"episodes": episodes, "instruction_vocab": vocab.to_json()})
 
 
 def format_stats(stats: dict) -> str:
@@ -249,12 +266,13 @@ def _expert_paths(env: NavEnv, house: House, n: int, preset: Preset, rng, grid_s
                 "rotation": quat,
                 "goal": [round(float(g[0]), 4), round(float(g[1]), 4), 0.0],
                 "geodesic": round(start_geo, 4),
-                "reference": np.round(_corners(positions, actions), 4).tolist(),
+                "reference": drop_repeats(np.round(_corners(positions, actions), 4)),
                 "facts": facts,
                 "gt": {
                     "actions": [int(a) for a in actions],
                     "forward_steps": int(np.sum(actions == FORWARD)),
-                    "locations": np.round(positions, 4).tolist(),
+                    # R2R-CE's reference: each place once (a turn or STOP does not move)
+                    "locations": drop_repeats(np.round(positions, 4)),
                 },
             })
     return out
@@ -292,14 +310,15 @@ def build_augmentation(
 ) -> dict:
     """Adds `train_aug` (the "-Aug" pairs) to a built dataset: new paths in the train houses,
     one instruction each from the annotator with its own seed and persona mix, encoded with the
-    train vocabulary (unknown words become UNK). Writes `train_aug.json.gz`,
-    `train_aug_gt.json.gz` and `train_aug_stats.json`; returns the statistics.
+    train vocabulary (unknown words become UNK). Writes `train_aug/train_aug.json.gz`,
+    `train_aug/train_aug_gt.json.gz` and `train_aug_stats.json`; returns the statistics. A
+    dataset of an older format version is refused (convert it first).
     """
-    from phinav_jax.data.dataset import load_house, read_manifest
+    from phinav_jax.data.dataset import load_house, require_current
 
     root = Path(data_dir)
-    manifest = read_manifest(root)
-    out = root / f"{AUG_SPLIT}.json.gz"
+    manifest = require_current(root, f"adding {AUG_SPLIT}")
+    out = episodes_file(root, AUG_SPLIT)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
     episodes, vocab_json = read_episodes(root, "train")
@@ -311,7 +330,7 @@ def build_augmentation(
         preset = get_preset(manifest.preset)
     except ValueError as e:
         raise DatasetError(f"{root / 'dataset.json'}: field 'preset': {e}") from e
-    houses = [load_house(root, sid, f"{root / 'train.json.gz'}: ") for sid in scene_ids]
+    houses = [load_house(root, sid, f"{episodes_file(root, 'train')}: ") for sid in scene_ids]
     env = NavEnv(manifest.budget, EnvConfig(render=False, grid_resolution=manifest.grid_resolution),
                  agent_radius=manifest.agent_radius)
     path_seq, text_seq = np.random.SeedSequence([seed, 0xA06]).spawn(2)
@@ -329,8 +348,7 @@ def build_augmentation(
         unknown += sum(t == Vocab.UNK for t in ep["instruction"]["instruction_tokens"])
         eps.append(ep)
         gt[str(eid)] = rec["gt"]
-    write_json_gz(root / f"{AUG_SPLIT}_gt.json.gz", gt)
-    write_json_gz(out, {"episodes": eps, "instruction_vocab": vocab.to_json()})
+    write_split(root, AUG_SPLIT, eps, vocab, gt)
     lengths = np.array([e["info"]["geodesic_distance"] for e in eps])
     words = np.array([len(tokenize(e["instruction"]["instruction_text"])) for e in eps])
     stats = {"split": AUG_SPLIT, "seed": seed, "styles": list(styles), "episodes": len(eps),

@@ -1,8 +1,10 @@
 """Loading a built dataset split into env-ready arrays, each episode checked against its house.
 
-`load_split` reads `{split}.json.gz`, `{split}_gt.json.gz` and the scenes they name, computes each
+`load_split` reads `{split}/{split}.json.gz`, `{split}/{split}_gt.json.gz` (or the flat files of a
+format version 1 dataset: `r2r_format.split_files`) and the scenes they name, computes each
 goal's geodesic field (its pockets filled: `sim.geodesic.fill_pockets`), and rejects starts inside
 obstacles and unreachable goals with an error that names the file, the episode and the field.
+`assemble_split` does the same for episodes read elsewhere (`data.r2r_ce`).
 """
 
 from __future__ import annotations
@@ -13,7 +15,16 @@ from pathlib import Path
 
 import numpy as np
 
-from phinav_jax.data.r2r_format import DatasetError, read_episodes, read_gt
+from phinav_jax.data.r2r_format import (
+    CONVERT_COMMAND,
+    FORMAT_VERSION,
+    READ_VERSIONS,
+    DatasetError,
+    drop_repeats,
+    read_episodes,
+    read_gt,
+    split_files,
+)
 from phinav_jax.data.vocab import Vocab
 from phinav_jax.scenes.house import House, house_from_metadata
 from phinav_jax.scenes.mjcf import CameraConfig, GeomBudget
@@ -32,23 +43,70 @@ class Manifest:
     agent_radius: float
     camera: CameraConfig
     stats: dict
+    format_version: int = FORMAT_VERSION
 
 
 def read_manifest(data_dir: str | Path) -> Manifest:
+    """The `dataset.json` of a dataset folder, its `format_version` one that `READ_VERSIONS`
+    holds.
+
+    Args:
+      data_dir: the dataset folder.
+
+    Returns:
+      The manifest.
+
+    Raises:
+      DatasetError: a missing or malformed manifest, or a format version this code cannot read
+        (a newer one; an older one names `experiments.convert_dataset`).
+    """
     path = Path(data_dir) / "dataset.json"
     if not path.exists():
         raise DatasetError(f"{path}: not found; is {data_dir} a dataset built by "
                            "`python -m experiments.build_dataset`?")
     try:
         m = json.loads(path.read_text())
+        version = m["format_version"]
+        if not isinstance(version, int) or isinstance(version, bool) or version < 1:
+            raise DatasetError(f"{path}: field 'format_version': {version!r} is not a version "
+                               f"number (this code writes {FORMAT_VERSION})")
+        if version > FORMAT_VERSION:
+            raise DatasetError(
+                f"{path}: field 'format_version': {version} is newer than this code reads "
+                f"({', '.join(map(str, READ_VERSIONS))}); update phinav_jax")
+        if version not in READ_VERSIONS:
+            raise DatasetError(
+                f"{path}: field 'format_version': version {version} is no longer read; convert "
+                f"it with `{CONVERT_COMMAND.format(src=data_dir, dst=str(data_dir) + '_v2')}`")
         return Manifest(
             preset=m["preset"], style=m["style"], seed=int(m["seed"]),
             budget=GeomBudget(**m["budget"]), grid_shape=tuple(m["grid_shape"]),
             grid_resolution=float(m["grid_resolution"]), agent_radius=float(m["agent_radius"]),
-            camera=CameraConfig(**m["camera"]), stats=m,
+            camera=CameraConfig(**m["camera"]), stats=m, format_version=version,
         )
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise DatasetError(f"{path}: malformed manifest ({type(e).__name__}: {e})") from e
+
+
+def require_current(data_dir: str | Path, what: str) -> Manifest:
+    """The manifest of `data_dir`, refusing a dataset of an older format version (which can be
+    read but not written into): the error names the conversion command.
+
+    Args:
+      data_dir: the dataset folder.
+      what: what would be written ("adding train_aug").
+
+    Returns:
+      The manifest (its format_version FORMAT_VERSION).
+    """
+    manifest = read_manifest(data_dir)
+    if manifest.format_version != FORMAT_VERSION:
+        cmd = CONVERT_COMMAND.format(src=data_dir, dst=f"{data_dir}_v{FORMAT_VERSION}")
+        raise DatasetError(
+            f"{Path(data_dir) / 'dataset.json'}: field 'format_version': {what} needs version "
+            f"{FORMAT_VERSION}, this dataset is version {manifest.format_version}; convert it "
+            f"first with `{cmd}`")
+    return manifest
 
 
 def load_house(data_dir: str | Path, scene_id: str, where: str = "") -> House:
@@ -82,7 +140,7 @@ class SplitData:
     fields: np.ndarray  # [U, Hg, Wg] f32 geodesic field of each distinct goal
     field_index: np.ndarray  # [N] i32 row of `fields` for each episode
     instruction_tokens: np.ndarray  # [N, L] i32
-    reference: np.ndarray  # [N, R, 3] f32 dense gt locations, padded with the last
+    reference: np.ndarray  # [N, R, 3] f32 gt locations without repeats, padded with the last
     reference_len: np.ndarray  # [N] i32
     geodesic_distance: np.ndarray  # [N] f32, start to goal
 
@@ -100,16 +158,48 @@ class SplitData:
 
 
 def load_split(data_dir: str | Path, split: str) -> SplitData:
+    """One split of a dataset built by `experiments.build_dataset` (format version 1 or 2).
+
+    Args:
+      data_dir: the dataset folder.
+      split: one of `r2r_format.SPLITS` or `AUG_SPLIT`.
+
+    Returns:
+      The split's arrays, every episode checked against its house.
+    """
     data_dir = Path(data_dir)
     manifest = read_manifest(data_dir)
     episodes, vocab_json = read_episodes(data_dir, split)
+    path, gt_path = split_files(data_dir, split)
     try:
         vocab = Vocab.from_json(vocab_json)
     except ValueError as e:
-        raise DatasetError(
-            f"{data_dir / (split + '.json.gz')}: field 'instruction_vocab': {e}") from e
+        raise DatasetError(f"{path}: field 'instruction_vocab': {e}") from e
     gt = read_gt(data_dir, split)
-    path = data_dir / f"{split}.json.gz"
+    return assemble_split(data_dir, split, manifest, episodes, gt, vocab, path, gt_path)
+
+
+def assemble_split(data_dir: Path, split: str, manifest: Manifest, episodes: list[dict],
+                   gt: dict[str, dict], vocab: Vocab, path: Path, gt_path: Path | None,
+                   gt_required: bool = True) -> SplitData:
+    """SplitData of validated episodes in this env's frame whose `scene_id`s are scene files of
+    `data_dir`.
+
+    Args:
+      data_dir: the folder the scene ids are relative to (with its `dataset.json`).
+      split: the split's name.
+      manifest: `data_dir`'s manifest (geom budget, grid shape).
+      episodes: R2R-CE episode objects (z-up positions, yaw quaternions about z); an episode
+        without `info.geodesic_distance` gets the one of its goal's geodesic field.
+      gt: `{episode_id: {actions, forward_steps, locations}}`.
+      vocab: the vocabulary of the instruction tokens.
+      path: the episodes file, for messages.
+      gt_path: the gt file, for messages.
+      gt_required: False: an episode missing from `gt` takes its `reference_path` as reference.
+
+    Returns:
+      The split.
+    """
     scene_ids = sorted({ep["scene_id"] for ep in episodes})
     houses, scene_of = [], {}
     for sid in scene_ids:
@@ -124,6 +214,7 @@ def load_split(data_dir: str | Path, split: str) -> SplitData:
     yaw = np.array([quat_xyzw_to_yaw(ep["start_rotation"]) for ep in episodes], np.float32)
     goal = np.array([ep["goals"][0]["position"] for ep in episodes], np.float32).reshape(n, 3)
     fields_parts, field_index, n_fields = [], np.zeros(n, np.int32), 0
+    start_geo = np.zeros(n, np.float32)  # [N] the goal field at each start
     for s, house in enumerate(houses):
         members = np.nonzero(scene_index == s)[0]
         if members.size == 0:
@@ -151,6 +242,7 @@ def load_split(data_dir: str | Path, split: str) -> SplitData:
                     f"{path}: episode {episodes[i]['episode_id']}: field 'goals[0].position': "
                     f"goal {goal[i, :2].round(3).tolist()} is unreachable from the start"
                 )
+            start_geo[i] = part[u, r, c]
     tokens = [ep["instruction"]["instruction_tokens"] for ep in episodes]
     max_len = max([len(t) for t in tokens] + [1])
     instruction_tokens = np.zeros((n, max_len), np.int32)
@@ -159,20 +251,26 @@ def load_split(data_dir: str | Path, split: str) -> SplitData:
     refs = []
     for ep in episodes:
         g = gt.get(str(ep["episode_id"]))
-        if g is None:
-            raise DatasetError(f"{data_dir / (split + '_gt.json.gz')}: episode {ep['episode_id']}: "
+        if g is not None:
+            points = g["locations"]
+        elif not gt_required:
+            points = ep["reference_path"]
+        else:
+            raise DatasetError(f"{gt_path}: episode {ep['episode_id']}: "
                                "missing from the ground truth")
-        refs.append(np.asarray(g["locations"], np.float32).reshape(-1, 3))
+        # version 1 stored a position per action: the reference keeps each place once
+        refs.append(np.asarray(drop_repeats(points), np.float32).reshape(-1, 3))
     r_max = max(len(r) for r in refs)
     reference = np.stack([np.concatenate([r, np.repeat(r[-1:], r_max - len(r), 0)]) for r in refs])
+    geo = np.array([ep.get("info", {}).get("geodesic_distance", start_geo[i])
+                    for i, ep in enumerate(episodes)], np.float32)
     return SplitData(
         data_dir=data_dir, split=split, manifest=manifest, episodes=episodes, gt=gt, vocab=vocab,
         houses=houses, scenes=scenes, scene_index=scene_index, start_position=start,
         start_yaw=yaw, goal_position=goal, fields=np.concatenate(fields_parts),
         field_index=field_index, instruction_tokens=instruction_tokens,
         reference=reference, reference_len=np.array([len(r) for r in refs], np.int32),
-        geodesic_distance=np.array([ep["info"]["geodesic_distance"] for ep in episodes],
-                                   np.float32),
+        geodesic_distance=geo,
     )
 
 
@@ -218,7 +316,7 @@ def merge_splits(a: SplitData, b: SplitData) -> SplitData:
     since each split numbers its paths from 1 and `group_paths` must not join a path of a with
     one of b."""
     if a.vocab.itos != b.vocab.itos:
-        raise DatasetError(f"{b.data_dir / (b.split + '.json.gz')}: field 'instruction_vocab' "
+        raise DatasetError(f"{split_files(b.data_dir, b.split)[0]}: field 'instruction_vocab' "
                            f"differs from {a.split}'s; the pairs must share one vocabulary")
     if a.manifest.budget != b.manifest.budget or a.manifest.grid_shape != b.manifest.grid_shape:
         raise DatasetError(f"{a.split} and {b.split} come from different datasets")

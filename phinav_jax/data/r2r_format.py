@@ -1,5 +1,12 @@
-"""VLN-CE's R2R-CE file format: `{split}.json.gz` episodes and `{split}_gt.json.gz`, read and
-written.
+"""VLN-CE's R2R-CE file format: `{split}/{split}.json.gz` episodes and `{split}/{split}_gt.json.gz`
+ground truth, read and written.
+
+Layout (format version 2, VLN-CE's): `dataset.json`, `scenes/`, and one folder per split holding
+`{split}.json.gz` and `{split}_gt.json.gz`. Version 1 datasets kept the two files flat in the
+dataset folder; `split_files` finds either (`python -m experiments.convert_dataset` rewrites an
+old one). The gt `locations` hold no consecutive repeats (a turn or STOP does not move the
+agent), as R2R-CE's reference paths; `per_action_locations` expands them back to one position per
+action.
 
 Writing is atomic (a temporary name, then rename) and byte-deterministic (sorted keys, gzip
 mtime 0). Reading validates every field and names the file, the episode and the field on error.
@@ -17,6 +24,10 @@ from typing import Any
 
 SPLITS = ("train", "val_seen", "val_unseen")
 AUG_SPLIT = "train_aug"  # the augmentation pairs (`builder.build_augmentation`), EnvDrop's place
+FORMAT_VERSION = 2  # dataset.json's `format_version`: 2 = VLN-CE's layout, habitat's vocabulary
+READ_VERSIONS = (1, 2)  # versions `load_split` reads (1: flat files, upper-case special tokens)
+CONVERT_COMMAND = "python -m experiments.convert_dataset --data_dir={src} --out_dir={dst}"
+FORWARD_ACTION = 1  # VLN-CE's MOVE_FORWARD (phinav_jax.sim.env.FORWARD)
 
 
 class DatasetError(ValueError):
@@ -74,6 +85,86 @@ def read_json_gz(path: str | os.PathLike) -> Any:
             f"{path}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}") from e
 
 
+def split_files(data_dir: str | os.PathLike, split: str) -> tuple[Path, Path]:
+    """The episodes and ground-truth files of `split`: VLN-CE's `{split}/{split}.json.gz` and
+    `{split}/{split}_gt.json.gz`, or the flat `{split}.json.gz` and `{split}_gt.json.gz` of a
+    format version 1 dataset when only those exist.
+
+    Args:
+      data_dir: the dataset folder.
+      split: a split name.
+
+    Returns:
+      (episodes file, gt file); the new layout's paths when neither layout has the episodes.
+    """
+    root = Path(data_dir)
+    nested = (root / split / f"{split}.json.gz", root / split / f"{split}_gt.json.gz")
+    flat = (root / f"{split}.json.gz", root / f"{split}_gt.json.gz")
+    if not nested[0].exists() and flat[0].exists():
+        return flat
+    return nested
+
+
+def episodes_file(data_dir: str | os.PathLike, split: str) -> Path:
+    """`split_files(data_dir, split)[0]`: the file a message about the split's episodes names."""
+    return split_files(data_dir, split)[0]
+
+
+def gt_file(data_dir: str | os.PathLike, split: str) -> Path:
+    """`split_files(data_dir, split)[1]`: the split's ground-truth file."""
+    return split_files(data_dir, split)[1]
+
+
+def drop_repeats(points: Any) -> list[list[float]]:
+    """`points` [T, 3] without consecutive repeated positions (the first of each run kept).
+
+    Args:
+      points: positions, a list of [x, y, z] or an array.
+
+    Returns:
+      [K, 3] as lists, K >= 1 when T >= 1; a single point stays a single point.
+    """
+    out: list[list[float]] = []
+    for p in points:
+        p = [float(v) for v in p]
+        if not out or p != out[-1]:
+            out.append(p)
+    return out
+
+
+def per_action_locations(g: dict, where: str = "") -> list[list[float]]:
+    """The position before each action and after the last, [len(actions) + 1, 3], of one gt
+    record: `locations` as stored by format version 1 (already one per action), or without
+    repeats (version 2, R2R-CE), where each FORWARD moves to the next location and every other
+    action stays.
+
+    Args:
+      g: `{actions, forward_steps, locations}`.
+      where: a prefix for the error ("file: episode 3: ").
+
+    Returns:
+      The positions as lists.
+
+    Raises:
+      DatasetError: when the locations do not fit the actions either way (a FORWARD that hit a
+        wall and did not move leaves fewer locations than FORWARD steps).
+    """
+    loc, actions = g["locations"], g["actions"]
+    if len(loc) == len(actions) + 1:
+        return [[float(v) for v in p] for p in loc]
+    n_fwd = sum(a == FORWARD_ACTION for a in actions)
+    if len(loc) != n_fwd + 1:
+        raise DatasetError(
+            f"{where}field 'locations' has {len(loc)} entries; expected one per action plus one "
+            f"({len(actions) + 1}) or one per FORWARD plus the start ({n_fwd + 1})")
+    out, k = [], 0
+    out.append([float(v) for v in loc[0]])
+    for a in actions:
+        k += a == FORWARD_ACTION
+        out.append([float(v) for v in loc[k]])
+    return out
+
+
 def _vec(path, eid, field, value, n) -> list[float]:
     if (not isinstance(value, list) or len(value) != n
             or not all(isinstance(v, (int, float)) and v == v for v in value)):
@@ -122,10 +213,18 @@ def validate_episode(path: Path, ep: Any, index: int) -> dict[str, Any]:
 
 
 def read_episodes(data_dir: str | os.PathLike, split: str) -> tuple[list[dict], dict]:
-    """The validated episodes and the `instruction_vocab` of `data_dir/{split}.json.gz`."""
+    """The validated episodes and the `instruction_vocab` of a split's episodes file.
+
+    Args:
+      data_dir: the dataset folder (either layout: `split_files`).
+      split: one of SPLITS or AUG_SPLIT.
+
+    Returns:
+      (episodes, the `instruction_vocab` object as stored).
+    """
     if split not in SPLITS + (AUG_SPLIT,):
         raise DatasetError(f"unknown split {split!r}; expected one of {SPLITS + (AUG_SPLIT,)}")
-    path = Path(data_dir) / f"{split}.json.gz"
+    path = episodes_file(data_dir, split)
     if not path.exists():
         hint = (" (build it with `python -m experiments.build_dataset --augment_only "
                 f"--out_dir={data_dir}`)" if split == AUG_SPLIT else "")
@@ -145,8 +244,21 @@ def read_episodes(data_dir: str | os.PathLike, split: str) -> tuple[list[dict], 
 
 
 def read_gt(data_dir: str | os.PathLike, split: str) -> dict[str, dict]:
-    """`{episode_id: {actions, forward_steps, locations}}`, validated."""
-    path = Path(data_dir) / f"{split}_gt.json.gz"
+    """`{episode_id: {actions, forward_steps, locations}}` of a split, validated.
+
+    Args:
+      data_dir: the dataset folder (either layout: `split_files`).
+      split: the split name.
+
+    Returns:
+      The records as stored (`locations` dense in version 1, without repeats in version 2).
+    """
+    return validate_gt(gt_file(data_dir, split))
+
+
+def validate_gt(path: str | os.PathLike) -> dict[str, dict]:
+    """Reads and checks a `{split}_gt.json.gz` file (see `read_gt`)."""
+    path = Path(path)
     gt = read_json_gz(path)
     if not isinstance(gt, dict):
         raise DatasetError(f"{path}: top level must be an object keyed by episode_id")
@@ -160,7 +272,13 @@ def read_gt(data_dir: str | os.PathLike, split: str) -> dict[str, dict]:
                 f"{path}: episode {eid}: field 'actions' holds {bad[0]!r}, not one of 0..3 "
                 "(STOP, FORWARD, TURN_LEFT, TURN_RIGHT)"
             )
-        if (len(g["locations"]) != len(g["actions"]) + 1
-                and len(g["locations"]) != len(g["actions"])):
-            raise DatasetError(f"{path}: episode {eid}: 'locations' and 'actions' lengths disagree")
+        loc = g["locations"]
+        if not isinstance(loc, list) or not loc:
+            raise DatasetError(f"{path}: episode {eid}: field 'locations' must be a non-empty list")
+        for k, p in enumerate(loc):
+            _vec(path, eid, f"locations[{k}]", p, 3)
+        if len(loc) > len(g["actions"]) + 1:
+            raise DatasetError(
+                f"{path}: episode {eid}: field 'locations' has {len(loc)} entries, more than "
+                f"the {len(g['actions'])} actions can visit")
     return gt

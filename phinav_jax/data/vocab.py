@@ -1,4 +1,11 @@
-"""R2R-CE-style instruction vocabulary: tokenisation, ids, and VLN-CE's `instruction_vocab` JSON."""
+"""R2R-CE-style instruction vocabulary: tokenisation, ids, and VLN-CE's `instruction_vocab` JSON.
+
+The special tokens are spelled and ordered as habitat-lab's `VocabFromText` writes them
+(habitat/datasets/utils.py: `<pad>`, `<unk>`, `<s>`, `</s>`, so PAD_INDEX 0 and UNK_INDEX 1, as in
+R2R-CE's files). habitat's `VocabDict` prepends its own `<unk>` to a word list without one, which
+would shift every index by one; with these spellings it keeps the list as it is. Datasets of
+format version 1 spelled them `<PAD>`, `<UNK>`, `<BOS>`, `<EOS>`: `Vocab.from_json` reads both.
+"""
 
 from __future__ import annotations
 
@@ -29,7 +36,8 @@ class Vocab:
     """Word <-> index table whose first four entries are the special tokens."""
 
     PAD, UNK, BOS, EOS = 0, 1, 2, 3
-    SPECIALS = ("<PAD>", "<UNK>", "<BOS>", "<EOS>")
+    SPECIALS = ("<pad>", "<unk>", "<s>", "</s>")  # habitat's PAD, UNK, START and END tokens
+    LEGACY_SPECIALS = ("<PAD>", "<UNK>", "<BOS>", "<EOS>")  # format version 1's spellings
 
     def __init__(self, words: Iterable[str]):
         """A vocabulary of the special tokens followed by `words` (in order, without repeats)."""
@@ -125,7 +133,14 @@ class Vocab:
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> Vocab:
-        """Inverse of `to_json`, checking every key.
+        """Inverse of `to_json`, checking every key; the upper-case special tokens of format
+        version 1 (`LEGACY_SPECIALS`, same indices) are read as habitat's spellings.
+
+        Args:
+          d: an `instruction_vocab` object.
+
+        Returns:
+          The vocabulary (its special tokens always spelled as `SPECIALS`).
 
         Raises:
           ValueError: naming the first key that is missing or inconsistent.
@@ -140,8 +155,10 @@ class Vocab:
             raise ValueError("instruction_vocab key 'word_list' must be a list of strings")
         if len(set(words)) != len(words):
             raise ValueError("instruction_vocab key 'word_list' has repeated words")
-        if words[: len(cls.SPECIALS)] != list(cls.SPECIALS):
-            raise ValueError(f"instruction_vocab key 'word_list' must start with {cls.SPECIALS}")
+        head = words[: len(cls.SPECIALS)]
+        if head != list(cls.SPECIALS) and head != list(cls.LEGACY_SPECIALS):
+            raise ValueError(f"instruction_vocab key 'word_list' must start with {cls.SPECIALS} "
+                             f"(or format version 1's {cls.LEGACY_SPECIALS})")
         index = {w: i for i, w in enumerate(words)}
         _check(d, "word2idx_dict", index)
         _check(d, "itos", words)
@@ -149,7 +166,12 @@ class Vocab:
         _check(d, "num_vocab", len(words))
         _check(d, "UNK_INDEX", cls.UNK)
         _check(d, "PAD_INDEX", cls.PAD)
-        return cls(words[len(cls.SPECIALS):])
+        rest = words[len(cls.SPECIALS):]
+        clash = sorted(set(rest) & set(cls.SPECIALS))
+        if clash:
+            raise ValueError(f"instruction_vocab key 'word_list' holds {clash[0]!r} after the "
+                             "special tokens")
+        return cls(rest)
 
 
 def _check(d: dict[str, Any], key: str, expected: Sequence | dict | int) -> None:

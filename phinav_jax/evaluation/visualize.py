@@ -22,7 +22,7 @@ from matplotlib.patches import Circle, Polygon, Rectangle
 from PIL import Image
 
 from phinav_jax.data.dataset import SplitData
-from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
+from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes, gt_file
 from phinav_jax.evaluation.rollouts import (
     expert_policy,
     forward_only_policy,
@@ -267,7 +267,7 @@ def episode_frames(env: NavEnv, split: SplitData, index: int, policy: str = "exp
     eid = str(ep["episode_id"])
     if policy == "gt":
         if eid not in split.gt:
-            raise DatasetError(f"{split.data_dir / (split.split + '_gt.json.gz')}: episode {eid}: "
+            raise DatasetError(f"{gt_file(split.data_dir, split.split)}: episode {eid}: "
                                "missing from the ground truth")
         replay = [int(a) for a in split.gt[eid]["actions"]]
         choose = lambda st, k, t: replay[t] if t < len(replay) else None  # noqa: E731

@@ -32,7 +32,7 @@ import numpy as np
 import optax
 
 from phinav_jax.data.dataset import SplitData, group_paths
-from phinav_jax.data.r2r_format import DatasetError
+from phinav_jax.data.r2r_format import DatasetError, episodes_file, gt_file, per_action_locations
 from phinav_jax.data.vocab import Vocab
 from phinav_jax.scenes.catalogue import CATEGORIES, COLOURS, SEMANTIC_CLASSES, SEMANTIC_ID
 from phinav_jax.serialization import (
@@ -367,20 +367,18 @@ class FramePhraseData:
 def path_poses(split: SplitData, i: int) -> np.ndarray:
     """The (x, y, yaw) after every ground-truth action of episode i: [n, 3] f32.
 
-    The positions are the ground truth's `locations`; the headings are the start yaw turned by
+    The positions are the ground truth's `locations`, one per action
+    (`r2r_format.per_action_locations`); the headings are the start yaw turned by
     +-`EnvConfig().turn_deg` (the builder's expert env) per TURN_LEFT / TURN_RIGHT, which is how
     the env moves (FORWARD and STOP keep the heading).
     """
     ep = split.episodes[i]
     gt = split.gt.get(str(ep["episode_id"]))
-    gt_file = split.data_dir / f"{split.split}_gt.json.gz"
+    where = f"{gt_file(split.data_dir, split.split)}: episode {ep['episode_id']}: "
     if gt is None:
-        raise DatasetError(f"{gt_file}: episode {ep['episode_id']}: missing from the ground truth")
-    loc = np.asarray(gt["locations"], np.float64).reshape(-1, 3)
+        raise DatasetError(f"{where}missing from the ground truth")
+    loc = np.asarray(per_action_locations(gt, where), np.float64).reshape(-1, 3)  # [n + 1, 3]
     actions = np.asarray(gt["actions"], np.int64)
-    if len(loc) != len(actions) + 1:
-        raise DatasetError(f"{gt_file}: episode {ep['episode_id']}: field 'locations' has "
-                           f"{len(loc)} entries, expected len(actions) + 1 = {len(actions) + 1}")
     return _poses(loc, actions, float(split.start_yaw[i]), EnvConfig().turn_deg)
 
 
@@ -497,7 +495,7 @@ def frame_phrase_data(split: SplitData, env: NavEnv, vocab: Vocab | None = None,
         raise ValueError(f"every and min_pixels must be >= 1, got {every} and {min_pixels}")
     vocab = split.vocab if vocab is None else vocab
     if vocab != split.vocab:
-        raise DatasetError(f"{split.data_dir / (split.split + '.json.gz')}: field "
+        raise DatasetError(f"{episodes_file(split.data_dir, split.split)}: field "
                            "'instruction_vocab' differs from the vocabulary of the phrases")
     phrases = landmark_phrases(vocab)
     episode_path, first_episode = group_paths(split)  # [N], [K]

@@ -50,7 +50,7 @@ import optax
 from flax import struct
 
 from phinav_jax.data.dataset import SplitData, group_paths
-from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes
+from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes, episodes_file
 from phinav_jax.data.vocab import Vocab, tokenize
 from phinav_jax.scoring.navclip import conv_kernel_init, padded_size, path_poses, render_frames
 from phinav_jax.serialization import config_from_json, config_to_json, restore_params
@@ -804,7 +804,7 @@ def speaker_data(split: SplitData, env: NavEnv, config: SpeakerConfig, vocab: Vo
         raise ValueError("speaker_data needs an env with EnvConfig(semantic=True)")
     vocab = split.vocab if vocab is None else vocab
     if vocab != split.vocab:
-        raise DatasetError(f"{split.data_dir / (split.split + '.json.gz')}: field "
+        raise DatasetError(f"{episodes_file(split.data_dir, split.split)}: field "
                            "'instruction_vocab' differs from the speaker's vocabulary")
     episode_path, first = group_paths(split)
     poses, scene_of, counts, lens = [], [], [], []

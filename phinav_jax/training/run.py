@@ -14,7 +14,7 @@ import numpy as np
 from phinav_jax import provenance
 from phinav_jax.data.builder import build_augmentation
 from phinav_jax.data.dataset import SplitData, load_split, merge_splits, subset_split
-from phinav_jax.data.r2r_format import AUG_SPLIT, write_report
+from phinav_jax.data.r2r_format import AUG_SPLIT, episodes_file, write_report
 from phinav_jax.evaluation import metrics, rollouts
 from phinav_jax.policy import cma, etp
 from phinav_jax.scenes.mjcf import CameraConfig
@@ -106,7 +106,7 @@ def training_pool(config: dict, log=print) -> SplitData:
     aug = config.get("augment", {})
     if not aug.get("enabled", False):
         return train
-    if not (Path(config["data_dir"]) / f"{AUG_SPLIT}.json.gz").exists():
+    if not episodes_file(config["data_dir"], AUG_SPLIT).exists():
         log(f"building {AUG_SPLIT} in {config['data_dir']} ...")
         build_augmentation(config["data_dir"], aug["paths_per_train_path"], aug["seed"],
                            tuple(aug["styles"]), log=log)
