@@ -32,7 +32,7 @@ def main(argv):
     if _AUG.value:
         build_augmentation(_OUT.value, _AUG_PATHS.value, _AUG_SEED.value,
                            overwrite=_OVERWRITE.value)
-        print(f"wrote {_OUT.value}/train_aug.json.gz in {time.time() - t0:.1f} s")
+        print(f"wrote {_OUT.value}/train_aug/train_aug.json.gz in {time.time() - t0:.1f} s")
         return
     stats = build_dataset(get_preset(_PRESET.value), _OUT.value, style=_STYLE.value,
                           seed=_SEED.value, overwrite=_OVERWRITE.value)

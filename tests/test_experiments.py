@@ -56,7 +56,7 @@ def trained(tmp_path_factory):
 
 def test_train_writes_checkpoints_metrics_and_evaluations(trained):
     workdir, proc, data = trained
-    assert (data / "train_aug.json.gz").is_file()  # built at the first run
+    assert (data / "train_aug" / "train_aug.json.gz").is_file()  # built at the first run
     assert "train_aug episodes" in proc.stdout
     config = json.loads((workdir / "config.json").read_text())
     assert config["num_seeds"] == 2 and config["augment"]["enabled"]
@@ -119,7 +119,7 @@ def test_a_workdir_of_another_config_is_refused(trained):
 def test_a_dataset_missing_a_split_is_refused(data, tmp_path):
     broken = tmp_path / "broken"
     shutil.copytree(data, broken)
-    (broken / "train.json.gz").unlink()
+    (broken / "train" / "train.json.gz").unlink()
     proc = run("experiments.train", f"--config={CONFIG}", f"--workdir={tmp_path / 'w'}",
                f"--config.data_dir={broken}", check=False)
     assert proc.returncode == 1
