@@ -257,6 +257,9 @@ def _expert_paths(env: NavEnv, house: House, n: int, preset: Preset, rng, grid_s
                 continue  # the expert could not finish this one: draw another path
             positions = roll["positions"][i, :n_pos]
             actions = roll["actions"][i, : n_pos - 1]
+            locations = drop_repeats(np.round(positions, 4))
+            if len(locations) != int(np.sum(actions == FORWARD)) + 1:
+                continue  # a FORWARD that did not move: the gt could not be expanded per action
             yaws = roll["yaws"][i, :n_pos]
             start_geo = float(roll["geodesic_to_goal"][i, 0])
             facts = path_facts.describe_path(house, positions, yaws, actions.tolist())
@@ -271,8 +274,7 @@ def _expert_paths(env: NavEnv, house: House, n: int, preset: Preset, rng, grid_s
                 "gt": {
                     "actions": [int(a) for a in actions],
                     "forward_steps": int(np.sum(actions == FORWARD)),
-                    # R2R-CE's reference: each place once (a turn or STOP does not move)
-                    "locations": drop_repeats(np.round(positions, 4)),
+                    "locations": locations,  # R2R-CE's: each place once, turns add none
                 },
             })
     return out
