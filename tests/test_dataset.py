@@ -463,3 +463,17 @@ def test_convert_dataset(tiny, tmp_path):
     with pytest.raises(DatasetError, match="dataset.json: not found"):
         convert_dataset(tmp_path / "nowhere", tmp_path / "out3", log=lambda s: None)
     assert not (tmp_path / "out2").exists() and not (v1 / "sub").exists()
+
+
+def test_per_action_locations_and_drop_repeats():
+    a, b, c = [0.0, 0.0, 0.0], [0.25, 0.0, 0.0], [0.25, 0.25, 0.0]
+    dense = [a, a, b, b, c, c]  # LEFT, FORWARD, RIGHT, FORWARD, STOP from a
+    g = {"actions": [2, 1, 3, 1, 0], "forward_steps": 2, "locations": drop_repeats(dense)}
+    assert g["locations"] == [a, b, c]
+    assert per_action_locations(g) == dense
+    assert per_action_locations({**g, "locations": dense}) == dense  # version 1: as stored
+    assert drop_repeats([a, b, a]) == [a, b, a]  # only consecutive repeats go
+    with pytest.raises(DatasetError, match=r"ep 7: field 'locations' has 2 entries; expected "
+                                           r"one per action plus one \(6\) or one per FORWARD "
+                                           r"plus the start \(3\)"):
+        per_action_locations({**g, "locations": [a, c]}, "ep 7: ")

@@ -197,7 +197,10 @@ def test_rxr_ce_without_tokens_and_by_language(tiny, tmp_path):
     assert got.split == f"{SPLIT}_guide" and got.vocab == ours.vocab
     np.testing.assert_array_equal(got.instruction_tokens, ours.instruction_tokens)
     np.testing.assert_allclose(got.reference, ours.reference, atol=1e-5)
-    assert "actions" not in next(iter(got.gt.values()))  # kept as the file has it
+    g = next(iter(got.gt.values()))
+    assert "actions" not in g  # kept as the file has it
+    with pytest.raises(DatasetError, match="no field 'actions' to place the locations by"):
+        per_action_locations(g)
     en = read_r2r_ce(path, tiny, languages=["en-US"])
     assert len(en) == (len(ours) + 1) // 2
     assert {e["instruction"]["language"] for e in en.episodes} == {"en-US"}

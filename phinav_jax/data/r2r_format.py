@@ -149,6 +149,9 @@ def per_action_locations(g: dict, where: str = "") -> list[list[float]]:
       DatasetError: when the locations do not fit the actions either way (a FORWARD that hit a
         wall and did not move leaves fewer locations than FORWARD steps).
     """
+    if "actions" not in g:
+        raise DatasetError(f"{where}the ground truth has no field 'actions' to place the "
+                           "locations by")
     loc, actions = g["locations"], g["actions"]
     if len(loc) == len(actions) + 1:
         return [[float(v) for v in p] for p in loc]
