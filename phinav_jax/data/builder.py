@@ -18,10 +18,13 @@ from phinav_jax.data import annotator, path_facts
 from phinav_jax.data.presets import Preset, get_preset
 from phinav_jax.data.r2r_format import (
     AUG_SPLIT,
+    FORMAT_VERSION,
     SPLITS,
     DatasetError,
     atomic_write_bytes,
+    drop_repeats,
     dumps_json,
+    episodes_file,
     read_episodes,
     write_json_gz,
 )
@@ -34,7 +37,6 @@ from phinav_jax.sim import batch, geodesic
 from phinav_jax.sim.env import FORWARD, EnvConfig, NavEnv, quat_xyzw_to_yaw, yaw_to_quat_xyzw
 from phinav_jax.sim.expert import expert_rollout
 
-FORMAT_VERSION = 1
 MAX_INSTRUCTION_TOKENS = 200  # VLN-CE pads instruction_tokens to 200
 
 
@@ -168,7 +170,8 @@ def _build_into(root: Path, preset: Preset, style: str, seed: int, log) -> dict:
     camera = CameraConfig()
     for h in all_houses:
         write_scene(root, h, budget, camera)
-    log(f"scenes: {len(houses['train'])} train, {len(houses['unseen'])} unseen; budget {budget}")
+    log(f"scenes: {len(houses['train'])} train, {len(houses['unseen'])} unseen, "
+        f"{len(houses['test'])} test; budget {budget}")
 
     env = NavEnv(budget, EnvConfig(render=False, grid_resolution=preset.house.grid_resolution),
                  agent_radius=preset.house.agent_radius)
@@ -212,9 +215,7 @@ def _build_into(root: Path, preset: Preset, style: str, seed: int, log) -> dict:
                 eid += 1
                 episodes.append(_episode_json(eid, tid, rec, text, vocab))
                 gt[str(eid)] = rec["gt"]
-        write_json_gz(root / f"{split}.json.gz",
-                      {"episodes": episodes, "instruction_vocab": vocab.to_json()})
-        write_json_gz(root / f"{split}_gt.json.gz", gt)
+        write_split(root, split, episodes, vocab, gt)
         lengths = np.array([e["info"]["geodesic_distance"] for e in episodes])
         words = np.array([len(tokenize(e["instruction"]["instruction_text"])) for e in episodes])
         stats["splits"][split] = {
@@ -231,6 +232,23 @@ def _build_into(root: Path, preset: Preset, style: str, seed: int, log) -> dict:
     stats["vocab_size"] = len(vocab)
     atomic_write_bytes(root / "dataset.json", dumps_json(stats))
     return stats
+
+
+def write_split(root: Path, split: str, episodes: list[dict], vocab: Vocab,
+                gt: dict[str, dict]) -> None:
+    """Writes a split in VLN-CE's layout: `root/{split}/{split}_gt.json.gz`, then
+    `root/{split}/{split}.json.gz` (the episodes last: a split exists once they do).
+
+    Args:
+      root: the dataset folder.
+      split: the split's name.
+      episodes: R2R-CE episode objects.
+      vocab: the vocabulary stored as `instruction_vocab`.
+      gt: `{episode_id: {actions, forward_steps, locations}}`.
+    """
+    write_json_gz(root / split / f"{split}_gt.json.gz", gt)
+    write_json_gz(root / split / f"{split}.json.gz",
+                  {"episodes": episodes, "instruction_vocab": vocab.to_json()})
 
 
 def format_stats(stats: dict) -> str:
@@ -269,6 +287,9 @@ def _expert_paths(env: NavEnv, house: House, n: int, preset: Preset, rng, grid_s
                 continue  # the expert could not finish this one: draw another path
             positions = roll["positions"][i, :n_pos]
             actions = roll["actions"][i, : n_pos - 1]
+            locations = drop_repeats(np.round(positions, 4))
+            if len(locations) != int(np.sum(actions == FORWARD)) + 1:
+                continue  # a FORWARD that did not move: the gt could not be expanded per action
             yaws = roll["yaws"][i, :n_pos]
             start_geo = float(roll["geodesic_to_goal"][i, 0])
             facts = path_facts.describe_path(house, positions, yaws, actions.tolist())
@@ -278,12 +299,12 @@ def _expert_paths(env: NavEnv, house: House, n: int, preset: Preset, rng, grid_s
                 "rotation": quat,
                 "goal": [round(float(g[0]), 4), round(float(g[1]), 4), 0.0],
                 "geodesic": round(start_geo, 4),
-                "reference": np.round(_corners(positions, actions), 4).tolist(),
+                "reference": drop_repeats(np.round(_corners(positions, actions), 4)),
                 "facts": facts,
                 "gt": {
                     "actions": [int(a) for a in actions],
                     "forward_steps": int(np.sum(actions == FORWARD)),
-                    "locations": np.round(positions, 4).tolist(),
+                    "locations": locations,  # R2R-CE's: each place once, turns add none
                 },
             })
     return out
@@ -321,14 +342,15 @@ def build_augmentation(
 ) -> dict:
     """Adds `train_aug` (the "-Aug" pairs) to a built dataset: new paths in the train houses,
     one instruction each from the annotator with its own seed and persona mix, encoded with the
-    train vocabulary (unknown words become UNK). Writes `train_aug.json.gz`,
-    `train_aug_gt.json.gz` and `train_aug_stats.json`; returns the statistics.
+    train vocabulary (unknown words become UNK). Writes `train_aug/train_aug.json.gz`,
+    `train_aug/train_aug_gt.json.gz` and `train_aug_stats.json`; returns the statistics. A
+    dataset of an older format version is refused (convert it first).
     """
-    from phinav_jax.data.dataset import load_house, read_manifest
+    from phinav_jax.data.dataset import load_house, require_current
 
     root = Path(data_dir)
-    manifest = read_manifest(root)
-    out = root / f"{AUG_SPLIT}.json.gz"
+    manifest = require_current(root, f"adding {AUG_SPLIT}")
+    out = episodes_file(root, AUG_SPLIT)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass overwrite=True (--overwrite) to replace it")
     episodes, vocab_json = read_episodes(root, "train")
@@ -340,7 +362,7 @@ def build_augmentation(
         preset = get_preset(manifest.preset)
     except ValueError as e:
         raise DatasetError(f"{root / 'dataset.json'}: field 'preset': {e}") from e
-    houses = [load_house(root, sid, f"{root / 'train.json.gz'}: ") for sid in scene_ids]
+    houses = [load_house(root, sid, f"{episodes_file(root, 'train')}: ") for sid in scene_ids]
     env = NavEnv(manifest.budget, EnvConfig(render=False, grid_resolution=manifest.grid_resolution),
                  agent_radius=manifest.agent_radius)
     path_seq, text_seq = np.random.SeedSequence([seed, 0xA06]).spawn(2)
@@ -358,8 +380,7 @@ def build_augmentation(
         unknown += sum(t == Vocab.UNK for t in ep["instruction"]["instruction_tokens"])
         eps.append(ep)
         gt[str(eid)] = rec["gt"]
-    write_json_gz(root / f"{AUG_SPLIT}_gt.json.gz", gt)
-    write_json_gz(out, {"episodes": eps, "instruction_vocab": vocab.to_json()})
+    write_split(root, AUG_SPLIT, eps, vocab, gt)
     lengths = np.array([e["info"]["geodesic_distance"] for e in eps])
     words = np.array([len(tokenize(e["instruction"]["instruction_text"])) for e in eps])
     stats = {"split": AUG_SPLIT, "seed": seed, "styles": list(styles), "episodes": len(eps),
