@@ -4,26 +4,28 @@ table on val_unseen for the trained policy next to the expert, random and forwar
 
   python -m experiments.main [--data_dir=data/small] [--workdir=runs/main] [--split=val_unseen]
   python -m experiments.main --train=False      # the reference policies only
+
+The run lands in --workdir (runs/main under the folder the command runs from; the last lines
+print its absolute path). --data_dir is used if it holds a dataset and built there if it is absent
+or an empty folder; any other existing folder is refused, nothing in it touched.
 """
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
-from absl import app, flags, logging
+from absl import app, flags
 
+from experiments.cli import input_errors, main_for, reference_rows
 from phinav_jax.data.builder import build_dataset, format_stats
-from phinav_jax.data.dataset import load_split
 from phinav_jax.data.presets import PRESETS, get_preset
-from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes, dumps_json
-from phinav_jax.evaluation import metrics, rollouts
-from phinav_jax.sim.env import EnvConfig, NavEnv
-from phinav_jax.training.checkpoint import ConfigMismatch
+from phinav_jax.data.r2r_format import atomic_write_bytes, dumps_json
+from phinav_jax.evaluation import metrics
 from phinav_jax.training.trainer import NaNLoss
 
-_DATA = flags.DEFINE_string("data_dir", "data/small", "Dataset folder (built if absent).")
+_DATA = flags.DEFINE_string("data_dir", "data/small",
+                            "Dataset folder (built there if absent or an empty folder).")
 _PRESET = flags.DEFINE_enum("preset", "small", sorted(PRESETS), "Preset to build if absent.")
 _SPLIT = flags.DEFINE_string("split", "val_unseen", "Split of the table.")
 _SEED = flags.DEFINE_integer("seed", 0, "Seed of the random policy and of the training run.")
@@ -31,22 +33,30 @@ _TRAIN = flags.DEFINE_bool("train", True, "Train CMA-DAgger (else the reference 
 _WORKDIR = flags.DEFINE_string("workdir", "runs/main", "Workdir of the CMA-DAgger run.")
 _OUT = flags.DEFINE_string("out", None, "Optional JSON file for the aggregates.")
 
+__all__ = ["reference_rows", "train_rows", "ensure_dataset", "main"]
 
-def reference_rows(data_dir: str, split_name: str, seed: int = 0) -> dict[str, dict[str, float]]:
-    """Aggregate metrics of the expert, random and forward-only policies on one split."""
-    train = load_split(data_dir, "train")
-    split = load_split(data_dir, split_name)
-    m = split.manifest
-    env = NavEnv(m.budget, EnvConfig(render=False, grid_resolution=m.grid_resolution),
-                 agent_radius=m.agent_radius)
-    probs, n_fwd = rollouts.train_action_stats(train)
-    policies = {
-        "expert": rollouts.expert_policy(env),
-        "random": rollouts.random_policy(probs),
-        "forward-only": rollouts.forward_only_policy(n_fwd),
-    }
-    return {name: rollouts.evaluate(env, split, pol, seed=seed)[0]
-            for name, pol in policies.items()}
+
+def ensure_dataset(data_dir: str, preset: str) -> None:
+    """Builds the `preset` dataset into `data_dir` unless one is there already.
+
+    Args:
+      data_dir: the dataset folder: a built dataset (kept), absent or an empty folder (built).
+      preset: the preset to build.
+
+    Raises:
+      FileExistsError: `data_dir` exists and holds something else than a dataset (nothing in
+        it is touched).
+    """
+    path = Path(data_dir)
+    if (path / "dataset.json").is_file():
+        return
+    if path.exists() and not (path.is_dir() and not any(path.iterdir())):
+        raise FileExistsError(
+            f"--data_dir={data_dir}: {path} exists but is not a dataset (no dataset.json), and "
+            "main builds only into a new or empty folder; pick a new --data_dir "
+            "(e.g. --data_dir=data/small) or build one with experiments.build_dataset")
+    print(f"building the {preset} dataset into {data_dir} ...")
+    print(format_stats(build_dataset(get_preset(preset), data_dir, seed=0)))
 
 
 def train_rows(data_dir: str, workdir: str, split_name: str, seed: int) -> dict[str, dict]:
@@ -62,26 +72,24 @@ def train_rows(data_dir: str, workdir: str, split_name: str, seed: int) -> dict[
     return {"CMA-DAgger (trained)": results[split_name]["aggregate"]}
 
 
-def main(argv):
-    del argv
-    logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
+def _run() -> None:
     t0 = time.time()
-    try:
-        if not (Path(_DATA.value) / "dataset.json").exists():
-            print(f"building the {_PRESET.value} dataset into {_DATA.value} ...")
-            print(format_stats(build_dataset(get_preset(_PRESET.value), _DATA.value, seed=0,
-                                             overwrite=Path(_DATA.value).exists())))
-        rows = reference_rows(_DATA.value, _SPLIT.value, _SEED.value)
-        if _TRAIN.value:
-            rows |= train_rows(_DATA.value, _WORKDIR.value, _SPLIT.value, _SEED.value)
-    except (DatasetError, ConfigMismatch, NaNLoss) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(1)
+    ensure_dataset(_DATA.value, _PRESET.value)
+    rows = reference_rows(_DATA.value, _SPLIT.value, _SEED.value)
+    if _TRAIN.value:
+        rows |= train_rows(_DATA.value, _WORKDIR.value, _SPLIT.value, _SEED.value)
     print(f"\n{_SPLIT.value} of {_DATA.value}")
     print(metrics.format_table(rows))
+    if _TRAIN.value:
+        print(f"the CMA-DAgger run is in {Path(_WORKDIR.value).resolve()} (evaluate it with "
+              f"python -m experiments.evaluate --workdir={_WORKDIR.value})")
     print(f"done in {time.time() - t0:.1f} s")
     if _OUT.value:
         atomic_write_bytes(_OUT.value, dumps_json(rows))
+
+
+def main(argv):
+    main_for(_run, errors=input_errors() + (NaNLoss,))(argv)
 
 
 if __name__ == "__main__":

@@ -231,9 +231,13 @@ def test_builder_leaves_nothing_half_written(tmp_path, monkeypatch):
         build_dataset(get_preset("tiny"), out, log=lambda s: None)
     assert not out.exists()
     assert list(tmp_path.iterdir()) == []
-    with pytest.raises(FileExistsError):
-        (tmp_path / "exists").mkdir()
-        build_dataset(get_preset("tiny"), tmp_path / "exists", log=lambda s: None)
+    (tmp_path / "exists").mkdir()  # a folder that holds no dataset: refused, even --overwrite
+    (tmp_path / "exists" / "notes.txt").write_text("mine")
+    for overwrite in (False, True):
+        with pytest.raises(FileExistsError, match="not a dataset"):
+            build_dataset(get_preset("tiny"), tmp_path / "exists", overwrite=overwrite,
+                          log=lambda s: None)
+    assert (tmp_path / "exists" / "notes.txt").read_text() == "mine"
 
 
 def test_manifest(tiny):

@@ -103,21 +103,62 @@ def build_dataset(
     overwrite: bool = False,
     log: Callable[[str], None] = print,
 ) -> dict:
-    """Writes the dataset of `preset` into `out_dir` and returns its statistics."""
+    """Writes the dataset of `preset` into `out_dir` and returns its statistics.
+
+    Nothing the builder did not make is removed: the dataset is built in a hidden sibling folder
+    and renamed into place. `out_dir` may be absent or an empty folder; an existing dataset (a
+    folder with `dataset.json`) is replaced only with `overwrite`, and any other existing path
+    is refused, `overwrite` or not.
+
+    Args:
+      preset: the sizes (houses, episodes, path lengths).
+      out_dir: the dataset folder to write.
+      style: instruction style, "r2r" or "rxr".
+      seed: seed of houses, paths and instructions.
+      overwrite: replace a dataset already in `out_dir`.
+      log: progress lines.
+
+    Returns:
+      The statistics written to `out_dir/dataset.json`.
+
+    Raises:
+      FileExistsError: `out_dir` exists and is not an empty folder or (with `overwrite`) a
+        dataset.
+    """
     out_dir = Path(out_dir)
-    if out_dir.exists() and not overwrite:
-        raise FileExistsError(f"{out_dir} exists; pass overwrite=True (--overwrite) to replace it")
+    replace_old = False
+    if out_dir.exists() or out_dir.is_symlink():
+        is_dataset = out_dir.is_dir() and (out_dir / "dataset.json").is_file()
+        if out_dir.is_dir() and not is_dataset and not any(out_dir.iterdir()):
+            pass  # an empty folder: nothing in it to lose
+        elif not is_dataset:
+            raise FileExistsError(
+                f"{out_dir} exists and is not a dataset (no dataset.json); the builder writes "
+                "only into a new or empty folder: pick another --out_dir/--data_dir")
+        elif not overwrite:
+            raise FileExistsError(f"{out_dir} already holds a dataset; pass --overwrite "
+                                  "(overwrite=True) to replace it, or pick a new folder")
+        else:
+            replace_old = True
     if style not in ("r2r", "rxr"):
         raise ValueError(f"unknown instruction style {style!r}; expected 'r2r' or 'rxr'")
     tmp = out_dir.parent / f".{out_dir.name}.partial-{os.getpid()}"
-    if tmp.exists():
+    old = out_dir.parent / f".{out_dir.name}.replaced-{os.getpid()}"
+    if tmp.exists():  # a leftover of this builder (its own name pattern)
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
         stats = _build_into(tmp, preset, style, seed, log)
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        os.replace(tmp, out_dir)
+        if replace_old:  # set the old dataset aside first: a failed rename loses nothing
+            os.replace(out_dir, old)
+        try:
+            os.replace(tmp, out_dir)  # onto an absent path or an empty folder
+        except OSError:
+            if replace_old:
+                os.replace(old, out_dir)
+            raise
+        if replace_old:
+            shutil.rmtree(old)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)
