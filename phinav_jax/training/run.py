@@ -1,9 +1,27 @@
 """From a config (ml_collections, as a plain dict) to a trainer and an evaluation: the testable core
-of `experiments/train.py` and `experiments/evaluate.py`."""
+of `experiments/train.py` and `experiments/evaluate.py`.
+
+A run's files. The workdir gets `config.json` once the run has really started (its dataset
+loaded, its trainer built: a start that fails on bad input leaves no config that would refuse
+the corrected command), `vocab.json` (the train split's vocabulary, VLN-CE's layout: what the
+model's word ids mean, so that it can be evaluated on any other dataset), the checkpoints, the
+logs and the evaluations.
+
+Paths in config.json (`PATH_KEYS`: the dataset and the model folders) are made absolute at the
+start (relative ones are taken from the current directory), then stored relative to the workdir
+when both the path and the workdir lie under the current directory (a checkout's `runs/` and
+`data/`: the pair can be moved or copied together), absolute otherwise. `load_run_config` reads a
+stored relative path against the workdir, or, for runs made before this rule (paths relative to
+the folder the run started from, e.g. "data/small"), against the current directory where only
+that one exists; either way the run can then be resumed or evaluated from any directory.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -14,13 +32,20 @@ import numpy as np
 from phinav_jax import provenance
 from phinav_jax.data.builder import build_augmentation
 from phinav_jax.data.dataset import SplitData, load_split, merge_splits, subset_split
-from phinav_jax.data.r2r_format import AUG_SPLIT, write_report
+from phinav_jax.data.r2r_format import AUG_SPLIT, DatasetError, read_episodes, write_report
+from phinav_jax.data.vocab import Vocab, tokenize
 from phinav_jax.evaluation import metrics, rollouts
 from phinav_jax.policy import cma, etp
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training import sharding
-from phinav_jax.training.checkpoint import Checkpointer, load_config, save_config
+from phinav_jax.training.checkpoint import (
+    CONFIG_FILE,
+    Checkpointer,
+    ConfigMismatch,
+    load_config,
+    save_config,
+)
 from phinav_jax.training.etp_rollout import ETPAgent, ETPAgentConfig
 from phinav_jax.training.etp_trainer import ETPTrainer, load_waypoints
 from phinav_jax.training.etp_trainer import make_greedy_eval as etp_greedy_eval
@@ -115,19 +140,188 @@ def training_pool(config: dict, log=print) -> SplitData:
     return pool
 
 
+# The config's paths (a key path into the nested dict): resolved at the start, stored portably.
+PATH_KEYS = (("data_dir",), ("phinav", "navclip_dir"), ("phinav", "speaker_dir"),
+             ("etp", "waypoint_dir"))
+VOCAB_FILE = "vocab.json"
+
+
+def _get(config: dict, key: tuple[str, ...]):
+    for k in key:
+        if not isinstance(config, dict) or k not in config:
+            return None
+        config = config[k]
+    return config
+
+
+def _set(config: dict, key: tuple[str, ...], value) -> dict:
+    """A copy of `config` with `key` set (the dicts on its way copied, the rest shared)."""
+    out = dict(config)
+    node = out
+    for k in key[:-1]:
+        node[k] = dict(node[k])
+        node = node[k]
+    node[key[-1]] = value
+    return out
+
+
+def _absolute(path: str | os.PathLike, base: Path) -> Path:
+    return Path(os.path.normpath(base / Path(path).expanduser()))
+
+
+def resolve_paths(config: dict, cwd: str | os.PathLike | None = None) -> dict:
+    """`config` with the `PATH_KEYS` (those present and not empty) absolute, relative ones
+    taken from `cwd` (default: the current directory)."""
+    base = Path(os.path.abspath(cwd or os.getcwd()))
+    for key in PATH_KEYS:
+        value = _get(config, key)
+        if isinstance(value, str) and value:
+            config = _set(config, key, str(_absolute(value, base)))
+    return config
+
+
+def stored_paths(config: dict, workdir: str | os.PathLike,
+                 cwd: str | os.PathLike | None = None) -> dict:
+    """The form config.json keeps: each absolute `PATH_KEYS` path relative to the workdir when
+    it and the workdir lie under `cwd` (default: the current directory), else absolute."""
+    base = Path(os.path.abspath(cwd or os.getcwd()))
+    work = _absolute(workdir, base)
+    for key in PATH_KEYS:
+        value = _get(config, key)
+        if isinstance(value, str) and value:
+            path = _absolute(value, base)
+            if path.is_relative_to(base) and work.is_relative_to(base):
+                config = _set(config, key, os.path.relpath(path, work))
+            else:
+                config = _set(config, key, str(path))
+    return config
+
+
+def _candidates(stored: str, workdir: Path, cwd: Path) -> list[Path]:
+    """Where a stored path may point: itself if absolute, else against the workdir (this
+    module's rule), then against the current directory (runs made before it)."""
+    if Path(stored).expanduser().is_absolute():
+        return [_absolute(stored, cwd)]
+    return [_absolute(stored, workdir), _absolute(stored, cwd)]
+
+
+def load_run_config(workdir: str | os.PathLike, cwd: str | os.PathLike | None = None) -> dict:
+    """The config.json of a run with its `PATH_KEYS` absolute (see the module docstring).
+
+    Args:
+      workdir: the run's folder.
+      cwd: the folder old runs' relative paths are taken from (default: the current one).
+
+    Returns:
+      The config as a plain dict.
+
+    Raises:
+      FileNotFoundError: the workdir has no config.json.
+    """
+    base = Path(os.path.abspath(cwd or os.getcwd()))
+    work = _absolute(workdir, base)
+    config = load_config(work)
+    if config is None:
+        raise FileNotFoundError(f"{Path(workdir) / CONFIG_FILE} not found: {workdir} is not a "
+                                "training workdir (give the --workdir of a run of "
+                                "experiments.train or experiments.main)")
+    for key in PATH_KEYS:
+        value = _get(config, key)
+        if isinstance(value, str) and value:
+            options = _candidates(value, work, base)
+            found = [c for c in options if c.exists()]
+            config = _set(config, key, str((found or options)[0]))
+    return config
+
+
+def _same_path(stored, absolute, workdir: Path, cwd: Path) -> bool:
+    if not (isinstance(stored, str) and isinstance(absolute, str)) or not stored or not absolute:
+        return stored == absolute
+    return Path(absolute) in _candidates(stored, workdir, cwd)
+
+
+def _config_to_store(config: dict, workdir: Path) -> dict:
+    """The config as config.json keeps it; where config.json exists, a path that names the same
+    folder keeps the spelling stored there (an old run's "data/small" is no other config)."""
+    base = Path(os.getcwd())
+    stored = stored_paths(config, workdir)
+    old = load_config(workdir)
+    if old is not None:
+        for key in PATH_KEYS:
+            before = _get(old, key)
+            if before is not None and _same_path(before, _get(config, key), workdir, base):
+                stored = _set(stored, key, before)
+    return stored
+
+
+def run_vocab(workdir: str | os.PathLike, config: dict | None = None) -> Vocab:
+    """The vocabulary the run's model was trained with: the workdir's vocab.json, or for runs
+    made before it was saved, the train split's of the run's own dataset.
+
+    Args:
+      workdir: the run's folder.
+      config: its config (`load_run_config`'s; read from the workdir when None).
+
+    Returns:
+      The run's `Vocab`.
+    """
+    path = Path(workdir) / VOCAB_FILE
+    if path.exists():
+        try:
+            return Vocab.from_json(json.loads(path.read_text()))
+        except (json.JSONDecodeError, ValueError) as e:
+            raise DatasetError(f"{path}: not a vocabulary ({e})") from e
+    config = config if config is not None else load_run_config(workdir)
+    data_dir = config["data_dir"]
+    _, vocab_json = read_episodes(data_dir, "train")
+    try:
+        return Vocab.from_json(vocab_json)
+    except ValueError as e:
+        raise DatasetError(
+            f"{Path(data_dir) / 'train.json.gz'}: field 'instruction_vocab': {e}") from e
+
+
+def _save_vocab(workdir: Path, vocab: Vocab) -> None:
+    path = workdir / VOCAB_FILE
+    if path.exists():
+        if run_vocab(workdir) != vocab:
+            raise ConfigMismatch(f"{path}: the run was trained with another vocabulary than "
+                                 "its dataset's train split has now (was the dataset rebuilt?); "
+                                 "use a new --workdir or the run's original dataset")
+        return
+    write_report(path, vocab.to_json())
+
+
 def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
-    """Trains (or resumes) the run in `workdir`, then evaluates it on the config's eval splits."""
+    """Trains (or resumes) the run in `workdir`, then evaluates it on the config's eval splits.
+
+    Relative paths of `config` are taken from the current directory. config.json and vocab.json
+    are written once the dataset is loaded and the trainer built; an existing config.json is
+    checked against `config` first.
+    """
     # The config's names first (agent, phinav's speaker, scorer, modes): a typo fails before
-    # the config is saved (a corrected rerun in the same workdir is then not "another config")
-    # and before the augmentation pairs or anything else are built.
+    # the augmentation pairs or anything else are built.
     is_etp(config)
     PhiNavConfig(**config.get("phinav", {}))
-    workdir = Path(workdir)
+    config = resolve_paths(config)
+    workdir = Path(os.path.abspath(workdir))
+    stored = _config_to_store(config, workdir)
+    if (workdir / CONFIG_FILE).exists():
+        save_config(workdir, stored)  # only checks: a workdir of another config is refused now
+    made = [d for d in (workdir / "checkpoints", workdir, *workdir.parents) if not d.exists()]
     workdir.mkdir(parents=True, exist_ok=True)
-    save_config(workdir, config)
-    train = training_pool(config, log)
-    t0 = time.time()
-    trainer = make_trainer(config, train, workdir, log)
+    try:
+        train = training_pool(config, log)
+        t0 = time.time()
+        trainer = make_trainer(config, train, workdir, log)
+        save_config(workdir, stored)
+        _save_vocab(workdir, train.vocab)
+    except BaseException:
+        # A failed start leaves none of the folders it made, where they are still empty.
+        for d in made:  # innermost first
+            if d.is_dir() and not any(d.iterdir()):
+                d.rmdir()
+        raise
     tc = trainer.cfg
     evaluators: dict = {}  # split -> make_evaluator's, built once for the curve and the end
 
@@ -193,10 +387,11 @@ def read_curve(workdir: str | Path) -> list[dict]:
     return [points[k] for k in sorted(points)]
 
 
-def make_evaluator(config: dict, split_name: str):
+def make_evaluator(config: dict, split_name: str, split: SplitData | None = None):
     """`evaluate(params [K, ...]) -> [(aggregate, per-episode, raw rollout)] per seed`: the
-    greedy evaluation on one split, its env and compiled rollout built once."""
-    split = load_split(config["data_dir"], split_name)
+    greedy evaluation on one split, its env and compiled rollout built once. `split`: the
+    episodes to use (e.g. `encode_for_run`'s of another dataset) instead of the config's."""
+    split = split if split is not None else load_split(config["data_dir"], split_name)
     pc, env_cfg, tc = _configs(config, len(split.vocab), split.instruction_tokens.shape[1])
     m = split.manifest
     env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
@@ -219,13 +414,14 @@ def make_evaluator(config: dict, split_name: str):
 
 
 def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=print,
-                    evaluate=None) -> dict:
+                    evaluate=None, out: Path | None = None, extra: dict | None = None) -> dict:
     """Greedy evaluation of every seed of `params` [K, ...] on one split.
 
     Writes `workdir/eval_<split>.json`: `aggregate` (the mean over seeds, fractions; the metrics
     of the one seed when K = 1), `aggregate_std` (std over seeds), `seeds` (each seed's
     aggregate) and `episodes` (per episode of the first seed; `seed_episodes` has all of them).
-    Returns that dict. `evaluate`: `make_evaluator(config, split_name)`'s, where one exists.
+    Returns that dict. `evaluate`: `make_evaluator(config, split_name)`'s, where one exists;
+    `out`: the report's file instead; `extra`: more keys for it.
     """
     evaluate = evaluate or make_evaluator(config, split_name)
     split, seeds = evaluate.split, evaluate.seeds
@@ -237,15 +433,17 @@ def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=pr
             forced.append(float(np.mean(run["forced_stop"])))
     mean = {k: float(np.mean([a[k] for a in per_seed])) for k in per_seed[0]}
     std = {k: float(np.std([a[k] for a in per_seed])) for k in per_seed[0]}
-    out = {"split": split_name, "aggregate": mean, "aggregate_std": std, "seeds": seeds,
-           "seed_aggregates": per_seed, "episodes": episodes[0]}
+    result = {"split": split_name, "aggregate": mean, "aggregate_std": std, "seeds": seeds,
+              "seed_aggregates": per_seed, "episodes": episodes[0]}
     if len(seeds) > 1:
-        out["seed_episodes"] = episodes
+        result["seed_episodes"] = episodes
     if forced:  # the ETP agent: the share of episodes whose STOP its decision limit forced
-        out["forced_stop_rate"] = forced
+        result["forced_stop_rate"] = forced
         log(f"{split_name}: STOP forced at the decision limit in "
             + ", ".join(f"{100 * f:.1f}%" for f in forced) + " of the episodes")
-    write_report(workdir / f"eval_{split_name}.json", out, sort_keys=True)
+    report = out
+    out = {**(extra or {}), **result}
+    write_report(report or workdir / f"eval_{split_name}.json", out, sort_keys=True)
     name = config.get("name", "policy")
     if len(seeds) > 1:
         rows = {f"{name} seed {s}": a for s, a in zip(seeds, per_seed)}
@@ -256,15 +454,93 @@ def evaluate_params(config: dict, params, split_name: str, workdir: Path, log=pr
     return out
 
 
-def evaluate_workdir(workdir: str | Path, split_name: str, log=print) -> dict:
-    """Evaluates the latest checkpoint of a finished or partial run."""
+def encode_for_run(split: SplitData, vocab: Vocab, width: int) -> tuple[SplitData, dict]:
+    """`split` with its instructions re-encoded from their text through the run's vocabulary.
+
+    Words the vocabulary lacks become its unknown token; an instruction of more than `width`
+    tokens (the run's instruction width) is truncated.
+
+    Args:
+      split: a split of any dataset of this format.
+      vocab: the run's vocabulary (`run_vocab`).
+      width: the run's token width (its train split's `instruction_tokens.shape[1]`).
+
+    Returns:
+      (the split with `vocab` and tokens [N, width] int32, the counts: tokens, unknown tokens,
+      distinct unknown words, instructions with an unknown word, truncated instructions).
+    """
+    tokens = np.zeros((len(split), width), np.int32)  # [N, width]
+    n_tok = n_unk = n_unk_eps = n_cut = 0
+    unknown: set[str] = set()
+    for i, ep in enumerate(split.episodes):
+        text = ep["instruction"]["instruction_text"]
+        words = tokenize(text)
+        ids = vocab.encode(text, max(len(words), 1))
+        unk = sum(1 for j in ids[:len(words)] if j == vocab.UNK)
+        unknown.update(w for w in words if w not in vocab)
+        tokens[i], cut = vocab.encode(text, width, return_truncated=True)
+        n_tok, n_unk = n_tok + len(words), n_unk + unk
+        n_unk_eps, n_cut = n_unk_eps + (unk > 0), n_cut + (cut > 0)
+    counts = {"instructions": len(split), "tokens": n_tok, "unknown_tokens": n_unk,
+              "unknown_words": len(unknown), "instructions_with_unknown": n_unk_eps,
+              "truncated_instructions": n_cut, "width": width, "run_vocab_size": len(vocab)}
+    return dataclasses.replace(split, vocab=vocab, instruction_tokens=tokens), counts
+
+
+def format_encoding(counts: dict) -> str:
+    """One line on how another dataset's instructions map to the run's vocabulary."""
+    c = counts
+    share = 100 * c["unknown_tokens"] / max(c["tokens"], 1)
+    return (f"{c['unknown_tokens']} of {c['tokens']} words ({share:.1f}%; {c['unknown_words']} "
+            f"distinct) are not in the run's {c['run_vocab_size']}-word vocabulary and map to the "
+            f"unknown token, in {c['instructions_with_unknown']} of {c['instructions']} "
+            f"instructions; {c['truncated_instructions']} instructions are longer than the run's "
+            f"{c['width']} tokens and were truncated")
+
+
+def other_eval_file(workdir: Path, split_name: str, data_dir: str | os.PathLike) -> Path:
+    """`W/eval_<split>.<dataset folder name>-<6 hex of its absolute path>.json`: the report of
+    an evaluation on another dataset, beside (never over) the run's own eval_<split>.json."""
+    path = os.path.abspath(data_dir)
+    tag = hashlib.sha1(path.encode()).hexdigest()[:6]
+    return workdir / f"eval_{split_name}.{Path(path).name}-{tag}.json"
+
+
+def evaluate_workdir(workdir: str | Path, split_name: str, log=print,
+                     data_dir: str | os.PathLike | None = None) -> dict:
+    """Evaluates the latest checkpoint of a finished or partial run.
+
+    Args:
+      workdir: the run's folder.
+      split_name: the split to evaluate.
+      log: progress and table lines.
+      data_dir: another dataset of this format (another seed, preset or style): its
+        instructions are re-encoded through the run's vocabulary (`encode_for_run`) and the
+        report goes to `other_eval_file`'s name; None: the run's own dataset, into
+        W/eval_<split>.json.
+
+    Returns:
+      The report (`evaluate_params`'s; with `data_dir` and the `encoding` counts for another
+      dataset).
+    """
     workdir = Path(workdir)
-    config = load_config(workdir)
-    if config is None:
-        raise FileNotFoundError(f"{workdir}/config.json not found: not a training workdir")
+    config = load_run_config(workdir)
     train = training_pool(config, log)
     trainer = make_trainer(config, train, workdir, log)
     if Checkpointer(workdir).latest_step() is None:
-        raise FileNotFoundError(f"{workdir}/checkpoints holds no checkpoint")
+        raise FileNotFoundError(f"{workdir}/checkpoints holds no checkpoint: the run has not "
+                                "saved one yet (train it with experiments.train first)")
     state = trainer.restore()[0]
-    return evaluate_params(config, state.params, split_name, workdir, log=log)
+    if data_dir is None:
+        return evaluate_params(config, state.params, split_name, workdir, log=log)
+    vocab = run_vocab(workdir, config)
+    if vocab != train.vocab:
+        raise DatasetError(f"{workdir / VOCAB_FILE}: differs from the train split's vocabulary "
+                           f"of the run's dataset {config['data_dir']} (was it rebuilt?)")
+    split, counts = encode_for_run(load_split(data_dir, split_name), vocab,
+                                   train.instruction_tokens.shape[1])
+    log(f"{Path(data_dir)} {split_name}: " + format_encoding(counts))
+    evaluate = make_evaluator(config, split_name, split)
+    return evaluate_params(config, state.params, split_name, workdir, log=log, evaluate=evaluate,
+                           out=other_eval_file(workdir, split_name, data_dir),
+                           extra={"data_dir": os.path.abspath(data_dir), "encoding": counts})
