@@ -15,7 +15,12 @@ backend on recorded trajectories; `tiaw`, pairs/s of TIAW's scoring (spaCy, navc
 `tiaw`); `phinav`, env-steps/s of whole DAgger iterations with the real Trainer, against issue 5's
 GPU targets. The render stage adds the `house` and `fast` casters' roofline (`sim.roofline`).
 
-Results replace this device's section in docs/benchmarks.md and its key in docs/benchmarks.json.
+Results replace this device's section in the Markdown file --out and its key in the JSON file
+--json: by default out/benchmarks.md and out/benchmarks.json (git-ignored, under the current
+directory); the tracked docs/benchmarks.md and docs/benchmarks.json change only when named, e.g.
+--out=docs/benchmarks.md --json=docs/benchmarks.json. An existing --out that is not a benchmark
+file (no "# Benchmarks" title) or --json that is not a JSON object is refused before anything
+runs; either may be '-' for stdout only.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ from absl import app, flags
 
 from phinav_jax import provenance
 from phinav_jax.data.presets import PRESETS, get_preset
-from phinav_jax.data.r2r_format import atomic_write_bytes, write_report
+from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes, write_report
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim import bench
 from phinav_jax.sim.env import EnvConfig, NavEnv
@@ -86,8 +91,8 @@ class BenchConfig:
     train_steps: int = 64  # T of a training batch (time steps per episode) in the train stage
     devices: tuple[int, ...] = (1,)  # rollout/train: device counts of the batch mesh (sharding.py)
     seed: int = 0
-    out: str = "docs/benchmarks.md"
-    json: str = "docs/benchmarks.json"
+    out: str = "out/benchmarks.md"  # "-": printed only (the tables are printed anyway)
+    json: str = "out/benchmarks.json"  # "-": the JSON on stdout
     command: str = ""
 
     @property
@@ -1143,10 +1148,64 @@ def format_section(what: str, rows: list[dict], meta: dict, key: str | None = No
     return "\n".join(lines) + "\n"
 
 
+class OutputError(ValueError):
+    """An --out or --json that names a file this benchmark did not write."""
+
+
+def check_outputs(md: str | os.PathLike, js: str | os.PathLike) -> None:
+    """Refuses, before any stage runs, output files that are not the benchmark's own.
+
+    Args:
+      md: the Markdown file to update ("-": none).
+      js: the JSON file to update ("-": stdout).
+
+    Raises:
+      OutputError: naming the file and the fix.
+    """
+    if str(md) != "-" and str(js) != "-" and os.path.abspath(md) == os.path.abspath(js):
+        raise OutputError(f"--out and --json are the same file {md}; give two files")
+    if str(md) != "-":
+        _check_markdown(Path(md))
+    if str(js) != "-":
+        _read_json_object(Path(js))
+
+
+def _check_markdown(path: Path) -> str:
+    """The text of an existing benchmark Markdown file (MD_TITLE when absent)."""
+    if not path.exists():
+        return MD_TITLE
+    if not path.is_file():
+        raise OutputError(f"--out={path}: not a file; give a Markdown file to write")
+    text = path.read_text(errors="replace")
+    if not text.startswith(MD_TITLE.split("\n")[0]):
+        raise OutputError(f"--out={path}: exists and is not a benchmark file (it does not start "
+                          f"with {MD_TITLE.splitlines()[0]!r}); give a new file or one this "
+                          "benchmark wrote")
+    return text
+
+
+def _read_json_object(path: Path) -> dict:
+    """The object of an existing benchmark JSON file ({} when absent)."""
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise OutputError(f"--json={path}: exists and is not a benchmark JSON file "
+                          f"({type(e).__name__}); give a new file or one this benchmark wrote") from e
+    if not isinstance(data, dict):
+        raise OutputError(f"--json={path}: exists and is not a JSON object; give a new file or "
+                          "one this benchmark wrote")
+    return data
+
+
 def update_markdown(path: str | os.PathLike, key: str, section: str) -> None:
-    """Replaces the section marked `key` (or appends it), keeping every other section."""
+    """Replaces the section marked `key` (or appends it), keeping every other section; a path
+    of "-" writes nothing."""
+    if str(path) == "-":
+        return
     path = Path(path)
-    text = path.read_text() if path.exists() else MD_TITLE
+    text = _check_markdown(path)
     head, *parts = text.split(f"\n{SECTION_MARK} ")
     sections = [f"{SECTION_MARK} {p}".rstrip("\n") + "\n" for p in parts]
     marker = f"{SECTION_MARK} {key} -->"
@@ -1161,9 +1220,13 @@ def update_markdown(path: str | os.PathLike, key: str, section: str) -> None:
 
 
 def update_json(path: str | os.PathLike, key: str, record: dict) -> None:
-    """Sets `record` under `key` in the JSON object at `path`, keeping the other keys."""
+    """Sets `record` under `key` in the JSON object at `path`, keeping the other keys; a path
+    of "-" prints {key: record} instead."""
+    if str(path) == "-":
+        print(json.dumps({key: record}, sort_keys=True, indent=1, default=str))
+        return
     path = Path(path)
-    data = json.loads(path.read_text()) if path.exists() else {}
+    data = _read_json_object(path)
     data[key] = record
     write_report(path, data, sort_keys=True)
 
@@ -1173,6 +1236,7 @@ def run(cfg: BenchConfig) -> dict[str, dict]:
     for w in cfg.what:
         if w not in STAGES:
             raise ValueError(f"unknown stage {w!r}; expected some of {STAGES}")
+    check_outputs(cfg.out, cfg.json)
     houses = bench.bench_houses(get_preset(cfg.preset).house, cfg.houses, cfg.seed)
     pool = bench.EpisodePool.of(houses, cfg.seed)
     meta = run_metadata(cfg, pool)
@@ -1192,7 +1256,9 @@ def run(cfg: BenchConfig) -> dict[str, dict]:
         update_markdown(cfg.out, key, format_section(w, rows, stage_meta, key))
         update_json(cfg.json, key, results[key])
         print(format_table(w, rows, stage_meta))
-    print(f"wrote {cfg.out} and {cfg.json}")
+    written = [f for f in (cfg.out, cfg.json) if f != "-"]
+    if written:
+        print(f"wrote {' and '.join(written)}")
     return results
 
 
@@ -1235,8 +1301,10 @@ def define_flags() -> None:
     flags.DEFINE_integer("iterations", 2, "Timed DAgger iterations (phinav stage).")
     flags.DEFINE_integer("rollout_steps", 0, "Longest rollout of the phinav stage (0: the "
                          "preset config's).")
-    flags.DEFINE_string("out", "docs/benchmarks.md", "Markdown file to update.")
-    flags.DEFINE_string("json", "docs/benchmarks.json", "JSON file of raw numbers to update.")
+    flags.DEFINE_string("out", "out/benchmarks.md", "Markdown file to update ('-': none; the "
+                        "tracked docs/benchmarks.md only when named).")
+    flags.DEFINE_string("json", "out/benchmarks.json", "JSON file of raw numbers to update ('-': "
+                        "stdout; docs/benchmarks.json only when named).")
 
 
 def main(argv):
@@ -1258,7 +1326,11 @@ def main(argv):
     )
     cfg = dataclasses.replace(cfg, updates=f.updates, iterations=f.iterations,
                               rollout_steps=f.rollout_steps)
-    run(cfg)
+    try:
+        run(cfg)
+    except (OutputError, DatasetError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(1)
 
 
 if __name__ == "__main__":
