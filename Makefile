@@ -3,6 +3,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 DATA ?= data/small
+WORKDIR ?= runs/main
 # torch for the HF backends (lvlm, hf_clip) on the host: a CPU build. On a GPU host use TORCH=torch.
 TORCH ?= torch==2.13.0
 
@@ -16,8 +17,10 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/pip install -q -e ".[test]"
 	touch $@
 
+# The run lands in $(WORKDIR) (runs/main of the checkout); main prints its absolute path at the end.
 main: install
-	$(BIN)/python -m experiments.main --data_dir=$(DATA)
+	@echo "make main: dataset $(DATA), run in $(abspath $(WORKDIR))"
+	$(BIN)/python -m experiments.main --data_dir=$(DATA) --workdir=$(WORKDIR)
 
 # Two pytest workers, each file on one (its module fixtures built once): most of the suite's time
 # is single-threaded XLA compilation, so two workers use both cores.
