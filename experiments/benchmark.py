@@ -1194,8 +1194,8 @@ def _read_json_object(path: Path) -> dict:
         raise OutputError(f"--json={path}: exists and is not a benchmark JSON file "
                           f"({type(e).__name__}); give a new file or one this benchmark wrote") from e
     if not isinstance(data, dict):
-        raise OutputError(f"--json={path}: exists and is not a JSON object; give a new file or "
-                          "one this benchmark wrote")
+        raise OutputError(f"--json={path}: exists and is not a benchmark JSON file (not an "
+                          "object); give a new file or one this benchmark wrote")
     return data
 
 
