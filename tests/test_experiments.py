@@ -1,7 +1,9 @@
 """The experiment scripts end to end on the tiny dataset, as a user runs them: `experiments.train`
 with a config file and overrides (here CMA-PM-D-A: the progress monitor, the augmentation pairs
-and two seeds in one program), `experiments.evaluate` on the workdir, and the clear errors for a
-config key that does not exist, a workdir of another config and a dataset missing a split.
+and two seeds in one program), `experiments.evaluate` on the workdir and on another dataset (its
+instructions re-encoded through the run's vocabulary.json, from another directory), and the
+clear errors for a config key that does not exist, a workdir of another config and a dataset
+missing a split.
 """
 
 from __future__ import annotations
@@ -16,15 +18,17 @@ from pathlib import Path
 import pytest
 
 from phinav_jax.data.dataset import load_split
+from phinav_jax.data.r2r_format import read_json_gz, write_json_gz
+from phinav_jax.data.vocab import Vocab, tokenize
 from tests.conftest import build_tiny
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "experiments/configs/cma_pm_dagger_aug.py:tiny"
 
 
-def run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+def run(*args: str, check: bool = True, cwd: Path = ROOT) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu")
-    proc = subprocess.run([sys.executable, "-m", *args], cwd=ROOT, env=env, capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", *args], cwd=cwd, env=env, capture_output=True,
                           text=True, timeout=900)
     if check and proc.returncode != 0:
         raise AssertionError(f"{args} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
@@ -76,6 +80,8 @@ def test_train_writes_checkpoints_metrics_and_evaluations(trained):
         assert f"{split} (2 seeds)" in proc.stdout and "cma_pm_dagger_aug std" in proc.stdout
     run_info = json.loads((workdir / "run.json").read_text())
     assert run_info["seeds"] == [0, 1] and run_info["updates"] > 0
+    vocab = Vocab.from_json(json.loads((workdir / "vocab.json").read_text()))
+    assert vocab == load_split(data, "train").vocab  # the words the model's ids mean
     assert run_info["host_cpu"] and run_info["cpu_count"] >= 1
 
 
@@ -100,6 +106,62 @@ def test_evaluate_prints_the_table_and_writes_the_json(trained):
     assert "SPL" in proc.stdout and "nDTW" in proc.stdout
     ev = json.loads((workdir / "eval_val_unseen.json").read_text())
     assert 0.0 <= ev["aggregate"]["sr"] <= 1.0
+
+
+def _other_dataset(data: Path, dest: Path) -> Path:
+    """A dataset of the same format whose val_unseen has its own vocabulary (the run's words in
+    reverse order, plus two new ones) and token ids, one instruction with two unknown words and
+    one of 250 tokens (beyond the run's 200)."""
+    other = Path(shutil.copytree(data, dest, ignore=shutil.ignore_patterns("train_aug*")))
+    path = next(other.rglob("val_unseen.json.gz"))  # wherever the layout keeps the split
+    doc = read_json_gz(path)
+    old = Vocab.from_json(doc["instruction_vocab"])
+    vocab = Vocab(list(reversed(old.words)) + ["zyzzyva", "quux"])
+    eps = doc["episodes"]
+    eps[0]["instruction"]["instruction_text"] += " zyzzyva, then quux."
+    eps[1]["instruction"]["instruction_text"] = " ".join(["forward"] * 250)
+    for ep in eps:
+        ep["instruction"]["instruction_tokens"] = vocab.encode(
+            ep["instruction"]["instruction_text"], 200)
+    doc["instruction_vocab"] = vocab.to_json()
+    write_json_gz(path, doc)
+    return other
+
+
+def test_evaluate_on_another_dataset_maps_words_through_the_runs_vocabulary(trained, tmp_path):
+    from phinav_jax.training.run import other_eval_file
+
+    workdir, _, data = trained
+    own = workdir / "eval_val_unseen.json"
+    own_bytes = own.read_bytes()
+    other = _other_dataset(data, tmp_path / "other")
+    elsewhere = tmp_path / "elsewhere"  # not the repository root
+    elsewhere.mkdir()
+    proc = run("experiments.evaluate", f"--workdir={workdir}", f"--data_dir={other}",
+               "--split=val_unseen", cwd=elsewhere)
+    assert "Failed to import" not in proc.stdout + proc.stderr
+    vocab = load_split(data, "train").vocab
+    texts = [ep["instruction"]["instruction_text"]
+             for ep in read_json_gz(next(other.rglob("val_unseen.json.gz")))["episodes"]]
+    unknown = [[w for w in tokenize(t) if w not in vocab] for t in texts]
+    n_unk, distinct = sum(map(len, unknown)), len({w for u in unknown for w in u})
+    assert {"zyzzyva", "quux"} <= set(unknown[0]) and n_unk >= 2
+    assert f"{n_unk} of {sum(len(tokenize(t)) for t in texts)} words" in proc.stdout
+    assert "1 instructions are longer than the run's 200 tokens" in proc.stdout
+    for row in ("(this run)", "expert", "random", "forward-only"):
+        assert row in proc.stdout
+    assert own.read_bytes() == own_bytes  # the run's own evaluation is kept
+    ev = json.loads(other_eval_file(workdir, "val_unseen", other).read_text())
+    assert ev["data_dir"] == str(other)
+    enc = ev["encoding"]
+    assert (enc["unknown_tokens"], enc["unknown_words"], enc["instructions_with_unknown"],
+            enc["truncated_instructions"], enc["width"]) == (
+        n_unk, distinct, sum(1 for u in unknown if u), 1, 200)
+    # The episodes whose text is unchanged get the run's own ids back from their text (the
+    # file's ids are of another vocabulary): the greedy policy walks them exactly as before.
+    mine = json.loads(own_bytes)
+    for a, b in zip(ev["episodes"][2:], mine["episodes"][2:]):
+        assert a["episode_id"] == b["episode_id"] and a["positions"] == b["positions"]
 
 
 def test_an_unknown_config_key_is_refused(data, tmp_path):
