@@ -25,7 +25,8 @@ training/hindsight.py) are reported with their host time and the device's busy t
 
 Traces go to `--out_dir/overlap_{on,off}` (TensorBoard/XProf log dirs; the perfetto JSON opens
 at ui.perfetto.dev), the numbers to `--out_dir/profile.json` and to the section
-"<device>/profile/<speaker>" of `--out` (docs/benchmarks.md) and `--json` (a non-default
+"<device>/profile/<speaker>" of `--out` (out/benchmarks.md; the tracked docs/benchmarks.md
+only when named) and `--json` (a non-default
 `--speaker_batch` adds `/speaker-b<N>` and `--variant=V` adds `/V`, so that such a run, e.g. with
 larger chunks, stays beside the default one).
 """
@@ -78,8 +79,8 @@ class ProfileConfig:
     out_dir: str = "/tmp/phinav_profile"
     keep_trace: bool = False  # each perfetto trace (gzipped) to out_dir/perfetto_<mode>.json.gz
     python_trace: bool = False  # the Python tracer's call events too (a much larger trace)
-    out: str = "docs/benchmarks.md"  # "" = no Markdown
-    json: str = "docs/benchmarks.json"  # "" = no JSON
+    out: str = "out/benchmarks.md"  # "" = no Markdown
+    json: str = "out/benchmarks.json"  # "" = no JSON
     variant: str = ""  # a suffix of the section key: a run kept beside the default one
     command: str = ""
 
@@ -396,8 +397,9 @@ def define_flags() -> None:
     flags.DEFINE_string("out_dir", "/tmp/phinav_profile", "Traces and profile.json.")
     flags.DEFINE_bool("keep_trace", False, "Also copy each perfetto trace into --out_dir.")
     flags.DEFINE_bool("python_trace", False, "Trace Python calls too (a much larger trace).")
-    flags.DEFINE_string("out", "docs/benchmarks.md", "Markdown to update ('' for none).")
-    flags.DEFINE_string("json", "docs/benchmarks.json", "JSON to update ('' for none).")
+    flags.DEFINE_string("out", "out/benchmarks.md", "Markdown to update ('' for none; the "
+                        "tracked docs/benchmarks.md only when named).")
+    flags.DEFINE_string("json", "out/benchmarks.json", "JSON to update ('' for none).")
     flags.DEFINE_string("variant", "", "A suffix of the section's key (letters, digits, '-', "
                         "'_'), so that a run with other chunks or batches stays beside the "
                         "default run's section instead of replacing it.")
