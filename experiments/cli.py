@@ -19,7 +19,7 @@ import logging
 import os
 import sys
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NoReturn
 
 from phinav_jax.data.r2r_format import DatasetError
 
@@ -67,7 +67,7 @@ def input_errors() -> tuple[type[BaseException], ...]:
     return INPUT_ERRORS + (ConfigMismatch,)
 
 
-def fail(message: str, code: int = 1) -> None:
+def fail(message: str, code: int = 1) -> NoReturn:
     """Prints `error: <message>` (one line) on stderr and exits with `code`."""
     print(f"error: {' '.join(str(message).split())}", file=sys.stderr)
     sys.exit(code)
