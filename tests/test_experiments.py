@@ -102,8 +102,9 @@ def test_train_records_the_learning_curve_on_its_share_of_the_expert_data(traine
 def test_evaluate_prints_the_table_and_writes_the_json(trained):
     workdir, _, _ = trained
     (workdir / "eval_val_unseen.json").unlink()
-    proc = run("experiments.evaluate", f"--workdir={workdir}", "--split=val_unseen")
-    assert "SPL" in proc.stdout and "nDTW" in proc.stdout
+    proc = run("experiments.evaluate", f"--workdir={workdir}", "--split=val_unseen",
+               "--references=False")  # the reference rows: the test below
+    assert "SPL" in proc.stdout and "nDTW" in proc.stdout and "expert" not in proc.stdout
     ev = json.loads((workdir / "eval_val_unseen.json").read_text())
     assert 0.0 <= ev["aggregate"]["sr"] <= 1.0
 
