@@ -1,1 +1,23 @@
-"""Experiment entry points (absl scripts); run as `python -m experiments.<name>`."""
+"""Experiment entry points (absl scripts); run as `python -m experiments.<name>`.
+
+Every one of them runs with the persistent XLA compilation cache (phinav_jax/compile_cache.py):
+`--compilation_cache=DIR` (or `PHINAV_COMPILATION_CACHE=DIR`) moves it, `off` turns it off.
+"""
+
+from absl import app, flags
+
+from phinav_jax import compile_cache
+
+_CACHE = flags.DEFINE_string(
+    "compilation_cache", None,
+    "Persistent XLA compilation cache folder (default: $PHINAV_COMPILATION_CACHE, then "
+    "$JAX_COMPILATION_CACHE_DIR, then ~/.cache/phinav_jax/xla); 'off' for none.")
+
+
+
+def _enable() -> None:
+    compile_cache.enable(_CACHE.value if flags.FLAGS.is_parsed() else None)
+
+
+# After the flags are parsed, before any main (and so before jax.distributed.initialize).
+app.call_after_init(_enable)

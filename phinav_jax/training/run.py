@@ -11,7 +11,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from phinav_jax import provenance
+from phinav_jax import compile_cache, provenance
 from phinav_jax.data.builder import build_augmentation
 from phinav_jax.data.dataset import SplitData, load_split, merge_splits, subset_split
 from phinav_jax.data.r2r_format import AUG_SPLIT, write_report
@@ -120,6 +120,8 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     # The config's names first (agent, phinav's speaker, scorer, modes): a typo fails before
     # the config is saved (a corrected rerun in the same workdir is then not "another config")
     # and before the augmentation pairs or anything else are built.
+    t0_job = time.time()
+    compile_cache.listen()  # run.json's "compile": the programs and seconds from here on
     is_etp(config)
     PhiNavConfig(**config.get("phinav", {}))
     workdir = Path(workdir)
@@ -141,20 +143,27 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
         trainer.curve_every = every
         trainer.curve = learning_curve(
             evaluator(config["eval"].get("curve_split", "val_unseen")), workdir, log)
+    t_loop = time.time()
     state = trainer.run()
     wall = time.time() - t0
     log(f"trained in {wall:.1f} s ({int(state.step[0])} updates"
         + (f" of each of {tc.num_seeds} seeds)" if tc.num_seeds > 1 else ")"))
     results = {}
+    t_eval = time.time()
     for split in config["eval"]["splits"]:
         results[split] = evaluate_params(config, state.params, split, workdir, log=log,
                                          evaluate=evaluator(split))
+    # The job's wall-time breakdown (experiments.benchmark --what=job reads it): the trainer's
+    # stages, the evaluation, and the process's compile work so far.
+    timings = {**getattr(trainer, "timings", {}), "train_wall_s": wall,
+               "eval_s": time.time() - t_eval, "setup_s": t_loop - t0_job}
     record = {"train_wall_s": wall, "device": jax.devices()[0].device_kind,
               "mesh_devices": sharding.mesh_size(getattr(trainer, "mesh", None)),
               "platform": platform.platform(), "commit": provenance.commit(),
               **provenance.host(),
               "updates": int(state.step[0]), "seeds": tc.seeds,
-              "stopped_by_time_budget": trainer.stopped_by_time_budget}
+              "stopped_by_time_budget": trainer.stopped_by_time_budget,
+              "timings": timings, "compile": compile_cache.totals()}
     write_report(workdir / "run.json", record, sort_keys=True)
     return results
 

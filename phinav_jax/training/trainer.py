@@ -23,6 +23,7 @@ import dataclasses
 import json
 import math
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
@@ -242,16 +243,24 @@ class Trainer(RunLog):
         self.update = make_update(self.env, self.policy, self.optimizer,
                                   LossConfig(cfg.inflection_coef, cfg.progress_weight,
                                              cfg.render_chunk), seeds=True, mesh=self.mesh)
+        # Wall seconds of this run's stages (each with its first call's compile): init,
+        # collect (rollouts), host (Stage 2 and buffer adds, batch assembly), update,
+        # checkpoint; also written per phase into metrics.jsonl (`*_s` keys).
+        self.timings: Counter = Counter()
 
     # --- state --------------------------------------------------------------------------
 
     def initial(self):
         """(TrainState [K, ...], one Buffer per seed, loop counters) of a fresh run."""
+        t0 = time.perf_counter()
         cam = self.env.config.camera
         params = [cma.init(self.policy_cfg, jax.random.key(seed), (cam.height, cam.width))
                   for seed in self.cfg.seeds]
         params = jax.tree.map(lambda *xs: jnp.stack(xs), *params)
         state = self.replicate(jax.vmap(lambda p: init_train_state(p, self.optimizer))(params))
+        jax.block_until_ready(state)
+        if hasattr(self, "timings"):
+            self.timings["init_s"] += time.perf_counter() - t0
         capacity = (self.cfg.iterations * self.cfg.update_size if self.cfg.algorithm == "dagger"
                     else self.cfg.batch_size)
         if self.hindsight is not None:
@@ -285,8 +294,11 @@ class Trainer(RunLog):
         return sharding.put(tree, sharding.batch_sharding(self.mesh, 1))
 
     def save(self, phase: int, state, buffers: list[Buffer]) -> None:
+        t0 = time.perf_counter()
         self.ckpt.save(phase, {"state": state, "buffers": [b.state_dict() for b in buffers],
                                "loop": {"phase": np.int64(phase)}})
+        if hasattr(self, "timings"):
+            self.timings["checkpoint_s"] += time.perf_counter() - t0
 
     # --- stages -------------------------------------------------------------------------
 
@@ -323,7 +335,10 @@ class Trainer(RunLog):
             rows, traj = job
             traj = jax.tree.map(lambda x: sharding.to_host(x)[:, : len(rows)], traj)
             if on_chunk is not None:
+                t0 = time.perf_counter()
                 on_chunk(rows, traj)
+                if hasattr(self, "timings"):
+                    self.timings["host_s"] += time.perf_counter() - t0
             parts.append(traj)
 
         current = dispatch(*chunks[0])
@@ -360,9 +375,14 @@ class Trainer(RunLog):
 
     def train_step(self, state, entries: list[dict], where: str):
         """One update of every seed; metrics as numpy arrays [K]."""
-        state, metrics = self.update(state, self.device_batch(entries))
+        t0 = time.perf_counter()
+        batch = self.device_batch(entries)
+        t1 = time.perf_counter()
+        state, metrics = self.update(state, batch)
         metrics = {k: np.broadcast_to(np.asarray(v, np.float64), (self.cfg.num_seeds,))
                    for k, v in metrics.items()}
+        self.timings["host_s"] += t1 - t0
+        self.timings["update_s"] += time.perf_counter() - t1
         bad = [s for s, v in zip(self.cfg.seeds, metrics["loss"]) if not math.isfinite(v)]
         if bad:
             raise NaNLoss(f"non-finite loss {metrics['loss'].tolist()} at {where} (seed "
@@ -464,13 +484,16 @@ class Trainer(RunLog):
                 idx = np.stack([np.random.default_rng([seed, it]).choice(
                     n, cfg.update_size, replace=cfg.update_size > n) for seed in cfg.seeds])
                 t0 = time.time()
+                host0 = self.timings["host_s"]
                 totals: dict = {}
                 spoken_s = self.hindsight.stats.seconds if self.hindsight is not None else 0.0
                 traj = self.collect(state.params, idx, beta, self._keys(it),
                                     self.add_chunk(buffers, idx, totals, it))
                 frames = int(traj.mask.sum())
+                host_s = self.timings["host_s"] - host0
                 record = {"iteration": it, "beta": beta, "collected_steps": frames,
-                          "collect_s": time.time() - t0}
+                          "collect_s": time.time() - t0, "host_s": host_s}
+                self.timings["collect_s"] += record["collect_s"] - host_s
                 if self.hindsight is not None:
                     h = self.hindsight_summary(totals)
                     self.log(f"iteration {it}: hindsight {h['hindsight_pairs']} pairs, "
@@ -490,17 +513,24 @@ class Trainer(RunLog):
                                            np.random.default_rng([seed, it, epoch])))
                           for seed, buf in zip(cfg.seeds, buffers)]
                 sums, count = {}, 0
+                spent = dict(self.timings)
+                t_take = 0.0
                 for b, rows in enumerate(zip(*orders)):
+                    t0 = time.perf_counter()
+                    entries = [buf.take(r) for buf, r in zip(buffers, rows)]
+                    t_take += time.perf_counter() - t0
                     state, m = self.train_step(
-                        state, [buf.take(r) for buf, r in zip(buffers, rows)],
-                        f"iteration {it}, epoch {epoch}, batch {b}")
+                        state, entries, f"iteration {it}, epoch {epoch}, batch {b}")
                     for k, v in m.items():
                         sums[k] = sums.get(k, 0.0) + v
                     count += 1
                     if progress:
                         progress(it, epoch, b)
+                self.timings["host_s"] += t_take
                 rec = self.summarise(sums, count)
-                rec.update(iteration=it, epoch=epoch, step=int(state.step[0]))
+                rec.update(iteration=it, epoch=epoch, step=int(state.step[0]),
+                           update_s=self.timings["update_s"] - spent.get("update_s", 0.0),
+                           host_s=self.timings["host_s"] - spent.get("host_s", 0.0))
                 self.write_metrics(rec)
                 self.log(f"iteration {it} epoch {epoch}: loss {rec['loss']:.4f} "
                          f"acc {rec['accuracy']:.3f} ({count} updates)")
@@ -535,8 +565,11 @@ class Trainer(RunLog):
             for buf in buffers:
                 buf.size = buf.cursor = 0
             totals: dict = {}
+            t1, host0 = time.perf_counter(), self.timings["host_s"]
             self.collect(state.params, idx, ratio, self._keys(u),
                          self.add_chunk(buffers, idx, totals, u))
+            self.timings["collect_s"] += (time.perf_counter() - t1
+                                          - (self.timings["host_s"] - host0))
             self.add_hindsight_sums(sums, totals)  # the three-stage cycle on this batch
             state, m = self.train_step(state, [self.whole_batch(buf) for buf in buffers],
                                        f"update {u}")
