@@ -47,6 +47,12 @@
 #           stopped at REPRO_LIMIT s (default 540; the run it stops resumes next time); brings
 #           back its log and REPRO_OUT without checkpoints as repro_r2r.tar.xz
 #   tests   the env/render/metric tests
+# The persistent XLA compilation cache (phinav_jax/compile_cache.py) outlives the fresh machine:
+# every call brings it back as $OUT/xla_cache.tar.xz (one of the 8 files, at most 16 MiB: the
+# newest entries first, so this call's new programs, then the carried ones (tar keeps their
+# times); XLA_CACHE_BACK=0 leaves it out), and a
+# later call that carries it as .xla/xla_cache.tar.xz (copy it there) starts from it, so the
+# same programs load instead of compiling. Entries of another jax or GPU are ignored by jax.
 # Carry .gpu (scripts/pack_gpu_site.sh: mujoco and spaCy, needed by phinav) or .whl
 # (scripts/fetch_wheels.sh: mujoco only) and, for dagger/ss/assets/phinav/seeds/profile/stages,
 # data/r2r; for phinav, seeds, pairs, profile, stages and landmarks also runs/speaker_r2r and
@@ -66,6 +72,27 @@ export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH} PYTHONUNBUFFERED=1
 # (`git rev-parse --short HEAD > .gpu/commit`), which run.json and the benchmarks then record.
 if [[ -f .gpu/commit ]]; then export PHINAV_COMMIT=$(cat .gpu/commit); echo "commit $PHINAV_COMMIT"; fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
+export PHINAV_COMPILATION_CACHE=/tmp/phinav_xla
+mkdir -p "$PHINAV_COMPILATION_CACHE"
+if [[ -f .xla/xla_cache.tar.xz ]]; then
+  tar -xJf .xla/xla_cache.tar.xz -C "$PHINAV_COMPILATION_CACHE" \
+    && echo "compilation cache: $(ls "$PHINAV_COMPILATION_CACHE" | wc -l) entries carried" \
+    || echo "compilation cache: .xla/xla_cache.tar.xz unreadable, starting empty"
+fi
+pack_xla_cache() {  # $OUT/xla_cache.tar.xz under 16 MiB, the newest entries first
+  [[ ${XLA_CACHE_BACK:-1} == 0 ]] && return
+  local dir=$PHINAV_COMPILATION_CACHE limit=$((16 * 1024 * 1024 - 65536)) list=/tmp/phinav_xla.list
+  ( cd "$dir" && find . -type f -printf '%T@ %p\n' | sort -rn | cut -d' ' -f2- ) > "$list"
+  local n; n=$(wc -l < "$list")
+  while (( n > 0 )); do
+    tar -cf - -C "$dir" -T <(head -n "$n" "$list") | xz -T0 -6 > "$OUT"/xla_cache.tar.xz
+    (( $(stat -c %s "$OUT"/xla_cache.tar.xz) <= limit )) && break
+    n=$(( n * 3 / 4 ))
+  done
+  if (( n == 0 )); then rm -f "$OUT"/xla_cache.tar.xz; echo "compilation cache: nothing fits 16 MiB"; return; fi
+  echo "compilation cache: $n of $(wc -l < "$list") entries in xla_cache.tar.xz ($(du -h "$OUT"/xla_cache.tar.xz | cut -f1))"
+}
+trap pack_xla_cache EXIT
 python -c "import jax, flax, optax, orbax.checkpoint as oc, mujoco, scipy; print('jax', jax.__version__, 'flax', flax.__version__, 'optax', optax.__version__, 'mujoco', mujoco.__version__, 'scipy', scipy.__version__, jax.devices())"
 PARTS=${PARTS:-env,policy,tests}
 has() { [[ ",$PARTS," == *",$1,"* ]]; }
