@@ -3,10 +3,16 @@
 A policy is a pure function `policy(state, key) -> action` (per episode; vmapped here). The
 rollout is one jitted `lax.scan` over `max_steps`, vmapped over a batch of episodes; batches are
 padded so the program compiles once per batch size.
+
+A learned policy's greedy evaluation is one program for every split of a dataset:
+`greedy_program` hands out the same jitted function for the same env, policy and mesh, and
+`evaluate_policy` pads the instructions to a multiple of `TOKEN_BUCKET` tokens (trailing PAD,
+which the policy's encoder skips), so splits whose longest instructions differ share it.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import jax
@@ -16,7 +22,12 @@ import numpy as np
 from phinav_jax.data.dataset import SplitData
 from phinav_jax.evaluation import metrics
 from phinav_jax.sim.batch import padded_chunks
-from phinav_jax.sim.env import FORWARD, STOP, NavEnv, State
+from phinav_jax.policy import cma
+from phinav_jax.scenes.mjcf import GeomBudget
+from phinav_jax.sim.env import FORWARD, STOP, EnvConfig, NavEnv, State
+from phinav_jax.training import sharding
+from phinav_jax.training.rollout import make_greedy_eval
+from phinav_jax.training.trainer import cma_policy
 
 Policy = Callable[[State, jax.Array], jax.Array]
 
@@ -99,13 +110,53 @@ def evaluate(env: NavEnv, split: SplitData, policy: Policy, batch_size: int = 64
 
 
 
+TOKEN_BUCKET = 32  # evaluation instructions are padded to a multiple of this many tokens
+
+
+def bucket_tokens(tokens: np.ndarray, bucket: int = TOKEN_BUCKET) -> np.ndarray:
+    """`tokens` [B, L] with trailing PAD (0) up to the next multiple of `bucket` tokens.
+
+    Args:
+      tokens: [B, L] int32, real tokens first.
+      bucket: the multiple.
+
+    Returns:
+      [B, ceil(L / bucket) * bucket] int32, the same instructions.
+    """
+    width = -(-tokens.shape[1] // bucket) * bucket
+    return np.pad(tokens, ((0, 0), (0, width - tokens.shape[1])))
+
+
+@functools.lru_cache(maxsize=16)
+def greedy_program(budget: GeomBudget, env_cfg: EnvConfig, agent_radius: float,
+                   policy_cfg: cma.CMAConfig, mesh_cfg: sharding.MeshConfig = sharding.MeshConfig()
+                   ) -> tuple[NavEnv, Callable]:
+    """(env, jitted greedy evaluation) of the CMA policy, one per (env, policy, mesh): the splits
+    of a dataset (one manifest: the same budget and grid) and a run's learning curve share it.
+
+    Args:
+      budget: the dataset manifest's geom budget.
+      env_cfg: the evaluation env's config.
+      agent_radius: the manifest's agent radius.
+      policy_cfg: the CMA sizes.
+      mesh_cfg: the data-parallel mesh (`training.sharding`).
+
+    Returns:
+      The env and `make_greedy_eval`'s function.
+    """
+    env = NavEnv(budget, env_cfg, agent_radius=agent_radius)
+    return env, make_greedy_eval(env, cma_policy(policy_cfg), sharding.make_mesh(mesh_cfg))
+
+
 def evaluate_policy(env: NavEnv, split: SplitData, eval_fn, params, batch_size: int = 32,
                     seed: int = 0):
     """Greedy evaluation of a learned policy (`training.rollout.make_greedy_eval`) on a split:
-    (aggregate metrics, per-episode metrics, raw rollout)."""
+    (aggregate metrics, per-episode metrics, raw rollout). The instructions are padded to a
+    multiple of `TOKEN_BUCKET` tokens (see the module docstring)."""
     outs = []
+    tokens = bucket_tokens(split.instruction_tokens)  # [N, L'] i32
     for idx, pad in padded_chunks(len(split), batch_size):
-        final = eval_fn(params, split.episode_batch(pad), split.instruction_tokens[pad],
+        final = eval_fn(params, split.episode_batch(pad), tokens[pad],
                         jax.random.fold_in(jax.random.key(seed), int(idx[0])))
         res = dict(path=final.path, path_len=final.path_len, stop_called=final.stop_called,
                    geodesic_to_goal=final.geodesic_to_goal, collisions=final.collisions)

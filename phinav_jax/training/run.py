@@ -25,11 +25,9 @@ from phinav_jax.training.etp_rollout import ETPAgent, ETPAgentConfig
 from phinav_jax.training.etp_trainer import ETPTrainer, load_waypoints
 from phinav_jax.training.etp_trainer import make_greedy_eval as etp_greedy_eval
 from phinav_jax.training.hindsight import PhiNavConfig
-from phinav_jax.training.rollout import make_greedy_eval
 from phinav_jax.training.trainer import (
     Trainer,
     TrainerConfig,
-    cma_policy,
     seed_slice,
 )
 
@@ -208,15 +206,16 @@ def make_evaluator(config: dict, split_name: str):
     split = load_split(config["data_dir"], split_name)
     pc, env_cfg, tc = _configs(config, len(split.vocab), split.instruction_tokens.shape[1])
     m = split.manifest
-    env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
     if is_etp(config):  # the decision loop walks between nodes with the env's actions
+        env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
         agent_cfg, waypoint_dir = agent_config(config)
         eval_fn = etp_greedy_eval(ETPAgent(env, pc, agent_cfg,
                                            *load_waypoints(agent_cfg, waypoint_dir)))
     else:
-        mesh = sharding.make_mesh(tc.mesh)
-        sharding.check_divisible(mesh, **{"eval.batch_size": config["eval"]["batch_size"]})
-        eval_fn = make_greedy_eval(env, cma_policy(pc), mesh)
+        sharding.check_divisible(sharding.make_mesh(tc.mesh),
+                                 **{"eval.batch_size": config["eval"]["batch_size"]})
+        # One program for all the splits (and the learning curve) of this dataset.
+        env, eval_fn = rollouts.greedy_program(m.budget, env_cfg, m.agent_radius, pc, tc.mesh)
 
     def evaluate(params):
         return [rollouts.evaluate_policy(env, split, eval_fn, seed_slice(params, k),
