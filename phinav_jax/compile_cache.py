@@ -220,7 +220,7 @@ def listen() -> None:
     _listen(logging.warning)
 
 
-_COMPILING = re.compile(r"Compiling (\S+)")
+_COMPILING = re.compile(r"Compiling (\S+) with global shapes and types (.*?)\. Argument", re.S)
 
 
 class CompileCounter(logging.Handler):
@@ -237,6 +237,7 @@ class CompileCounter(logging.Handler):
     def __init__(self):
         super().__init__(logging.DEBUG)
         self.counts: Counter = Counter()
+        self.compiled: list[tuple[str, str]] = []  # (name, argument shapes) of each compile
         self._events_at_start: Counter = Counter()
         self._log_compiles = None
 
@@ -244,6 +245,11 @@ class CompileCounter(logging.Handler):
         m = _COMPILING.match(record.getMessage())
         if m:
             self.counts[m.group(1)] += 1
+            self.compiled.append((m.group(1), m.group(2)))
+
+    def shapes(self, name: str) -> list[str]:
+        """The argument shapes of each compile of program `name`, in order."""
+        return [s for n, s in self.compiled if n == name]
 
     def __enter__(self) -> CompileCounter:
         listen()
