@@ -206,13 +206,14 @@ def _listen(log) -> None:
 
 def totals() -> dict[str, float]:
     """This process's compile work since the first `enable` or `CompileCounter`: `programs`
-    (XLA executables built or loaded), `compile_s` (seconds tracing, lowering and compiling or
-    loading them; `trace_s`, `lower_s`, `backend_s` its parts) and the persistent cache's
-    `cache_hits` and `cache_misses` (0 and 0 without a cache)."""
+    (XLA executables built or loaded), `compile_s` (seconds lowering them to MLIR, `lower_s`,
+    and compiling or loading them, `backend_s`), `trace_s` (seconds tracing, summed over nested
+    jits: an inner jit's time is also in its caller's) and the persistent cache's `cache_hits`
+    and `cache_misses` (0 and 0 without a cache)."""
     parts = {name: _totals[ev + ":s"] for name, ev in
              (("trace_s", TRACE_EVENT), ("lower_s", LOWER_EVENT), ("backend_s", BACKEND_EVENT))}
-    return {"programs": _totals[BACKEND_EVENT], "compile_s": sum(parts.values()), **parts,
-            "cache_hits": _totals[HIT_EVENT], "cache_misses": _totals[MISS_EVENT]}
+    return {"programs": _totals[BACKEND_EVENT], "compile_s": parts["lower_s"] + parts["backend_s"],
+            **parts, "cache_hits": _totals[HIT_EVENT], "cache_misses": _totals[MISS_EVENT]}
 
 
 def listen() -> None:
