@@ -25,6 +25,7 @@ import datetime
 import json
 import os
 import shlex
+import subprocess
 import sys
 import tempfile
 import time
@@ -42,7 +43,7 @@ from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim import bench
 from phinav_jax.sim.env import EnvConfig, NavEnv
 
-STAGES = ("env", "render", "rollout", "train", "pairs", "speaker", "tiaw", "phinav")
+STAGES = ("env", "render", "rollout", "train", "pairs", "speaker", "tiaw", "phinav", "job")
 ENV_COLUMNS = ("stage", "views", "caster", "batch", "resolution", "env-steps/s (median)", "min",
                "compile s", "device", "commit")
 RENDER_COLUMNS = ("stage", "views", "caster", "batch", "resolution", "Mrays/s (median)", "min",
@@ -89,6 +90,9 @@ class BenchConfig:
     out: str = "docs/benchmarks.md"
     json: str = "docs/benchmarks.json"
     command: str = ""
+    # the job stage: experiments.train's config and extra flags (--config.* overrides)
+    job_config: str = "experiments/configs/cma_dagger.py:tiny"
+    job_args: tuple[str, ...] = ()
 
     @property
     def resolution(self) -> str:
@@ -1000,10 +1004,68 @@ def stage_notes(what: str, rows: list[dict], meta: dict) -> list[str]:
     return []
 
 
+JOB_COLUMNS = ("stage", "config", "cache", "wall s", "start-up s", "setup s", "init s",
+               "collect s", "host s", "update s", "checkpoint s", "eval s", "compile s",
+               "programs", "cache hits", "cache misses", "device", "commit")
+JOB_PARTS = ("startup_s", "setup_s", "init_s", "collect_s", "host_s", "update_s",
+             "checkpoint_s", "eval_s")
+
+
+def run_job(cfg: BenchConfig, workdir: Path, cache: Path) -> dict:
+    """One `python -m experiments.train` process of `cfg.job_config` on `cfg.data_dir` with the
+    compilation cache `cache`: its wall time and run.json's breakdown (`timings`, `compile`)."""
+    cmd = [sys.executable, "-m", "experiments.train", f"--config={cfg.job_config}",
+           f"--config.data_dir={cfg.data_dir}", f"--workdir={workdir}",
+           f"--compilation_cache={cache}", "--config.trainer.progress_bar=False",
+           *cfg.job_args]
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    if cfg.device == "cpu":
+        env["JAX_PLATFORMS"] = "cpu"
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+        raise RuntimeError(f"the job failed (exit {proc.returncode}): {shlex.join(cmd)}: "
+                           + " | ".join(tail))
+    rec = json.loads((workdir / "run.json").read_text())
+    t, c = rec["timings"], rec["compile"]
+    return {"wall_s": wall, "startup_s": wall - t["job_s"], **t, **c,
+            "updates": rec["updates"], "command": shlex.join(cmd[1:])}
+
+
+def bench_job(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
+    """The real training job (experiments.train: train_and_evaluate) twice in fresh processes:
+    on an empty compilation cache (cold), then on the cache the first one filled (warm)."""
+    del pool
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="phinav_job_") as tmp:
+        cache = Path(tmp) / "xla"
+        for state in ("cold", "warm"):
+            r = run_job(cfg, Path(tmp) / state, cache)
+            rows.append({"stage": "job", "config": cfg.job_config, "cache": state,
+                         "status": "ok", **r})
+            print(f"  {state}: {r['wall_s']:.1f} s, compile {r['compile_s']:.1f} s, "
+                  f"{r['programs']} programs ({r['cache_hits']} hits, {r['cache_misses']} misses)")
+    return rows
+
+
+def format_job_table(rows: list[dict], meta: dict) -> str:
+    """The job stage's table: one row per cache state, seconds of each part of the job."""
+    lines = ["| " + " | ".join(JOB_COLUMNS) + " |", "|" + "---|" * len(JOB_COLUMNS)]
+    for r in rows:
+        cells = [r["stage"], f"`{r['config']}`", r["cache"], _num(r["wall_s"])]
+        cells += [_num(r.get(k)) for k in JOB_PARTS]
+        cells += [_num(r["compile_s"]), str(r["programs"]), str(r["cache_hits"]),
+                  str(r["cache_misses"]), meta["device"], meta["commit"]]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 STAGE_FNS = {"env": bench_env, "render": bench_render, "rollout": bench_rollout,
              "train": bench_train, "pairs": bench_pairs}
 STAGE_FNS.update(render=bench_render_roofline, speaker=bench_speaker, tiaw=bench_tiaw,
-                 phinav=bench_phinav)
+                 phinav=bench_phinav, job=bench_job)
 
 
 # OUTPUT
@@ -1023,6 +1085,8 @@ def _num(x, digits: int = 1) -> str:
 
 def format_table(what: str, rows: list[dict], meta: dict) -> str:
     """The Markdown table of one stage's rows."""
+    if what == "job":
+        return format_job_table(rows, meta)
     if what in ("speaker", "tiaw", "phinav"):
         return format_stage_table(what, rows, meta)
     columns = {"env": ENV_COLUMNS, "render": RENDER_COLUMNS, "pairs": PAIRS_COLUMNS}.get(
@@ -1082,6 +1146,10 @@ def stage_key(cfg: BenchConfig, device: str, what: str) -> str:
         key += f"/spacy-x{cfg.landmark_workers}"
     if what in SPEAKER_STAGES and cfg.speaker_batch != BenchConfig.speaker_batch:
         key += f"/speaker-b{cfg.speaker_batch}"  # beside the default batch's rows
+    if what == "job":  # one section per job config (and data)
+        name = Path(cfg.job_config.split(":")[0]).stem
+        size = cfg.job_config.split(":")[1] if ":" in cfg.job_config else "small"
+        key += f"/{name}-{size}/{Path(cfg.data_dir).name}"
     return key
 
 
@@ -1109,6 +1177,18 @@ def format_section(what: str, rows: list[dict], meta: dict, key: str | None = No
     ]
     if what in ("speaker", "tiaw", "phinav"):
         lines += stage_notes(what, rows, meta)
+    elif what == "job":
+        lines.append(
+            f"Each row is one `python -m experiments.train` process ({rows[0]['command']}, "
+            "with the workdir and cache folder of that row), the first on an empty persistent "
+            "compilation cache, the second on the cache the first filled. start-up = the "
+            "process's wall less `train_and_evaluate`'s (interpreter, imports, jax); setup = "
+            "config, data and trainer; init, collect (rollouts on the device, less the host's "
+            "part), host (buffer adds and Stage 2, batch assembly), update, checkpoint: "
+            "`Trainer.timings`, each with its programs' first-call compile; eval = the "
+            "evaluation splits. compile = jax's lowering and XLA's compile (or, on a hit, the "
+            "cache's load) summed over the process's programs (tracing, not in it, is in "
+            "run.json's `compile.trace_s`); it overlaps the parts.")
     elif what == "pairs":
         lines.append(f"TPS / APS (paper Appendix C): trajectory-instruction and action-"
                      f"instruction pairs made per second by DAgger's collection (beta = 0.5, the "
@@ -1235,6 +1315,10 @@ def define_flags() -> None:
     flags.DEFINE_integer("iterations", 2, "Timed DAgger iterations (phinav stage).")
     flags.DEFINE_integer("rollout_steps", 0, "Longest rollout of the phinav stage (0: the "
                          "preset config's).")
+    flags.DEFINE_string("job_config", BenchConfig.job_config, "The job stage's "
+                        "experiments.train --config (its data: --data_dir).")
+    flags.DEFINE_multi_string("job_arg", [], "The job stage: an extra experiments.train flag, "
+                              "e.g. --job_arg=--config.trainer.iterations=1 (repeatable).")
     flags.DEFINE_string("out", "docs/benchmarks.md", "Markdown file to update.")
     flags.DEFINE_string("json", "docs/benchmarks.json", "JSON file of raw numbers to update.")
 
@@ -1257,7 +1341,8 @@ def main(argv):
         command=shlex.join(["python", "-m", "experiments.benchmark"] + sys.argv[1:]),
     )
     cfg = dataclasses.replace(cfg, updates=f.updates, iterations=f.iterations,
-                              rollout_steps=f.rollout_steps)
+                              rollout_steps=f.rollout_steps, job_config=f.job_config,
+                              job_args=tuple(f.job_arg))
     run(cfg)
 
 

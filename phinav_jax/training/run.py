@@ -153,8 +153,11 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
                                          evaluate=evaluator(split))
     # The job's wall-time breakdown (experiments.benchmark --what=job reads it): the trainer's
     # stages, the evaluation, and the process's compile work so far.
-    timings = {**getattr(trainer, "timings", {}), "train_wall_s": wall,
-               "eval_s": time.time() - t_eval, "setup_s": t_loop - t0_job}
+    # setup_s: config, data and trainer; loop_s: trainer.run (init, collect, host, update,
+    # checkpoint inside it); job_s: this function up to here.
+    t_end = time.time()
+    timings = {**getattr(trainer, "timings", {}), "setup_s": t_loop - t0_job,
+               "loop_s": t_eval - t_loop, "eval_s": t_end - t_eval, "job_s": t_end - t0_job}
     record = {"train_wall_s": wall, "device": jax.devices()[0].device_kind,
               "mesh_devices": sharding.mesh_size(getattr(trainer, "mesh", None)),
               "platform": platform.platform(), "commit": provenance.commit(),
