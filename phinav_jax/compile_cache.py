@@ -115,6 +115,12 @@ def enable(flag_value: str | None = None, log=logging.warning) -> Path | None:
             log(msg)
         jax.config.update("jax_enable_compilation_cache", False)
         return None
+    if jax.config.jax_compilation_cache_dir != str(directory):
+        # jax opens its cache at the first compile: one made before this (an import-time jnp
+        # call) would keep the old folder, so it is reopened at the next compile.
+        from jax.experimental.compilation_cache import compilation_cache as jax_cc
+
+        jax_cc.reset_cache()
     jax.config.update("jax_enable_compilation_cache", True)
     jax.config.update("jax_compilation_cache_dir", str(directory))
     # Every program: the defaults skip those compiled in under 1 s, which on a GPU are most of

@@ -131,6 +131,9 @@ def restore_cache_config(monkeypatch):
     for k, v in saved.items():
         jax.config.update(k, v)
     compile_cache._state.update(state)
+    from jax.experimental.compilation_cache import compilation_cache as jax_cc
+
+    jax_cc.reset_cache()  # reopened at the next compile, in the suite's folder again
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
