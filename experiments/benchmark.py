@@ -1175,6 +1175,11 @@ def format_section(what: str, rows: list[dict], meta: dict, key: str | None = No
         format_table(what, rows, meta),
         "",
     ]
+    if what == "job":  # no houses or timed repeats: the job's own processes
+        lines[5] = (f"jax {meta['jax_version']}, commit {meta['commit']}, data "
+                    f"{meta['data_dir']}; other processes kept {_num(meta['other_cores'], 2)} of "
+                    f"the {meta['cpu_count']} cores busy on average during this stage "
+                    "(/proc/stat).")
     if what in ("speaker", "tiaw", "phinav"):
         lines += stage_notes(what, rows, meta)
     elif what == "job":
