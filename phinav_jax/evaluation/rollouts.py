@@ -6,8 +6,9 @@ padded so the program compiles once per batch size.
 
 A learned policy's greedy evaluation is one program for every split of a dataset:
 `greedy_program` hands out the same jitted function for the same env, policy and mesh, and
-`evaluate_policy` pads the instructions to a multiple of `TOKEN_BUCKET` tokens (trailing PAD,
-which the policy's encoder skips), so splits whose longest instructions differ share it.
+`evaluate_policy(..., token_bucket=TOKEN_BUCKET)` pads the instructions to a multiple of that
+many tokens (trailing PAD, which CMA's encoder skips), so splits whose longest instructions
+differ share it.
 """
 
 from __future__ import annotations
@@ -149,12 +150,15 @@ def greedy_program(budget: GeomBudget, env_cfg: EnvConfig, agent_radius: float,
 
 
 def evaluate_policy(env: NavEnv, split: SplitData, eval_fn, params, batch_size: int = 32,
-                    seed: int = 0):
+                    seed: int = 0, token_bucket: int | None = None):
     """Greedy evaluation of a learned policy (`training.rollout.make_greedy_eval`) on a split:
-    (aggregate metrics, per-episode metrics, raw rollout). The instructions are padded to a
-    multiple of `TOKEN_BUCKET` tokens (see the module docstring)."""
+    (aggregate metrics, per-episode metrics, raw rollout). With `token_bucket` the instructions
+    are padded to a multiple of that many tokens (for a policy that skips trailing PAD, as CMA
+    does; see the module docstring)."""
     outs = []
-    tokens = bucket_tokens(split.instruction_tokens)  # [N, L'] i32
+    tokens = split.instruction_tokens  # [N, L] i32
+    if token_bucket:
+        tokens = bucket_tokens(tokens, token_bucket)  # [N, L'] i32
     for idx, pad in padded_chunks(len(split), batch_size):
         final = eval_fn(params, split.episode_batch(pad), tokens[pad],
                         jax.random.fold_in(jax.random.key(seed), int(idx[0])))

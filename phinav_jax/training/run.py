@@ -220,9 +220,14 @@ def make_evaluator(config: dict, split_name: str):
         # One program for all the splits (and the learning curve) of this dataset.
         env, eval_fn = rollouts.greedy_program(m.budget, env_cfg, m.agent_radius, pc, tc.mesh)
 
+    # CMA skips trailing PAD: its splits share one program at 32-token buckets; the ETP
+    # agent's learned positions are sized by the split's own length.
+    bucket = None if is_etp(config) else rollouts.TOKEN_BUCKET
+
     def evaluate(params):
         return [rollouts.evaluate_policy(env, split, eval_fn, seed_slice(params, k),
-                                         batch_size=config["eval"]["batch_size"])
+                                         batch_size=config["eval"]["batch_size"],
+                                         token_bucket=bucket)
                 for k in range(tc.num_seeds)]
 
     evaluate.split, evaluate.seeds = split, tc.seeds
