@@ -29,7 +29,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from phinav_jax import provenance
+from phinav_jax import compile_cache, provenance
 from phinav_jax.data.builder import build_augmentation
 from phinav_jax.data.dataset import SplitData, load_split, merge_splits, subset_split
 from phinav_jax.data.r2r_format import (AUG_SPLIT, DatasetError, episodes_file, read_episodes,
@@ -52,11 +52,9 @@ from phinav_jax.training.etp_rollout import ETPAgent, ETPAgentConfig
 from phinav_jax.training.etp_trainer import ETPTrainer, load_waypoints
 from phinav_jax.training.etp_trainer import make_greedy_eval as etp_greedy_eval
 from phinav_jax.training.hindsight import PhiNavConfig
-from phinav_jax.training.rollout import make_greedy_eval
 from phinav_jax.training.trainer import (
     Trainer,
     TrainerConfig,
-    cma_policy,
     seed_slice,
 )
 
@@ -303,6 +301,8 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     """
     # The config's names first (agent, phinav's speaker, scorer, modes): a typo fails before
     # the augmentation pairs or anything else are built.
+    t0_job = time.time()
+    compile_cache.listen()  # run.json's "compile": the programs and seconds from here on
     is_etp(config)
     PhiNavConfig(**config.get("phinav", {}))
     config = resolve_paths(config)
@@ -337,20 +337,30 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
         trainer.curve_every = every
         trainer.curve = learning_curve(
             evaluator(config["eval"].get("curve_split", "val_unseen")), workdir, log)
+    t_loop = time.time()
     state = trainer.run()
     wall = time.time() - t0
     log(f"trained in {wall:.1f} s ({int(state.step[0])} updates"
         + (f" of each of {tc.num_seeds} seeds)" if tc.num_seeds > 1 else ")"))
     results = {}
+    t_eval = time.time()
     for split in config["eval"]["splits"]:
         results[split] = evaluate_params(config, state.params, split, workdir, log=log,
                                          evaluate=evaluator(split))
+    # The job's wall-time breakdown (experiments.benchmark --what=job reads it): the trainer's
+    # stages, the evaluation, and the process's compile work so far.
+    # setup_s: config, data and trainer; loop_s: trainer.run (init, collect, host, update,
+    # checkpoint inside it); job_s: this function up to here.
+    t_end = time.time()
+    timings = {**getattr(trainer, "timings", {}), "setup_s": t_loop - t0_job,
+               "loop_s": t_eval - t_loop, "eval_s": t_end - t_eval, "job_s": t_end - t0_job}
     record = {"train_wall_s": wall, "device": jax.devices()[0].device_kind,
               "mesh_devices": sharding.mesh_size(getattr(trainer, "mesh", None)),
               "platform": platform.platform(), "commit": provenance.commit(),
               **provenance.host(),
               "updates": int(state.step[0]), "seeds": tc.seeds,
-              "stopped_by_time_budget": trainer.stopped_by_time_budget}
+              "stopped_by_time_budget": trainer.stopped_by_time_budget,
+              "timings": timings, "compile": compile_cache.totals()}
     write_report(workdir / "run.json", record, sort_keys=True)
     return results
 
@@ -379,19 +389,25 @@ def make_evaluator(config: dict, split_name: str, split: SplitData | None = None
     split = split if split is not None else load_split(config["data_dir"], split_name)
     pc, env_cfg, tc = _configs(config, len(split.vocab), split.instruction_tokens.shape[1])
     m = split.manifest
-    env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
     if is_etp(config):  # the decision loop walks between nodes with the env's actions
+        env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
         agent_cfg, waypoint_dir = agent_config(config)
         eval_fn = etp_greedy_eval(ETPAgent(env, pc, agent_cfg,
                                            *load_waypoints(agent_cfg, waypoint_dir)))
     else:
-        mesh = sharding.make_mesh(tc.mesh)
-        sharding.check_divisible(mesh, **{"eval.batch_size": config["eval"]["batch_size"]})
-        eval_fn = make_greedy_eval(env, cma_policy(pc), mesh)
+        sharding.check_divisible(sharding.make_mesh(tc.mesh),
+                                 **{"eval.batch_size": config["eval"]["batch_size"]})
+        # One program for all the splits (and the learning curve) of this dataset.
+        env, eval_fn = rollouts.greedy_program(m.budget, env_cfg, m.agent_radius, pc, tc.mesh)
+
+    # CMA skips trailing PAD: its splits share one program at 32-token buckets; the ETP
+    # agent's learned positions are sized by the split's own length.
+    bucket = None if is_etp(config) else rollouts.TOKEN_BUCKET
 
     def evaluate(params):
         return [rollouts.evaluate_policy(env, split, eval_fn, seed_slice(params, k),
-                                         batch_size=config["eval"]["batch_size"])
+                                         batch_size=config["eval"]["batch_size"],
+                                         token_bucket=bucket)
                 for k in range(tc.num_seeds)]
 
     evaluate.split, evaluate.seeds = split, tc.seeds
