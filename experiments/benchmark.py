@@ -98,6 +98,9 @@ class BenchConfig:
     # the job stage: experiments.train's config and extra flags (--config.* overrides)
     job_config: str = "experiments/configs/cma_dagger.py:tiny"
     job_args: tuple[str, ...] = ()
+    # train stage: "batched" applies CMA's CNNs to all B x T frames before the recurrent scan
+    # (training/update.py's replay); "scan" runs them inside it, step by step (the old replay)
+    replay: str = "batched"
 
     @property
     def resolution(self) -> str:
@@ -366,7 +369,11 @@ def _bench_train(cfg, pool, mesh, put_batch, put_rep) -> list[dict]:
     env, policy, params, n_params = _policy_kit(cfg, pool)
     collect = make_rollout(env, policy, cfg.train_steps, mesh=mesh)
     optimizer = optax.adam(2.5e-4)
-    update = make_update(env, policy, optimizer, mesh=mesh)
+    if cfg.replay not in ("batched", "scan"):
+        raise ValueError(f"--replay={cfg.replay!r}: expected 'batched' or 'scan'")
+    replayed = policy if cfg.replay == "batched" else dataclasses.replace(
+        policy, observe=None, think=None)
+    update = make_update(env, replayed, optimizer, mesh=mesh)
 
     def measure(b: int) -> dict:
         eps, _ = pool.episodes(b, cfg.seed)
@@ -1147,6 +1154,8 @@ def stage_key(cfg: BenchConfig, device: str, what: str) -> str:
     key = section_key(device, what, cfg.views, cfg.caster)
     if what in ("rollout", "train") and (cfg.policy, cfg.resolution) != ("full", "64x64"):
         key += f"/{cfg.policy}-{cfg.resolution}"
+    if what == "train" and cfg.replay != BenchConfig.replay:
+        key += f"/replay-{cfg.replay}"  # beside the default replay's rows
     if what in LANDMARK_STAGES and cfg.landmark_workers > 1:  # beside the one-process rows
         key += f"/spacy-x{cfg.landmark_workers}"
     if what in SPEAKER_STAGES and cfg.speaker_batch != BenchConfig.speaker_batch:
@@ -1386,6 +1395,8 @@ def define_flags() -> None:
     flags.DEFINE_integer("iterations", 2, "Timed DAgger iterations (phinav stage).")
     flags.DEFINE_integer("rollout_steps", 0, "Longest rollout of the phinav stage (0: the "
                          "preset config's).")
+    flags.DEFINE_enum("replay", BenchConfig.replay, ["batched", "scan"], "Train stage: CMA's "
+                      "CNNs on all frames before the recurrent scan (batched) or inside it.")
     flags.DEFINE_string("job_config", BenchConfig.job_config, "The job stage's "
                         "experiments.train --config (its data: --data_dir).")
     flags.DEFINE_multi_string("job_arg", [], "The job stage: an extra experiments.train flag, "
@@ -1415,7 +1426,7 @@ def main(argv):
     )
     cfg = dataclasses.replace(cfg, updates=f.updates, iterations=f.iterations,
                               rollout_steps=f.rollout_steps, job_config=f.job_config,
-                              job_args=tuple(f.job_arg))
+                              job_args=tuple(f.job_arg), replay=f.replay)
     try:
         run(cfg)
     except (OutputError, DatasetError, FileNotFoundError) as e:

@@ -46,6 +46,12 @@
 #           split on spaces, not globbed, no quotes removed),
 #           stopped at REPRO_LIMIT s (default 540; the run it stops resumes next time); brings
 #           back its log and REPRO_OUT without checkpoints as repro_r2r.tar.xz
+#   update  the training update (benchmark `train` stage) at UPDATE_BATCHES (default 32,256)
+#           episodes x UPDATE_STEPS (default 200) steps, with the CNNs batched before the recurrent
+#           scan (the default replay) and inside it (--replay=scan, the replay before 2026-12-23)
+#   job     the real train job (benchmark `job` stage), cold then warm compilation cache, of
+#           JOB_CONFIG (default experiments/configs/cma_dagger.py:r2r) on data/JOB_DATA (default
+#           small, built here if not carried) with JOB_ARGS (space-separated --config.* flags)
 #   tests   the env/render/metric tests
 # The persistent XLA compilation cache (phinav_jax/compile_cache.py) outlives the fresh machine:
 # every call brings it back as $OUT/xla_cache.tar.xz (one of the 8 files, at most 16 MiB: the
@@ -97,7 +103,7 @@ python -c "import jax, flax, optax, orbax.checkpoint as oc, mujoco, scipy; print
 PARTS=${PARTS:-env,policy,tests}
 has() { [[ ",$PARTS," == *",$1,"* ]]; }
 # $OUT brings back at most 8 files: the benchmark files only when benchmarking, a run as one tar.
-if has env || has policy || has pairs || has profile || has stages || has render || has landmarks; then
+if has env || has policy || has pairs || has profile || has stages || has render || has landmarks || has update || has job; then
   cp docs/benchmarks.md docs/benchmarks.json "$OUT"/
 fi
 bench() { python -m experiments.benchmark --device=gpu --preset=r2r \
@@ -233,6 +239,20 @@ if has reproduce; then  # REPRO_ARGS is split on spaces, without globbing: write
       --preset=r2r --device=gpu --data_dir=data/r2r --out_dir="$repro_out" ${REPRO_ARGS:-} ) 2>&1 \
     | grep --line-buffered -v "^I1\|^W1" | tee "$OUT"/reproduce.log
   tar -cf - --exclude=checkpoints "$repro_out" | xz -T0 -3 > "$OUT"/repro_r2r.tar.xz
+fi
+if has update; then
+  for replay in batched scan; do
+    bench --what=train --replay=$replay --batch_sizes=${UPDATE_BATCHES:-32,256} \
+      --train_steps=${UPDATE_STEPS:-200} --repeats=3 | tee -a "$OUT"/gpu_update.log
+  done
+fi
+if has job; then
+  job_data=data/${JOB_DATA:-small}
+  [[ -f $job_data/dataset.json ]] || python -m experiments.build_dataset \
+    --preset=${JOB_DATA:-small} --out_dir=$job_data 2>&1 | tail -6 | tee "$OUT"/gpu_job.log
+  job_args=(); for a in ${JOB_ARGS:-}; do job_args+=("--job_arg=$a"); done
+  bench --what=job --data_dir=$job_data --job_config=${JOB_CONFIG:-experiments/configs/cma_dagger.py:r2r} \
+    "${job_args[@]}" | tee -a "$OUT"/gpu_job.log
 fi
 if has tests; then
   python -m pytest -q -p no:cacheprovider tests/test_render.py tests/test_env.py tests/test_metrics.py 2>&1 | tail -5 | tee "$OUT"/gpu_tests.log
