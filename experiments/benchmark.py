@@ -1030,7 +1030,9 @@ def run_job(cfg: BenchConfig, workdir: Path, cache: Path) -> dict:
            f"--config.data_dir={cfg.data_dir}", f"--workdir={workdir}",
            f"--compilation_cache={cache}", "--config.trainer.progress_bar=False",
            *cfg.job_args]
-    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    root = str(Path(__file__).resolve().parents[1])  # the checkout, before what the caller had
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        p for p in (root, os.environ.get("PYTHONPATH", "")) if p))
     if cfg.device == "cpu":
         env["JAX_PLATFORMS"] = "cpu"
     t0 = time.perf_counter()
