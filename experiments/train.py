@@ -58,9 +58,10 @@ def main(argv):
         jax.distributed.initialize()
     try:
         train_and_evaluate(config.to_dict(), _WORKDIR.value)
-    except (DatasetError, ConfigMismatch, NaNLoss, FileNotFoundError, ValueError) as e:
+    except (DatasetError, ConfigMismatch, NaNLoss, OSError, ValueError) as e:
         # DatasetError and ConfigMismatch are ValueErrors too; ValueError also covers bad
         # phinav names (speaker, scorer, mode, lambda_mode) and a navclip of another vocabulary.
+        # OSError: a missing file, or a full or read-only workdir (checkpoint.WorkdirError).
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -59,8 +60,13 @@ def load_house(data_dir: str | Path, scene_id: str, where: str = "") -> House:
         if not f.exists():
             raise DatasetError(
                 f"{where}field 'scene_id': unknown scene {scene_id!r} ({f} not found)")
-    with np.load(base.with_suffix(".npz")) as arrays:
-        return house_from_metadata(json.loads(base.with_suffix(".json").read_text()), dict(arrays))
+    try:
+        with np.load(base.with_suffix(".npz")) as arrays:
+            return house_from_metadata(json.loads(base.with_suffix(".json").read_text()),
+                                       dict(arrays))
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:  # JSONDecodeError: ValueError
+        raise DatasetError(f"{where}field 'scene_id': scene {scene_id!r} is unreadable "
+                           f"({type(e).__name__}: {e}); rebuild the dataset") from e
 
 
 @dataclasses.dataclass
@@ -110,6 +116,14 @@ def load_split(data_dir: str | Path, split: str) -> SplitData:
             f"{data_dir / (split + '.json.gz')}: field 'instruction_vocab': {e}") from e
     gt = read_gt(data_dir, split)
     path = data_dir / f"{split}.json.gz"
+    if not episodes:
+        raise DatasetError(f"{path}: holds no episodes")
+    for ep in episodes:  # ids into the vocabulary's embedding (a larger one would be clipped)
+        bad = [t for t in ep["instruction"]["instruction_tokens"] if t >= len(vocab)]
+        if bad:
+            raise DatasetError(f"{path}: episode {ep['episode_id']}: field "
+                               f"'instruction.instruction_tokens' holds {bad[0]}, past the "
+                               f"vocabulary of {len(vocab)} tokens")
     scene_ids = sorted({ep["scene_id"] for ep in episodes})
     houses, scene_of = [], {}
     for sid in scene_ids:
@@ -162,7 +176,15 @@ def load_split(data_dir: str | Path, split: str) -> SplitData:
         if g is None:
             raise DatasetError(f"{data_dir / (split + '_gt.json.gz')}: episode {ep['episode_id']}: "
                                "missing from the ground truth")
-        refs.append(np.asarray(g["locations"], np.float32).reshape(-1, 3))
+        loc = g["locations"]
+        if not isinstance(loc, list) or not loc or not all(
+                isinstance(p, list) and len(p) == 3 and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+                    for v in p) for p in loc):
+            raise DatasetError(f"{data_dir / (split + '_gt.json.gz')}: episode "
+                               f"{ep['episode_id']}: field 'locations' must be a non-empty list "
+                               "of [x, y, z] finite numbers")
+        refs.append(np.asarray(loc, np.float32).reshape(-1, 3))
     r_max = max(len(r) for r in refs)
     reference = np.stack([np.concatenate([r, np.repeat(r[-1:], r_max - len(r), 0)]) for r in refs])
     return SplitData(

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import math
 import os
 import tempfile
 import zlib
@@ -74,11 +75,15 @@ def read_json_gz(path: str | os.PathLike) -> Any:
             f"{path}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}") from e
 
 
+def _number(v: Any) -> bool:
+    """A finite int or float (not a bool, NaN or infinity)."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _vec(path, eid, field, value, n) -> list[float]:
-    if (not isinstance(value, list) or len(value) != n
-            or not all(isinstance(v, (int, float)) and v == v for v in value)):
+    if not isinstance(value, list) or len(value) != n or not all(map(_number, value)):
         raise DatasetError(
-            f"{path}: episode {eid}: field {field!r} must be {n} numbers, got {value!r}")
+            f"{path}: episode {eid}: field {field!r} must be {n} finite numbers, got {value!r}")
     return [float(v) for v in value]
 
 
@@ -91,33 +96,46 @@ def validate_episode(path: Path, ep: Any, index: int) -> dict[str, Any]:
                   "goals", "instruction", "reference_path", "info"):
         if field not in ep:
             raise DatasetError(f"{path}: episode {eid}: missing field {field!r}")
+    if not isinstance(ep["episode_id"], (int, str)) or isinstance(ep["episode_id"], bool):
+        raise DatasetError(f"{path}: episodes[{index}]: field 'episode_id' must be an integer or "
+                           f"a string, got {ep['episode_id']!r}")
     if not isinstance(ep["scene_id"], str) or not ep["scene_id"]:
         raise DatasetError(
             f"{path}: episode {eid}: field 'scene_id' must be a path, got {ep['scene_id']!r}")
     _vec(path, eid, "start_position", ep["start_position"], 3)
-    _vec(path, eid, "start_rotation", ep["start_rotation"], 4)
+    if not any(_vec(path, eid, "start_rotation", ep["start_rotation"], 4)):
+        raise DatasetError(f"{path}: episode {eid}: field 'start_rotation' is the zero "
+                           "quaternion (expected a unit quaternion x, y, z, w)")
     goals = ep["goals"]
     if not isinstance(goals, list) or not goals or not isinstance(goals[0], dict):
         raise DatasetError(f"{path}: episode {eid}: field 'goals' must be a non-empty list")
     _vec(path, eid, "goals[0].position", goals[0].get("position"), 3)
-    if not isinstance(goals[0].get("radius"), (int, float)):
-        raise DatasetError(
-            f"{path}: episode {eid}: field 'goals[0].radius' missing or not a number")
+    radius = goals[0].get("radius")
+    if not _number(radius) or radius <= 0:
+        raise DatasetError(f"{path}: episode {eid}: field 'goals[0].radius' must be a positive "
+                           f"number, got {radius!r}")
     ins = ep["instruction"]
     if not isinstance(ins, dict) or not isinstance(ins.get("instruction_text"), str):
         raise DatasetError(f"{path}: episode {eid}: field 'instruction.instruction_text' missing")
-    if not isinstance(ins.get("instruction_tokens"), list):
+    if not ins["instruction_text"].strip():
+        raise DatasetError(f"{path}: episode {eid}: field 'instruction.instruction_text' is empty")
+    tokens = ins.get("instruction_tokens")
+    if not isinstance(tokens, list):
         raise DatasetError(f"{path}: episode {eid}: field 'instruction.instruction_tokens' missing")
+    if not tokens or not all(isinstance(t, int) and not isinstance(t, bool) and t >= 0
+                             for t in tokens):
+        raise DatasetError(f"{path}: episode {eid}: field 'instruction.instruction_tokens' must "
+                           f"be a non-empty list of token ids >= 0, got {tokens[:8]!r}")
     ref = ep["reference_path"]
     if not isinstance(ref, list) or not ref:
         raise DatasetError(
             f"{path}: episode {eid}: field 'reference_path' must be a non-empty list")
     for k, p in enumerate(ref):
         _vec(path, eid, f"reference_path[{k}]", p, 3)
-    if (not isinstance(ep["info"], dict)
-            or not isinstance(ep["info"].get("geodesic_distance"), (int, float))):
-        raise DatasetError(
-            f"{path}: episode {eid}: field 'info.geodesic_distance' missing or not a number")
+    if (not isinstance(ep["info"], dict) or not _number(ep["info"].get("geodesic_distance"))
+            or ep["info"]["geodesic_distance"] < 0):
+        raise DatasetError(f"{path}: episode {eid}: field 'info.geodesic_distance' missing or "
+                           "not a finite number >= 0")
     return ep
 
 
@@ -154,6 +172,9 @@ def read_gt(data_dir: str | os.PathLike, split: str) -> dict[str, dict]:
         for field in ("actions", "forward_steps", "locations"):
             if not isinstance(g, dict) or field not in g:
                 raise DatasetError(f"{path}: episode {eid}: missing field {field!r}")
+        if not isinstance(g["actions"], list) or not isinstance(g["locations"], list):
+            raise DatasetError(f"{path}: episode {eid}: fields 'actions' and 'locations' must be "
+                               "lists")
         bad = [a for a in g["actions"] if not isinstance(a, int) or not 0 <= a <= 3]
         if bad:
             raise DatasetError(

@@ -17,7 +17,6 @@ teleport (`etp.teleport`, ETPNav's `back_algo`), which `run.json` and the config
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable
@@ -41,7 +40,7 @@ from phinav_jax.training.etp_rollout import (
     make_rollout,
     make_update,
 )
-from phinav_jax.training.trainer import NaNLoss, RunLog, TrainerConfig, seed_slice
+from phinav_jax.training.trainer import NaNLoss, RunLog, TrainerConfig, append_jsonl, seed_slice
 from phinav_jax.training.update import init_train_state
 
 
@@ -112,10 +111,10 @@ class ETPTrainer(RunLog):
 
     def restore(self):
         state, phase = self.initial()
-        step = self.ckpt.latest_step()
+        step, tree = self.ckpt.restore_latest({"state": state, "loop": {"phase": np.int64(0)}},
+                                              self.log)
         if step is None:
             return state, phase
-        tree = self.ckpt.restore(step, {"state": state, "loop": {"phase": np.int64(0)}})
         self.log(f"resumed from {self.ckpt.directory}/{step}")
         return jax.tree.map(jnp.asarray, tree["state"]), int(tree["loop"]["phase"])
 
@@ -145,10 +144,9 @@ class ETPTrainer(RunLog):
                 targets.append(one.action)
                 weights.append(weight.astype(np.float32))
                 hind.append(np.ones(len(ep), bool))
-                with open(self.workdir / "hindsight.jsonl", "a") as f:
-                    for e, rec in zip(ep, self.hindsight.last):
-                        f.write(json.dumps({"seed": seed, "step": [u], "episode_index": int(e),
-                                            **rec}) + "\n")
+                append_jsonl(self.workdir / "hindsight.jsonl",
+                             [{"seed": seed, "step": [u], "episode_index": int(e), **rec}
+                              for e, rec in zip(ep, self.hindsight.last)])
                 self.add_stats(totals, {**stats, "hindsight_kept": int((weight > 0).sum())},
                                len(ep))
             reps = len(tokens)
@@ -164,8 +162,13 @@ class ETPTrainer(RunLog):
 
     def run(self, progress: Callable | None = None):
         """Trains (or resumes) to `trainer.updates`; returns the final TrainState [K, ...]."""
+        with self.sigterm_stops():
+            return self._run(progress)
+
+    def _run(self, progress: Callable | None):
         cfg = self.cfg
         state, phase = self.restore()
+        self.resume_logs(phase)
         n = len(self.train)
         sums, count, counts = {}, 0, {}
         bar = tqdm(total=cfg.updates, initial=phase, desc="etp scheduled sampling",
@@ -201,6 +204,7 @@ class ETPTrainer(RunLog):
                 bar.set_postfix(loss=f"{rec['loss']:.3f}", ratio=f"{ratio:.3f}")
                 sums, count, counts = {}, 0, {}
                 self.ckpt.save(u + 1, {"state": state, "loop": {"phase": np.int64(u + 1)}})
+                self.checkpointed(u + 1)
             if stop:
                 break
         bar.close()

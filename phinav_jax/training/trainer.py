@@ -15,13 +15,22 @@ same code with an axis of one.
 `mesh.devices = N` (training/sharding.py) splits the episode axis of the rollouts and of the
 update batches over N devices, with the train state replicated; with several hosts each host's
 hindsight speaker writes I_H for its own rows of every chunk (`sharding.process_rows`).
+
+Faults (docs/reliability.md): a resumed run first cuts metrics.jsonl and hindsight.jsonl back to the
+records of the phases its checkpoint holds (a killed run wrote some past it), so no record is lost
+or doubled; SIGTERM stops the loop at its next checkpoint and exits with status 143
+(`PREEMPTED_EXIT`); a checkpoint that does not read back falls back to the one before
+(`Checkpointer.restore_latest`); a full or read-only disk raises `WorkdirError`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
+import signal
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -33,12 +42,13 @@ import optax
 from tqdm.auto import tqdm
 
 from phinav_jax.data.dataset import SplitData
+from phinav_jax.data.r2r_format import atomic_write_bytes
 from phinav_jax.policy import cma
 from phinav_jax.sim.batch import padded_chunks
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training import sharding
 from phinav_jax.training.buffer import KIND_HINDSIGHT, Buffer
-from phinav_jax.training.checkpoint import Checkpointer
+from phinav_jax.training.checkpoint import Checkpointer, write_error
 from phinav_jax.training.hindsight import HindsightStage, PhiNavConfig, hindsight_targets
 from phinav_jax.training.rollout import PolicyFns, Trajectory, make_rollout
 from phinav_jax.training.update import Batch, LossConfig, init_train_state, make_update
@@ -50,6 +60,49 @@ COUNT_STATS = ("hindsight_pairs", "hindsight_kept", "speaker_failures", "hindsig
 
 class NaNLoss(FloatingPointError):
     """A non-finite loss; the message names the iteration, the last good checkpoint is kept."""
+
+
+PREEMPTED_EXIT = 143  # 128 + SIGTERM: the shell's status of a terminated job
+
+
+class Preempted(SystemExit):
+    """SIGTERM: the loop stopped right after a checkpoint; the process exits `PREEMPTED_EXIT`."""
+
+
+def append_jsonl(path: Path, records: list[dict], sort_keys: bool = False) -> None:
+    """Appends `records` to a jsonl file in one write (a kill leaves at most one torn last line,
+    which `trim_jsonl` drops on resume); a failed write raises `WorkdirError`."""
+    text = "".join(json.dumps(r, sort_keys=sort_keys) + "\n" for r in records)
+    try:
+        with open(path, "a") as f:
+            f.write(text)
+    except OSError as e:
+        raise write_error(path.name, path, e, "the checkpoints so far are kept") from e
+
+
+def trim_jsonl(path: Path, phase_of: Callable[[dict], int | None], phase: int) -> int:
+    """Keeps the records of `path` whose phase (`phase_of(record)`) is at most `phase` (and those
+    it cannot place, `None`); drops the rest and torn lines. Rewrites the file atomically where
+    anything is dropped; returns how many lines were dropped."""
+    if not path.exists():
+        return 0
+    keep, dropped = [], 0
+    for line in path.read_text().splitlines(keepends=True):
+        try:
+            rec = json.loads(line) if line.endswith("\n") else None
+        except ValueError:
+            rec = None
+        at = phase_of(rec) if isinstance(rec, dict) else phase + 1
+        if at is not None and at > phase:
+            dropped += line.strip() != ""
+            continue
+        keep.append(line)
+    if dropped:
+        try:
+            atomic_write_bytes(path, "".join(keep).encode())
+        except OSError as e:
+            raise write_error(path.name, path, e) from e
+    return dropped
 
 
 def cma_policy(config: cma.CMAConfig) -> PolicyFns:
@@ -125,6 +178,7 @@ class RunLog:
     # point's checkpoint (so a resumed run may repeat a point: readers keep the last).
     curve: Callable | None = None
     curve_every: int = 0
+    _sigterm: bool = False
 
     def setup(self, cfg: TrainerConfig, env_cfg: EnvConfig, train: SplitData,
               workdir: str | Path, log: Callable[[str], None]) -> None:
@@ -140,6 +194,60 @@ class RunLog:
                                             train.instruction_tokens.shape[1], log)
         self.metrics_path = self.workdir / "metrics.jsonl"
         self._tb = None
+
+    # --- faults: logs cut back on resume, SIGTERM -----------------------------------------
+
+    def phase_of(self, kind: str, rec: dict) -> int | None:
+        """The checkpoint phase after which `rec` of metrics.jsonl (`kind` "metrics") or
+        hindsight.jsonl ("hindsight") was written: DAgger's phase it * (epochs + 1) + (1 after
+        the collection, epoch + 2 after an epoch), scheduled sampling's update + 1."""
+        try:
+            if self.cfg.algorithm == "dagger":
+                per_it = self.cfg.epochs + 1
+                if kind == "hindsight":
+                    return int(rec["step"][0]) * per_it + 1
+                return int(rec["iteration"]) * per_it + (int(rec["epoch"]) + 2
+                                                         if "epoch" in rec else 1)
+            return (int(rec["step"][0]) if kind == "hindsight" else int(rec["update"])) + 1
+        except (KeyError, TypeError, IndexError, ValueError):
+            return None  # not a record of this loop: kept
+
+    def resume_logs(self, phase: int) -> None:
+        """Cuts metrics.jsonl and hindsight*.jsonl back to the records of phases <= `phase`
+        (the restored checkpoint's; 0 for a fresh start): a killed run may have written records
+        of a phase it did not checkpoint, which this run writes again."""
+        paths = [(self.metrics_path, "metrics")] + [
+            (p, "hindsight") for p in sorted(self.workdir.glob("hindsight*.jsonl"))]
+        for path, kind in paths:
+            dropped = trim_jsonl(path, lambda r, kind=kind: self.phase_of(kind, r), phase)
+            if dropped:
+                self.log(f"resume: dropped {dropped} line(s) of {path.name} written after "
+                         f"checkpoint {phase} (they are written again)")
+
+    @contextlib.contextmanager
+    def sigterm_stops(self):
+        """While the loop runs, SIGTERM sets a flag that `checkpointed` acts on (a second
+        SIGTERM ends the process at once); the previous handler is put back after."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+
+        def on_sigterm(signum, frame):
+            self._sigterm = True
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+        old = signal.signal(signal.SIGTERM, on_sigterm)
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGTERM, old)
+
+    def checkpointed(self, phase: int) -> None:
+        """After checkpoint `phase`: raises `Preempted` where a SIGTERM came."""
+        if self._sigterm:
+            self.log(f"SIGTERM: stopped after checkpoint {phase} in {self.ckpt.directory}; "
+                     f"run the same command to resume (exit status {PREEMPTED_EXIT})")
+            raise Preempted(PREEMPTED_EXIT)
 
     def curve_point(self, done: int, state) -> None:
         """After `done` iterations (DAgger) or updates (scheduled sampling)."""
@@ -205,8 +313,7 @@ class RunLog:
         return rec
 
     def write_metrics(self, record: dict) -> None:
-        with open(self.metrics_path, "a") as f:
-            f.write(json.dumps(record, sort_keys=True) + "\n")
+        append_jsonl(self.metrics_path, [record], sort_keys=True)
         if self._tb is None:
             try:
                 from tensorboardX import SummaryWriter
@@ -263,12 +370,11 @@ class Trainer(RunLog):
 
     def restore(self):
         state, buffers, loop = self.initial()
-        step = self.ckpt.latest_step()
+        step, tree = self.ckpt.restore_latest({"state": state,
+                                               "buffers": [b.state_dict() for b in buffers],
+                                               "loop": {"phase": np.int64(0)}}, self.log)
         if step is None:
             return state, buffers, loop
-        tree = self.ckpt.restore(step, {"state": state,
-                                        "buffers": [b.state_dict() for b in buffers],
-                                        "loop": {"phase": np.int64(0)}})
         self.log(f"resumed from {self.ckpt.directory}/{step}")
         state = self.replicate(jax.tree.map(jnp.asarray, tree["state"]))
         buffers = [Buffer.from_state_dict(b) for b in tree["buffers"]]
@@ -287,6 +393,7 @@ class Trainer(RunLog):
     def save(self, phase: int, state, buffers: list[Buffer]) -> None:
         self.ckpt.save(phase, {"state": state, "buffers": [b.state_dict() for b in buffers],
                                "loop": {"phase": np.int64(phase)}})
+        self.checkpointed(phase)
 
     # --- stages -------------------------------------------------------------------------
 
@@ -403,10 +510,9 @@ class Trainer(RunLog):
                     hind = hindsight_targets(one, self.cfg.phinav.stop_at_end)
                     buf.add(ep[keep], tokens[keep], jax.tree.map(lambda x: x[keep], hind),
                             weight=weight[keep], kind=KIND_HINDSIGHT)
-                with open(self.workdir / log_name, "a") as f:  # what the speaker wrote
-                    for e, rec in zip(ep[own], self.hindsight.last):
-                        f.write(json.dumps({"seed": seed, "step": list(path),
-                                            "episode_index": int(e), **rec}) + "\n")
+                append_jsonl(self.workdir / log_name,  # what the speaker wrote
+                             [{"seed": seed, "step": list(path), "episode_index": int(e), **rec}
+                              for e, rec in zip(ep[own], self.hindsight.last)])
                 self.add_stats(totals, stats, len(own))
                 totals.setdefault("example_text", next((t for t in texts if t), ""))
 
@@ -431,17 +537,17 @@ class Trainer(RunLog):
 
         `progress(iteration, epoch, batch)` is called after every update (tests kill runs there).
         """
-        state, buffers, loop = self.restore()
         if self.cfg.time_budget_s > 0 and self.cfg.algorithm != "scheduled_sampling":
             raise ValueError(f"trainer.time_budget_s={self.cfg.time_budget_s}: only the "
                              "scheduled-sampling loop stops on a time budget (set it to 0 for "
                              f"trainer.algorithm={self.cfg.algorithm!r})")
-        if self.cfg.algorithm == "dagger":
-            state = self._dagger(state, buffers, loop["phase"], progress)
-        elif self.cfg.algorithm == "scheduled_sampling":
-            state = self._scheduled(state, buffers, loop["phase"], progress)
-        else:
+        if self.cfg.algorithm not in ("dagger", "scheduled_sampling"):
             raise ValueError(f"unknown algorithm {self.cfg.algorithm!r}")
+        with self.sigterm_stops():
+            state, buffers, loop = self.restore()
+            self.resume_logs(loop["phase"])
+            loop_fn = self._dagger if self.cfg.algorithm == "dagger" else self._scheduled
+            state = loop_fn(state, buffers, loop["phase"], progress)
         self.ckpt.close()
         if self._tb:
             self._tb.close()
