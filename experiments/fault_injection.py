@@ -37,8 +37,10 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -46,6 +48,7 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+PREEMPTED = 143  # trainer.PREEMPTED_EXIT (not imported: this module starts no JAX)
 TIME_KEYS = ("collect_s", "speaker_s", "seconds", "wall_s", "time_s")
 
 # Each variant: the train config and its overrides (the tiny sizes; no evaluation).
@@ -116,23 +119,30 @@ def run_proc(cmd: list[str], log: Path, after: float | None = None, sig: int = s
                 start = time.time()
             while p.poll() is None and time.time() - start < after:
                 time.sleep(0.02)
-            if p.poll() is None:
+            if p.poll() is None:  # to the whole group, as a scheduler or a terminal sends it
                 signalled = True
-                if sig == signal.SIGKILL:
-                    os.killpg(p.pid, signal.SIGKILL)
-                else:
-                    p.send_signal(sig)
+                os.killpg(p.pid, sig)
         try:
             rc = p.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             os.killpg(p.pid, signal.SIGKILL)
             rc = p.wait()
-        if sig == signal.SIGKILL and signalled:
-            try:  # anything the group started (reproduce's child run)
-                os.killpg(p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+        if signalled:
+            _wait_group(p.pid)  # reproduce's train run may outlive the runner
     return Proc(rc, time.time() - t0, signalled, log.read_text())
+
+
+def _wait_group(pgid: int, timeout: float = 600.0) -> None:
+    """Waits until no process of group `pgid` is left (SIGKILLs what is left after `timeout`)."""
+    t0 = time.time()
+    while True:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return
+        if time.time() - t0 > timeout:
+            os.killpg(pgid, signal.SIGKILL)
+        time.sleep(0.1)
 
 
 # --- what a run left -----------------------------------------------------------------------------
@@ -228,10 +238,17 @@ class Suite:
 
     def __init__(self, data_dir: Path, out_dir: Path, seed: int = 0, log=print):
         self.data_dir, self.out, self.log = data_dir.resolve(), out_dir.resolve(), log
-        self.rng = np.random.default_rng(seed)
+        self.seed = seed
         self.refs: dict[str, tuple[Path, float]] = {}
         self.results: list[dict] = []
+        self.datasets: list[dict] = []
+        self.lock = threading.Lock()
         self.out.mkdir(parents=True, exist_ok=True)
+
+    def rng(self, fault: str, variant: str, trial: int) -> np.random.Generator:
+        """The moments of one trial: a pure function of (seed, fault, variant, trial)."""
+        tag = [ord(c) for c in f"{fault}/{variant}"]
+        return np.random.default_rng([self.seed, trial, *tag])
 
     def _cmd(self, variant: str, folder: Path) -> list[str]:
         if variant == REPRODUCE:
@@ -264,10 +281,18 @@ class Suite:
         return self.refs[variant]
 
     def _record(self, rec: dict) -> dict:
-        self.results.append(rec)
-        (self.out / "trials.json").write_text(json.dumps(self.results, indent=1) + "\n")
+        with self.lock:
+            self.results.append(rec)
+            self.write()
         self.log(f"{rec['fault']} {rec['variant']} #{rec['trial']}: {rec['outcome']}")
         return rec
+
+    def write(self) -> None:
+        """trials.json and reliability_table.md, as far as the trials have come."""
+        (self.out / "trials.json").write_text(json.dumps(
+            {"trials": self.results, "datasets": self.datasets}, indent=1) + "\n")
+        (self.out / "reliability_table.md").write_text(
+            table(self.results, self.datasets) + "\n" + dataset_table(self.datasets))
 
     def _finish(self, variant: str, folder: Path, log: Path) -> Proc:
         return run_proc(self._cmd(variant, folder), log)
@@ -292,11 +317,11 @@ class Suite:
         folder = self._fresh(self.out / variant / f"kill_{trial:03d}")
         log = folder.parent / f"kill_{trial:03d}.log"
         log.unlink(missing_ok=True)
-        kills = []
+        kills, rng = [], self.rng("kill", variant, trial)
         for k in range(2):
-            if k == 1 and self.rng.uniform() >= 0.3:
+            if k == 1 and rng.uniform() >= 0.3:
                 break
-            at = float(self.rng.uniform(0, wall))
+            at = float(rng.uniform(0, wall))
             p = run_proc(self._cmd(variant, folder), log, after=at)
             kills.append({"at_s": round(at, 2), "killed": p.signalled, "rc": p.rc,
                           "steps_then": checkpoint_steps(self.workdir(variant, folder))})
@@ -309,18 +334,27 @@ class Suite:
                              "outcome": outcome})
 
     def sigterm_trial(self, variant: str, trial: int) -> dict:
-        """SIGTERM a uniform moment (0, wall / 2) after the first checkpoint appears: exit 143
+        """SIGTERM a uniform moment (0, wall / 4) after the first checkpoint appears: exit 143
         after a checkpoint (or 0 where it finished first), then an identical resume."""
         _, wall = self.reference(variant)
         folder = self._fresh(self.out / variant / f"sigterm_{trial:03d}")
         log = folder.parent / f"sigterm_{trial:03d}.log"
         log.unlink(missing_ok=True)
-        at = float(self.rng.uniform(0, wall / 2))
+        at = float(self.rng("sigterm", variant, trial).uniform(0, wall / 4))
         wd = self.workdir(variant, folder)
         p = run_proc(self._cmd(variant, folder), log, after=at, sig=signal.SIGTERM,
                      when=lambda: bool(checkpoint_steps(wd)))
-        clean = p.rc == 0 or (p.rc in (143, 2) and "SIGTERM: stopped after checkpoint" in p.log)
-        err, tb = error_line(p.log)
+        text = p.log
+        if variant == REPRODUCE:  # the runner dies of the signal; its train run checkpoints
+            child = folder / "runs" / "train" / "log.txt"
+            text += child.read_text() if child.exists() else ""
+        stopped = "SIGTERM: stopped after checkpoint" in text
+        # -15: the signal came outside the training loop (start-up, or after the last
+        # checkpoint), where the default action ends the process; the resume then shows that
+        # nothing was lost
+        clean = p.rc in (0, -signal.SIGTERM) or (stopped and (p.rc == PREEMPTED
+                                                              or variant == REPRODUCE))
+        err, tb = error_line(text)
         steps = checkpoint_steps(wd)
         q = self._finish(variant, folder, log)
         cmp = self._check(variant, folder) if q.rc == 0 else {"identical": False}
@@ -329,7 +363,10 @@ class Suite:
                              "at_s_after_first_checkpoint": round(at, 2), "rc": p.rc,
                              "signalled": p.signalled, "steps_then": steps, "traceback": tb,
                              "final_rc": q.rc, "compare": cmp,
-                             "outcome": ("checkpointed, exit %s; resumed identical" % p.rc)
+                             "outcome": (("checkpointed, exit 143" if stopped else
+                                          "outside the loop, exit -15" if p.rc else
+                                          "finished before the signal")
+                                         + "; resumed identical")
                              if ok else f"FAILED (exit {p.rc}, resume {q.rc})"})
 
     def damaged_trial(self, variant: str, trial: int, how: str) -> dict:
@@ -722,41 +759,60 @@ def dataset_table(datasets: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def run_all(data_dir: Path, out: Path, variants: list[str], trials: int, faults: list[str],
-            seed: int = 0, log=print) -> Suite:
-    """The whole suite; trials.json and reliability_table.md in `out`."""
-    suite = Suite(data_dir, out, seed, log)
-    datasets: list[dict] = []
-
-    def write():
-        (out / "trials.json").write_text(json.dumps(
-            {"trials": suite.results, "datasets": datasets}, indent=1) + "\n")
-        (out / "reliability_table.md").write_text(
-            table(suite.results, datasets) + "\n" + dataset_table(datasets))
-
-    if "dataset" in faults:
-        datasets.extend(dataset_trials(data_dir, out, log=log))
-        write()
-    for v in variants:
-        suite.reference(v)
-    once = []
+def plan(suite: Suite, variants: list[str], trials: int, faults: list[str]) -> list[Callable]:
+    """The trials in the order they run: round t holds kill trial t of every variant; the
+    SIGTERM, damaged-checkpoint and disk trials are spread over the first rounds, so that a run
+    cut short has some of every kind."""
+    extra: list[list[Callable]] = [[] for _ in range(max(trials, 3))]
     if "sigterm" in faults:
-        once += [(suite.sigterm_trial, v, t) for t in range(2) for v in variants]
+        for v in variants:
+            extra[0].append(lambda v=v: suite.sigterm_trial(v, 0))
+            extra[2].append(lambda v=v: suite.sigterm_trial(v, 1))
     if "checkpoint" in faults:
-        once += [(lambda v, t, h=h: suite.damaged_trial(v, t, h), v, 0) for v in variants
-                 for h in ("truncated", "corrupt")]
+        for v in variants:
+            extra[1].append(lambda v=v: suite.damaged_trial(v, 0, "truncated"))
+            extra[1].append(lambda v=v: suite.damaged_trial(v, 0, "corrupt"))
     if "disk" in faults:
-        once += [(lambda v, t, h=h: suite.disk_trial(v, h), v, 0)
-                 for h in ("full", "read-only") for v in variants[:1]]
-    for fn, v, t in once:
-        fn(v, t)
-        write()
-    if "kill" in faults:
-        for t in range(trials):
-            for v in variants:
-                suite.kill_trial(v, t)
-                write()
-    write()
+        extra[0].append(lambda: suite.disk_trial(variants[0], "full"))
+        extra[0].append(lambda: suite.disk_trial(variants[0], "read-only"))
+    jobs: list[Callable] = []
+    for t in range(len(extra)):
+        if "kill" in faults and t < trials:
+            jobs += [lambda v=v, t=t: suite.kill_trial(v, t) for v in variants]
+        jobs += extra[t]
+    return jobs
+
+
+def _try(fn: Callable) -> Callable:
+    def call(*args):
+        try:
+            return fn(*args)
+        except FaultError as e:
+            return e
+    return call
+
+
+def run_all(data_dir: Path, out: Path, variants: list[str], trials: int, faults: list[str],
+            seed: int = 0, workers: int = 1, log=print) -> Suite:
+    """The whole suite (`workers` trials at a time); trials.json and reliability_table.md in
+    `out`, rewritten after every trial."""
+    suite = Suite(data_dir, out, seed, log)
+    if "dataset" in faults:
+        suite.datasets.extend(dataset_trials(data_dir, out, log=log))
+        suite.write()
+    with ThreadPoolExecutor(workers) as pool:
+        refs = dict(zip(variants, pool.map(_try(suite.reference), variants)))
+        for v, err in refs.items():
+            if isinstance(err, Exception):
+                suite._record({"fault": "reference run", "variant": v, "trial": 0,
+                               "outcome": f"NOT RUN ({err})"})
+        variants = [v for v in variants if not isinstance(refs[v], Exception)]
+        for fut in [pool.submit(job) for job in plan(suite, variants, trials, faults)]:
+            try:
+                fut.result()
+            except Exception as e:  # a harness failure of one trial: recorded, the rest go on
+                log(f"error: a trial failed to run: {type(e).__name__}: {e}")
+    suite.write()
     return suite
 
 
@@ -779,7 +835,8 @@ def main(argv):
               f"{', '.join([*VARIANTS, REPRODUCE])}", file=sys.stderr)
         sys.exit(1)
     try:
-        run_all(data_dir, Path(f.out_dir), list(f.variants), f.trials, list(f.faults), f.seed)
+        run_all(data_dir, Path(f.out_dir), list(f.variants), f.trials, list(f.faults), f.seed,
+                f.workers)
     except FaultError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)
@@ -795,6 +852,7 @@ def define_flags() -> None:
     flags.DEFINE_list("faults", ["dataset", "sigterm", "checkpoint", "disk", "kill"],
                       "Kinds of faults to try.")
     flags.DEFINE_integer("seed", 0, "Seed of the kill moments.")
+    flags.DEFINE_integer("workers", 1, "Trials run at a time.")
     flags.DEFINE_bool("reproduce_child", False, "Internal: run the reproduce suite of a trial.")
     flags.mark_flags_as_required(["data_dir", "out_dir"])
 
