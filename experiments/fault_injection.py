@@ -31,7 +31,6 @@ import dataclasses
 import errno
 import gzip
 import json
-import math
 import os
 import shutil
 import signal

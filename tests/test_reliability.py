@@ -1,5 +1,5 @@
-"""Faults (issue 39, docs/reliability.md): a corrupt or truncated latest checkpoint falls back to the
-one before, a full disk gives a WorkdirError and keeps the earlier checkpoints, a resume cuts
+"""Faults (issue 39, docs/reliability.md): a corrupt or truncated latest checkpoint falls back to
+the one before, a full disk gives a WorkdirError and keeps the earlier checkpoints, a resume cuts
 metrics.jsonl / hindsight.jsonl back to its checkpoint, SIGTERM stops at the next checkpoint, and
 mutated datasets give a DatasetError naming the file. The `slow` tier runs kill trials of
 experiments/fault_injection.py (subprocesses of `experiments.train`) against a reference run.
