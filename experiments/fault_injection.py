@@ -733,20 +733,38 @@ def dataset_trials(data_dir: Path, out: Path, limit: int = 0, log=print) -> list
 
 # --- the table -----------------------------------------------------------------------------------
 
+def _kill_note(rs: list[dict]) -> str:
+    """Where the kills of these kill trials landed."""
+    killed = [r for r in rs if any(k["killed"] for k in r["kills"])]
+    after = [r for r in killed if any(k["killed"] and k["steps_then"] for k in r["kills"])]
+    twice = [r for r in rs if sum(k["killed"] for k in r["kills"]) > 1]
+    return (f"{len(killed)} killed ({len(after)} with a checkpoint on disk, {len(twice)} killed "
+            f"twice), {len(rs) - len(killed)} finished before the kill moment")
+
+
 def table(results: list[dict], datasets: list[dict]) -> str:
     """docs/reliability.md's table: fault, variant, trials, outcomes."""
     groups: dict[tuple[str, str], list[dict]] = {}
     for r in results:
         groups.setdefault((r["fault"], r["variant"]), []).append(r)
-    lines = ["| fault | run | trials | outcome |", "|---|---|---:|---|"]
-    for (fault, variant), rs in groups.items():
+    lines = ["| fault | run | trials | outcome | notes |", "|---|---|---:|---|---|"]
+    order = {f: i for i, f in enumerate(("reference run", "kill -9", "SIGTERM",
+                                         "truncated latest checkpoint",
+                                         "corrupt latest checkpoint", "full disk",
+                                         "read-only disk"))}
+    for (fault, variant), rs in sorted(groups.items(), key=lambda kv: (order.get(kv[0][0], 9),
+                                                                       kv[0][1])):
         outcomes = Counter(r["outcome"] for r in rs)
         text = "; ".join(f"{n} {o}" for o, n in outcomes.most_common())
-        lines.append(f"| {fault} | {variant} | {len(rs)} | {text} |")
+        note = _kill_note(rs) if fault == "kill -9" else "; ".join(sorted({
+            (r.get("error") or (r.get("warning") or [""])[0])[:110].replace("|", "/")
+            for r in rs} - {""}))
+        lines.append(f"| {fault} | {variant} | {len(rs)} | {text} | {note} |")
     if datasets:
         outcomes = Counter(r["outcome"] for r in datasets)
         text = "; ".join(f"{n} {o}" for o, n in outcomes.most_common())
-        lines.append(f"| mutated dataset | `load_split` | {len(datasets)} | {text} |")
+        lines.append(f"| mutated dataset | `load_split` | {len(datasets)} | {text} | one per "
+                     "mutation, listed below |")
     return "\n".join(lines) + "\n"
 
 
@@ -823,6 +841,14 @@ def main(argv):
     if f.reproduce_child:
         _reproduce(Path(f.data_dir), Path(f.out_dir))
         return
+    if f.table_from:  # the table of a finished (or cut-short) suite, nothing run
+        d = json.loads(Path(f.table_from).read_text())
+        print(table(d["trials"], d["datasets"]) + "\n" + dataset_table(d["datasets"]), end="")
+        return
+    if not f.data_dir or not f.out_dir:
+        print("error: --data_dir and --out_dir are needed (or --table_from=trials.json)",
+              file=sys.stderr)
+        sys.exit(1)
     data_dir = Path(f.data_dir)
     if not (data_dir / "dataset.json").exists():
         print(f"error: --data_dir={f.data_dir}: not a dataset (no dataset.json); build one with "
@@ -853,7 +879,7 @@ def define_flags() -> None:
     flags.DEFINE_integer("seed", 0, "Seed of the kill moments.")
     flags.DEFINE_integer("workers", 1, "Trials run at a time.")
     flags.DEFINE_bool("reproduce_child", False, "Internal: run the reproduce suite of a trial.")
-    flags.mark_flags_as_required(["data_dir", "out_dir"])
+    flags.DEFINE_string("table_from", "", "Print the tables of this trials.json, running nothing.")
 
 
 if __name__ == "__main__":
