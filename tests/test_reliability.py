@@ -10,6 +10,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import shutil
 import signal
 import time
 from pathlib import Path
@@ -90,7 +91,15 @@ def test_full_disk_names_the_step_and_keeps_earlier(tmp_path, monkeypatch):
                        r"left on device .*the earlier checkpoints \[1, 2\] are kept") as e:
         ckpt.save(3, _tree(3.0))
     assert e.value.errno == errno.ENOSPC and "\n" not in str(e.value)
+    assert str(e.value).startswith("cannot write checkpoint 3")  # no "[Errno 28]" in front
     monkeypatch.undo()
+    # checked before orbax starts writing (whose failed writer threads print tracebacks)
+    monkeypatch.setattr("phinav_jax.training.checkpoint.shutil.disk_usage",
+                        lambda p: shutil._ntuple_diskusage(10**9, 10**9 - 1000, 1000))
+    with pytest.raises(WorkdirError, match=r"checkpoint 3 .*MiB free, the checkpoint needs about"):
+        ckpt.save(3, _tree(3.0))
+    monkeypatch.undo()
+    assert sorted(ckpt.manager.all_steps()) == [1, 2]
     step, tree = ckpt.restore_latest(_tree(0.0), lambda s: pytest.fail(s))
     assert step == 2 and np.array_equal(tree["w"], _tree(2.0)["w"])
     ckpt.close()

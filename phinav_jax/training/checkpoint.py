@@ -33,13 +33,18 @@ CORRUPT_DIR = "corrupt_checkpoints"  # where a step that does not read back is m
 class WorkdirError(OSError):
     """The workdir cannot be written (a full or read-only disk); the message names the file."""
 
+    def __str__(self) -> str:  # the message alone, without OSError's "[Errno N]"
+        return str(self.args[0]) if self.args else ""
+
 
 def write_error(what: str, path: str | Path, e: OSError, kept: str = "") -> WorkdirError:
     """A `WorkdirError` for an `OSError` while writing `what` to `path`."""
     reason = e.strerror or str(e)
-    return WorkdirError(e.errno, f"cannot write {what} to {path}: {reason} (errno {e.errno}); "
-                        f"free space or make the folder writable, or use another --workdir"
-                        + (f"; {kept}" if kept else ""))
+    err = WorkdirError(f"cannot write {what} to {path}: {reason} (errno {e.errno}); free space "
+                       f"or make the folder writable, or use another --workdir"
+                       + (f"; {kept}" if kept else ""))
+    err.errno, err.strerror, err.filename = e.errno, e.strerror, str(path)
+    return err
 
 
 def tree_digest(tree: Any) -> str:
@@ -122,6 +127,18 @@ class Checkpointer:
         leaves the earlier steps as they were."""
         tree = jax.tree.map(np.asarray, tree)
         kept = sorted(self.manager.all_steps())
+        kept_text = f"the earlier checkpoints {kept} are kept" if kept else "no earlier checkpoint"
+        # Checked first: an orbax save that fails midway prints tracebacks from its writer
+        # threads (asyncio "Event loop is closed") before the error reaches here.
+        need = int(1.25 * sum(np.asarray(x).nbytes for x in jax.tree.leaves(tree))) + (1 << 18)
+        if not os.access(self.directory, os.W_OK):
+            raise write_error(f"checkpoint {step}", self.directory,
+                              OSError(errno.EROFS, "the folder is not writable"), kept_text)
+        free = shutil.disk_usage(self.directory).free
+        if free < need:
+            raise write_error(f"checkpoint {step}", self.directory, OSError(
+                errno.ENOSPC, f"{os.strerror(errno.ENOSPC)} ({free / 2**20:.2f} MiB free, the "
+                f"checkpoint needs about {need / 2**20:.2f} MiB)"), kept_text)
         try:
             self.manager.save(step, args=ocp.args.StandardSave(tree))
             self.manager.wait_until_finished()
@@ -130,9 +147,7 @@ class Checkpointer:
             os_error = _os_error(e)
             if os_error is None:
                 raise
-            raise write_error(f"checkpoint {step}", self.directory, os_error,
-                              f"the earlier checkpoints {kept} are kept" if kept
-                              else "no earlier checkpoint") from e
+            raise write_error(f"checkpoint {step}", self.directory, os_error, kept_text) from e
 
     def restore(self, step: int, like: Any) -> Any:
         abstract = jax.tree.map(lambda x: np.zeros(np.shape(x), np.asarray(x).dtype), like)
