@@ -375,9 +375,10 @@ class Suite:
         folder = self._fresh(self.out / variant / f"{how}_{trial:03d}")
         shutil.copytree(ref, folder)
         wd = self.workdir(variant, folder)
-        if variant == REPRODUCE:  # so that the suite runs the train run again
+        if variant == REPRODUCE:  # so that the suite runs both runs again
             (folder / "runs" / "train" / "done.json").unlink()
             (folder / "runs" / "check" / "done.json").unlink()
+            (folder / "runs" / "check" / "result.jsonl").unlink()  # the copy's, made again
         last = checkpoint_steps(wd)[-1]
         files = sorted((p for p in (wd / "checkpoints" / str(last)).rglob("*")
                         if p.is_file() and p.name != "phinav_sha256.txt"),
@@ -398,7 +399,10 @@ class Suite:
         log = folder.parent / f"{how}_{trial:03d}.log"
         log.unlink(missing_ok=True)
         p = self._finish(variant, folder, log)
-        warned = [ln for ln in p.log.splitlines() if ln.startswith("warning: checkpoint")]
+        text = p.log
+        if variant == REPRODUCE:  # the train run's output is in its own log.txt
+            text += (folder / "runs" / "train" / "log.txt").read_text()
+        warned = [ln for ln in text.splitlines() if ln.startswith("warning: checkpoint")]
         cmp = self._check(variant, folder) if p.rc == 0 else {"identical": False}
         ok = p.rc == 0 and len(warned) == 1 and cmp["identical"]
         return self._record({"fault": f"{how} latest checkpoint", "variant": variant,
