@@ -74,9 +74,10 @@ def parse_flags(argv: list[str]) -> list[str]:
 def main(argv):
     del argv
     logging.set_verbosity(logging.WARNING)  # orbax logs every save at INFO
-    errors = input_errors() + (NaNLoss, ValueError)
+    errors = input_errors() + (NaNLoss, ValueError, OSError)
     # DatasetError and ConfigMismatch are ValueErrors too; ValueError also covers bad
     # phinav names (speaker, scorer, mode, lambda_mode) and a navclip of another vocabulary.
+    # OSError: a missing file, or a full or read-only workdir (checkpoint.WorkdirError).
     try:
         config = _CONFIG.value
         if config is None:

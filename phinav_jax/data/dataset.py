@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -117,8 +118,13 @@ def load_house(data_dir: str | Path, scene_id: str, where: str = "") -> House:
         if not f.exists():
             raise DatasetError(
                 f"{where}field 'scene_id': unknown scene {scene_id!r} ({f} not found)")
-    with np.load(base.with_suffix(".npz")) as arrays:
-        return house_from_metadata(json.loads(base.with_suffix(".json").read_text()), dict(arrays))
+    try:
+        with np.load(base.with_suffix(".npz")) as arrays:
+            return house_from_metadata(json.loads(base.with_suffix(".json").read_text()),
+                                       dict(arrays))
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:  # JSONDecodeError: ValueError
+        raise DatasetError(f"{where}field 'scene_id': scene {scene_id!r} is unreadable "
+                           f"({type(e).__name__}: {e}); rebuild the dataset") from e
 
 
 @dataclasses.dataclass
@@ -200,6 +206,14 @@ def assemble_split(data_dir: Path, split: str, manifest: Manifest, episodes: lis
     Returns:
       The split.
     """
+    if not episodes:
+        raise DatasetError(f"{path}: holds no episodes")
+    for ep in episodes:  # ids into the vocabulary's embedding (a larger one would be clipped)
+        bad = [t for t in ep["instruction"]["instruction_tokens"] if t >= len(vocab)]
+        if bad:
+            raise DatasetError(f"{path}: episode {ep['episode_id']}: field "
+                               f"'instruction.instruction_tokens' holds {bad[0]}, past the "
+                               f"vocabulary of {len(vocab)} tokens")
     scene_ids = sorted({ep["scene_id"] for ep in episodes})
     houses, scene_of = [], {}
     for sid in scene_ids:
@@ -258,6 +272,14 @@ def assemble_split(data_dir: Path, split: str, manifest: Manifest, episodes: lis
         else:
             raise DatasetError(f"{gt_path}: episode {ep['episode_id']}: "
                                "missing from the ground truth")
+        if not isinstance(points, list) or not points or not all(
+                isinstance(p, list) and len(p) == 3 and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v)
+                    for v in p) for p in points):
+            field = "locations" if g is not None else "reference_path"
+            raise DatasetError(f"{gt_path if g is not None else path}: episode "
+                               f"{ep['episode_id']}: field '{field}' must be a non-empty list "
+                               "of [x, y, z] finite numbers")
         # version 1 stored a position per action: the reference keeps each place once
         refs.append(np.asarray(drop_repeats(points), np.float32).reshape(-1, 3))
     r_max = max(len(r) for r in refs)
