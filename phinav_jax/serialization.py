@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax.traverse_util import flatten_dict
 
-from phinav_jax.data.r2r_format import atomic_write_bytes
+from phinav_jax.files import atomic_write_bytes
 
 
 def config_to_json(config: Any) -> dict[str, Any]:

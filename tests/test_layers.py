@@ -14,10 +14,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "phinav_jax"
 LAYERS = {"": 0, "scenes": 1, "sim": 2, "data": 3, "policy": 4, "speakers": 4, "scoring": 4,
           "evaluation": 5, "training": 6}
-KNOWN_UPWARD: set[tuple[str, str]] = {
-    # atomic_write_bytes lives with the dataset format; to move below both.
-    ("phinav_jax.serialization", "phinav_jax.data.r2r_format"),
-}
+KNOWN_UPWARD: set[tuple[str, str]] = set()  # none left; an entry here must name its reason
 
 
 def _module_name(path: Path) -> str:

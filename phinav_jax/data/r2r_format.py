@@ -18,10 +18,11 @@ import gzip
 import json
 import math
 import os
-import tempfile
 import zlib
 from pathlib import Path
 from typing import Any
+
+from phinav_jax.files import atomic_write_bytes  # noqa: F401  (re-exported: its old home)
 
 # test last: the builder draws its houses, paths and texts after the others' (issue 42)
 SPLITS = ("train", "val_seen", "val_unseen", "test")
@@ -34,26 +35,6 @@ FORWARD_ACTION = 1  # VLN-CE's MOVE_FORWARD (phinav_jax.sim.env.FORWARD)
 
 class DatasetError(ValueError):
     """A dataset file is missing, truncated, malformed or inconsistent."""
-
-
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Writes `data` to `path` through a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the usual file mode
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def dumps_json(obj: Any) -> bytes:

@@ -5,15 +5,14 @@ rollout is one jitted `lax.scan` over `max_steps`, vmapped over a batch of episo
 padded so the program compiles once per batch size.
 
 A learned policy's greedy evaluation is one program for every split of a dataset:
-`greedy_program` hands out the same jitted function for the same env, policy and mesh, and
-`evaluate_policy(..., token_bucket=TOKEN_BUCKET)` pads the instructions to a multiple of that
+`training.run.greedy_program` hands out the same jitted function for the same env, policy and
+mesh, and `evaluate_policy(..., token_bucket=TOKEN_BUCKET)` pads the instructions to a multiple of that
 many tokens (trailing PAD, which CMA's encoder skips), so splits whose longest instructions
 differ share it.
 """
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 
 import jax
@@ -23,12 +22,7 @@ import numpy as np
 from phinav_jax.data.dataset import SplitData
 from phinav_jax.evaluation import metrics
 from phinav_jax.sim.batch import padded_chunks
-from phinav_jax.policy import cma
-from phinav_jax.scenes.mjcf import GeomBudget
-from phinav_jax.sim.env import FORWARD, STOP, EnvConfig, NavEnv, State
-from phinav_jax.training import sharding
-from phinav_jax.training.rollout import make_greedy_eval
-from phinav_jax.training.trainer import cma_policy
+from phinav_jax.sim.env import FORWARD, STOP, NavEnv, State
 
 Policy = Callable[[State, jax.Array], jax.Array]
 
@@ -126,27 +120,6 @@ def bucket_tokens(tokens: np.ndarray, bucket: int = TOKEN_BUCKET) -> np.ndarray:
     """
     width = -(-tokens.shape[1] // bucket) * bucket
     return np.pad(tokens, ((0, 0), (0, width - tokens.shape[1])))
-
-
-@functools.lru_cache(maxsize=16)
-def greedy_program(budget: GeomBudget, env_cfg: EnvConfig, agent_radius: float,
-                   policy_cfg: cma.CMAConfig, mesh_cfg: sharding.MeshConfig = sharding.MeshConfig()
-                   ) -> tuple[NavEnv, Callable]:
-    """(env, jitted greedy evaluation) of the CMA policy, one per (env, policy, mesh): the splits
-    of a dataset (one manifest: the same budget and grid) and a run's learning curve share it.
-
-    Args:
-      budget: the dataset manifest's geom budget.
-      env_cfg: the evaluation env's config.
-      agent_radius: the manifest's agent radius.
-      policy_cfg: the CMA sizes.
-      mesh_cfg: the data-parallel mesh (`training.sharding`).
-
-    Returns:
-      The env and `make_greedy_eval`'s function.
-    """
-    env = NavEnv(budget, env_cfg, agent_radius=agent_radius)
-    return env, make_greedy_eval(env, cma_policy(policy_cfg), sharding.make_mesh(mesh_cfg))
 
 
 def evaluate_policy(env: NavEnv, split: SplitData, eval_fn, params, batch_size: int = 32,

@@ -19,6 +19,7 @@ that one exists; either way the run can then be resumed or evaluated from any di
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -38,7 +39,7 @@ from phinav_jax.data.vocab import Vocab, tokenize
 from phinav_jax.evaluation import metrics, rollouts, stats
 from phinav_jax.evaluation.curve import CURVE_FILE
 from phinav_jax.policy import cma, etp
-from phinav_jax.scenes.mjcf import CameraConfig
+from phinav_jax.scenes.mjcf import CameraConfig, GeomBudget
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training import sharding
 from phinav_jax.training.checkpoint import (
@@ -52,9 +53,11 @@ from phinav_jax.training.etp_rollout import ETPAgent, ETPAgentConfig
 from phinav_jax.training.etp_trainer import ETPTrainer, load_waypoints
 from phinav_jax.training.etp_trainer import make_greedy_eval as etp_greedy_eval
 from phinav_jax.training.hindsight import PhiNavConfig
+from phinav_jax.training.rollout import make_greedy_eval
 from phinav_jax.training.trainer import (
     Trainer,
     TrainerConfig,
+    cma_policy,
     seed_slice,
 )
 
@@ -382,6 +385,27 @@ def learning_curve(evaluate, workdir: Path, log=print):
     return curve
 
 
+@functools.lru_cache(maxsize=16)
+def greedy_program(budget: GeomBudget, env_cfg: EnvConfig, agent_radius: float,
+                   policy_cfg: cma.CMAConfig, mesh_cfg: sharding.MeshConfig = sharding.MeshConfig()
+                   ) -> tuple[NavEnv, Callable]:
+    """(env, jitted greedy evaluation) of the CMA policy, one per (env, policy, mesh): the splits
+    of a dataset (one manifest: the same budget and grid) and a run's learning curve share it.
+
+    Args:
+      budget: the dataset manifest's geom budget.
+      env_cfg: the evaluation env's config.
+      agent_radius: the manifest's agent radius.
+      policy_cfg: the CMA sizes.
+      mesh_cfg: the data-parallel mesh (`training.sharding`).
+
+    Returns:
+      The env and `make_greedy_eval`'s function.
+    """
+    env = NavEnv(budget, env_cfg, agent_radius=agent_radius)
+    return env, make_greedy_eval(env, cma_policy(policy_cfg), sharding.make_mesh(mesh_cfg))
+
+
 def make_evaluator(config: dict, split_name: str, split: SplitData | None = None):
     """`evaluate(params [K, ...]) -> [(aggregate, per-episode, raw rollout)] per seed`: the
     greedy evaluation on one split, its env and compiled rollout built once. `split`: the
@@ -398,7 +422,7 @@ def make_evaluator(config: dict, split_name: str, split: SplitData | None = None
         sharding.check_divisible(sharding.make_mesh(tc.mesh),
                                  **{"eval.batch_size": config["eval"]["batch_size"]})
         # One program for all the splits (and the learning curve) of this dataset.
-        env, eval_fn = rollouts.greedy_program(m.budget, env_cfg, m.agent_radius, pc, tc.mesh)
+        env, eval_fn = greedy_program(m.budget, env_cfg, m.agent_radius, pc, tc.mesh)
 
     # CMA skips trailing PAD: its splits share one program at 32-token buckets; the ETP
     # agent's learned positions are sized by the split's own length.
