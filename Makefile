@@ -7,7 +7,7 @@ WORKDIR ?= runs/main
 # torch for the HF backends (lvlm, hf_clip) on the host: a CPU build. On a GPU host use TORCH=torch.
 TORCH ?= torch==2.13.0
 
-.PHONY: install main test wheels
+.PHONY: install main test test-faults wheels
 install: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml
@@ -25,7 +25,11 @@ main: install
 # Two pytest workers, each file on one (its module fixtures built once): most of the suite's time
 # is single-threaded XLA compilation, so two workers use both cores.
 test: install
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=25 tests
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=25 -m "not faults" tests
+
+# The fault-injection tier (docs/reliability.md): whole runs killed and resumed, minutes each.
+test-faults: install
+	$(BIN)/python -m pytest -q -m faults tests/test_reliability.py
 
 wheels:
 	bash scripts/fetch_wheels.sh

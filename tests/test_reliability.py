@@ -183,6 +183,7 @@ def test_mutated_datasets_give_named_errors(tiny_data, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.faults
 @pytest.mark.parametrize("variant", ["dagger", "ss_phinav"])
 def test_kill_trials_resume_identical(tiny_data, tmp_path, variant):
     """One reference run, a kill trial and a SIGTERM trial of `variant` (minutes on a CPU)."""
