@@ -120,18 +120,8 @@ def reference_rows(data_dir: str, split_name: str, seed: int = 0) -> dict[str, d
     """
     from phinav_jax.data.dataset import load_split
     from phinav_jax.evaluation import rollouts
-    from phinav_jax.sim.env import EnvConfig, NavEnv
 
-    train = load_split(data_dir, "train")
     split = load_split(data_dir, split_name)
-    m = split.manifest
-    env = NavEnv(m.budget, EnvConfig(render=False, grid_resolution=m.grid_resolution),
-                 agent_radius=m.agent_radius)
-    probs, n_fwd = rollouts.train_action_stats(train)
-    policies = {
-        "expert": rollouts.expert_policy(env),
-        "random": rollouts.random_policy(probs),
-        "forward-only": rollouts.forward_only_policy(n_fwd),
-    }
+    env, policies = rollouts.reference_policies(load_split(data_dir, "train"), split)
     return {name: rollouts.evaluate(env, split, pol, seed=seed)[0]
             for name, pol in policies.items()}

@@ -19,7 +19,7 @@ import jax.numpy as jnp
 from phinav_jax.data.dataset import load_split
 from phinav_jax.data.r2r_format import DatasetError
 from phinav_jax.evaluation import metrics, rollouts
-from phinav_jax.sim.env import TURN_LEFT, EnvConfig, NavEnv
+from phinav_jax.sim.env import TURN_LEFT
 
 
 def compare(data_dir: str, split_name: str, seed: int = 0) -> dict[str, dict[str, float]]:
@@ -33,16 +33,10 @@ def compare(data_dir: str, split_name: str, seed: int = 0) -> dict[str, dict[str
     Returns:
         Per policy, the mean nDTW and SDTW of both versions and the SR.
     """
-    train = load_split(data_dir, "train")
     split = load_split(data_dir, split_name)
-    m = split.manifest
-    env = NavEnv(m.budget, EnvConfig(render=False, grid_resolution=m.grid_resolution),
-                 agent_radius=m.agent_radius)
-    probs, n_fwd = rollouts.train_action_stats(train)
+    env, policies = rollouts.reference_policies(load_split(data_dir, "train"), split)
     policies = {
-        "expert": rollouts.expert_policy(env),
-        "random": rollouts.random_policy(probs),
-        "forward-only": rollouts.forward_only_policy(n_fwd),
+        **policies,
         "spin in place": lambda state, key: jnp.int32(TURN_LEFT),
     }
     out = {}

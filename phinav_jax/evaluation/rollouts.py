@@ -22,7 +22,7 @@ import numpy as np
 from phinav_jax.data.dataset import SplitData
 from phinav_jax.evaluation import metrics
 from phinav_jax.sim.batch import padded_chunks
-from phinav_jax.sim.env import FORWARD, STOP, NavEnv, State
+from phinav_jax.sim.env import FORWARD, STOP, EnvConfig, NavEnv, State
 
 Policy = Callable[[State, jax.Array], jax.Array]
 
@@ -51,6 +51,18 @@ def train_action_stats(split: SplitData) -> tuple[np.ndarray, int]:
         counts += np.bincount(np.asarray(g["actions"], np.int64), minlength=4)[:4]
         fwd.append(g["forward_steps"])
     return counts / counts.sum(), int(round(float(np.mean(fwd))))
+
+
+def reference_policies(train: SplitData, split: SplitData) -> tuple[NavEnv, dict[str, Policy]]:
+    """The env of `split` (no rendering) and VLN-CE's reference policies on it: the expert, random
+    (actions drawn with `train`'s action frequencies) and forward-only (`train`'s mean number of
+    forward steps, then STOP)."""
+    m = split.manifest
+    env = NavEnv(m.budget, EnvConfig(render=False, grid_resolution=m.grid_resolution),
+                 agent_radius=m.agent_radius)
+    probs, n_fwd = train_action_stats(train)
+    return env, {"expert": expert_policy(env), "random": random_policy(probs),
+                 "forward-only": forward_only_policy(n_fwd)}
 
 
 def _make_runner(env: NavEnv, policy: Policy):
