@@ -509,17 +509,11 @@ def _reproduce(data_dir: Path, out: Path) -> None:
 # --- mutated datasets ----------------------------------------------------------------------------
 
 def split_file(data_dir: Path, split: str, gt: bool = False) -> Path:
-    """The episodes (or ground-truth) file of `split`, through r2r_format's helper where it has
-    one (the layout may move to `{split}/{split}.json.gz`)."""
+    """The episodes (or ground-truth) file of `split` in `data_dir`'s layout
+    (`r2r_format.split_files`: VLN-CE's `{split}/{split}.json.gz`, or version 1's flat one)."""
     from phinav_jax.data import r2r_format
 
-    helper = getattr(r2r_format, "split_path", None)
-    if helper is not None:
-        try:
-            return Path(helper(data_dir, split, gt=gt))
-        except TypeError:
-            pass
-    return data_dir / f"{split}{'_gt' if gt else ''}.json.gz"
+    return r2r_format.split_files(data_dir, split)[1 if gt else 0]
 
 
 def _navigable(data_dir: Path, scene_id: str):
