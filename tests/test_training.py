@@ -332,9 +332,16 @@ def test_beta_zero_greedy_executes_the_policy_argmax(rollouts, probed):
     traj, _ = rollouts["policy"]
     m = traj.mask
     assert (traj.action[m] != traj.expert_action[m]).any()  # not the expert's path
-    assert m.sum() > 100 and (np.bincount(traj.action[m], minlength=4)[1:] > 10).all()
+    # two of FORWARD / TURN_LEFT / TURN_RIGHT taken often (which two depends on the learned
+    # params, which move with any change to the training's numerics)
+    assert m.sum() > 100 and (np.bincount(traj.action[m], minlength=4)[1:] > 10).sum() >= 2
     assert (np.diff(traj.action, axis=-1)[m[:, 1:]] != 0).sum() > 30  # the argmax moves a lot
-    np.testing.assert_array_equal(probed["policy"]["logits"].argmax(-1)[m], traj.action[m])
+    # The executed action is the replay's argmax, to float rounding: the replay applies the
+    # CNNs to all frames at once, the rollout one step at a time (a near-tie may flip).
+    logits = probed["policy"]["logits"][m]  # [N, 4]
+    picked = np.take_along_axis(logits, traj.action[m][:, None], -1)[:, 0]
+    np.testing.assert_allclose(picked, logits.max(-1), rtol=0, atol=1e-4)
+    assert (logits.argmax(-1) == traj.action[m]).mean() > 0.99
 
 
 # 2. BUFFER RE-RENDERING
