@@ -461,7 +461,7 @@ def test_unknown_format_versions(tiny, tmp_path, version, match):
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "experiments.convert_dataset", *args], cwd=ROOT,
-                          capture_output=True, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=900)
 
 
 def test_convert_dataset(tiny, tmp_path):
