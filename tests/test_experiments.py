@@ -104,7 +104,7 @@ def test_evaluate_prints_the_table_and_writes_the_json(trained):
     (workdir / "eval_val_unseen.json").unlink()
     proc = run("experiments.evaluate", f"--workdir={workdir}", "--split=val_unseen",
                "--references=False")  # the reference rows: the test below
-    assert "SPL" in proc.stdout and "nDTW" in proc.stdout and "expert" not in proc.stdout
+    assert "SPL" in proc.stdout and "nDTW" in proc.stdout and "forward-only" not in proc.stdout
     ev = json.loads((workdir / "eval_val_unseen.json").read_text())
     assert 0.0 <= ev["aggregate"]["sr"] <= 1.0
 
