@@ -234,7 +234,7 @@ def test_malformed_episode(tiny, tmp_path):
     def no_rotation(eps, gt):
         eps[0]["start_rotation"] = [0, 0, 0]
 
-    with pytest.raises(DatasetError, match="field 'start_rotation' must be 4 numbers"):
+    with pytest.raises(DatasetError, match="field 'start_rotation' must be 4 finite numbers"):
         read_r2r_ce(write_r2r_ce(tiny, tmp_path, edit=no_rotation), tiny)
 
     def vertical(eps, gt):
