@@ -21,7 +21,7 @@ from pathlib import Path
 
 from absl import app, flags
 
-from experiments.cli import main_for
+from experiments.cli import fail, main_for
 from phinav_jax.data.r2r_format import (
     AUG_SPLIT,
     FORMAT_VERSION,
@@ -37,9 +37,11 @@ from phinav_jax.data.r2r_format import (
 )
 from phinav_jax.data.vocab import Vocab
 
-_DATA = flags.DEFINE_string("data_dir", None, "The dataset to convert (read only).")
-_OUT = flags.DEFINE_string("out_dir", None, "The folder to write (must not exist).")
-flags.mark_flags_as_required(["data_dir", "out_dir"])
+# Defined only where no script imported beside this one (a test process) defined them first.
+if "data_dir" not in flags.FLAGS:
+    flags.DEFINE_string("data_dir", None, "The dataset to convert (read only).")
+if "out_dir" not in flags.FLAGS:
+    flags.DEFINE_string("out_dir", None, "The folder to write (must not exist).")
 
 
 def convert_dataset(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
@@ -120,8 +122,11 @@ def convert_dataset(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
 
 
 def _run() -> None:
-    counts = convert_dataset(_DATA.value, _OUT.value)
-    print(f"wrote {_OUT.value} (format_version {FORMAT_VERSION}, "
+    data_dir, out_dir = flags.FLAGS.data_dir, flags.FLAGS.out_dir
+    if not data_dir or not out_dir:
+        fail("--data_dir and --out_dir are both needed: --data_dir=OLD_DATASET --out_dir=NEW")
+    counts = convert_dataset(data_dir, out_dir)
+    print(f"wrote {out_dir} (format_version {FORMAT_VERSION}, "
           f"{sum(counts.values())} episodes in {len(counts)} splits)")
 
 
