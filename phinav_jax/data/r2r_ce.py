@@ -38,7 +38,8 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from phinav_jax.data.dataset import SplitData, assemble_split, read_manifest
-from phinav_jax.data.r2r_format import DatasetError, _vec, read_episodes, read_json_gz
+from phinav_jax.data.r2r_format import (DatasetError, _vec, check_reference_path, read_episodes,
+                                        read_json_gz)
 from phinav_jax.data.vocab import Vocab
 from phinav_jax.sim.env import quat_xyzw_to_yaw, yaw_to_quat_xyzw
 
@@ -144,12 +145,7 @@ def _check_raw(path: Path, ep: Any, index: int) -> None:
     ins = ep["instruction"]
     if not isinstance(ins, dict) or not isinstance(ins.get("instruction_text"), str):
         raise DatasetError(f"{path}: episode {eid}: field 'instruction.instruction_text' missing")
-    ref = ep["reference_path"]
-    if not isinstance(ref, list) or not ref:
-        raise DatasetError(
-            f"{path}: episode {eid}: field 'reference_path' must be a non-empty list")
-    for k, p in enumerate(ref):
-        _vec(path, eid, f"reference_path[{k}]", p, 3)
+    check_reference_path(path, eid, ep["reference_path"])
 
 
 def _read_gt(path: Path) -> dict[str, dict]:

@@ -163,6 +163,16 @@ def _vec(path, eid, field, value, n) -> list[float]:
     return [float(v) for v in value]
 
 
+def check_reference_path(path, eid, ref) -> None:
+    """A `reference_path` is a non-empty list of [x, y, z] finite numbers, else a DatasetError
+    naming `path`, the episode `eid` and the field."""
+    if not isinstance(ref, list) or not ref:
+        raise DatasetError(
+            f"{path}: episode {eid}: field 'reference_path' must be a non-empty list")
+    for k, p in enumerate(ref):
+        _vec(path, eid, f"reference_path[{k}]", p, 3)
+
+
 def validate_episode(path: Path, ep: Any, index: int) -> dict[str, Any]:
     """Checks one episode's structure; returns it unchanged."""
     if not isinstance(ep, dict):
@@ -202,12 +212,7 @@ def validate_episode(path: Path, ep: Any, index: int) -> dict[str, Any]:
                              for t in tokens):
         raise DatasetError(f"{path}: episode {eid}: field 'instruction.instruction_tokens' must "
                            f"be a non-empty list of token ids >= 0, got {tokens[:8]!r}")
-    ref = ep["reference_path"]
-    if not isinstance(ref, list) or not ref:
-        raise DatasetError(
-            f"{path}: episode {eid}: field 'reference_path' must be a non-empty list")
-    for k, p in enumerate(ref):
-        _vec(path, eid, f"reference_path[{k}]", p, 3)
+    check_reference_path(path, eid, ep["reference_path"])
     if (not isinstance(ep["info"], dict) or not _number(ep["info"].get("geodesic_distance"))
             or ep["info"]["geodesic_distance"] < 0):
         raise DatasetError(f"{path}: episode {eid}: field 'info.geodesic_distance' missing or "
