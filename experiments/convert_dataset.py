@@ -22,6 +22,7 @@ from pathlib import Path
 from absl import app, flags
 
 from experiments.cli import fail, main_for
+from phinav_jax.data.dataset import parse_vocab
 from phinav_jax.data.r2r_format import (
     AUG_SPLIT,
     FORMAT_VERSION,
@@ -35,7 +36,6 @@ from phinav_jax.data.r2r_format import (
     split_files,
     write_json_gz,
 )
-from phinav_jax.data.vocab import Vocab
 
 # Defined only where no script imported beside this one (a test process) defined them first.
 if "data_dir" not in flags.FLAGS:
@@ -90,10 +90,7 @@ def convert_dataset(data_dir: str | os.PathLike, out_dir: str | os.PathLike,
             if not ep_path.exists() and split == AUG_SPLIT:
                 continue  # train_aug is optional
             episodes, vocab_json = read_episodes(src, split)
-            try:
-                vocab = Vocab.from_json(vocab_json)
-            except ValueError as e:
-                raise DatasetError(f"{ep_path}: field 'instruction_vocab': {e}") from e
+            vocab = parse_vocab(vocab_json, ep_path)
             gt = read_gt(src, split)
             for ep in episodes:
                 ep["reference_path"] = drop_repeats(ep["reference_path"])

@@ -163,6 +163,14 @@ class SplitData:
                        geodesic=self.fields[self.field_index[idx]])
 
 
+def parse_vocab(vocab_json, path) -> Vocab:
+    """The `instruction_vocab` of the episodes file `path`, or a DatasetError naming it."""
+    try:
+        return Vocab.from_json(vocab_json)
+    except ValueError as e:
+        raise DatasetError(f"{path}: field 'instruction_vocab': {e}") from e
+
+
 def load_split(data_dir: str | Path, split: str) -> SplitData:
     """One split of a dataset built by `experiments.build_dataset` (format version 1 or 2).
 
@@ -177,10 +185,7 @@ def load_split(data_dir: str | Path, split: str) -> SplitData:
     manifest = read_manifest(data_dir)
     episodes, vocab_json = read_episodes(data_dir, split)
     path, gt_path = split_files(data_dir, split)
-    try:
-        vocab = Vocab.from_json(vocab_json)
-    except ValueError as e:
-        raise DatasetError(f"{path}: field 'instruction_vocab': {e}") from e
+    vocab = parse_vocab(vocab_json, path)
     gt = read_gt(data_dir, split)
     return assemble_split(data_dir, split, manifest, episodes, gt, vocab, path, gt_path)
 
