@@ -53,6 +53,7 @@
 #           JOB_CONFIG (default experiments/configs/cma_dagger.py:r2r) on data/JOB_DATA (default
 #           small, built here if not carried) with JOB_ARGS (space-separated --config.* flags)
 #   tests   the env/render/metric tests
+#   faults  the fault-injection suite on the CPU cores (FAULT_WORKERS, FAULT_TRIALS, FAULTS_LIMIT)
 # The persistent XLA compilation cache (phinav_jax/compile_cache.py) outlives the fresh machine:
 # every call brings it back as $OUT/xla_cache.tar.xz (one of the 8 files, at most 16 MiB: the
 # newest entries first, so this call's new programs, then the carried ones (tar keeps their
@@ -253,6 +254,20 @@ if has job; then
   job_args=(); for a in ${JOB_ARGS:-}; do job_args+=("--job_arg=$a"); done
   bench --what=job --data_dir=$job_data --job_config=${JOB_CONFIG:-experiments/configs/cma_dagger.py:r2r} \
     "${job_args[@]}" | tee -a "$OUT"/gpu_job.log
+fi
+if has faults; then
+  # The fault-injection suite (experiments/fault_injection.py, docs/reliability.md) on the host's
+  # CPU cores, FAULT_WORKERS trials at a time: JAX on the CPU (the trials are compared bit for bit
+  # with references run the same way), the tiny dataset built here, at most FAULTS_LIMIT s; a run
+  # cut short keeps every finished trial in trials.json (and the same command resumes it).
+  ( export JAX_PLATFORMS=cpu
+    python -m experiments.build_dataset --preset=tiny --out_dir=/tmp/f_tiny 2>&1 | tail -2
+    timeout ${FAULTS_LIMIT:-480} python -m experiments.fault_injection --data_dir=/tmp/f_tiny \
+      --out_dir=/tmp/f_gpu --trials=${FAULT_TRIALS:-20} --workers=${FAULT_WORKERS:-15} \
+      ${FAULT_ARGS:-} 2>&1 | grep --line-buffered -v "^I1\|^W1" ) > "$OUT"/faults.log
+  tail -n 40 "$OUT"/faults.log
+  cp /tmp/f_gpu/trials.json /tmp/f_gpu/reliability_table.md "$OUT"/ 2>/dev/null
+  lscpu | grep -m1 "Model name" >> "$OUT"/faults.log
 fi
 if has tests; then
   python -m pytest -q -p no:cacheprovider tests/test_render.py tests/test_env.py tests/test_metrics.py 2>&1 | tail -5 | tee "$OUT"/gpu_tests.log
