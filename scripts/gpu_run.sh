@@ -53,6 +53,7 @@
 #           JOB_CONFIG (default experiments/configs/cma_dagger.py:r2r) on data/JOB_DATA (default
 #           small, built here if not carried) with JOB_ARGS (space-separated --config.* flags)
 #   tests   the env/render/metric tests
+#   compile cold compiles of one job under compile settings side by side (COMPILE_VARIANTS)
 #   faults  the fault-injection suite on the CPU cores (FAULT_WORKERS, FAULT_TRIALS, FAULTS_LIMIT)
 # The persistent XLA compilation cache (phinav_jax/compile_cache.py) outlives the fresh machine:
 # every call brings it back as $OUT/xla_cache.tar.xz (one of the 8 files, at most 16 MiB: the
@@ -254,6 +255,39 @@ if has job; then
   job_args=(); for a in ${JOB_ARGS:-}; do job_args+=("--job_arg=$a"); done
   bench --what=job --data_dir=$job_data --job_config=${JOB_CONFIG:-experiments/configs/cma_dagger.py:r2r} \
     "${job_args[@]}" | tee -a "$OUT"/gpu_job.log
+fi
+if has compile; then
+  # Cold compiles of one train job under compile settings, side by side (XLA's GPU compiles are
+  # host work; each job has its own empty cache): COMPILE_VARIANTS of base (as shipped),
+  # threefry (JAX_THREEFRY_GPU_KERNEL_LOWERING=1), autotune<N> (XLA_FLAGS=--xla_gpu_autotune_level=N)
+  # and threefry+autotune<N>; each job's run.json and its 12 slowest programs (jax's compile log).
+  job_data=data/${JOB_DATA:-small}
+  [[ -f $job_data/dataset.json ]] || python -m experiments.build_dataset \
+    --preset=${JOB_DATA:-small} --out_dir=$job_data 2>&1 | tail -2
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false
+  for v in ${COMPILE_VARIANTS:-base threefry autotune0}; do
+    ( unset XLA_FLAGS; export JAX_LOG_COMPILES=1
+      [[ $v == *threefry* ]] && export JAX_THREEFRY_GPU_KERNEL_LOWERING=1
+      [[ $v == *autotune* ]] && export XLA_FLAGS=--xla_gpu_autotune_level=${v##*autotune}
+      timeout ${COMPILE_LIMIT:-420} python -m experiments.train --config=${JOB_CONFIG:-experiments/configs/cma_dagger.py:r2r} \
+        --config.data_dir=$job_data --workdir=/tmp/cc_run_$v --compilation_cache=/tmp/cc_$v \
+        --config.trainer.progress_bar=False ${JOB_ARGS:-} > /tmp/cc_$v.log 2>&1 ) &
+  done
+  wait
+  for v in ${COMPILE_VARIANTS:-base threefry autotune0}; do
+    python - "$v" <<'PY' | tee -a "$OUT"/gpu_compile.log
+import json, re, sys
+v = sys.argv[1]
+log = open(f"/tmp/cc_{v}.log").read()
+progs = sorted(((float(s), n) for n, s in re.findall(r"Finished XLA compilation of (\S+) in ([0-9.]+) sec", log)), reverse=True)
+try:
+    rec = json.load(open(f"/tmp/cc_run_{v}/run.json"))
+    print(v, json.dumps({"timings": rec["timings"], "compile": rec["compile"]}))
+except Exception as e:
+    print(v, "no run.json:", e, log[-800:])
+print(v, "slowest:", "; ".join(f"{n} {s:.1f}" for s, n in progs[:12]), f"| {len(progs)} programs, {sum(s for s, _ in progs):.1f} s")
+PY
+  done
 fi
 if has faults; then
   # The fault-injection suite (experiments/fault_injection.py, docs/reliability.md) on the host's
