@@ -48,7 +48,13 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 PREEMPTED = 143  # trainer.PREEMPTED_EXIT (not imported: this module starts no JAX)
-TIME_KEYS = ("collect_s", "speaker_s", "seconds", "wall_s", "time_s")
+# Wall-clock fields of metrics.jsonl (the trainers' `*_s` keys: collect_s, host_s, update_s, ...):
+# they differ between any two runs, so the record comparison leaves them out.
+TIME_KEYS = ("seconds",)
+
+
+def is_time_key(key: str) -> bool:
+    return key in TIME_KEYS or key.endswith("_s")
 
 # Each variant: the train config and its overrides (the tiny sizes; no evaluation).
 COMMON = ("--config.trainer.progress_bar=False", "--config.eval.splits=()")
@@ -193,7 +199,7 @@ def record_key(rec: dict) -> tuple:
 
 
 def _strip(rec: dict) -> dict:
-    return {k: v for k, v in rec.items() if k not in TIME_KEYS}
+    return {k: v for k, v in rec.items() if not is_time_key(k)}
 
 
 def compare_records(ref: list[dict], got: list[dict]) -> dict:
