@@ -780,7 +780,8 @@ def dataset_table(datasets: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plan(suite: Suite, variants: list[str], trials: int, faults: list[str]) -> list[Callable]:
+def plan(suite: Suite, variants: list[str], trials: int, faults: list[str],
+         trial_from: int = 0) -> list[Callable]:
     """The trials in the order they run: round t holds kill trial t of every variant; the
     SIGTERM, damaged-checkpoint and disk trials are spread over the first rounds, so that a run
     cut short has some of every kind."""
@@ -798,7 +799,7 @@ def plan(suite: Suite, variants: list[str], trials: int, faults: list[str]) -> l
         extra[0].append(lambda: suite.disk_trial(variants[0], "read-only"))
     jobs: list[Callable] = []
     for t in range(len(extra)):
-        if "kill" in faults and t < trials:
+        if "kill" in faults and trial_from <= t < trials:
             jobs += [lambda v=v, t=t: suite.kill_trial(v, t) for v in variants]
         jobs += extra[t]
     return jobs
@@ -814,7 +815,7 @@ def _try(fn: Callable) -> Callable:
 
 
 def run_all(data_dir: Path, out: Path, variants: list[str], trials: int, faults: list[str],
-            seed: int = 0, workers: int = 1, log=print) -> Suite:
+            seed: int = 0, workers: int = 1, log=print, trial_from: int = 0) -> Suite:
     """The whole suite (`workers` trials at a time); trials.json and reliability_table.md in
     `out`, rewritten after every trial."""
     suite = Suite(data_dir, out, seed, log)
@@ -828,7 +829,7 @@ def run_all(data_dir: Path, out: Path, variants: list[str], trials: int, faults:
                 suite._record({"fault": "reference run", "variant": v, "trial": 0,
                                "outcome": f"NOT RUN ({err})"})
         variants = [v for v in variants if not isinstance(refs[v], Exception)]
-        for fut in [pool.submit(job) for job in plan(suite, variants, trials, faults)]:
+        for fut in [pool.submit(job) for job in plan(suite, variants, trials, faults, trial_from)]:
             try:
                 fut.result()
             except Exception as e:  # a harness failure of one trial: recorded, the rest go on
@@ -865,7 +866,7 @@ def main(argv):
         sys.exit(1)
     try:
         run_all(data_dir, Path(f.out_dir), list(f.variants), f.trials, list(f.faults), f.seed,
-                f.workers)
+                f.workers, trial_from=f.trial_from)
     except FaultError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(1)
@@ -881,6 +882,9 @@ def define_flags() -> None:
     flags.DEFINE_list("faults", ["dataset", "sigterm", "checkpoint", "disk", "kill"],
                       "Kinds of faults to try.")
     flags.DEFINE_integer("seed", 0, "Seed of the kill moments.")
+    flags.DEFINE_integer("trial_from", 0, "Run kill trials trial_from..trials-1 only (the rest "
+                         "of a suite cut short elsewhere; each trial's kill moments depend only "
+                         "on the seed, the variant and its number).")
     flags.DEFINE_integer("workers", 1, "Trials run at a time.")
     flags.DEFINE_bool("reproduce_child", False, "Internal: run the reproduce suite of a trial.")
     flags.DEFINE_string("table_from", "", "Print the tables of this trials.json, running nothing.")
