@@ -521,7 +521,7 @@ def recorded_trajectories(train, b: int, max_steps: int, seed: int):
     mask [b, T] bool, padded with the last pose."""
     import types
 
-    from phinav_jax.scoring.navclip import path_poses
+    from phinav_jax.data.poses import path_poses
     from phinav_jax.sim.env import STOP
 
     order = np.random.default_rng(seed).permutation(len(train))

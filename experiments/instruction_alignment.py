@@ -180,7 +180,7 @@ def sample_examples(split: SplitData, train: SplitData, firsts: Sequence[int],
 def expert_path(split: SplitData, i: int) -> tuple[np.ndarray, np.ndarray]:
     """Episode i's expert path as a Request wants it: the pose each ground-truth action starts
     from [n, 3] and the actions [n] (the last is STOP, which does not move)."""
-    from phinav_jax.scoring.navclip import path_poses
+    from phinav_jax.data.poses import path_poses
 
     actions = np.asarray(split.gt[str(split.episodes[i]["episode_id"])]["actions"], np.int32)
     if len(actions) == 0:
@@ -203,13 +203,13 @@ class FrameSource:
 
     def paths(self, split: SplitData, episodes: Sequence[int],
               poses: Sequence[np.ndarray]) -> list[np.ndarray]:
-        from phinav_jax.scoring.navclip import render_frames
+        from phinav_jax.sim.frames import render_frames
 
         if not episodes:
             return []
         scene = np.concatenate([np.full(len(p), split.scene_index[e], np.int32)
                                 for e, p in zip(episodes, poses)])
-        rgb = render_frames(self.env, split, scene, np.concatenate(poses), self.chunk)["rgb"]
+        rgb = render_frames(self.env, split.scenes, scene, np.concatenate(poses), self.chunk)["rgb"]
         out, start = [], 0
         for p in poses:
             out.append(rgb[start: start + len(p)])

@@ -30,6 +30,7 @@ import numpy as np
 from absl import app, flags
 
 from phinav_jax.data.dataset import load_split
+from phinav_jax.data.poses import path_poses
 from phinav_jax.data.r2r_format import DatasetError, write_report
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.scoring import navclip
@@ -72,7 +73,7 @@ def main(argv):
                                      semantic=False), agent_radius=m.agent_radius)
     n = len(split) if _NUM.value <= 0 else min(_NUM.value, len(split))
     rng = np.random.default_rng(_SEED.value)
-    poses = [navclip.path_poses(split, i) for i in range(n)]
+    poses = [path_poses(split, i) for i in range(n)]
     actions = [np.asarray(split.gt[str(split.episodes[i]["episode_id"])]["actions"] + [0])
                for i in range(n)]
     t_max = max(len(p) for p in poses)

@@ -19,6 +19,7 @@ import optax
 import pytest
 
 from phinav_jax.data.dataset import load_split
+from phinav_jax.data.poses import path_poses
 from phinav_jax.data.presets import get_preset
 from phinav_jax.scenes.catalogue import SEMANTIC_ID
 from phinav_jax.scenes.mjcf import CameraConfig
@@ -232,7 +233,7 @@ def test_paths_and_poses(kit):
     # unobstructed ones, and never against a slide along a wall.
     along, moves = 0, 0
     for i, ep in enumerate(split.episodes):
-        pose = navclip.path_poses(split, i)  # [n, 3]
+        pose = path_poses(split, i)  # [n, 3]
         actions = np.asarray(split.gt[str(ep["episode_id"])]["actions"])
         assert len(pose) == len(actions) + 1
         step = pose[1:, :2] - pose[:-1, :2]  # [n - 1, 2]
@@ -393,7 +394,7 @@ def test_frames_once_then_texts_scores_as_the_trainers_scorer(kit):
 
     split, c = kit.split, kit.config
     idx = [0, 1, 2]
-    poses = [navclip.path_poses(split, i) for i in idx]
+    poses = [path_poses(split, i) for i in idx]
     t = max(len(p) for p in poses)
     pose = np.stack([np.concatenate([p, np.repeat(p[-1:], t - len(p), 0)]) for p in poses])
     mask = np.arange(t)[None] < np.array([len(p) for p in poses])[:, None]

@@ -52,9 +52,12 @@ from flax import struct
 from phinav_jax.data.dataset import SplitData, group_paths
 from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes, episodes_file
 from phinav_jax.data.vocab import Vocab, tokenize
-from phinav_jax.scoring.navclip import conv_kernel_init, padded_size, path_poses, render_frames
+from phinav_jax.buckets import padded_size
+from phinav_jax.data.poses import path_poses
+from phinav_jax.scoring.navclip.model import conv_kernel_init
 from phinav_jax.serialization import config_from_json, config_to_json, restore_params
 from phinav_jax.sim.env import NUM_ACTIONS, NavEnv
+from phinav_jax.sim.frames import render_frames
 from phinav_jax.speakers.base import Request
 from phinav_jax.optim import log_row, warmup_cosine_adamw
 
@@ -789,7 +792,7 @@ def speaker_data(split: SplitData, env: NavEnv, config: SpeakerConfig, vocab: Vo
 
     Args:
       split: a loaded split.
-      env: an env with `EnvConfig(semantic=True)` (what `navclip.render_frames` reads), of the
+      env: an env with `EnvConfig(semantic=True)` (what `sim.frames.render_frames` reads), of the
         config's views and image size.
       config: the speaker's sizes.
       vocab: the speaker's vocabulary (the train split's); the split's must be the same.
@@ -817,7 +820,7 @@ def speaker_data(split: SplitData, env: NavEnv, config: SpeakerConfig, vocab: Vo
         scene_of.append(np.full(len(keep), split.scene_index[i], np.int32))
         counts.append(action_counts(actions, keep))
         lens.append(len(keep))
-    rgb = render_frames(env, split, np.concatenate(scene_of), np.concatenate(poses), chunk)["rgb"]
+    rgb = render_frames(env, split.scenes, np.concatenate(scene_of), np.concatenate(poses), chunk)["rgb"]
     t = max(lens)
     k = len(first)
     frames = np.zeros((k, t, *rgb.shape[1:]), np.uint8)

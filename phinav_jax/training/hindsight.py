@@ -289,7 +289,7 @@ class HindsightStage:
                  steps: list[np.ndarray] | None = None) -> list[Request]:
         """One Request per episode; `frames` and `steps` those of `speaker_frames`, needed where
         the speaker reads pixels."""
-        from phinav_jax.scoring.navclip import path_poses
+        from phinav_jax.data.poses import path_poses
 
         n_valid = np.maximum(traj.mask.sum(-1), 1)
         examples = rng.integers(len(self.train), size=len(idx))
