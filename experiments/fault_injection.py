@@ -489,18 +489,18 @@ CHECK_CODE = (
 def reproduce_suite(data_dir: Path):
     """Two runs for `experiments.reproduce`'s runner: the tiny DAgger training and a check that
     reads its final checkpoint's digest (a run that refers to another)."""
-    from experiments import reproduce as rp
+    from experiments.reproduce.suite import Experiment, Run
 
-    train = rp.Run("train", tuple(train_cmd("dagger", data_dir, Path("{workdir}"))[2:]))
-    check = rp.Run("check", ("-c", CHECK_CODE, "{workdir}", "{train}"), refs=(("train", "train"),))
-    return [rp.Experiment("faults", "Fault injection", (train, check), lambda r: "", lambda r: [])]
+    train = Run("train", tuple(train_cmd("dagger", data_dir, Path("{workdir}"))[2:]))
+    check = Run("check", ("-c", CHECK_CODE, "{workdir}", "{train}"), refs=(("train", "train"),))
+    return [Experiment("faults", "Fault injection", (train, check), lambda r: "", lambda r: [])]
 
 
 def _reproduce(data_dir: Path, out: Path) -> None:
-    from experiments import reproduce as rp
+    from experiments.reproduce.runner import run_suite
 
     try:
-        rp.run_suite(reproduce_suite(data_dir), out)
+        run_suite(reproduce_suite(data_dir), out)
     except RuntimeError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)

@@ -47,7 +47,8 @@ import jax
 import numpy as np
 from absl import app, flags
 
-from experiments.benchmark import SECTION_MARK, select_device, update_json, update_markdown
+from experiments.benchmark.harness import select_device
+from experiments.benchmark.output import SECTION_MARK, update_json, update_markdown
 from phinav_jax import provenance
 from phinav_jax.data.dataset import load_split
 from phinav_jax.data.r2r_format import write_report

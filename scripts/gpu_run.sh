@@ -21,7 +21,7 @@
 #           SPEAKER_BATCH (also in stages): the learned speaker's requests per generation
 #           (phinav.speaker_batch; default the config's 32), a section of its own otherwise;
 #           PROFILE_VARIANT a key suffix for a run kept beside the default one (other chunks)
-#   stages  the Phi-Nav stages and the render roofline (experiments/benchmark.py): render
+#   stages  the Phi-Nav stages and the render roofline (experiments/benchmark/): render
 #           (house, fast) and tiaw up to batch 4096, the speakers (narrator, learned) and whole
 #           DAgger iterations (baseline, Phi-Nav narrator/learned) in chunks of PHINAV_BATCHES
 #           (default 128; the GPU targets are met only from 512 on), on data/r2r

@@ -133,9 +133,9 @@ def test_a_failed_replacement_keeps_the_old_dataset(tmp_path, monkeypatch):
 
 
 def test_the_benchmark_defaults_outside_the_tracked_docs():
-    from experiments import benchmark
+    from experiments.benchmark.harness import BenchConfig
 
-    cfg = benchmark.BenchConfig()
+    cfg = BenchConfig()
     assert not cfg.out.startswith("docs/") and not cfg.json.startswith("docs/")
     assert Path(cfg.out).parts[0] == "out"  # git-ignored (.gitignore's /out/)
     assert "/out/" in (ROOT / ".gitignore").read_text().split()

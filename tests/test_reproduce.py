@@ -1,4 +1,4 @@
-"""experiments/reproduce.py, the suite orchestrator (issue 7): the paper suite's plan for both
+"""experiments/reproduce/, the suite orchestrator (issue 7): the paper suite's plan for both
 presets, the clear errors for an unknown suite or experiment, and the runner's bookkeeping (skip a
 done run of the same code, keep other code's folder and run into a sibling, resume an interrupted
 run, `--runs` patterns) on a fake experiment whose run is a `python -c` that writes a small result
@@ -17,7 +17,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import reproduce as rp
+from experiments.reproduce import report as report_lib
+from experiments.reproduce import suite as suite_lib
+from experiments.reproduce.cli import lvlm_models
+from experiments.reproduce.collect import collect
+from experiments.reproduce.fingerprints import RUNNER_FILES
+from experiments.reproduce.parsers import (
+    METRICS,
+    parse_alignment,
+    parse_figure,
+    parse_train,
+    read_json,
+)
+from experiments.reproduce.plan import Setup, build_suite, select
+from experiments.reproduce.report import render_figure, render_results
+from experiments.reproduce.runner import run_suite
+from experiments.reproduce.suite import Experiment, Run, SuiteError
+from phinav_jax import provenance
 from phinav_jax.evaluation import stats
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -25,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_paper_plan_both_presets(tmp_path):
     for preset in ("small", "r2r"):
-        suite = rp.build_suite("paper", rp.Setup(preset))
+        suite = build_suite("paper", Setup(preset))
         names = [e.name for e in suite]
         assert {"assets", "table1", "table1_etp", "table4", "table5", "table7"} <= set(names)
         by = {e.name: e for e in suite}
@@ -61,7 +77,7 @@ def test_paper_plan_both_presets(tmp_path):
         assert refs["table1_etp/etp_ss_phinav/seed2"] == refs["table5/tiaw/seed1"] == {
             "data": "assets/data", "waypoints": "assets/waypoints", "navclip": "assets/navclip"}
         log: list[str] = []
-        rp.run_suite(suite, tmp_path / preset, dry_run=True, log=log.append)
+        run_suite(suite, tmp_path / preset, dry_run=True, log=log.append)
         assert not (tmp_path / preset / "RESULTS.md").exists()  # a dry run writes nothing
         text = "\n".join(log)
         assert f"experiments/configs/cma_dagger.py:{preset}" in text
@@ -123,14 +139,14 @@ def test_paper_plan_both_presets(tmp_path):
         assert "phinav" not in t2 and "--config.phinav.speaker=narrator" in t2_p
         assert "teacher=ndtw" not in etp and "teacher=ndtw" not in t5
     # --only keeps the assets that a selected experiment's runs reference
-    suite = rp.build_suite("paper", rp.Setup("small", seeds=(0,)))
+    suite = build_suite("paper", Setup("small", seeds=(0,)))
     log = []
-    rp.run_suite(rp.select(suite, ["table4"]), tmp_path / "o", dry_run=True, full=suite,
+    run_suite(select(suite, ["table4"]), tmp_path / "o", dry_run=True, full=suite,
                  log=log.append)
     assert [s.split(":")[0] for s in log if s.startswith("[new]")] == \
         ["[new] assets/data", "[new] assets/navclip", "[new] table4/tiaw"]
     log = []
-    rp.run_suite(rp.select(suite, ["table1_etp"]), tmp_path / "e", dry_run=True, full=suite,
+    run_suite(select(suite, ["table1_etp"]), tmp_path / "e", dry_run=True, full=suite,
                  log=log.append)
     assert [s.split(":")[0] for s in log if s.startswith("[new]")] == \
         ["[new] assets/data", "[new] assets/waypoints", "[new] table1_etp/etp_ss/seed0",
@@ -138,13 +154,13 @@ def test_paper_plan_both_presets(tmp_path):
 
 
 def test_unknown_names():
-    with pytest.raises(rp.SuiteError, match="unknown suite 'nope'; known: paper"):
-        rp.build_suite("nope", rp.Setup("small"))
-    with pytest.raises(rp.SuiteError, match="unknown preset"):
-        rp.build_suite("paper", rp.Setup("huge"))
-    suite = rp.build_suite("paper", rp.Setup("small"))
-    with pytest.raises(rp.SuiteError, match=r"unknown experiment\(s\) table9; known: assets"):
-        rp.select(suite, ["table1", "table9"])
+    with pytest.raises(SuiteError, match="unknown suite 'nope'; known: paper"):
+        build_suite("nope", Setup("small"))
+    with pytest.raises(SuiteError, match="unknown preset"):
+        build_suite("paper", Setup("huge"))
+    suite = build_suite("paper", Setup("small"))
+    with pytest.raises(SuiteError, match=r"unknown experiment\(s\) table9; known: assets"):
+        select(suite, ["table1", "table9"])
     proc = subprocess.run([sys.executable, "-m", "experiments.reproduce", "--only=table9",
                            "--out_dir=/nonexistent/x"], cwd=ROOT, capture_output=True, text=True,
                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
@@ -159,12 +175,12 @@ FAKE = ("import json, os, sys; w = sys.argv[1]; open(os.path.join(w, 'calls.txt'
         "json.dump({'value': float(sys.argv[2])}, open(os.path.join(w, 'result.json'), 'w'))")
 
 
-def fake_suite(value: str = "1.5") -> list[rp.Experiment]:
-    parse = lambda w: rp._read_json(w / "result.json")  # noqa: E731
-    run = rp.Run("fake/a", ("-c", FAKE, "{workdir}", value), parse=parse)
+def fake_suite(value: str = "1.5") -> list[Experiment]:
+    parse = lambda w: read_json(w / "result.json")  # noqa: E731
+    run = Run("fake/a", ("-c", FAKE, "{workdir}", value), parse=parse)
     render = lambda r: f"value {r['fake/a']['value'] if r.get('fake/a') else '-'}"  # noqa: E731
-    return [rp.Experiment("fake", "Fake", (run,), render, lambda r: []),
-            rp.Experiment("missing", "Missing thing", skipped="not built")]
+    return [Experiment("fake", "Fake", (run,), render, lambda r: []),
+            Experiment("missing", "Missing thing", skipped="not built")]
 
 
 def calls(folder: Path) -> int:
@@ -173,7 +189,7 @@ def calls(folder: Path) -> int:
 
 def _code(monkeypatch, version: str) -> None:
     """Pretends the checkout's code fingerprint is `version` (as if phinav_jax/ had changed)."""
-    monkeypatch.setattr(rp.provenance, "code_version", lambda *a, **k: version)
+    monkeypatch.setattr(provenance, "code_version", lambda *a, **k: version)
 
 
 def test_skip_other_code_and_resume(tmp_path, monkeypatch):
@@ -181,7 +197,7 @@ def test_skip_other_code_and_resume(tmp_path, monkeypatch):
     _code(monkeypatch, "c0de000000000001")
     monkeypatch.delenv("FAIL_ONCE", raising=False)
     out, a = tmp_path / "out", tmp_path / "out" / "runs" / "fake" / "a"
-    res = rp.run_suite(fake_suite(), out, log=lambda s: None)
+    res = run_suite(fake_suite(), out, log=lambda s: None)
     assert res["fake/a"] == {"value": 1.5}
     done = json.loads((a / "done.json").read_text())
     assert done["commit"] == "aaaa111" and done["wall_s"] >= 0 and done["device"]
@@ -194,12 +210,12 @@ def test_skip_other_code_and_resume(tmp_path, monkeypatch):
     assert f"runs on {done['device']} (1 run)." in md
     # done with the same command and code: skipped
     log: list[str] = []
-    rp.run_suite(fake_suite(), out, log=log.append)
+    run_suite(fake_suite(), out, log=log.append)
     assert calls(a) == 1 and any(s.startswith("[done] fake/a") for s in log)
     # another commit of the same code (a commit of docs alone): still skipped, and said so
     monkeypatch.setenv("PHINAV_COMMIT", "bbbb222")
     log = []
-    rp.run_suite(fake_suite(), out, log=log.append)
+    run_suite(fake_suite(), out, log=log.append)
     assert calls(a) == 1 and not any("warning" in s for s in log)
     md = (out / "RESULTS.md").read_text()
     assert "Written by commit bbbb222" in md and "with runs of commits aaaa111, the same code" in md
@@ -207,38 +223,41 @@ def test_skip_other_code_and_resume(tmp_path, monkeypatch):
     # other code: a warning, a sibling folder, both kept
     _code(monkeypatch, "c0de000000000002")
     log = []
-    rp.run_suite(fake_suite(), out, log=log.append)
+    run_suite(fake_suite(), out, log=log.append)
     assert any("another code c0de000000000001 (here c0de000000000002)" in s for s in log)
     a2 = a.with_name("a.2")
     assert json.loads((a2 / "done.json").read_text())["code"] == "c0de000000000002"
     assert json.loads((a / "done.json").read_text())["commit"] == "aaaa111" and calls(a) == 1
     # another config (the command's value): a third folder, the others kept
-    res = rp.run_suite(fake_suite("2.5"), out, log=log.append)
+    res = run_suite(fake_suite("2.5"), out, log=log.append)
     assert res["fake/a"] == {"value": 2.5} and (a.with_name("a.3") / "done.json").exists()
     assert calls(a2) == 1
     # interrupted: started.json but no done.json; the next suite reruns the same folder
     monkeypatch.setenv("FAIL_ONCE", str(tmp_path / "failed_once"))
     with pytest.raises(RuntimeError, match="fake/a failed \\(exit 3\\)"):
-        rp.run_suite(fake_suite("7"), out, log=lambda s: None)
+        run_suite(fake_suite("7"), out, log=lambda s: None)
     a4 = a.with_name("a.4")
     assert (a4 / "started.json").exists() and not (a4 / "done.json").exists()
     assert "failed (exit 3)" in (out / "RESULTS.md").read_text()
     log = []
-    res = rp.run_suite(fake_suite("7"), out, log=log.append)
+    res = run_suite(fake_suite("7"), out, log=log.append)
     assert any(s.startswith("[resume] fake/a") for s in log)
     assert res["fake/a"] == {"value": 7.0} and calls(a4) == 2 and (a4 / "done.json").exists()
     assert not a.with_name("a.5").exists()
 
 
 def test_the_runner_is_left_out_of_the_code_fingerprint(tmp_path, monkeypatch):
-    """A change to reproduce.py (how the report is rendered) keeps the finished runs: the
+    """A change to experiments/reproduce/ (how the report is rendered) keeps the finished runs: the
     fingerprint the runner records leaves it out."""
     monkeypatch.delenv("FAIL_ONCE", raising=False)
-    monkeypatch.setattr(rp.provenance, "code_version",
+    monkeypatch.setattr(provenance, "code_version",
                         lambda root=None, exclude=(): "code-but-" + ",".join(exclude))
-    rp.run_suite(fake_suite(), tmp_path / "out", log=lambda s: None)
+    run_suite(fake_suite(), tmp_path / "out", log=lambda s: None)
     done = json.loads((tmp_path / "out" / "runs" / "fake" / "a" / "done.json").read_text())
-    assert done["code"] == "code-but-experiments/reproduce.py"
+    package = sorted((ROOT / "experiments" / "reproduce").glob("*.py"))
+    assert RUNNER_FILES == tuple(f"experiments/reproduce/{f.name}" for f in package)
+    assert {"experiments/reproduce/plan.py", "experiments/reproduce/report.py"} <= set(RUNNER_FILES)
+    assert done["code"] == "code-but-" + ",".join(RUNNER_FILES)
 
 
 def test_record_without_code_is_matched_on_its_commit(tmp_path, monkeypatch):
@@ -248,17 +267,17 @@ def test_record_without_code_is_matched_on_its_commit(tmp_path, monkeypatch):
     monkeypatch.setenv("PHINAV_COMMIT", "eeee555")
     _code(monkeypatch, "c0de000000000003")
     out, a = tmp_path / "out", tmp_path / "out" / "runs" / "fake" / "a"
-    rp.run_suite(fake_suite(), out, log=lambda s: None)
+    run_suite(fake_suite(), out, log=lambda s: None)
     done = json.loads((a / "done.json").read_text())
     del done["code"]
     (a / "done.json").write_text(json.dumps(done))
     _code(monkeypatch, "c0de000000000004")
     log: list[str] = []
-    rp.run_suite(fake_suite(), out, log=log.append)  # same commit: skipped
+    run_suite(fake_suite(), out, log=log.append)  # same commit: skipped
     assert calls(a) == 1 and any(s.startswith("[done] fake/a") for s in log)
     monkeypatch.setenv("PHINAV_COMMIT", "ffff666")
     log = []
-    rp.run_suite(fake_suite(), out, log=log.append)
+    run_suite(fake_suite(), out, log=log.append)
     assert any("another commit eeee555 (here ffff666)" in s for s in log)
     assert json.loads((a.with_name("a.2") / "done.json").read_text())["code"] == \
         "c0de000000000004"
@@ -267,36 +286,36 @@ def test_record_without_code_is_matched_on_its_commit(tmp_path, monkeypatch):
 def test_config_hash_is_relative_to_the_checkout(monkeypatch):
     """The same run in another copy of the checkout (the device machine's) hashes the same; a
     dataset outside the checkout, or another dataset, does not."""
-    here = rp.Run("x", (f"--data_dir={rp.ROOT}/data/r2r", "--seed=0")).config_hash()
-    monkeypatch.setattr(rp, "ROOT", Path("/elsewhere/phinav"))
-    assert rp.Run("x", ("--data_dir=/elsewhere/phinav/data/r2r", "--seed=0")).config_hash() == here
-    assert rp.Run("x", ("--data_dir=/elsewhere/phinav/data/r2r_b",
+    here = Run("x", (f"--data_dir={suite_lib.ROOT}/data/r2r", "--seed=0")).config_hash()
+    monkeypatch.setattr(suite_lib, "ROOT", Path("/elsewhere/phinav"))
+    assert Run("x", ("--data_dir=/elsewhere/phinav/data/r2r", "--seed=0")).config_hash() == here
+    assert Run("x", ("--data_dir=/elsewhere/phinav/data/r2r_b",
                         "--seed=0")).config_hash() != here
-    assert rp.Run("x", ("--data_dir=/other/data/r2r", "--seed=0")).config_hash() != here
+    assert Run("x", ("--data_dir=/other/data/r2r", "--seed=0")).config_hash() != here
 
 
 def test_runs_patterns(tmp_path):
     """--runs narrows the selected experiments to matching runs; their references still run
     first, and a pattern that matches nothing is an error naming it."""
-    suite = rp.build_suite("paper", rp.Setup("small"))
-    chosen = rp.select(suite, ["table3", "table4"], ["table3/alignment/*", "table4/*"])
+    suite = build_suite("paper", Setup("small"))
+    chosen = select(suite, ["table3", "table4"], ["table3/alignment/*", "table4/*"])
     assert [r.name for e in chosen for r in e.runs] == [
         "table3/alignment/seed0", "table3/alignment/seed1", "table3/alignment/seed2",
         "table4/tiaw"]
     log: list[str] = []
-    rp.run_suite(chosen, tmp_path / "o", dry_run=True, full=suite, log=log.append)
+    run_suite(chosen, tmp_path / "o", dry_run=True, full=suite, log=log.append)
     assert [s.split(":")[0] for s in log if s.startswith("[new]")] == [
         "[new] assets/data", "[new] assets/speaker", "[new] table3/alignment/seed0",
         "[new] table3/alignment/seed1", "[new] table3/alignment/seed2", "[new] assets/navclip",
         "[new] table4/tiaw"]
-    one = rp.select(suite, ["table1"], ["table1/*/seed0"])
+    one = select(suite, ["table1"], ["table1/*/seed0"])
     assert [r.name for r in one[0].runs] == [
         "table1/cma_d/seed0", "table1/cma_d_phinav/seed0", "table1/cma_d_p_a/seed0",
         "table1/cma_d_p_a_phinav/seed0"]
-    assert len(rp.select(suite, [], ["assets/*"])) == len(suite)  # every experiment, few runs
-    with pytest.raises(rp.SuiteError, match=r"--runs: 'table9/\*' matches no run of table1 "
+    assert len(select(suite, [], ["assets/*"])) == len(suite)  # every experiment, few runs
+    with pytest.raises(SuiteError, match=r"--runs: 'table9/\*' matches no run of table1 "
                        r"\(runs are named like table1/cma_d/seed0\)"):
-        rp.select(suite, ["table1"], ["table1/*/seed0", "table9/*"])
+        select(suite, ["table1"], ["table1/*/seed0", "table9/*"])
     proc = subprocess.run([sys.executable, "-m", "experiments.reproduce", "--only=table4",
                            "--runs=table3/*", "--out_dir=/nonexistent/x"], cwd=ROOT,
                           capture_output=True, text=True,
@@ -310,25 +329,25 @@ def test_suite_in_parts(tmp_path, monkeypatch):
     monkeypatch.setenv("PHINAV_COMMIT", "cccc333")
     _code(monkeypatch, "c0de000000000005")
     monkeypatch.delenv("FAIL_ONCE", raising=False)
-    parse = lambda w: rp._read_json(w / "result.json")  # noqa: E731
-    suite = [rp.Experiment(name, name.upper(), (rp.Run(f"{name}/r", ("-c", FAKE, "{workdir}", v),
+    parse = lambda w: read_json(w / "result.json")  # noqa: E731
+    suite = [Experiment(name, name.upper(), (Run(f"{name}/r", ("-c", FAKE, "{workdir}", v),
                                                        parse=parse),),
                            lambda r, n=name: f"{n} value " + (
                                str(r[f"{n}/r"]["value"]) if r.get(f"{n}/r") else "not run yet"))
              for name, v in (("one", "1.25"), ("two", "2.75"))]
     out = tmp_path / "out"
-    res = rp.run_suite(rp.select(suite, ["one"]), out, full=suite, log=lambda s: None)
+    res = run_suite(select(suite, ["one"]), out, full=suite, log=lambda s: None)
     assert list(res) == ["one/r"]
     md = (out / "RESULTS.md").read_text()
     assert "one value 1.25" in md and "two value not run yet" in md
     monkeypatch.setenv("PHINAV_COMMIT", "cccc334")  # RESULTS.md committed: the same code
-    rp.run_suite(rp.select(suite, ["two"]), out, full=suite, log=lambda s: None)
+    run_suite(select(suite, ["two"]), out, full=suite, log=lambda s: None)
     md = (out / "RESULTS.md").read_text()
     assert "one value 1.25" in md and "two value 2.75" in md
     assert "with runs of commits cccc333, the same code" in md
     assert calls(out / "runs" / "one" / "r") == 1  # read, not run again
     _code(monkeypatch, "c0de000000000006")  # other code: its results are not mixed in
-    rp.run_suite(rp.select(suite, ["two"]), out, full=suite, log=lambda s: None)
+    run_suite(select(suite, ["two"]), out, full=suite, log=lambda s: None)
     md = (out / "RESULTS.md").read_text()
     assert "one value not run yet" in md and "two value 2.75" in md
 
@@ -357,7 +376,7 @@ def _train_rec(sr_seen, sr_unseen, seed=None):
 
 
 def test_results_findings():
-    suite = rp.build_suite("paper", rp.Setup("small"))
+    suite = build_suite("paper", Setup("small"))
     res = {}
     for s, (b, p, ba, pa) in enumerate([(0.20, 0.30, 0.30, 0.31), (0.21, 0.31, 0.30, 0.33),
                                         (0.22, 0.32, 0.30, 0.29)]):
@@ -369,7 +388,7 @@ def test_results_findings():
         res[f"table1_etp/etp_ss_phinav/seed{s}"] = _train_rec(0.42, 0.40 + b, s)
     res["table7/pairs"] = {"baseline": {"tps": 1.0, "aps": 30.0},
                            "phinav/learned": {"tps": 1.8, "aps": 50.0}}
-    md = rp.render_results(suite, res)
+    md = render_results(suite, res)
     findings = md.split("## Findings")[1].split("\n## ")[0]
     assert "**held**: Φ-Nav raises CMA-D's val_unseen SR (Table 1) (SR 31.00 ± 0.82 against " \
         "21.00 ± 0.82; difference +10.00 [" in findings
@@ -393,7 +412,7 @@ def test_results_findings():
     old = {k: {s: v for s, v in r.items() if s != "records"} for k, r in res.items()
            if k.startswith("table1/")}
     assert "**inconclusive (no per-episode records)**: Φ-Nav raises CMA-D's val_unseen SR " \
-        "(Table 1) (SR 31.00 ± 0.82 against 21.00 ± 0.82)" in rp.render_results(suite, old)
+        "(Table 1) (SR 31.00 ± 0.82 against 21.00 ± 0.82)" in render_results(suite, old)
     etp_table = md.split("## Table 1: R2R-CE, scheduled sampling")[1].split("\n## ")[0]
     assert "| ETP-SS w/ Φ-Nav (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | 50.00 ± 0.00 | " \
         "42.00 ± 0.00 | 20.00 ± 0.00 | 9.00 ± 0.00 | 5.00 ± 0.00 | 50.00 ± 0.00 | " \
@@ -424,9 +443,9 @@ def test_results_findings():
                  "Φ-Nav": {"0.9": {"mean": 25.0, "std": 1.0}}},
         "phinav_90_vs_baseline_100": {"phinav_90_mean": 25.0, "phinav_90_std": 1.0,
                                       "baseline_100_mean": 20.0, "baseline_100_std": 1.0}}
-    md = rp.render_results(suite, res)
+    md = render_results(suite, res)
     assert "![sample efficiency](runs/figure_sample/figure/sample_efficiency_small.png)" in md
-    assert rp._png({"png_path": "/work/runs/repro/runs/figure_tiaw/figure/t.png"}, "t") == \
+    assert report_lib._png({"png_path": "/work/runs/repro/runs/figure_tiaw/figure/t.png"}, "t") == \
         "![t](runs/figure_tiaw/figure/t.png)"  # OUT under a folder named runs
     assert "| baseline (3 seeds) | 10.00 ± 1.00 | 20.00 ± 1.00 |" in md
     assert "| Φ-Nav | 25.00 ± 1.00 | - |" in md and "best SR, 90% expert data" in md
@@ -435,12 +454,12 @@ def test_results_findings():
     one = {"table1/cma_d/seed0": _train_rec(0.3, 0.2, 0), "table1/cma_d_phinav/seed0":
            _train_rec(0.3, 0.4, 0)}
     assert "**inconclusive (1 seed(s) on a side: no seed variance)**: Φ-Nav raises CMA-D's " \
-        "val_unseen" in rp.render_results(suite, one)
+        "val_unseen" in render_results(suite, one)
     other = dict(one)  # the two arms on different episode sets: named, not compared
     other["table1/cma_d/seed0"]["records"]["val_unseen"] = _episodes("val_unseen", 0.2, 0,
                                                                      paths=5)
     assert "**not compared (arm 'CMA-D': evaluated on other episodes than arm 'CMA-D w/ Φ-Nav'" \
-        in rp.render_results(suite, other)
+        in render_results(suite, other)
     # ETP-SS without the table1 runs: no CMA-D to compare with
     etp_only = {f"table1_etp/etp_ss/seed{s}": _train_rec(0.4, 0.3 + s / 100) for s in range(3)}
     etp = next(e for e in suite if e.name == "table1_etp")
@@ -465,7 +484,7 @@ def test_table2_parse_render_findings(tmp_path):
                 for r in recs:
                     r["ndtw"] = agg["ndtw"]
                 stats.write_records(stats.records_path(work, split), recs)
-            res[f"table2/{method}/seed{s}"] = rp.parse_train(work)
+            res[f"table2/{method}/seed{s}"] = parse_train(work)
     assert set(res["table2/etp_ss/seed0"]["val_unseen"]) == {"tl", "ne", "osr", "sr", "spl",
                                                               "ndtw", "sdtw"}
     assert len(res["table2/etp_ss/seed0"]["records"]["val_unseen"]) == 600
@@ -473,9 +492,9 @@ def test_table2_parse_render_findings(tmp_path):
     old.mkdir()
     (old / "eval_val_unseen.json").write_text(json.dumps({"aggregate": {
         "tl": 1.0, "ne": 2.0, "osr": 0.1, "sr": 0.1, "spl": 0.1}}))
-    assert set(rp.parse_train(old)["val_unseen"]) == set(rp.METRICS)
-    assert "records" not in rp.parse_train(old)
-    t2 = next(e for e in rp.build_suite("paper", rp.Setup("small")) if e.name == "table2")
+    assert set(parse_train(old)["val_unseen"]) == set(METRICS)
+    assert "records" not in parse_train(old)
+    t2 = next(e for e in build_suite("paper", Setup("small")) if e.name == "table2")
     md = t2.render(res)
     assert "| NE↓ (seen) | SR↑ (seen) | SPL↑ (seen) | nDTW↑ (seen) | SDTW↑ (seen) |" in md
     assert "| ETP-SS w/ Φ-Nav (3/3 seeds) | 6.00 ± 0.00 | 37.00 ± 0.82 | 25.00 ± 0.00 | " \
@@ -506,7 +525,7 @@ def _alignment_json(folder: Path, shift: float) -> None:
 
 def test_table3_plan_parse_render_findings(tmp_path):
     for preset, width in (("small", "32"), ("r2r", "64")):
-        suite = rp.build_suite("paper", rp.Setup(preset))
+        suite = build_suite("paper", Setup(preset))
         t3 = next(e for e in suite if e.name == "table3")
         nav = [f"table3/nav_{m}/seed{s}" for m in ("zero_shot", "template") for s in (0, 1, 2)]
         shared = [f"table1_etp/etp_ss_phinav/seed{s}" for s in (0, 1, 2)]
@@ -518,7 +537,7 @@ def test_table3_plan_parse_render_findings(tmp_path):
         t1_etp = next(e for e in suite if e.name == "table1_etp")
         assert all(r in t1_etp.runs for r in t3.runs[-3:])
         log: list[str] = []
-        rp.run_suite(rp.select(suite, ["table3"]), tmp_path / preset, dry_run=True, full=suite,
+        run_suite(select(suite, ["table3"]), tmp_path / preset, dry_run=True, full=suite,
                      log=log.append)
         assert [s.split(":")[0] for s in log if s.startswith("[new]")] == [
             "[new] assets/data", "[new] assets/speaker", "[new] table3/alignment/seed0",
@@ -544,14 +563,14 @@ def test_table3_plan_parse_render_findings(tmp_path):
     res = {}
     for seed in range(3):
         _alignment_json(tmp_path / f"s{seed}", seed / 2)
-        res[f"table3/alignment/seed{seed}"] = rp.parse_alignment(tmp_path / f"s{seed}")
-    assert rp.parse_alignment(tmp_path / "nothing") is None
+        res[f"table3/alignment/seed{seed}"] = parse_alignment(tmp_path / f"s{seed}")
+    assert parse_alignment(tmp_path / "nothing") is None
     rec = res["table3/alignment/seed0"]
     assert rec["val_unseen"]["narrator/in_context/lexical_bleu4"] == 43.0
     assert rec["val_unseen"]["learned/zero_shot/structural_rouge_l"] == 71.5
     assert rec["failures"]["learned/in_context"] == 0 and rec["paths"] == 60
-    suite = rp.build_suite("paper", rp.Setup("small"))
-    md = rp.render_results(suite, res)
+    suite = build_suite("paper", Setup("small"))
+    md = render_results(suite, res)
     table = md.split("## Table 3: distributional alignment")[1].split("\n## ")[0]
     assert "| Narrator | Expert-In-Context | 73.50 ± 0.41 | 43.50 ± 0.41 | 63.50 ± 0.41 | " \
         "90.50 ± 0.41 | 70.50 ± 0.41 | 80.50 ± 0.41 | - |" in table
@@ -593,18 +612,18 @@ def test_table3_plan_parse_render_findings(tmp_path):
 def test_table6_plan_render_findings(tmp_path):
     """Table 6: a row per local LVLM checkpoint given (checked: a transformers directory, folder
     names distinct), the table's note naming what is missing, and the speaker finding."""
-    with pytest.raises(rp.SuiteError, match=r"--lvlm_models: '.*nope' is not a transformers "
+    with pytest.raises(SuiteError, match=r"--lvlm_models: '.*nope' is not a transformers "
                        r"checkpoint directory \(no .*nope/config.json\)"):
-        rp.lvlm_models([str(tmp_path / "nope")])
+        lvlm_models([str(tmp_path / "nope")])
     for name in ("a/Qwen2.5-VL-3B", "b/Qwen2.5-VL-3B", "Qwen3-VL-8B"):
         (tmp_path / name).mkdir(parents=True)
         (tmp_path / name / "config.json").write_text("{}")
-    with pytest.raises(rp.SuiteError, match="two checkpoints share a folder name"):
-        rp.lvlm_models([str(tmp_path / "a/Qwen2.5-VL-3B"), str(tmp_path / "b/Qwen2.5-VL-3B")])
-    models = rp.lvlm_models([str(tmp_path / "a/Qwen2.5-VL-3B"), str(tmp_path / "Qwen3-VL-8B")])
+    with pytest.raises(SuiteError, match="two checkpoints share a folder name"):
+        lvlm_models([str(tmp_path / "a/Qwen2.5-VL-3B"), str(tmp_path / "b/Qwen2.5-VL-3B")])
+    models = lvlm_models([str(tmp_path / "a/Qwen2.5-VL-3B"), str(tmp_path / "Qwen3-VL-8B")])
     assert models == (str(tmp_path / "a/Qwen2.5-VL-3B"), str(tmp_path / "Qwen3-VL-8B"))
     for device, hf in (("cpu", "cpu"), ("gpu", "cuda")):
-        suite = rp.build_suite("paper", rp.Setup("small", (0, 1), device=device,
+        suite = build_suite("paper", Setup("small", (0, 1), device=device,
                                                  lvlm_models=models))
         t6 = next(e for e in suite if e.name == "table6")
         args = {r.name: " ".join(r.args) for r in t6.runs}
@@ -619,7 +638,7 @@ def test_table6_plan_render_findings(tmp_path):
     for s in range(3):
         res[f"table1_etp/etp_ss_phinav/seed{s}"] = _train_rec(0.4, 0.60 + s / 100, s)
         res[f"table6/learned/seed{s}"] = _train_rec(0.4, 0.40 + s / 100, s)
-    plain = next(e for e in rp.build_suite("paper", rp.Setup("small")) if e.name == "table6")
+    plain = next(e for e in build_suite("paper", Setup("small")) if e.name == "table6")
     md = plain.render(res)
     assert "| narrator (privileged, in context) (3/3 seeds) | 9.00 ± 0.00 | 5.00 ± 0.00 | " \
         "61.00 ± 0.82 | 20.00 ± 0.00 |" in md
@@ -645,27 +664,27 @@ def test_collect_from_parts_run_at_several_commits(tmp_path, monkeypatch):
     config not read (with a warning), figures linked relative to RESULTS.md, and the sources
     listed."""
     monkeypatch.delenv("FAIL_ONCE", raising=False)
-    parse = lambda w: rp._read_json(w / "result.json")  # noqa: E731
-    fig_parse = rp.parse_figure("fig")
+    parse = lambda w: read_json(w / "result.json")  # noqa: E731
+    fig_parse = parse_figure("fig")
 
     def run(name, v):
-        return rp.Run(name, ("-c", FAKE, "{workdir}", v), parse=parse)
+        return Run(name, ("-c", FAKE, "{workdir}", v), parse=parse)
 
     base = tuple(run(f"base/r/seed{k}", "1.0") for k in (0, 1))
     abl = tuple(run(f"abl/r/seed{k}", "2.0") for k in (0, 1)) + base
-    figure = rp.Run("fig/figure", ("-c", "pass"), parse=fig_parse)
+    figure = Run("fig/figure", ("-c", "pass"), parse=fig_parse)
 
     def show(r, prefix):
         return " ".join(f"{k}={v['value']}" for k, v in sorted(r.items())
                         if k.startswith(prefix) and v and "value" in v)
 
-    suite = [rp.Experiment("base", "Base", base, lambda r: "base: " + show(r, "base/")),
-             rp.Experiment("abl", "Ablation", abl,
+    suite = [Experiment("base", "Base", base, lambda r: "base: " + show(r, "base/")),
+             Experiment("abl", "Ablation", abl,
                            lambda r: "abl: " + show(r, "abl/") + " | shared: " + show(r, "base/")),
-             rp.Experiment("fig", "Figure", (figure,),
-                           lambda r: rp.render_figure(r, "fig/figure", "fig"))]
+             Experiment("fig", "Figure", (figure,),
+                           lambda r: render_figure(r, "fig/figure", "fig"))]
 
-    def finish(src: Path, r: rp.Run, value: float, commit: str, config_hash=None,
+    def finish(src: Path, r: Run, value: float, commit: str, config_hash=None,
                device="GPU X"):
         folder = src / "runs" / r.name
         folder.mkdir(parents=True)
@@ -688,7 +707,7 @@ def test_collect_from_parts_run_at_several_commits(tmp_path, monkeypatch):
         {"name": "fig/figure", "config_hash": figure.config_hash(), "commit": "1111111"}))
     out = tmp_path / "collected"
     log: list[str] = []
-    picked = rp.collect(suite, [one, two, three], out, log=log.append)
+    picked = collect(suite, [one, two, three], out, log=log.append)
     md = (out / "RESULTS.md").read_text()
     assert "base: base/r/seed0=10.0 base/r/seed1=11.0" in md  # its own runs: the first folder
     # the ablation's seed-0 base row from its own folder (two), seed 1 from the first (one)
@@ -703,8 +722,8 @@ def test_collect_from_parts_run_at_several_commits(tmp_path, monkeypatch):
         "(commit 3333333) | GPU X (3 runs), cpu Y (1 run) |" in sources
     assert "Collected by commit" in md and "no run was made" in md
     assert not (one / "runs" / "base" / "r" / "seed0" / "calls.txt").exists()  # nothing ran
-    with pytest.raises(rp.SuiteError, match="is not a suite folder"):
-        rp.collect(suite, [tmp_path / "nope"], out)
+    with pytest.raises(SuiteError, match="is not a suite folder"):
+        collect(suite, [tmp_path / "nope"], out)
     proc = subprocess.run([sys.executable, "-m", "experiments.reproduce", f"--collect={one}",
                            "--only=table4", f"--out_dir={out}"], cwd=ROOT, capture_output=True,
                           text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
@@ -715,10 +734,10 @@ def test_collect_refuses_a_claim_over_arms_of_different_code(tmp_path):
     """An experiment with findings whose arms were run by different code (fingerprint, or the
     commit of a record of before it) is refused in one line naming both runs; without findings
     (a table only) the parts may mix, as before."""
-    parse = lambda w: rp._read_json(w / "result.json")  # noqa: E731
-    arms = tuple(rp.Run(f"t/{arm}/seed0", ("-c", "pass", arm), parse=parse)
+    parse = lambda w: read_json(w / "result.json")  # noqa: E731
+    arms = tuple(Run(f"t/{arm}/seed0", ("-c", "pass", arm), parse=parse)
                  for arm in ("base", "ours"))
-    claimed = rp.Experiment("t", "T", arms, lambda r: "t", lambda r: ["a finding"])
+    claimed = Experiment("t", "T", arms, lambda r: "t", lambda r: ["a finding"])
 
     def finish(src, run, **rec):
         folder = src / "runs" / run.name
@@ -730,19 +749,19 @@ def test_collect_refuses_a_claim_over_arms_of_different_code(tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
     finish(one, arms[0], commit="1111111", code="c0de000000000001")
     finish(two, arms[1], commit="2222222", code="c0de000000000002")
-    with pytest.raises(rp.SuiteError, match=r"t's claims would compare arms run by different "
+    with pytest.raises(SuiteError, match=r"t's claims would compare arms run by different "
                        r"code: t/base/seed0 \(code c0de000000000001, .*\) and t/ours/seed0 "
                        r"\(code c0de000000000002") as e:
-        rp.collect([claimed], [one, two], tmp_path / "out", log=lambda s: None)
+        collect([claimed], [one, two], tmp_path / "out", log=lambda s: None)
     assert "\n" not in str(e.value)
     table_only = dataclasses.replace(claimed, findings=None)
-    rp.collect([table_only], [one, two], tmp_path / "out", log=lambda s: None)
+    collect([table_only], [one, two], tmp_path / "out", log=lambda s: None)
     # the same code at two commits (a docs-only commit between the parts) is one code
     three = tmp_path / "three"
     finish(three, arms[1], commit="3333333", code="c0de000000000001")
-    rp.collect([claimed], [one, three], tmp_path / "out2", log=lambda s: None)
+    collect([claimed], [one, three], tmp_path / "out2", log=lambda s: None)
     assert (tmp_path / "out2" / "RESULTS.md").exists()
     four = tmp_path / "four"  # a record of before the fingerprint: its commit decides
     finish(four, arms[1], commit="1111111")
-    with pytest.raises(rp.SuiteError, match=r"\(commit 1111111"):
-        rp.collect([claimed], [one, four], tmp_path / "out3", log=lambda s: None)
+    with pytest.raises(SuiteError, match=r"\(commit 1111111"):
+        collect([claimed], [one, four], tmp_path / "out3", log=lambda s: None)

@@ -820,7 +820,8 @@ def speaker_data(split: SplitData, env: NavEnv, config: SpeakerConfig, vocab: Vo
         scene_of.append(np.full(len(keep), split.scene_index[i], np.int32))
         counts.append(action_counts(actions, keep))
         lens.append(len(keep))
-    rgb = render_frames(env, split.scenes, np.concatenate(scene_of), np.concatenate(poses), chunk)["rgb"]
+    rgb = render_frames(env, split.scenes, np.concatenate(scene_of), np.concatenate(poses),
+                        chunk)["rgb"]
     t = max(lens)
     k = len(first)
     frames = np.zeros((k, t, *rgb.shape[1:]), np.uint8)

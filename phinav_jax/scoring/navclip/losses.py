@@ -19,7 +19,6 @@ from phinav_jax.scoring.navclip.model import (
     unit,
 )
 
-
 CALIBRATION_MARGINS = (0.5, 0.0)  # (in view: cosine at least, not in view: cosine at most)
 
 
