@@ -1,112 +1,108 @@
-"""The import graph of `phinav_jax`: every import runs down the layers, and no module imports
-itself through others (imports inside functions and under `TYPE_CHECKING` count too).
+"""The import graph of `phinav_jax` and `experiments` (scripts/import_graph.py): every import runs
+down the layers, inside a split package down its modules' order, and no module or package imports
+itself through others (imports inside functions and under `TYPE_CHECKING` count too); the graph
+in docs/design.md is the current one.
 
 The layers, bottom first: the package's own top-level modules (serialization, provenance,
 optim, ...), scenes, sim, data, then policy / speakers / scoring side by side, evaluation,
-training. `experiments/` sits above them all and is not checked.
+training; then experiments.configs, then the experiment scripts and their packages.
 """
 
 from __future__ import annotations
 
-import ast
+import importlib.util
 from pathlib import Path
 
-PACKAGE = Path(__file__).resolve().parents[1] / "phinav_jax"
-LAYERS = {"": 0, "scenes": 1, "sim": 2, "data": 3, "policy": 4, "speakers": 4, "scoring": 4,
-          "evaluation": 5, "training": 6}
-KNOWN_UPWARD: set[tuple[str, str]] = set()  # none left; an entry here must name its reason
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("import_graph", ROOT / "scripts" / "import_graph.py")
+ig = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(ig)
 
 
-def _module_name(path: Path) -> str:
-    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
-
-
-def import_graph() -> dict[str, set[str]]:
-    """{module: the phinav_jax modules it imports}, a `from package import module` resolved to
-    the module."""
-    modules = {_module_name(p): p for p in PACKAGE.rglob("*.py")}
-    graph: dict[str, set[str]] = {}
-    for name, path in modules.items():
-        out = set()
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.Import):
-                out |= {a.name for a in node.names if a.name.startswith("phinav_jax")}
-            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module and \
-                    node.module.startswith("phinav_jax"):
-                for a in node.names:
-                    sub = f"{node.module}.{a.name}"
-                    out.add(sub if sub in modules else node.module)
-        graph[name] = {m for m in out if m in modules and m != name}
-    return graph
-
-
-def _layer(module: str) -> int:
-    parts = module.split(".")
-    if len(parts) == 1 or (len(parts) == 2 and not (PACKAGE / parts[1]).is_dir()):
-        return LAYERS[""]  # the package itself, or a top-level module of it
-    return LAYERS[parts[1]]
-
-
-def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
-    """The strongly connected components of more than one module (Tarjan, iterative)."""
-    index, low, on_stack, stack, out, counter = {}, {}, set(), [], [], [0]
-    for root in graph:
-        if root in index:
-            continue
-        work = [(root, iter(sorted(graph[root])))]
-        index[root] = low[root] = counter[0]
-        counter[0] += 1
-        stack.append(root)
-        on_stack.add(root)
-        while work:
-            v, children = work[-1]
-            for w in children:
-                if w not in index:
-                    index[w] = low[w] = counter[0]
-                    counter[0] += 1
-                    stack.append(w)
-                    on_stack.add(w)
-                    work.append((w, iter(sorted(graph[w]))))
-                    break
-                if w in on_stack:
-                    low[v] = min(low[v], index[w])
-            else:
-                work.pop()
-                if work:
-                    low[work[-1][0]] = min(low[work[-1][0]], low[v])
-                if low[v] == index[v]:
-                    comp = []
-                    while True:
-                        w = stack.pop()
-                        on_stack.discard(w)
-                        comp.append(w)
-                        if w == v:
-                            break
-                    if len(comp) > 1:
-                        out.append(sorted(comp))
-    return out
+@pytest.fixture(scope="module")
+def graph() -> dict[str, set[str]]:
+    return ig.import_graph()
 
 
 def test_every_subpackage_has_a_layer():
-    subs = {p.name for p in PACKAGE.iterdir() if p.is_dir() and (p / "__init__.py").exists()}
-    assert subs <= set(LAYERS), f"give {sorted(subs - set(LAYERS))} a layer in LAYERS"
+    pkg = ROOT / "phinav_jax"
+    subs = {f"phinav_jax.{p.name}" for p in pkg.iterdir()
+            if p.is_dir() and (p / "__init__.py").exists()}
+    assert subs <= set(ig.LAYERS), f"give {sorted(subs - set(ig.LAYERS))} a layer in LAYERS"
 
 
-def test_no_import_climbs_a_layer():
-    graph = import_graph()
-    upward = {(a, b) for a, bs in graph.items() for b in bs if _layer(b) > _layer(a)}
-    assert upward - KNOWN_UPWARD == set(), sorted(upward - KNOWN_UPWARD)
-    assert KNOWN_UPWARD <= upward, f"fixed, remove from KNOWN_UPWARD: {KNOWN_UPWARD - upward}"
+def test_every_module_of_a_split_package_has_its_place():
+    for pkg, order in ig.PACKAGE_ORDER.items():
+        folder = ROOT / Path(*pkg.split("."))
+        have = {"" if p.stem == "__init__" else p.stem for p in folder.glob("*.py")}
+        assert have == set(order), f"{pkg}: PACKAGE_ORDER lists {sorted(order)}, has {sorted(have)}"
 
 
-def test_no_import_cycle():
-    assert _cycles(import_graph()) == []
+def test_no_import_climbs_a_layer(graph):
+    assert ig.upward(graph) == set()
+
+
+def test_no_import_cycle(graph):
+    assert ig.cycles(graph) == []
+
+
+def test_no_cycle_between_packages(graph):
+    assert ig.cycles(ig.package_graph(graph)) == []
+
+
+def test_the_graph_reads_every_kind_of_import(tmp_path):
+    files = {
+        "phinav_jax/__init__.py": "",
+        "phinav_jax/optim.py": "",
+        "phinav_jax/sim/__init__.py": "from . import env\n",
+        "phinav_jax/sim/env.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                                 "    from phinav_jax.data import dataset\n",
+        "phinav_jax/data/__init__.py": "",
+        "phinav_jax/data/dataset.py": "import phinav_jax.optim\n"
+                                      "def f():\n    from ..sim.env import X\n",
+        "experiments/__init__.py": "",
+        "experiments/train.py": "from phinav_jax.sim import env, X\n",
+    }
+    for name, text in files.items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text(text)
+    g = ig.import_graph(tmp_path)
+    assert g["phinav_jax.sim"] == {"phinav_jax.sim.env"}  # relative, package-level
+    assert g["phinav_jax.sim.env"] == {"phinav_jax.data.dataset"}  # under TYPE_CHECKING
+    assert g["phinav_jax.data.dataset"] == {"phinav_jax.optim", "phinav_jax.sim.env"}
+    assert g["experiments.train"] == {"phinav_jax.sim", "phinav_jax.sim.env"}  # X: a name
+    assert ig.upward(g, tmp_path) == {("phinav_jax.sim.env", "phinav_jax.data.dataset")}
+    assert ig.cycles(g) == [["phinav_jax.data.dataset", "phinav_jax.sim.env"]]
+    assert ig.package_graph(g, tmp_path)["experiments"] == {"phinav_jax.sim"}
 
 
 def test_the_checks_catch_a_cycle_and_a_climb():
     fake = {"phinav_jax.sim.a": {"phinav_jax.training.b"}, "phinav_jax.training.b":
             {"phinav_jax.sim.a"}}
-    assert _cycles(fake) == [["phinav_jax.sim.a", "phinav_jax.training.b"]]
-    assert _layer("phinav_jax.training.b") > _layer("phinav_jax.sim.a")
-    assert _layer("phinav_jax.optim") == 0
+    assert ig.cycles(fake) == [["phinav_jax.sim.a", "phinav_jax.training.b"]]
+    assert ig.upward(fake) == {("phinav_jax.sim.a", "phinav_jax.training.b")}
+    assert ig.layer("phinav_jax.optim") == 0 < ig.layer("phinav_jax.training.run")
+    assert ig.layer("phinav_jax.training.run") < ig.layer("experiments.configs.common") \
+        < ig.layer("experiments.benchmark.runner") == ig.layer("experiments.train")
+    assert ig.upward({"phinav_jax.sim.env": {"experiments.train"}}) == {
+        ("phinav_jax.sim.env", "experiments.train")}
+    # inside a split package: down its order only
+    navclip = "phinav_jax.scoring.navclip"
+    assert ig.upward({f"{navclip}.model": {f"{navclip}.training"}}) == {
+        (f"{navclip}.model", f"{navclip}.training")}
+    assert ig.upward({f"{navclip}.training": {f"{navclip}.model"}}) == set()
+    assert ig.upward({f"{navclip}.model": {navclip}}) == {(f"{navclip}.model", navclip)}
+    assert ig.upward({"experiments.benchmark.tables": {"experiments.benchmark.runner"}})
+    with pytest.raises(KeyError, match="PACKAGE_ORDER"):
+        ig.upward({"experiments.benchmark.new_stage": {"experiments.benchmark.harness"}})
+
+
+def test_design_doc_shows_the_current_package_graph(graph):
+    text = (ROOT / "docs" / "design.md").read_text()
+    assert "## Import graph" in text
+    section = text.split("## Import graph", 1)[1].split("\n## ", 1)[0]
+    assert ig.render(ig.package_graph(graph)) in section, (
+        "docs/design.md's Import graph is stale: paste `python scripts/import_graph.py`'s output "
+        "into it")
