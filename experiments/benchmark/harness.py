@@ -16,6 +16,7 @@ from phinav_jax.sim import bench
 
 STAGES = ("env", "render", "rollout", "train", "pairs", "speaker", "tiaw", "phinav", "job")
 
+
 @dataclasses.dataclass(frozen=True)
 class BenchConfig:
     what: tuple[str, ...] = ("env",)

@@ -47,7 +47,6 @@ def stage_key(cfg: BenchConfig, device: str, what: str) -> str:
     return key
 
 
-
 class OutputError(ValueError):
     """An --out or --json that names a file this benchmark did not write."""
 

@@ -31,7 +31,6 @@ JOB_PARTS = ("startup_s", "setup_s", "init_s", "collect_s", "host_s", "update_s"
              "checkpoint_s", "eval_s")
 
 
-
 def cell(x, digits: int = 1) -> str:
     """A table cell: thousands grouped, `digits` decimals, and two significant digits for a
     nonzero value that those decimals would show as 0 (a slow caster's Mrays/s per core)."""
@@ -42,7 +41,6 @@ def cell(x, digits: int = 1) -> str:
     if x != 0 and abs(x) < 0.5 * 10.0 ** -digits:
         return f"{x:.2g}"
     return f"{x:.{digits}f}"
-
 
 
 def _pct(x) -> str:
@@ -146,7 +144,6 @@ def stage_notes(what: str, rows: list[dict], meta: dict) -> list[str]:
     return []
 
 
-
 def format_job_table(rows: list[dict], meta: dict) -> str:
     """The job stage's table: one row per cache state, seconds of each part of the job."""
     lines = ["| " + " | ".join(JOB_COLUMNS) + " |", "|" + "---|" * len(JOB_COLUMNS)]
@@ -157,7 +154,6 @@ def format_job_table(rows: list[dict], meta: dict) -> str:
                   str(r["cache_misses"]), meta["device"], meta["commit"]]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
 
 
 def format_table(what: str, rows: list[dict], meta: dict) -> str:
@@ -197,7 +193,6 @@ def format_table(what: str, rows: list[dict], meta: dict) -> str:
                    + ("%" if "geom_agreement" in r else ""), cell(r["compile_s"])]
         lines.append("| " + " | ".join(head + mid + tail) + " |")
     return "\n".join(lines)
-
 
 
 def format_section(what: str, rows: list[dict], meta: dict, key: str | None = None) -> str:

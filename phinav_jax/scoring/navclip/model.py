@@ -149,8 +149,8 @@ class NavCLIP(nn.Module):
         return self.embed_frames(rgb), self.embed_text(tokens)
 
 
-
 def unit(x: jax.Array) -> jax.Array:
+    """x scaled to unit L2 norm along its last axis (a zero row stays zero); [..., D]."""
     return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
 
 
@@ -221,6 +221,7 @@ def embed_text_np(params: Params, config: NavCLIPConfig, tokens: np.ndarray,
                   chunk: int = 512) -> np.ndarray:
     """`embed_text` of many texts [N, L], in fixed-size chunks; [N, D]."""
     return _chunked(lambda x: _embed_text_jit(params, config, x), np.asarray(tokens), chunk)
+
 
 def _chunked(fn, x: np.ndarray, chunk: int) -> np.ndarray:
     n = len(x)
