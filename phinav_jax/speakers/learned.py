@@ -51,9 +51,9 @@ from flax import struct
 
 from phinav_jax.buckets import padded_size
 from phinav_jax.data.dataset import SplitData, group_paths
+from phinav_jax.data.poses import path_poses
 from phinav_jax.data.r2r_format import DatasetError, atomic_write_bytes, episodes_file
 from phinav_jax.data.vocab import Vocab, tokenize
-from phinav_jax.data.poses import path_poses
 from phinav_jax.scoring.navclip.model import conv_kernel_init
 from phinav_jax.serialization import config_from_json, config_to_json, restore_params
 from phinav_jax.sim.env import NUM_ACTIONS, NavEnv
