@@ -8,11 +8,17 @@
             `python -m experiments.train_speaker`); option directory
   lvlm      Qwen2.5-VL / Qwen3-VL through transformers with the paper's prompt (`speakers.lvlm`);
             options model (a local directory or hub id), max_new_tokens, device, ...
+  describer non-oracle: the path's facts in a phrase bank of its own over the dataset's
+            vocabulary, with realistic errors (`speakers.describer`); options vocab (required),
+            error_rate, kinds
+  own_instruction, random_instruction
+            the control arms C1 and C2 (`speakers.controls`): the episode's own instruction,
+            a random train instruction; no options
 """
 
 from __future__ import annotations
 
-SPEAKERS = ("narrator", "learned", "lvlm")
+SPEAKERS = ("narrator", "learned", "lvlm", "describer", "own_instruction", "random_instruction")
 
 
 def make_speaker(name: str, mode: str = "in_context", style: str = "r2r", **options):
@@ -29,4 +35,14 @@ def make_speaker(name: str, mode: str = "in_context", style: str = "r2r", **opti
         from phinav_jax.speakers.lvlm import LVLMConfig, lvlm_backend
 
         return lvlm_backend(LVLMConfig(mode=mode, **options))
+    if name == "describer":
+        from phinav_jax.speakers.describer import describer_backend
+
+        return describer_backend(mode=mode, **options)
+    if name in ("own_instruction", "random_instruction"):
+        from phinav_jax.speakers.controls import control_backend
+
+        if options:
+            raise ValueError(f"the {name} control takes no options, got {sorted(options)}")
+        return control_backend(name, mode)
     raise ValueError(f"unknown speaker {name!r}; expected one of {SPEAKERS}")

@@ -36,6 +36,7 @@ class Request:
     # `frame_steps(n)` method (learned): only the steps it reads are rendered and copied. None:
     # `frames` holds every step.
     frame_steps: np.ndarray | None = None
+    instruction: str | None = None  # the episode's own instruction (the C1 control's text)
 
 
 Backend = Callable[[Sequence[Request], np.random.Generator], list[str | None]]
