@@ -49,14 +49,17 @@ def batch(vocab, config):
         "actions": rng.integers(0, 3, (B, T, 4)).astype(np.float32),
         "step_mask": np.arange(T)[None] < lengths[:, None],
         "bucket": np.array([0, 3, 1, config.no_example_bucket], np.int32),
+        "example": np.stack([learned.encode_example(vocab, t, config) for t in
+                             ["go into the hall", "stop", "turn left and walk to the door",
+                              None]]),
         "tokens": tokens,
     }
 
 
 def _sample(params, config, batch, key=0, **kw):
     return np.asarray(learned.sample(params, config, batch["frames"], batch["actions"],
-                                     batch["step_mask"], batch["bucket"], jax.random.key(key),
-                                     **kw))
+                                     batch["step_mask"], batch["bucket"], batch["example"],
+                                     jax.random.key(key), **kw))
 
 
 def _eos_heavy(params):
@@ -119,7 +122,7 @@ def test_fit_logs_every_kth_step_and_the_last(params, config, batch):
         split="train", frames=batch["frames"], actions=batch["actions"],
         step_mask=batch["step_mask"], episode_path=np.arange(B, dtype=np.int32),
         tokens=batch["tokens"], num_words=(batch["tokens"] > 0).sum(1).astype(np.int32),
-        texts=["a"] * B)
+        examples=batch["example"], texts=["a"] * B)
     lines = []
     tc = learned.TrainConfig(steps=5, batch_size=B, lr=1e-2, warmup=1)
     p, history = learned.fit(data, config, tc, seed=0, params=params, log=lines.append,
@@ -138,12 +141,12 @@ def test_pano_and_dropout(vocab, batch):
     pano = {"frames": rng.integers(0, 256, (2, 2, 4, HW, HW, 3)).astype(np.uint8),
             "actions": np.ones((2, 2, 4), np.float32), "step_mask": np.ones((2, 2), bool),
             "bucket": np.array([0, config.no_example_bucket], np.int32),
-            "tokens": batch["tokens"][:2, :4]}
+            "example": batch["example"][:2], "tokens": batch["tokens"][:2, :4]}
     plain, _ = learned.loss(params, config, pano)
     dropped, _ = learned.loss(params, config, pano, jax.random.key(3))
     assert np.isfinite(float(plain)) and float(plain) != float(dropped)
     tokens = learned.sample(params, config, pano["frames"], pano["actions"], pano["step_mask"],
-                            pano["bucket"], jax.random.key(0), greedy=True)
+                            pano["bucket"], pano["example"], jax.random.key(0), greedy=True)
     assert tokens.shape == (2, 4)
     with pytest.raises(ValueError, match="4, H, W, 3"):
         learned.loss(params, config, batch)  # mono frames for a pano speaker
@@ -309,6 +312,112 @@ def test_backend_reads_only_its_frame_steps(tmp_path, params, config, vocab):
     short = dataclasses.replace(kept[2], frames=kept[2].frames[:-1])
     with pytest.raises(ValueError, match="request 0: 4 frames for 5 frame_steps"):
         backend([short], rng)
+
+
+# THE EXPERT EXAMPLE'S TOKENS
+
+
+def _logits(params, config, batch, example):
+    """The first decoding step's logits [B, V] with `example` [B, example_len] as the example."""
+    model = learned.Speaker(config)
+    memory, carry = model.apply({"params": params}, batch["frames"], batch["actions"],
+                                batch["step_mask"], batch["bucket"], example,
+                                method=learned.Speaker.encode)
+    return np.asarray(model.apply({"params": params}, memory, carry,
+                                  np.full(B, learned.BOS, np.int32),
+                                  method=learned.Speaker.decode_step)[0])
+
+
+def test_the_examples_tokens_change_the_output_and_no_example_ignores_them(params, config, vocab,
+                                                                            batch):
+    """In context the speaker reads the example's words, not only its length: two examples of
+    one length (one bucket) give other logits; an all-PAD example (zero-shot) is no example,
+    whatever stood behind the padding."""
+    a = np.stack([learned.encode_example(vocab, "turn left and walk to the door", config)] * B)
+    b = np.stack([learned.encode_example(vocab, "go right into the hall kitchen stop", config)]
+                 * B)
+    assert (a != 0).sum(1)[0] == (b != 0).sum(1)[0]  # the same length bucket
+    assert np.abs(_logits(params, config, batch, a) - _logits(params, config, batch, b)).max() \
+        > 1e-4
+    none = np.zeros_like(a)
+    np.testing.assert_array_equal(learned.encode_example(vocab, None, config), none[0])
+    np.testing.assert_array_equal(_logits(params, config, batch, none),
+                                  _logits(params, config, batch, np.zeros_like(b)))
+
+
+def test_backend_in_context_reads_the_example_zero_shot_does_not(tmp_path, params, config,
+                                                                 vocab):
+    learned.save(tmp_path / "speaker", params, config, vocab)
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (5, HW, HW, 3)).astype(np.uint8)
+    actions = rng.integers(0, 4, 5).astype(np.int32)
+
+    def request(example):
+        return Request(house=None, pose=np.zeros((5, 3), np.float32), actions=actions,
+                       example=example, frames=frames)
+
+    same_length = ["turn left and walk to the door", "go right into the hall kitchen stop"]
+    for mode in ("in_context", "zero_shot"):
+        backend = learned.learned_backend(tmp_path / "speaker", mode=mode, greedy=True)
+        np.testing.assert_array_equal(backend.example(request(same_length[0])),
+                                      learned.encode_example(
+                                          vocab, same_length[0] if mode == "in_context" else None,
+                                          config))
+        texts = [backend([request(e)] * 4, np.random.default_rng(1)) for e in same_length]
+        logit_rows = [_logits(params, config, {"frames": np.stack([frames[:4]] * B)[:, :T],
+                                              "actions": np.zeros((B, 4, 4), np.float32),
+                                              "step_mask": np.ones((B, 4), bool),
+                                              "bucket": np.full(B, backend.bucket(request(e)),
+                                                                np.int32)},
+                              np.stack([backend.example(request(e))] * B)) for e in same_length]
+        if mode == "zero_shot":
+            assert texts[0] == texts[1]
+            np.testing.assert_array_equal(*logit_rows)
+        else:
+            assert np.abs(logit_rows[0] - logit_rows[1]).max() > 1e-4
+
+
+def test_training_examples_are_other_paths_of_the_same_length_bucket(config):
+    rng = np.random.default_rng(0)
+    n = 60
+    num_words = rng.integers(3, 50, n).astype(np.int32)
+    data = learned.SpeakerData(
+        split="train", frames=np.zeros((20, 1, HW, HW, 3), np.uint8),
+        actions=np.zeros((20, 1, 4), np.float32), step_mask=np.ones((20, 1), bool),
+        episode_path=np.arange(n, dtype=np.int32) % 20, tokens=np.zeros((n, 10), np.int32),
+        num_words=num_words,
+        examples=np.arange(n, dtype=np.int32)[:, None] + np.zeros((1, config.example_len),
+                                                                   np.int32) + 4,
+        texts=["a"] * n)
+    idx = np.arange(n)
+    bucket, example = learned.training_examples(data, idx, rng, config)
+    given = bucket != config.no_example_bucket
+    assert 0.6 < given.mean() < 0.95  # no_example_prob 0.2 (and a few without a partner)
+    k = example[given, 0] - 4  # the example's instruction
+    np.testing.assert_array_equal(bucket[given], learned.length_bucket(num_words[k], config))
+    np.testing.assert_array_equal(bucket[given], learned.length_bucket(num_words[given], config))
+    assert (data.episode_path[k] != data.episode_path[idx[given]]).all()
+    assert (example[~given] == learned.PAD).all()
+
+
+def test_old_speakers_without_example_len_still_load(tmp_path, vocab, batch):
+    """A speaker saved before the example encoder (no example_len in its config) loads as the
+    length-bucket-only model it is, and ignores the example's tokens."""
+    old = learned.SpeakerConfig.preset("tiny", len(vocab), image_shape=(HW, HW), max_len=10,
+                                       max_frames=T, example_len=0)
+    params = learned.init(old, jax.random.key(0))
+    assert "example_encoder" not in params
+    learned.save(tmp_path / "old", params, old, vocab)
+    cfg_file = tmp_path / "old" / learned.CONFIG_FILE
+    d = json.loads(cfg_file.read_text())
+    del d["example_len"]
+    cfg_file.write_text(json.dumps(d))
+    p2, c2, _ = learned.load(tmp_path / "old")
+    assert c2 == old and c2.example_len == 0
+    tokens = learned.sample(p2, c2, batch["frames"], batch["actions"], batch["step_mask"],
+                            batch["bucket"], np.zeros((B, 0), np.int32), jax.random.key(0),
+                            greedy=True)
+    assert tokens.shape == (B, 10)
 
 
 # LANGUAGE METRICS
