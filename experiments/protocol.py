@@ -8,6 +8,11 @@ Holm-Bonferroni over the primary claims.
       --arm=phinav_learned_cma_d=runs/p/seed0,runs/p/seed1 --out=analysis.json --forest=f.png
   python -m experiments.protocol --calibrate=small --effect=0.02 --reps=300  # the rules' rates
 
+Each policy arm names its training config (experiments/configs/*.py) and the overrides that make
+it that arm (`arm_config` builds it); an arm with `share` < 1 trains on that share of the expert
+episodes, and the analysis refuses a run of it whose speaker, navclip or waypoint predictor was
+trained on another (`check_run`, `experiments.expert_share`).
+
 The protocol is JSON, not Python: a pre-registered file must be data that cannot run code or
 change with an import, its bytes hashable (`Protocol.digest`) to show it was not edited after
 the results, and readable by other tools.
@@ -35,6 +40,11 @@ KIND_METRICS = {"policy": tuple(metrics.METRIC_KEYS), "instruction_source": ("la
 _TOP = ("name", "version", "presets", "split", "primary_metric", "secondary_metrics", "seeds",
         "arms", "claims", "analysis")
 _ANALYSIS = ("resamples", "level", "alpha", "correction", "pair_seeds")
+ARM_FIELDS = ("agent", "kind", "description", "config", "overrides", "share", "match_compute")
+# The sections of a training config (experiments/configs/common.py) an override may set.
+CONFIG_SECTIONS = ("trainer", "phinav", "expert", "etp", "policy", "env", "eval", "augment",
+                   "mesh", "seed", "num_seeds")
+TOP_KEYS = ("seed", "num_seeds")  # the config's keys outside a section
 
 
 class ProtocolError(ValueError):
@@ -116,10 +126,7 @@ def load_protocol(path: str | os.PathLike = DEFAULT_PROTOCOL) -> Protocol:
     for name, arm in arms.items():
         if not isinstance(arm, dict):
             raise ProtocolError(f"{where}: arms.{name} must be an object")
-        kind = arm.get("kind", "policy")
-        if kind not in ARM_KINDS:
-            raise ProtocolError(f"{where}: arms.{name}.kind: unknown kind {kind!r}; expected one "
-                                f"of {', '.join(ARM_KINDS)}")
+        _check_arm(where, name, arm, arms)
     nav = KIND_METRICS["policy"]
     primary = _metric(_need(doc, "primary_metric", where, str), f"{where}: primary_metric", nav)
     secondary = tuple(_metric(m, f"{where}: secondary_metrics", nav)
@@ -164,6 +171,109 @@ def load_protocol(path: str | os.PathLike = DEFAULT_PROTOCOL) -> Protocol:
                     presets=tuple(doc["presets"]), split=str(doc["split"]),
                     primary_metric=primary, secondary_metrics=secondary, seeds=tuple(seeds),
                     arms=arms, claims=tuple(claims), analysis=analysis)
+
+
+def _check_arm(where: str, name: str, arm: dict, arms: Mapping[str, dict]) -> None:
+    """One arm's fields: its kind; a policy's config file, overrides and share."""
+    aw = f"{where}: arms.{name}"
+    unknown = sorted(set(arm) - set(ARM_FIELDS))
+    if unknown:
+        raise ProtocolError(f"{aw}: unknown field {unknown[0]!r}; expected some of "
+                            f"{', '.join(ARM_FIELDS)}")
+    kind = arm.get("kind", "policy")
+    if kind not in ARM_KINDS:
+        raise ProtocolError(f"{aw}.kind: unknown kind {kind!r}; expected one "
+                            f"of {', '.join(ARM_KINDS)}")
+    if kind != "policy":
+        return
+    config = _need(arm, "config", aw, str)
+    if not (ROOT / config).is_file():
+        raise ProtocolError(f"{aw}.config: {config} not found (a file of experiments/configs)")
+    overrides = _need(arm, "overrides", aw, dict)
+    for key, value in overrides.items():
+        parts = key.split(".")
+        if parts[0] not in CONFIG_SECTIONS or (len(parts) < 2) != (parts[0] in TOP_KEYS):
+            raise ProtocolError(f"{aw}.overrides: {key!r} is no config key (sections: "
+                                f"{', '.join(CONFIG_SECTIONS)})")
+        if not isinstance(value, (str, int, float, bool)):
+            raise ProtocolError(f"{aw}.overrides: {key!r} must be a string, number or bool, "
+                                f"got {value!r}")
+    share = arm.get("share", 1.0)
+    if not isinstance(share, (int, float)) or not 0.0 < share <= 1.0:
+        raise ProtocolError(f"{aw}.share must be a number in (0, 1], got {share!r}")
+    if float(overrides.get("expert.fraction", 1.0)) != float(share):
+        raise ProtocolError(f"{aw}: share {share} but overrides set expert.fraction "
+                            f"{overrides.get('expert.fraction', 1.0)}; make them the same")
+    match = arm.get("match_compute")
+    if match is not None and (match not in arms or match == name):
+        raise ProtocolError(f"{aw}.match_compute: unknown arm {match!r}; name another declared "
+                            "arm")
+
+
+def arm_config(protocol: Protocol, name: str, size: str = "small"):
+    """The training config of policy arm `name`: its config file's `get_config(size)` with the
+    arm's overrides set (an override of a key the config lacks is an error naming it)."""
+    import importlib.util
+
+    if name not in protocol.arms:
+        raise ProtocolError(f"unknown arm {name!r}: not declared in {protocol.path}")
+    arm = protocol.arms[name]
+    if arm.get("kind", "policy") != "policy":
+        raise ProtocolError(f"arm {name!r} is an instruction source: it has no training config")
+    spec = importlib.util.spec_from_file_location(f"_protocol_config_{name}", ROOT / arm["config"])
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    config = module.get_config(size)
+    for key, value in arm["overrides"].items():
+        *parents, leaf = key.split(".")
+        node = config
+        for k in parents:
+            node = node.get(k) if hasattr(node, "get") else None
+        if node is None or not hasattr(node, "keys") or leaf not in node.keys():
+            raise ProtocolError(f"arm {name!r}: override {key!r} is not a key of "
+                                f"{arm['config']}'s config")
+        node[leaf] = value
+    return config
+
+
+def check_run(protocol: Protocol, name: str, run_dir: str | os.PathLike) -> list[dict]:
+    """Refuses a run of arm `name` that trained on another share of the expert episodes than the
+    arm declares, or whose speaker, navclip or waypoint predictor was trained on more (or other)
+    episodes than the run (`experiments.expert_share.check_asset`). Returns the assets' records.
+
+    Raises:
+        ProtocolError: one line naming the run or the asset, and the fix.
+    """
+    from experiments import expert_share
+    from phinav_jax.training.run import load_run_config
+
+    arm = protocol.arms[name]
+    share = float(arm.get("share", 1.0))
+    try:
+        config = load_run_config(run_dir)
+    except (OSError, ValueError) as e:
+        raise ProtocolError(f"arm {name!r}: {run_dir}: cannot read the run's config ({e})") from e
+    expert = config.get("expert", {})
+    fraction, seed = float(expert.get("fraction", 1.0)), int(expert.get("subset_seed", 0))
+    if fraction != share:
+        raise ProtocolError(f"arm {name!r}: {run_dir} trained on {100 * fraction:g}% of the "
+                            f"expert episodes, the arm declares {100 * share:g}%")
+    phinav, assets = config.get("phinav", {}), []
+    if phinav.get("enabled", False):
+        if phinav.get("speaker") == "learned":
+            assets.append(("speaker", phinav.get("speaker_dir", "")))
+        if phinav.get("lambda_mode") != "fixed" and phinav.get("scorer") == "navclip":
+            assets.append(("navclip", phinav.get("navclip_dir", "")))
+    if config.get("etp", {}).get("waypoint_dir"):
+        assets.append(("waypoint predictor", config["etp"]["waypoint_dir"]))
+    records = []
+    for what, path in assets:
+        try:
+            records.append(expert_share.check_asset(path, fraction, seed,
+                                                    f"arm {name!r}, {run_dir}: its {what}"))
+        except expert_share.ShareError as e:
+            raise ProtocolError(str(e)) from e
+    return records
 
 
 def load_arm(name: str, run_dirs: Sequence[str | os.PathLike], split: str) -> stats.Arm:
@@ -393,6 +503,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             if name not in proto.arms:
                 raise ProtocolError(f"--arm: unknown arm {name!r}; the protocol declares "
                                     f"{', '.join(sorted(proto.arms))}")
+            for d in dirs:  # a training run's config: its share and its assets' shares
+                if proto.arms[name].get("kind", "policy") == "policy" and \
+                        (Path(d) / "config.json").is_file():
+                    check_run(proto, name, d)
             arms[name] = load_arm(name, dirs, args.split or proto.split)
         result = analyse(proto, arms)
         print(format_analysis(result))

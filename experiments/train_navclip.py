@@ -9,7 +9,9 @@ stream: none is a val_unseen house) to the frame<->phrase pool, trains frame<->p
 trajectory<->instruction InfoNCE on `train`,
 prints the retrieval metrics of the two validation splits beside their chance levels, and writes
 OUT/navclip.msgpack, OUT/navclip_config.json (`phinav_jax.scoring.navclip.load` reads them back)
-and OUT/navclip_eval.json.
+and OUT/navclip_eval.json; with --share < 1 it trains on that share of the train split's expert
+episodes only (the agent's subset: `experiments.expert_share`), recorded in
+OUT/expert_share.json.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pathlib import Path
 import jax
 from absl import app, flags
 
+from experiments import expert_share
 from experiments.cli import main_for
 from phinav_jax.data.dataset import load_split, merge_splits
 from phinav_jax.data.presets import get_preset
@@ -105,6 +108,11 @@ def run() -> dict:
     check_flags()
     t0 = time.time()
     splits = {name: load_split(_DATA.value, name) for name in ("train", *EVAL_SPLITS)}
+    full = len(splits["train"])
+    splits["train"] = share_train = expert_share.from_flags(splits["train"])  # --share
+    if _AUGMENT.value and expert_share.SHARE.value < 1.0:
+        raise app.UsageError("--augment with --share < 1: train_aug's paths are built from every "
+                             "train path; train on the share's episodes alone")
     if _AUGMENT.value:  # a missing train_aug is refused by read_episodes, with its build command
         splits["train"] = merge_splits(splits["train"], load_split(_DATA.value, AUG_SPLIT))
     train = splits["train"]
@@ -145,6 +153,8 @@ def run() -> dict:
           f"({navclip.num_params(params)} parameters)")
     out = Path(_OUT.value)
     navclip.save(out, params, config)  # before the evaluation: a cut run keeps its model
+    expert_share.record(out, share_train, expert_share.SHARE.value,
+                        expert_share.SUBSET_SEED.value, full)
     results = {}
     for name in ("train", *EVAL_SPLITS):
         results[name] = navclip.retrieval_metrics(params, config, data[name],

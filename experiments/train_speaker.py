@@ -5,13 +5,16 @@
 Renders the frames along the ground-truth paths of `train` and the evaluation splits (as
 experiments.train_navclip does), trains the encoder-decoder on the train split's (path,
 instruction) pairs, then describes every path of each evaluation split four ways: the paper's
-sampling settings and greedy, each zero-shot (the "no example" length bucket) and in-context (the
-length bucket of a random train instruction, as the hindsight cycle samples its expert example).
+sampling settings and greedy, each zero-shot (no example) and in-context (a random train
+instruction as the expert example, its tokens and length bucket, as the hindsight cycle samples
+it). With --share < 1 it trains on that share of the train split's expert episodes only, the
+subset the agent's --config.expert.fraction draws (`experiments.expert_share`), and records it in
+OUT/expert_share.json.
 Prints BLEU-1, BLEU-4 and ROUGE-L against all of a path's instructions beside a human ceiling (one
 instruction of each path against its others), the mean length per length bucket (does the
 in-context cue control the granularity?) and a few generations next to their references. Writes
-the speaker to OUT (`phinav_jax.speakers.learned.load` / `learned_backend` read it) and
-OUT/metrics.json.
+the speaker to OUT (`phinav_jax.speakers.learned.load` / `learned_backend` read it),
+OUT/expert_share.json and OUT/metrics.json.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import jax
 import numpy as np
 from absl import app, flags
 
+from experiments import expert_share
 from experiments.cli import main_for
 from experiments.configs.common import SIZES
 from phinav_jax.data.dataset import load_split
@@ -91,7 +95,11 @@ def run() -> dict:
     t0 = time.time()
     names = ["train", *[s for s in _EVAL.value if s != "train"]]
     splits = {name: load_split(data_dir, name) for name in names}
-    train = splits["train"]
+    full = splits["train"]
+    train = splits["train"] = expert_share.from_flags(full)
+    if len(train) < len(full):
+        print(f"training on {len(train)} of the {len(full)} train episodes (--share="
+              f"{expert_share.SHARE.value:g}, --subset_seed={expert_share.SUBSET_SEED.value})")
     m = train.manifest
     width = _WIDTH.value or SIZES[_SIZE.value][1]
     config = learned.SpeakerConfig.preset(_SIZE.value, len(train.vocab), views=_VIEWS.value,
@@ -114,6 +122,8 @@ def run() -> dict:
           f"({learned.num_params(params)} parameters)")
     out = Path(_OUT.value)
     learned.save(out, params, config, train.vocab)
+    share = expert_share.record(out, train, expert_share.SHARE.value,
+                                expert_share.SUBSET_SEED.value, len(full))
 
     t2 = time.time()
     rng = np.random.default_rng(_SEED.value)
@@ -122,16 +132,17 @@ def run() -> dict:
     for name in _EVAL.value:
         d = data[name]
         refs = d.references()
-        example_len = data["train"].num_words[rng.integers(len(data["train"].num_words),
-                                                           size=d.num_paths)]
+        ex = rng.integers(len(data["train"].num_words), size=d.num_paths)  # I* of each path
+        none = np.full((d.num_paths, config.example_len), learned.PAD, np.int32)
         buckets = {"zero_shot": np.full(d.num_paths, config.no_example_bucket, np.int32),
-                   "in_context": learned.length_bucket(example_len, config)}
+                   "in_context": learned.length_bucket(data["train"].num_words[ex], config)}
+        cues = {"zero_shot": none, "in_context": data["train"].examples[ex]}
         texts = {}
         results[name] = {}
         for decoding in DECODINGS:
             for mode in MODES:
                 key, sub = jax.random.split(key)
-                tokens = learned.generate(params, config, d, buckets[mode], sub,
+                tokens = learned.generate(params, config, d, buckets[mode], cues[mode], sub,
                                           greedy=decoding == "greedy")
                 hyps = learned.decode(train.vocab, tokens)
                 texts[decoding, mode] = hyps
@@ -142,11 +153,18 @@ def run() -> dict:
         if human is not None:
             results[name]["human"] = human
             rows.append({"split": name, "decoding": "human", "mode": "1-vs-rest", **human})
-        # Length control: greedy with every bucket for every path.
+        # Length control: greedy with every bucket for every path, the example a train
+        # instruction of that bucket (none for the "no example" bucket).
         lengths[name] = {}
+        train_buckets = learned.length_bucket(data["train"].num_words, config)
         for b in range(config.num_buckets):
-            tokens = learned.generate(params, config, d, np.full(d.num_paths, b, np.int32), key,
-                                      greedy=True)
+            pool = np.nonzero(train_buckets == b)[0]
+            if b != config.no_example_bucket and not len(pool):
+                continue
+            pick = pool[rng.integers(len(pool), size=d.num_paths)] if len(pool) else None
+            example = none if pick is None else data["train"].examples[pick]
+            tokens = learned.generate(params, config, d, np.full(d.num_paths, b, np.int32),
+                                      example, key, greedy=True)
             words = float(np.mean([len(t.split()) for t in learned.decode(train.vocab, tokens)]))
             label = ("no example" if b == config.no_example_bucket
                      else _bucket_label(b, config.length_edges))
@@ -175,6 +193,7 @@ def run() -> dict:
         "eval_s": round(eval_s, 1), "wall_s": round(time.time() - t0, 1),
         "device": jax.devices()[0].device_kind, "num_params": learned.num_params(params),
         "metrics": results, "words_by_bucket": lengths, "examples": examples,
+        "expert_share": {k: v for k, v in share.items() if k != "episode_ids"},
     }
     write_report(out / "metrics.json", report)
     print(f"\nwrote the speaker and {out / 'metrics.json'} ({time.time() - t0:.1f} s in all)")

@@ -11,6 +11,8 @@ recall and precision of the candidates (NMS of the heatmap) of the trained predi
 untrained one and of the depth-only heuristic (the same target rule and NMS on free distances
 estimated geometrically from the depth, no learning). Writes OUT/waypoints.msgpack,
 OUT/waypoints_config.json (`phinav_jax.policy.waypoints.load` reads them back) and OUT/metrics.json.
+With --share < 1 the train poses are drawn in the houses that share of the expert episodes visits
+(the agent's subset: `experiments.expert_share`), recorded in OUT/expert_share.json.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from pathlib import Path
 import jax
 from absl import app, flags
 
+from experiments import expert_share
 from experiments.cli import main_for
 from phinav_jax.data.dataset import load_split
 from phinav_jax.data.r2r_format import DatasetError, write_report
@@ -68,7 +71,9 @@ def format_metrics(name: str, m: dict[str, float]) -> str:
 def run() -> dict:
     check_flags()
     t0 = time.time()
-    train_split = load_split(_DATA.value, "train")
+    full = load_split(_DATA.value, "train")
+    share_split = expert_share.from_flags(full)  # --share: the agent's subset of the episodes
+    train_split = expert_share.houses_of(share_split)  # random poses of the houses it visits
     eval_split = load_split(_DATA.value, EVAL_SPLIT)
     m = train_split.manifest
     camera = CameraConfig(_WIDTH.value, _HEIGHT.value, camera_height=m.camera.camera_height)
@@ -94,6 +99,8 @@ def run() -> dict:
           f"({waypoints.num_params(params)} parameters)")
     out = Path(_OUT.value)
     waypoints.save(out, params, config)  # before the evaluation: a cut run keeps its model
+    expert_share.record(out, share_split, expert_share.SHARE.value,
+                        expert_share.SUBSET_SEED.value, len(full))
     untrained = waypoints.init(config, k_init)
     th = _THRESHOLD.value
     results = {

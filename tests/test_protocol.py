@@ -3,6 +3,7 @@ claims evaluated from per-episode records, Holm, missing seeds, the CLI and the 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -18,12 +19,28 @@ def test_the_registered_protocol_is_valid_and_complete():
     assert p.secondary_metrics == ("spl", "ndtw") and len(p.seeds) == 10
     assert set(p.presets) == {"small", "r2r"}
     for agent in ("cma_d", "etp_ss"):
-        for arm in ("B0", "B1", "C1", "C2", "phinav_learned"):
+        for arm in ("B0", "B1", "C1", "C2", "phinav_learned", "phinav_learned_lambda1"):
             assert f"{arm}_{agent}" in p.arms
         for e in ("0", "0.2", "0.4"):
-            assert {f"phinav_narrator_e{e}_{agent}", f"phinav_narrator_e{e}_lambda1_{agent}"} \
-                <= set(p.arms)
-    assert {f"phinav_learned_cma_d_f{f}" for f in (50, 70, 90)} <= set(p.arms)
+            for lam in ("", "_lambda1"):
+                ov = p.arms[f"phinav_describer_e{e}{lam}_{agent}"]["overrides"]
+                assert ov["phinav.speaker"] == "describer"
+                assert ov["phinav.describer_error_rate"] == float(e)
+                assert ov["phinav.lambda_mode"] == ("fixed" if lam else "tiaw_landmark")
+        for f in (50, 70, 90):  # sample efficiency: the share and assets trained on it
+            arm = p.arms[f"phinav_learned_{agent}_f{f}"]
+            assert arm["share"] == arm["overrides"]["expert.fraction"] == f / 100
+            assert arm["overrides"]["phinav.speaker_dir"].endswith(f"_f{f}")
+            assert arm["overrides"]["phinav.navclip_dir"].endswith(f"_f{f}")
+        assert p.arms[f"phinav_learned_etp_ss_f{f}"]["overrides"]["etp.waypoint_dir"]
+        assert p.arms[f"B1_{agent}"]["match_compute"] == f"phinav_learned_{agent}"
+        for c, speaker in (("C1", "own_instruction"), ("C2", "random_instruction")):
+            ov = p.arms[f"{c}_{agent}"]["overrides"]
+            assert ov["phinav.speaker"] == speaker and ov["phinav.lambda_mode"] == "fixed"
+            assert ov["phinav.fixed_lambda"] == 1.0
+    for name, arm in p.arms.items():  # every policy arm names its config
+        assert arm["kind"] == "instruction_source" or arm["config"].startswith(
+            "experiments/configs/"), name
     primary = [c for c in p.claims if c.primary]
     assert {(c.a, c.b) for c in primary} == {
         ("phinav_learned_cma_d", "B1_cma_d"), ("phinav_learned_etp_ss", "B1_etp_ss"),
@@ -48,7 +65,19 @@ def _edit(tmp_path, change):
     (lambda d: d.update(primary_metric="success_rate"), "unknown metric 'success_rate'"),
     (lambda d: d["secondary_metrics"].append("ndtw2"), "unknown metric 'ndtw2'"),
     (lambda d: d["claims"][0].update(b="tiaw_reference"), "compares a policy with an"),
-    (lambda d: d["claims"][8].update(metric="sr"), "unknown metric 'sr'"),
+    (lambda d: next(c for c in d["claims"] if c["id"] == "tiaw_reference_vs_in_context")
+     .update(metric="sr"), "unknown metric 'sr'"),
+    (lambda d: d["arms"]["B0_cma_d"].update(overides={}), "unknown field 'overides'"),
+    (lambda d: d["arms"]["B0_cma_d"].update(config="experiments/configs/nope.py"),
+     "nope.py not found"),
+    (lambda d: d["arms"]["B0_cma_d"].pop("config"), "missing field 'config'"),
+    (lambda d: d["arms"]["C1_cma_d"]["overrides"].update({"phinav": 1}), "'phinav' is no config"),
+    (lambda d: d["arms"]["C1_cma_d"]["overrides"].update({"speaker.x": 1}), "is no config key"),
+    (lambda d: d["arms"]["C1_cma_d"]["overrides"].update({"phinav.mode": [1]}),
+     "must be a string, number or bool"),
+    (lambda d: d["arms"]["phinav_learned_cma_d_f50"].update(share=0.7), "share 0.7 but"),
+    (lambda d: d["arms"]["phinav_learned_cma_d_f50"].update(share=1.5), r"share must be .* \(0, 1\]"),
+    (lambda d: d["arms"]["B1_cma_d"].update(match_compute="B7"), "match_compute: unknown arm"),
     (lambda d: d.pop("seeds"), "missing field 'seeds'"),
     (lambda d: d["claims"].append(d["claims"][0]), "appears twice"),
     (lambda d: d["analysis"].update(correction="bonferroni"), "unknown 'bonferroni'"),
@@ -161,3 +190,81 @@ def test_forest_plot_rows_and_bad_input(tmp_path):
     assert (tmp_path / "f.png").read_bytes()[:4] == b"\x89PNG"
     with pytest.raises(ValueError, match="no claims"):
         forest_plot({"claims": []}, tmp_path / "g.png")
+
+
+# ARM CONFIGS AND THE SHARE OF EXPERT EPISODES
+
+
+def test_arm_configs_build_with_their_overrides():
+    from phinav_jax.training.hindsight import PhiNavConfig
+
+    p = pr.load_protocol()
+    has_rate = "describer_error_rate" in {f.name for f in dataclasses.fields(PhiNavConfig)}
+    for name, arm in p.arms.items():
+        if arm["kind"] != "policy":
+            with pytest.raises(pr.ProtocolError, match="instruction source"):
+                pr.arm_config(p, name)
+            continue
+        if "phinav.describer_error_rate" in arm["overrides"] and not has_rate:
+            # PhiNavConfig gains the field where the describer is wired into the hindsight
+            # stage; until then its arms name the one key the config lacks.
+            with pytest.raises(pr.ProtocolError, match="'phinav.describer_error_rate' is not"):
+                pr.arm_config(p, name, "tiny")
+            continue
+        c = pr.arm_config(p, name, "tiny")
+        for key, value in arm["overrides"].items():
+            section, leaf = key.rsplit(".", 1)
+            assert c[section][leaf] == value, (name, key)
+        assert c.phinav.enabled == name.startswith(("C1", "C2", "phinav")), name
+    with pytest.raises(pr.ProtocolError, match="unknown arm 'B7'"):
+        pr.arm_config(p, "B7")
+
+
+def _asset(path, share, seed=0):
+    from experiments import expert_share
+
+    path.mkdir(parents=True)
+    if share is not None:  # None: an asset from before --share (the whole train split)
+        (path / expert_share.SHARE_FILE).write_text(json.dumps(
+            {"share": share, "subset_seed": seed, "episodes": 1, "of": 2, "episode_ids": [1]}))
+    return str(path)
+
+
+def _run(path, fraction, speaker_dir, navclip_dir, waypoint_dir="", seed=0):
+    path.mkdir(parents=True)
+    config = {"expert": {"fraction": fraction, "subset_seed": seed},
+              "phinav": {"enabled": True, "speaker": "learned", "speaker_dir": speaker_dir,
+                         "navclip_dir": navclip_dir, "scorer": "navclip",
+                         "lambda_mode": "tiaw_landmark"},
+              "etp": {"waypoint_dir": waypoint_dir}}
+    (path / "config.json").write_text(json.dumps(config))
+    return path
+
+
+def test_a_run_whose_assets_saw_more_expert_episodes_is_refused(tmp_path, capsys):
+    p = pr.load_protocol()
+    s50, n50, w50 = (_asset(tmp_path / f"{k}50", 0.5) for k in ("s", "n", "w"))
+    n_full, s90 = _asset(tmp_path / "n_full", None), _asset(tmp_path / "s90", 0.9)
+    s50_other = _asset(tmp_path / "s50b", 0.5, seed=3)
+    ok = _run(tmp_path / "ok", 0.5, s50, n50, w50)
+    assert [r["share"] for r in pr.check_run(p, "phinav_learned_etp_ss_f50", ok)] == [0.5] * 3
+    for name, run, message in (
+            ("phinav_learned_cma_d_f50", _run(tmp_path / "r1", 0.5, s50, n_full),
+             r"its navclip: .*n_full was trained on 100% of the expert episodes, more than the "
+             r"50% the run allows; retrain it with --share=0.5 --subset_seed=0"),
+            ("phinav_learned_cma_d_f50", _run(tmp_path / "r2", 0.5, s90, n50), "s90 was trained "
+             "on 90%"),
+            ("phinav_learned_cma_d_f50", _run(tmp_path / "r3", 0.5, s50_other, n50),
+             r"another subset .* subset_seed 3\) than the run's \(50%, subset_seed 0\)"),
+            ("phinav_learned_etp_ss_f50", _run(tmp_path / "r4", 0.5, s50, n50, s90),
+             "its waypoint predictor"),
+            ("phinav_learned_cma_d_f50", _run(tmp_path / "r5", 0.7, s50, n50),
+             "trained on 70% of the expert episodes, the arm declares 50%")):
+        with pytest.raises(pr.ProtocolError, match=message) as e:
+            pr.check_run(p, name, run)
+        assert "\n" not in str(e.value)
+    # Full-data arms accept assets from before --share; the CLI refuses in one line.
+    assert pr.check_run(p, "phinav_learned_cma_d", _run(tmp_path / "full", 1.0, n_full, n_full))
+    bad = _run(tmp_path / "cli", 0.5, s90, n50)
+    assert pr.main([f"--arm=phinav_learned_cma_d_f50={bad}"]) == 2
+    assert "s90 was trained on 90%" in capsys.readouterr().err
