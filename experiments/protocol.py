@@ -11,7 +11,7 @@ Holm-Bonferroni over the primary claims.
 Each policy arm names its training config (experiments/configs/*.py) and the overrides that make
 it that arm (`arm_config` builds it); an arm with `share` < 1 trains on that share of the expert
 episodes, and the analysis refuses a run of it whose speaker, navclip or waypoint predictor was
-trained on another (`check_run`, `experiments.expert_share`).
+trained on another (`check_run`, `phinav_jax.data.expert_share`).
 
 The protocol is JSON, not Python: a pre-registered file must be data that cannot run code or
 change with an import, its bytes hashable (`Protocol.digest`) to show it was not edited after
@@ -239,12 +239,13 @@ def arm_config(protocol: Protocol, name: str, size: str = "small"):
 def check_run(protocol: Protocol, name: str, run_dir: str | os.PathLike) -> list[dict]:
     """Refuses a run of arm `name` that trained on another share of the expert episodes than the
     arm declares, or whose speaker, navclip or waypoint predictor was trained on more (or other)
-    episodes than the run (`experiments.expert_share.check_asset`). Returns the assets' records.
+    episodes than the run (`phinav_jax.data.expert_share.check_asset`). Returns the assets'
+    records.
 
     Raises:
         ProtocolError: one line naming the run or the asset, and the fix.
     """
-    from experiments import expert_share
+    from phinav_jax.data import expert_share
     from phinav_jax.training.run import load_run_config
 
     arm = protocol.arms[name]

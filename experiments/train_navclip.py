@@ -153,8 +153,7 @@ def run() -> dict:
           f"({navclip.num_params(params)} parameters)")
     out = Path(_OUT.value)
     navclip.save(out, params, config)  # before the evaluation: a cut run keeps its model
-    expert_share.record(out, share_train, expert_share.SHARE.value,
-                        expert_share.SUBSET_SEED.value, full)
+    expert_share.record(out, share_train, full)
     results = {}
     for name in ("train", *EVAL_SPLITS):
         results[name] = navclip.retrieval_metrics(params, config, data[name],

@@ -122,8 +122,7 @@ def run() -> dict:
           f"({learned.num_params(params)} parameters)")
     out = Path(_OUT.value)
     learned.save(out, params, config, train.vocab)
-    share = expert_share.record(out, train, expert_share.SHARE.value,
-                                expert_share.SUBSET_SEED.value, len(full))
+    share = expert_share.record(out, train, len(full))
 
     t2 = time.time()
     rng = np.random.default_rng(_SEED.value)

@@ -27,6 +27,7 @@ from absl import app, flags
 from experiments import expert_share
 from experiments.cli import main_for
 from phinav_jax.data.dataset import load_split
+from phinav_jax.data.expert_share import houses_of
 from phinav_jax.data.r2r_format import DatasetError, write_report
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.policy import waypoints
@@ -73,7 +74,7 @@ def run() -> dict:
     t0 = time.time()
     full = load_split(_DATA.value, "train")
     share_split = expert_share.from_flags(full)  # --share: the agent's subset of the episodes
-    train_split = expert_share.houses_of(share_split)  # random poses of the houses it visits
+    train_split = houses_of(share_split)  # random poses of the houses it visits
     eval_split = load_split(_DATA.value, EVAL_SPLIT)
     m = train_split.manifest
     camera = CameraConfig(_WIDTH.value, _HEIGHT.value, camera_height=m.camera.camera_height)
@@ -99,8 +100,7 @@ def run() -> dict:
           f"({waypoints.num_params(params)} parameters)")
     out = Path(_OUT.value)
     waypoints.save(out, params, config)  # before the evaluation: a cut run keeps its model
-    expert_share.record(out, share_split, expert_share.SHARE.value,
-                        expert_share.SUBSET_SEED.value, len(full))
+    expert_share.record(out, share_split, len(full))
     untrained = waypoints.init(config, k_init)
     th = _THRESHOLD.value
     results = {

@@ -76,7 +76,8 @@ def _edit(tmp_path, change):
     (lambda d: d["arms"]["C1_cma_d"]["overrides"].update({"phinav.mode": [1]}),
      "must be a string, number or bool"),
     (lambda d: d["arms"]["phinav_learned_cma_d_f50"].update(share=0.7), "share 0.7 but"),
-    (lambda d: d["arms"]["phinav_learned_cma_d_f50"].update(share=1.5), r"share must be .* \(0, 1\]"),
+    (lambda d: d["arms"]["phinav_learned_cma_d_f50"].update(share=1.5),
+     r"share must be .* \(0, 1\]"),
     (lambda d: d["arms"]["B1_cma_d"].update(match_compute="B7"), "match_compute: unknown arm"),
     (lambda d: d.pop("seeds"), "missing field 'seeds'"),
     (lambda d: d["claims"].append(d["claims"][0]), "appears twice"),
@@ -221,7 +222,7 @@ def test_arm_configs_build_with_their_overrides():
 
 
 def _asset(path, share, seed=0):
-    from experiments import expert_share
+    from phinav_jax.data import expert_share
 
     path.mkdir(parents=True)
     if share is not None:  # None: an asset from before --share (the whole train split)

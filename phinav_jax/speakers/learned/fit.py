@@ -84,7 +84,8 @@ def generate(params: Params, config: SpeakerConfig, data: SpeakerData, bucket: n
         pad = np.concatenate([idx, np.repeat(idx[:1], size - len(idx))])
         tokens = sample(params, config, data.frames[pad], data.actions[pad],
                         data.step_mask[pad], np.asarray(bucket, np.int32)[pad],
-                        np.asarray(example, np.int32)[pad], jax.random.fold_in(key, i), greedy=greedy, **opts)
+                        np.asarray(example, np.int32)[pad], jax.random.fold_in(key, i),
+                        greedy=greedy, **opts)
         out.append(np.asarray(tokens)[: len(idx)])
     return np.concatenate(out)
 

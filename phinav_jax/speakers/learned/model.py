@@ -196,7 +196,8 @@ def loss(params: Params, config: SpeakerConfig, batch: dict[str, jax.Array],
     variables = {"params": params}
     memory, carry = model.apply(
         variables, batch["frames"], batch["actions"], batch["step_mask"], batch["bucket"],
-        batch["example"], deterministic, method=Speaker.encode, rngs={} if deterministic else {"dropout": enc_key})
+        batch["example"], deterministic, method=Speaker.encode,
+        rngs={} if deterministic else {"dropout": enc_key})
     targets = batch["tokens"].astype(jnp.int32)  # [B, L]
     b, length = targets.shape
     inputs = jnp.concatenate([jnp.full((b, 1), BOS, jnp.int32), targets[:, :-1]], 1)  # [B, L]
