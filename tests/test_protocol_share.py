@@ -58,3 +58,32 @@ def test_houses_of_keeps_only_the_houses_the_share_visits(train):
     np.testing.assert_array_equal(np.asarray(kept.scenes.navigable),
                                   np.asarray(train.scenes.navigable)[used])
     assert expert_share.houses_of(train) is train
+
+
+def test_the_sample_efficiency_figure_refuses_assets_trained_on_more(tmp_path):
+    from phinav_jax.evaluation.figures import FigureError
+    from phinav_jax.evaluation.sample_efficiency import sample_efficiency
+
+    def asset(name, share):
+        expert_share.record(tmp_path / name, [1], share, 0, 2)
+        return name  # stored relative to the run's folder's parent below
+
+    def run(name, fraction, speaker, navclip):
+        d = tmp_path / name
+        d.mkdir()
+        config = {"seed": 0, "num_seeds": 1, "expert": {"fraction": fraction, "subset_seed": 0},
+                  "phinav": {"enabled": True, "speaker": "learned", "lambda_mode":
+                             "tiaw_landmark", "scorer": "navclip",
+                             "speaker_dir": f"../{speaker}", "navclip_dir": f"../{navclip}"}}
+        (d / "config.json").write_text(json.dumps(config))
+        (d / "curve.jsonl").write_text(json.dumps({"step": 1, "split": "val_unseen", "sr": [0.5],
+                                                   "spl": [0.4], "ne": [1.0]}) + "\n")
+        return d
+
+    s90, n90, s100 = asset("s90", 0.9), asset("n90", 0.9), asset("s100", 1.0)
+    full = run("full", 1.0, s100, s100)
+    res = sample_efficiency([full, run("ok90", 0.9, s90, n90)], tmp_path / "se.png")
+    assert res["best"]["Φ-Nav"]["0.9"]["best_sr"] == [50.0]
+    with pytest.raises(FigureError, match=r"bad90: its speaker: .*s100 was trained on 100% of "
+                                          r"the expert episodes, more than the 90%"):
+        sample_efficiency([full, run("bad90", 0.9, s100, n90)], tmp_path / "se2.png")

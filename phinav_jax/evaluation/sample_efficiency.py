@@ -12,7 +12,10 @@ on or off: `phinav.enabled`) and the share of the expert episodes it trained on
       0.7, 0.9, 1.0), mean and std over seeds;
 
 and answers the paper's question: does Phi-Nav with 90% of the expert data reach the baseline's
-best SR with 100%? The PNG and a JSON of the numbers behind it are written atomically.
+best SR with 100%? The PNG and a JSON of the numbers behind it are written atomically. A run below
+100% whose speaker, navclip or waypoint predictor was trained on more (or other) expert episodes
+than its own share is refused (`data.expert_share`, the assets' expert_share.json): its point
+would credit Phi-Nav with data the arm does not have.
 """
 
 from __future__ import annotations
@@ -26,12 +29,43 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from phinav_jax.data.expert_share import ShareError, check_asset
 from phinav_jax.data.r2r_format import write_report
 from phinav_jax.evaluation.figures import FigureError, _save
 from phinav_jax.evaluation.curve import read_curve
 
 METHODS = ("baseline", "Φ-Nav")
 COLOURS = {"baseline": "tab:blue", "Φ-Nav": "tab:orange"}
+
+
+def _asset_dir(stored: str, run: Path) -> Path:
+    """A config.json path: absolute, else against the run's folder (`training.run`'s rule),
+    else against the current directory (runs made before it)."""
+    path = Path(stored).expanduser()
+    if path.is_absolute() or (run / path).exists():
+        return path if path.is_absolute() else run / path
+    return path
+
+
+def check_assets(run: Path, config: dict) -> None:
+    """Raises FigureError where a run's assets were trained on other expert episodes than the
+    run's share (`expert.fraction`, `expert.subset_seed`)."""
+    expert = config.get("expert", {})
+    fraction, seed = float(expert.get("fraction", 1.0)), int(expert.get("subset_seed", 0))
+    phinav = config.get("phinav", {})
+    assets = []
+    if phinav.get("enabled", False) and phinav.get("speaker") == "learned":
+        assets.append(("speaker", phinav.get("speaker_dir", "")))
+    if phinav.get("enabled", False) and phinav.get("lambda_mode") != "fixed" and \
+            phinav.get("scorer") == "navclip":
+        assets.append(("navclip", phinav.get("navclip_dir", "")))
+    if config.get("etp", {}).get("waypoint_dir"):
+        assets.append(("waypoint predictor", config["etp"]["waypoint_dir"]))
+    for what, stored in assets:
+        try:
+            check_asset(_asset_dir(stored, run), fraction, seed, f"{run}: its {what}")
+        except ShareError as e:
+            raise FigureError(str(e)) from e
 
 
 def run_series(run: str | os.PathLike) -> list[dict]:
@@ -41,6 +75,7 @@ def run_series(run: str | os.PathLike) -> list[dict]:
         config = json.loads((run / "config.json").read_text())
     except (OSError, ValueError) as e:
         raise FigureError(f"{run}/config.json: cannot read the run's config ({e})") from e
+    check_assets(run, config)
     points = read_curve(run)
     if not points:
         raise FigureError(f"{run}/curve.jsonl: no learning curve (train with "
