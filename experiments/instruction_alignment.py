@@ -54,6 +54,7 @@ from phinav_jax.data.r2r_format import DatasetError, write_report
 from phinav_jax.evaluation.language import caption_scores, normalize, sacrebleu_bleu, tokenize
 from phinav_jax.scoring.landmarks import SPACY_MODEL
 from phinav_jax.speakers import SPEAKERS, make_speaker
+from phinav_jax.speakers.controls import CONTROLS
 from phinav_jax.speakers.base import Request, SpeakStats, speak
 
 MODES = ("zero_shot", "template", "in_context")
@@ -61,7 +62,10 @@ MODE_LABELS = {"zero_shot": "Zero-shot", "template": "Template", "in_context": "
 SPLITS = ("train", "val_seen", "val_unseen")
 METRICS = ("bleu1", "bleu4", "rouge_l", "cider")  # the printed columns, pycocoevalcap's
 METRIC_LABELS = {"bleu1": "BLEU-1", "bleu4": "BLEU-4", "rouge_l": "ROUGE-L", "cider": "CIDEr"}
-NOT_APPLICABLE = {("learned", "template"): "the learned speaker has no template mode"}
+NOT_APPLICABLE = {("learned", "template"): "the learned speaker has no template mode",
+                  ("describer", "template"): "the describer has no template mode"}
+# The control arms' "speakers" copy an instruction; they describe nothing to compare here.
+DESCRIBING = tuple(s for s in SPEAKERS if s not in CONTROLS)
 
 
 def define_flags() -> None:
@@ -73,7 +77,7 @@ def define_flags() -> None:
     _SPLIT = flags.DEFINE_enum("split", "val_unseen", list(SPLITS),
                                "Split whose paths are described.")
     _SPEAKERS = flags.DEFINE_list("speakers", ["narrator", "learned"],
-                                  f"Speakers to compare, of {', '.join(SPEAKERS)}.")
+                                  f"Speakers to compare, of {', '.join(DESCRIBING)}.")
     _SPEAKER_DIR = flags.DEFINE_string("speaker_dir", None, "The learned speaker "
                                        "(experiments.train_speaker's --out); needed by 'learned'.")
     _LVLM = flags.DEFINE_string("lvlm_model", "", "The lvlm speaker's local checkpoint directory "
@@ -277,10 +281,10 @@ def check_names(speakers: Sequence[str], modes: Sequence[str], speaker_dir: str 
         raise AlignmentError("--speakers: give at least one speaker")
     if not modes:
         raise AlignmentError("--modes: give at least one mode")
-    bad = [s for s in speakers if s not in SPEAKERS]
+    bad = [s for s in speakers if s not in DESCRIBING]
     if bad:
         raise AlignmentError(f"--speakers: unknown speaker(s) {', '.join(map(repr, bad))}; "
-                             f"expected some of {', '.join(SPEAKERS)}")
+                             f"expected some of {', '.join(DESCRIBING)}")
     bad = [m for m in modes if m not in MODES]
     if bad:
         raise AlignmentError(f"--modes: unknown mode(s) {', '.join(map(repr, bad))}; expected "
@@ -345,6 +349,8 @@ def run(data_dir: str, split_name: str = "val_unseen", speakers: Sequence[str] =
                 options = dict(directory=speaker_dir, vocab=train.vocab)
             elif name == "lvlm":
                 options = dict(model=lvlm_model)
+            elif name == "describer":  # non-oracle: its own words over the dataset's vocabulary
+                options = dict(vocab=train.vocab)
             try:
                 backend = make_speaker(name, mode, split.manifest.style, **options)
             except (ValueError, OSError, ImportError) as e:

@@ -133,6 +133,17 @@ def test_table_and_json_narrator_all_modes(tiny_data, tmp_path):
     assert again["paths"] == 1 and again["instructions"] == 3
 
 
+def test_the_describer_a_non_oracle_speaker_in_the_table(tiny_data):
+    rep = ia.run(str(tiny_data), "val_unseen", ["describer"], list(ia.MODES), log=lambda s: None)
+    assert [(r["speaker"], r["mode"], r["status"]) for r in rep["rows"]] == [
+        ("describer", "zero_shot", "ok"), ("describer", "template", "n/a"),
+        ("describer", "in_context", "ok")]
+    assert all(r["failures"] == 0 and r["words"] > 0 for r in rep["rows"] if r["status"] == "ok")
+    with pytest.raises(ia.AlignmentError, match="unknown speaker.*'own_instruction'"):
+        ia.run(str(tiny_data), "val_unseen", ["own_instruction"], ["in_context"],
+               log=lambda s: None)
+
+
 def test_failures_are_counted_not_fatal(tiny_data, monkeypatch):
     def failing_speaker(name, mode, style, **options):
         def backend(requests, rng):
