@@ -73,7 +73,7 @@ PHRASES: dict[str, tuple[str, ...]] = {
 }
 NUMBER_WORDS = ("zero", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine",
                 "ten", "eleven", "twelve", "thirteen", "fourteen", "fifteen")
-SLOTS = ("start", "turn", "move", "distance", "enter", "pass", "stop", "in_room")  # per clause
+SLOTS = ("turn", "move", "distance", "enter", "pass", "stop", "in_room")  # a clause's draws
 
 
 @dataclasses.dataclass(frozen=True)
@@ -312,46 +312,52 @@ def _choose(bank: PhraseBank, table: str, u: float, style: Style) -> str | None:
     return pool[min(int(u * len(pool)), len(pool) - 1)] if pool else None
 
 
-def _leg_clause(bank: PhraseBank, leg: Leg, u: np.ndarray, style: Style) -> str:
-    """One leg in words; `u` [len(SLOTS)] uniform draws, one per slot, whatever is worded."""
+def _draws(seed: int, *key: int) -> dict[str, float]:
+    """One uniform draw per slot of a clause (`SLOTS`), all drawn whatever the clause words, so
+    that what one slot says never shifts another's choice."""
+    return dict(zip(SLOTS, np.random.default_rng([seed, *key]).random(len(SLOTS))))
+
+
+def _leg_clause(bank: PhraseBank, leg: Leg, u: dict[str, float], style: Style) -> str:
+    """One leg in words; `u` the clause's draws (`_draws`)."""
     parts = []
     if leg.turn in ("left", "right"):
-        turn = _choose(bank, "sharp", u[1], style)
+        turn = _choose(bank, "sharp", u["turn"], style)
     elif leg.turn in ("slight left", "slight right"):
-        turn = _choose(bank, "slight", u[1], style)
+        turn = _choose(bank, "slight", u["turn"], style)
     elif leg.turn == "around":
-        turn = _choose(bank, "around", u[1], style)
+        turn = _choose(bank, "around", u["turn"], style)
     else:
-        turn = _choose(bank, "straight", u[1], style)
+        turn = _choose(bank, "straight", u["turn"], style)
     d = leg.turn.split()[-1]
     if turn is not None and (leg.turn not in MIRROR or bank.ok(d)):
         parts.append(turn.format(d=d))
-    move = _choose(bank, "move", u[2], style)
-    dist = _choose(bank, "distance", u[3], style) if leg.metres is not None else None
+    move = _choose(bank, "move", u["move"], style)
+    dist = _choose(bank, "distance", u["distance"], style) if leg.metres is not None else None
     n = bank.number(max(1, round(leg.metres))) if dist is not None else None
     if move is not None and dist is not None and n is not None:
         if parts and bank.ok("and"):
             parts.append("and")
         parts += [move, dist.format(n=n)]
-    enter = _choose(bank, "enter", u[4], style) if leg.room else None
+    enter = _choose(bank, "enter", u["enter"], style) if leg.room else None
     if enter is not None:
         parts.append(enter.format(room=leg.room))
     if leg.landmark is not None:
         table = "pass_side" if leg.side in ("left", "right") else "pass"
-        phrase = _choose(bank, table, u[5], style)
+        phrase = _choose(bank, table, u["pass"], style)
         if phrase is not None and (table == "pass" or bank.ok(leg.side)):
             parts.append(phrase.format(obj=leg.landmark, side=leg.side))
     return " ".join(parts)
 
 
-def _halt_clause(bank: PhraseBank, halt: Halt, u: np.ndarray, style: Style) -> str:
+def _halt_clause(bank: PhraseBank, halt: Halt, u: dict[str, float], style: Style) -> str:
     if halt.landmark is not None and halt.relation and bank.ok(halt.relation):
-        phrase = _choose(bank, "stop_at", u[6], style)
-        inside = _choose(bank, "in_room", u[7], style) if bank.ok(halt.room) else None
+        phrase = _choose(bank, "stop_at", u["stop"], style)
+        inside = _choose(bank, "in_room", u["in_room"], style) if bank.ok(halt.room) else None
         if phrase is not None:
             text = phrase.format(rel=halt.relation, obj=halt.landmark)
             return f"{text} {inside.format(room=halt.room)}" if inside else text
-    phrase = _choose(bank, "stop_in", u[6], style) if bank.ok(halt.room) else None
+    phrase = _choose(bank, "stop_in", u["stop"], style) if bank.ok(halt.room) else None
     return "" if phrase is None else phrase.format(room=halt.room)
 
 
@@ -364,11 +370,10 @@ def word(p: Plan, bank: PhraseBank, style: Style, seed: int) -> tuple[str, tuple
         if phrase is not None:
             clauses.append(phrase.format(room=p.start))
     for leg in p.legs:
-        text = _leg_clause(bank, leg, np.random.default_rng([seed, 1, leg.source[0]]).random(
-            len(SLOTS)), style)
+        text = _leg_clause(bank, leg, _draws(seed, 1, leg.source[0]), style)
         if text:
             clauses.append(text)
-    halt = _halt_clause(bank, p.halt, np.random.default_rng([seed, 2]).random(len(SLOTS)), style)
+    halt = _halt_clause(bank, p.halt, _draws(seed, 2), style)
     if halt:
         clauses.append(halt)
     join = _choose(bank, "join", np.random.default_rng([seed, 3]).random(), style)
