@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 
-from absl import flags
+from absl import app, flags
 
 from phinav_jax.data import expert_share
 from phinav_jax.data.dataset import SplitData
@@ -30,8 +30,11 @@ def select(train: SplitData, share: float, subset_seed: int) -> SplitData:
 
 
 def from_flags(train: SplitData) -> SplitData:
-    """`select` with --share and --subset_seed."""
-    return select(train, SHARE.value, SUBSET_SEED.value)
+    """`select` with --share and --subset_seed (a bad share is a usage error)."""
+    try:
+        return select(train, SHARE.value, SUBSET_SEED.value)
+    except ShareError as e:
+        raise app.UsageError(str(e)) from e
 
 
 def record(out: str | os.PathLike, subset: SplitData, of: int) -> dict:

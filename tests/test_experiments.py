@@ -221,6 +221,8 @@ def test_a_missing_or_wrong_model_directory_is_refused(data, tmp_path, override,
 
 @pytest.mark.parametrize("script, flag, words", [
     ("experiments.train_speaker", "--width=4", ("--width=4", ">= 8")),
+    ("experiments.train_speaker", "--share=1.5", ("--share=1.5", "(0, 1]")),
+    ("experiments.train_navclip", "--share=0", ("--share=0.0", "(0, 1]")),
     ("experiments.train_navclip", "--hard_negative_rate=1.5", ("--hard_negative_rate=1.5",
                                                               "[0, 1]")),
     ("experiments.train_navclip", "--sigmoid_weight=-1", ("--sigmoid_weight=-1.0", ">= 0")),
