@@ -3,7 +3,8 @@
 Importing the package first silences third-party noise (experiments/cli.py:
 `silence_third_party`), before any script imports jax or mujoco. Every script then runs with the
 persistent XLA compilation cache (phinav_jax/compile_cache.py): `--compilation_cache=DIR` (or
-`PHINAV_COMPILATION_CACHE=DIR`) moves it, `off` turns it off.
+`PHINAV_COMPILATION_CACHE=DIR`) moves it, `off` turns it off; on a GPU
+the threefry PRNG compiles through jax's kernel (`compile_cache.fast_gpu_compiles`).
 """
 
 from absl import app, flags
@@ -22,6 +23,7 @@ _CACHE = flags.DEFINE_string(
 
 def _enable() -> None:
     compile_cache.enable(_CACHE.value if flags.FLAGS.is_parsed() else None)
+    compile_cache.fast_gpu_compiles()
 
 
 # After the flags are parsed, before any main (and so before jax.distributed.initialize).

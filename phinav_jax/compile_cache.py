@@ -15,6 +15,11 @@ another device is never loaded (it is a miss, and stays on disk); `enable` says 
 when the folder's `writers.json` names another writer. A folder that cannot be written gets one
 warning and the run goes on without a cache.
 
+`fast_gpu_compiles` (also called by every entry point) lowers the threefry PRNG to jax's GPU
+kernel instead of XLA's unrolled rounds: the same random bits, and on one H100 the parameter
+init's compile went from 17.5 s to 3.1 s and a cold job's compiles from 106.8 s to 87.5 s
+(docs/benchmarks.md, "Cold compiles under compile settings"). It changes nothing on the CPU.
+
 `CompileCounter` counts what a process compiled, by program name (jax's compile log), and the
 persistent cache's hits and misses (`jax.monitoring` events).
 """
@@ -132,6 +137,13 @@ def enable(flag_value: str | None = None, log=logging.warning) -> Path | None:
         _state["dir"], _state["checked"] = directory, False
     _listen(log)
     return directory
+
+
+def fast_gpu_compiles() -> None:
+    """Threefry on the GPU through jax's kernel (`jax_threefry_gpu_kernel_lowering`), unless the
+    environment variable `JAX_THREEFRY_GPU_KERNEL_LOWERING` already decides it."""
+    if os.environ.get("JAX_THREEFRY_GPU_KERNEL_LOWERING") is None:
+        jax.config.update("jax_threefry_gpu_kernel_lowering", True)
 
 
 def cache_dir() -> Path | None:

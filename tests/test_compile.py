@@ -201,3 +201,21 @@ def test_counter_restores_log_compiles():
     assert jax.config.jax_log_compiles == before
     assert not any(isinstance(h, compile_cache.CompileCounter)
                    for h in logging.getLogger("jax").handlers)
+
+
+def test_fast_gpu_compiles_unless_the_environment_decides(monkeypatch):
+    before = jax.config.jax_threefry_gpu_kernel_lowering
+    try:
+        jax.config.update("jax_threefry_gpu_kernel_lowering", False)
+        monkeypatch.setenv("JAX_THREEFRY_GPU_KERNEL_LOWERING", "0")
+        compile_cache.fast_gpu_compiles()
+        assert jax.config.jax_threefry_gpu_kernel_lowering is False
+        monkeypatch.delenv("JAX_THREEFRY_GPU_KERNEL_LOWERING")
+        compile_cache.fast_gpu_compiles()
+        assert jax.config.jax_threefry_gpu_kernel_lowering is True
+        # On the CPU the kernel lowering does not apply: the same bits either way.
+        on = np.asarray(jax.random.normal(jax.random.key(3), (64,)))
+        jax.config.update("jax_threefry_gpu_kernel_lowering", False)
+        assert np.array_equal(on, np.asarray(jax.random.normal(jax.random.key(3), (64,))))
+    finally:
+        jax.config.update("jax_threefry_gpu_kernel_lowering", before)
