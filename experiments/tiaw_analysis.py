@@ -122,10 +122,14 @@ def main(argv):
             tokens = np.array([vocab.encode(t, width) for t in texts], np.int32)
             marks, mark_mask = encode_landmarks(vocab, extractor.batch(texts, mode),
                                                 MAX_LANDMARKS, LANDMARK_TOKENS)
-            lam, coarse, fine = (np.asarray(x) for x in score(params, frame_emb, mask, tokens,
-                                                              marks, mark_mask))  # [n] each
-            results[mode][name] = {"lambda": lam.tolist(), "coarse": coarse.tolist(),
-                                   "fine": fine.tolist(), "landmarks": mark_mask.sum(1).tolist()}
+            scores = jax.tree.map(np.asarray, score(params, frame_emb, mask, tokens, marks,
+                                                    mark_mask))  # TIAWScores, [n] each
+            # "lambda": TIAW as computed, the score Table 4 ranks; "lam": Eq. 7's weight of the
+            # pair in training (`tiaw.batched_tiaw`: non-finite -> 0, clipped at 0).
+            results[mode][name] = {"lambda": scores.tiaw.tolist(), "lam": scores.lam.tolist(),
+                                   "coarse": scores.coarse.tolist(),
+                                   "fine": scores.fine.tolist(),
+                                   "landmarks": mark_mask.sum(1).tolist()}
     summary = {}
     print(f"TIAW on {n} {_SPLIT.value} paths of {_DATA.value} (navclip {_CLIP.value})")
     for mode, per in results.items():

@@ -124,7 +124,7 @@ def test_score_is_tiaw_on_the_embeddings(clip):
              ("bed",)]
     m = 3
     out = clip.score(rgb, mask, sentences, marks, max_landmarks=m)
-    assert set(out) == {"lambda", "coarse", "fine", "truncated", "landmarks_truncated"}
+    assert set(out) == {"lambda", "tiaw", "coarse", "fine", "truncated", "landmarks_truncated"}
     assert out["truncated"] == 1 and out["landmarks_truncated"] == 0
     for i in range(4):
         f = clip.embed_frames(rgb[i][mask[i]])  # only the valid frames
@@ -133,7 +133,8 @@ def test_score_is_tiaw_on_the_embeddings(clip):
         lm = clip.embed_text(list(kept))[0] if kept else np.zeros((0, 16), np.float32)
         lm = np.r_[lm, np.zeros((m - len(kept), 16), np.float32)]
         lam, coarse, fine = tiaw(f, np.ones(len(f), bool), s, lm, np.arange(m) < len(kept))
-        np.testing.assert_allclose(out["lambda"][i], lam, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(out["tiaw"][i], lam, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(out["lambda"][i], max(float(lam), 0.0), rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(out["coarse"][i], coarse, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(out["fine"][i], fine, rtol=1e-5, atol=1e-6)
     assert out["fine"][1] == 0.0  # no landmark
@@ -142,7 +143,7 @@ def test_score_is_tiaw_on_the_embeddings(clip):
     noisy = rgb.copy()
     noisy[~mask] = 255 - noisy[~mask]
     again = clip.score(noisy, mask, sentences, marks, max_landmarks=m)
-    for k in ("lambda", "coarse", "fine"):
+    for k in ("lambda", "tiaw", "coarse", "fine"):
         np.testing.assert_allclose(again[k], out[k], rtol=1e-6, atol=1e-7)
     # Panoramic steps: a step's embedding is the normalised mean of its views'.
     pano = np.stack([rgb, rgb[:, :, :, ::-1]], axis=2)  # [B, T, 2, H, W, 3]

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from phinav_jax.scoring import tiaw, tiaw_lambda
+from phinav_jax.scoring import batched_tiaw, tiaw
 
 EPS = 1e-6
 
@@ -84,18 +84,22 @@ def test_padding_is_ignored_and_aligned_pairs_score_higher():
     assert float(coarse) > 0.999 and float(fine) > 0.99 and float(lam) > float(base[0])
 
 
-def test_batched_modes_and_non_finite_lambda():
+def test_batched_tiaw_zeroes_non_finite_and_clips_negative_lambda():
     rng = np.random.default_rng(2)
     items = [padded(rng, t, m) for t, m in [(3, 2), (12, 0), (6, 6)]]
     batch = [jnp.asarray(np.stack([it[k] for it in items])) for k in range(5)]
-    lam = tiaw_lambda("tiaw_landmark")(*batch)
-    want = [numpy_tiaw(f[fm], s, marks[lm])[0] for f, fm, s, marks, lm in items]
-    np.testing.assert_allclose(np.asarray(lam), want, atol=1e-5)
-    np.testing.assert_array_equal(tiaw_lambda("fixed", 0.1)(*batch), np.full(3, 0.1, np.float32))
+    scores = jax.jit(batched_tiaw)(*batch)
+    want = np.array([numpy_tiaw(f[fm], s, marks[lm]) for f, fm, s, marks, lm in items])  # [3, 3]
+    np.testing.assert_allclose(np.asarray(scores.tiaw), want[:, 0], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(scores.coarse), want[:, 1], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(scores.fine), want[:, 2], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(scores.lam), np.maximum(want[:, 0], 0.0), atol=1e-5)
     poisoned = list(batch)
     poisoned[2] = batch[2].at[0].set(jnp.nan)
-    out = np.asarray(tiaw_lambda("tiaw")(*poisoned))
-    assert out[0] == 0.0 and np.isfinite(out).all()
-    with pytest.raises(ValueError, match="unknown lambda_mode"):
-        tiaw_lambda("clip_score")
-    assert jax.vmap(tiaw)(*batch)[0].shape == (3,)
+    out = batched_tiaw(*poisoned)
+    assert np.isnan(out.tiaw[0]) and out.lam[0] == 0.0 and np.isfinite(out.lam).all()
+    # A pair whose sentence points away from its frames has TIAW < 0 and lambda 0.
+    frames = rng.normal(size=(1, 4, 16)) + 3.0
+    away = batched_tiaw(frames, np.ones((1, 4), bool), -frames.mean(1), np.zeros((1, 1, 16)),
+                        np.zeros((1, 1), bool))
+    assert float(away.tiaw[0]) < 0.0 and float(away.lam[0]) == 0.0

@@ -19,15 +19,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from phinav_jax.scoring.tiaw import tiaw
+from phinav_jax.scoring.tiaw import TIAWScores, batched_tiaw
 
 CONFIG_FILE = "config.json"
 PREPROCESSOR_FILE = "preprocessor_config.json"
@@ -112,7 +111,8 @@ class HFClip:
           max_landmarks: M, the landmark axis the batch is padded to (>= 1).
 
         Returns:
-          `lambda`, `coarse`, `fine`: [B] f32 (non-finite values are left as they are);
+          `lambda`: [B] f32 Eq. 7's weight (`tiaw.batched_tiaw`: non-finite -> 0, clipped at
+          0); `tiaw`, `coarse`, `fine`: [B] f32 as computed (non-finite values left as they are);
           `truncated`: how many sentences were cut at `max_text_tokens`;
           `landmarks_truncated`: the same for the (distinct) landmark phrases.
         """
@@ -150,18 +150,14 @@ class HFClip:
             for j, p in enumerate(ls):
                 landmark_emb[i, j], landmark_mask[i, j] = phrase_emb[row[p]], True
 
-        lam, coarse, fine = (np.asarray(x) for x in _batched_tiaw(
-            frame_emb, frame_mask, sentence_emb, landmark_emb, landmark_mask))
-        return {"lambda": lam, "coarse": coarse, "fine": fine, "truncated": truncated,
+        scores = jax.tree.map(np.asarray, _scored(frame_emb, frame_mask, sentence_emb,
+                                                   landmark_emb, landmark_mask))
+        return {"lambda": scores.lam, "tiaw": scores.tiaw, "coarse": scores.coarse,
+                "fine": scores.fine, "truncated": truncated,
                 "landmarks_truncated": marks_truncated}
 
 
-@jax.jit
-def _batched_tiaw(frame_emb, frame_mask, sentence_emb, landmark_emb, landmark_mask):
-    """`tiaw` over a batch: [B, T, D], [B, T], [B, D], [B, M, D], [B, M] -> 3 x [B]."""
-    return jax.vmap(tiaw)(jnp.asarray(frame_emb), jnp.asarray(frame_mask),
-                          jnp.asarray(sentence_emb), jnp.asarray(landmark_emb),
-                          jnp.asarray(landmark_mask))
+_scored: Callable[..., TIAWScores] = jax.jit(batched_tiaw)  # [B, T, D], ... -> TIAWScores [B]
 
 
 def _features(out) -> Any:

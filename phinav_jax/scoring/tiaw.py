@@ -12,9 +12,16 @@ as a sentence (g(I_H)) and of its landmark nouns (g(m_j)), all from one dual enc
 `sim` is the cosine similarity. Masks mark the valid frames (T padded) and landmarks (M padded);
 with no landmark, S_fine = 0. The mean of Eq. 2 is taken over the raw frame embeddings, as the
 equation writes it. Pure `jnp`, `vmap`pable over a batch of pairs.
+
+`batched_tiaw` is the one batched form every caller uses (training's Stage 2 with navclip or
+transformers' CLIP, experiments/tiaw_analysis.py): it also gives the weight `lam` that Eq. 7
+multiplies, TIAW with a non-finite value set to 0 and a negative one clipped at 0 (a negative
+coarse cosine would push the executed actions away).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -61,18 +68,27 @@ def tiaw(
     return (coarse + fine) / 2.0, coarse, fine
 
 
-def tiaw_lambda(mode: str, fixed: float = 1.0):
-    """A batched `(frame_emb [B,T,D], frame_mask, sentence_emb [B,D], landmark_emb [B,M,D],
-    landmark_mask) -> lambda [B]` for a lambda mode; non-finite values become 0."""
-    if mode not in LAMBDA_MODES:
-        raise ValueError(f"unknown lambda_mode {mode!r}; expected one of {LAMBDA_MODES}")
+class TIAWScores(NamedTuple):
+    """TIAW of a batch of B trajectory-instruction pairs (a pytree; unpacks as (lam, coarse,
+    fine, tiaw))."""
 
-    def batched(frame_emb, frame_mask, sentence_emb, landmark_emb, landmark_mask):
-        if mode == "fixed":
-            lam = jnp.full(frame_emb.shape[:1], fixed, frame_emb.dtype)
-        else:  # the two TIAW modes differ in which words fill `landmark_emb`
-            lam = jax.vmap(tiaw)(frame_emb, frame_mask, sentence_emb, landmark_emb,
-                                 landmark_mask)[0]
-        return jnp.where(jnp.isfinite(lam), lam, 0.0)
+    lam: jax.Array  # [B] f32 Eq. 7's weight: tiaw, non-finite -> 0, clipped at 0
+    coarse: jax.Array  # [B] f32 S_coarse (Eq. 2)
+    fine: jax.Array  # [B] f32 S_fine (Eq. 5)
+    tiaw: jax.Array  # [B] f32 (S_coarse + S_fine) / 2 as computed (may be negative or NaN)
 
-    return jax.jit(batched)
+
+def batched_tiaw(
+    frame_emb: jax.Array,  # [B, T, D]
+    frame_mask: jax.Array,  # [B, T] bool
+    sentence_emb: jax.Array,  # [B, D]
+    landmark_emb: jax.Array,  # [B, M, D]
+    landmark_mask: jax.Array,  # [B, M] bool
+    eps: float = EPSILON,
+) -> TIAWScores:
+    """`tiaw` over a batch of pairs, with lambda = max(tiaw, 0) where finite, else 0."""
+    lam, coarse, fine = jax.vmap(lambda *a: tiaw(*a, eps=eps))(
+        jnp.asarray(frame_emb), jnp.asarray(frame_mask), jnp.asarray(sentence_emb),
+        jnp.asarray(landmark_emb), jnp.asarray(landmark_mask))
+    clean = jnp.where(jnp.isfinite(lam), jnp.maximum(lam, 0.0), 0.0)
+    return TIAWScores(lam=clean, coarse=coarse, fine=fine, tiaw=lam)

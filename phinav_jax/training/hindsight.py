@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from phinav_jax.data.dataset import SplitData
-from phinav_jax.scoring.tiaw import LAMBDA_MODES, tiaw
+from phinav_jax.scoring.tiaw import LAMBDA_MODES, batched_tiaw
 from phinav_jax.sim.env import STOP, NavEnv
 from phinav_jax.speakers import SPEAKERS, make_speaker
 from phinav_jax.speakers.base import Request, SpeakStats, speak
@@ -117,52 +117,54 @@ def _embed_path(env: NavEnv, navclip_module, config, p, scene, pose, mask):
     return navclip_module.embed_frames(p, config, rgb), mask
 
 
-def _score_text(navclip_module, config, p, frames, mask, sentence, marks, mark_mask):
-    """[3] (lambda, coarse, fine) of one path's frames [T,D] and one text (Eqs. 2-5)."""
-    sent = navclip_module.embed_text(p, config, sentence)  # [D]
-    lms = navclip_module.embed_text(p, config, marks)  # [M, D]
-    return jnp.stack(tiaw(frames, mask, sent, lms, mark_mask))
+def _embed_texts(navclip_module, config, p, sentence, marks):
+    """g of Eqs. 2-4 for one text: (sentence [L] -> [D], landmark phrases [M, Lp] -> [M, D])."""
+    return navclip_module.embed_text(p, config, sentence), navclip_module.embed_text(p, config,
+                                                                                      marks)
 
 
-def _mapped(one: Callable, chunk: int) -> Callable:
-    """jit `(p, *per-path arrays [B, ...]) -> (lambda, coarse, fine) [B]`, `chunk` paths at a
-    time, of `one(p, *one path's arrays) -> [3]`."""
+def _path_embedder(env: NavEnv, navclip_module, config, chunk: int) -> Callable:
+    def run(p, scenes, pose, mask):
+        return jax.lax.map(lambda a: _embed_path(env, navclip_module, config, p, *a),
+                           (scenes, pose, mask), batch_size=chunk)
 
-    def run(p, *args):
-        out = jax.lax.map(lambda a: one(p, *a), args, batch_size=chunk)  # [B, 3]
-        return out[:, 0], out[:, 1], out[:, 2]
+    return run
 
-    return jax.jit(run)
+
+def _text_scorer(navclip_module, config, chunk: int) -> Callable:
+    def run(p, frame_emb, mask, sentence, marks, mark_mask):
+        sent, lms = jax.lax.map(lambda a: _embed_texts(navclip_module, config, p, *a),
+                                (sentence, marks), batch_size=chunk)  # [B, D], [B, M, D]
+        return batched_tiaw(frame_emb, mask, sent, lms, mark_mask)
+
+    return run
 
 
 def make_scorer(env: NavEnv, navclip_module, config, chunk: int) -> Callable:
     """jit `(params, scenes [B], pose [B,T,3], mask [B,T], sentence [B,L], marks [B,M,Lp],
-    mark_mask [B,M]) -> (lambda, coarse, fine) [B]`: frames re-rendered on the device (with a
-    panoramic env, the 4 views of each pose are 4 frames of the path's video)."""
+    mark_mask [B,M]) -> TIAWScores [B]`: frames re-rendered on the device (with a panoramic
+    env, the 4 views of each pose are 4 frames of the path's video), `chunk` paths at a time."""
+    embed, score = _path_embedder(env, navclip_module, config, chunk), _text_scorer(
+        navclip_module, config, chunk)
 
-    def one(p, scene, pose, mask, sentence, marks, mark_mask):
-        frames, mask = _embed_path(env, navclip_module, config, p, scene, pose, mask)
-        return _score_text(navclip_module, config, p, frames, mask, sentence, marks, mark_mask)
+    def run(p, scenes, pose, mask, sentence, marks, mark_mask):
+        frames, frame_mask = embed(p, scenes, pose, mask)
+        return score(p, frames, frame_mask, sentence, marks, mark_mask)
 
-    return _mapped(one, chunk)
+    return jax.jit(run)
 
 
 def make_path_embedder(env: NavEnv, navclip_module, config, chunk: int) -> Callable:
     """jit `(params, scenes [B], pose [B,T,3], mask [B,T]) -> (frame_emb [B,T(*4),D], mask
     [B,T(*4)])`: the first half of `make_scorer`, `chunk` paths at a time; with
     `make_text_scorer`, for scoring many texts against the same paths (their frames once)."""
-
-    def run(p, scenes, pose, mask):
-        return jax.lax.map(lambda a: _embed_path(env, navclip_module, config, p, *a),
-                           (scenes, pose, mask), batch_size=chunk)
-
-    return jax.jit(run)
+    return jax.jit(_path_embedder(env, navclip_module, config, chunk))
 
 
 def make_text_scorer(navclip_module, config, chunk: int) -> Callable:
     """jit `(params, frame_emb [B,T,D], mask [B,T], sentence [B,L], marks [B,M,Lp], mark_mask
-    [B,M]) -> (lambda, coarse, fine) [B]`: the second half of `make_scorer`."""
-    return _mapped(lambda p, *a: _score_text(navclip_module, config, p, *a), chunk)
+    [B,M]) -> TIAWScores [B]`: the second half of `make_scorer`."""
+    return jax.jit(_text_scorer(navclip_module, config, chunk))
 
 
 def hindsight_targets(traj, stop_at_end: bool):
@@ -354,20 +356,19 @@ class HindsightStage:
             if self.hf_clip is not None:  # frames rendered on the device, CLIP on the host
                 scored = self.hf_clip.score(frames, mask[:, :t_max],
                                             [t or "" for t in texts], words, m)
-                lam, coarse, fine = scored["lambda"], scored["coarse"], scored["fine"]
+                lam, raw, coarse, fine = (scored[k] for k in ("lambda", "tiaw", "coarse", "fine"))
                 stats["clip_truncated"] = int(scored["truncated"])  # past CLIP's text length
                 mark_mask = np.array([[j < len(ws) for j in range(m)] for ws in words])
             else:
                 marks, mark_mask = encode_landmarks(vocab, words, m, cfg.landmark_tokens)
-                lam, coarse, fine = (np.asarray(x) for x in self.scorer(
+                lam, coarse, fine, raw = (np.asarray(x) for x in self.scorer(
                     self.navclip_params, self.scenes_of(idx), traj.pose, mask, tokens, marks,
                     mark_mask))
-        bad = ~np.isfinite(lam)
-        # lambda < 0 (a negative coarse cosine) would push the executed actions away: clip at 0.
-        weight = np.where(ok & ~bad, np.maximum(lam, 0.0), 0.0).astype(np.float32)
+        bad = ~np.isfinite(raw)
+        weight = np.where(ok, lam, 0.0).astype(np.float32)  # batched_tiaw: NaN -> 0, clip at 0
         self.last = [{"text": t, "lambda": float(w), "tiaw": float(la), "coarse": float(c),
                       "fine": float(f), "landmarks": list(ws[:m]), "path": p}
-                     for t, w, la, c, f, ws, p in zip(texts, weight, lam, coarse, fine, words,
+                     for t, w, la, c, f, ws, p in zip(texts, weight, raw, coarse, fine, words,
                                                       _paths(traj))]
         stats.update(lambda_nan=int(bad.sum()),
                      lambda_mean=float(weight[ok].mean()) if ok.any() else 0.0,

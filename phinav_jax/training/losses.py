@@ -50,6 +50,28 @@ def hindsight_loss(logits, executed_actions, mask, inflection_coef: float = INFL
     return weighted_ce(logits, executed_actions, w)
 
 
+def phinav_loss(logits, expert_actions, executed_actions, mask, hindsight, lam,
+                inflection_coef: float = INFLECTION_WEIGHT):
+    """Eq. 7, L = L_expert + lam * L_hindsight, over a batch of B entries, each either an expert
+    entry (Eq. 1 on the oracle's actions) or a hindsight pair (Eq. 6 on its executed actions).
+
+    Args:
+      logits: [B, T, 4]; expert_actions, executed_actions: [B, T] i32; mask: [B, T] bool.
+      hindsight: [B] bool, the entries that are hindsight pairs (I_H in their tokens).
+      lam: [B] f32, each entry's factor in the sum: a hindsight pair's lambda (TIAW or fixed),
+        1 for an expert entry (0 for a padding copy, which then weighs nothing).
+
+    Returns:
+      (loss: the mean over the B entries of lam * the entry's loss, expert [B], hindsight [B]:
+      `expert_loss` and `hindsight_loss` per entry, 0 where the entry is of the other kind).
+    """
+    expert = expert_loss(logits, expert_actions, mask, inflection_coef)  # [B]
+    hind = hindsight_loss(logits, executed_actions, mask, inflection_coef)  # [B]
+    expert = jnp.where(hindsight, 0.0, expert)
+    hind = jnp.where(hindsight, hind, 0.0)
+    return jnp.sum(lam * (expert + hind)) / lam.shape[0], expert, hind
+
+
 def progress_loss(pred: jax.Array, target: jax.Array, mask: jax.Array) -> jax.Array:
     """Masked mean squared error of the progress monitor, [B]."""
     m = mask.astype(pred.dtype)

@@ -82,20 +82,19 @@ def replay(policy: PolicyFns, params, obs, tokens, actions):
 
 
 def batch_loss(policy: PolicyFns, cfg: LossConfig, params, obs, batch: Batch):
-    """(scalar loss, metrics) of one batch; the mean over entries of weight * per-entry loss."""
+    """(scalar loss, metrics) of one batch: Eq. 7 (`losses.phinav_loss`) over its entries, each
+    entry's factor `batch.weight` (1 for an expert entry, lambda for a hindsight pair), plus the
+    progress monitor's loss where `cfg.progress_weight` > 0."""
     logits, progress = jax.vmap(replay, in_axes=(None, None, 0, 0, 0))(
         policy, params, obs, batch.tokens, batch.action)
     hindsight = batch.kind == KIND_HINDSIGHT
-    target = jnp.where(hindsight[:, None], batch.action, batch.expert_action)
-    per = losses.weighted_ce(logits, target,
-                             losses.inflection_weights(target, batch.mask, cfg.inflection_coef))
-    expert_l = jnp.where(hindsight, 0.0, per)
-    hind_l = jnp.where(hindsight, per, 0.0)
-    n = batch.weight.shape[0]
-    loss = jnp.sum(batch.weight * per) / n
+    loss, expert_l, hind_l = losses.phinav_loss(logits, batch.expert_action, batch.action,
+                                                batch.mask, hindsight, batch.weight,
+                                                cfg.inflection_coef)
     prog = losses.progress_loss(progress, batch.progress, batch.mask & ~hindsight[:, None])
     if cfg.progress_weight > 0:
         loss = loss + cfg.progress_weight * jnp.mean(prog)
+    target = jnp.where(hindsight[:, None], batch.action, batch.expert_action)
     valid = batch.mask.astype(jnp.float32)
     acc = jnp.sum((jnp.argmax(logits, -1) == target) * valid) / jnp.maximum(valid.sum(), 1.0)
     n_exp = jnp.maximum(jnp.sum(batch.kind == KIND_EXPERT), 1)
