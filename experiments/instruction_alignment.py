@@ -54,7 +54,7 @@ from phinav_jax.data.r2r_format import DatasetError, write_report
 from phinav_jax.evaluation.language import caption_scores, normalize, sacrebleu_bleu, tokenize
 from phinav_jax.scoring.landmarks import SPACY_MODEL
 from phinav_jax.speakers import SPEAKERS, make_speaker
-from phinav_jax.speakers.base import Request, SpeakStats, speak
+from phinav_jax.speakers.base import Request, SpeakStats, speak, speaker_needs
 
 MODES = ("zero_shot", "template", "in_context")
 MODE_LABELS = {"zero_shot": "Zero-shot", "template": "Template", "in_context": "Expert-In-Context"}
@@ -350,7 +350,7 @@ def run(data_dir: str, split_name: str = "val_unseen", speakers: Sequence[str] =
             except (ValueError, OSError, ImportError) as e:
                 rows.append(row | {"status": "error", "note": str(e)})
                 continue
-            needs = bool(getattr(backend, "needs_frames", False))
+            needs = speaker_needs(backend).frames
             if needs and frames is None:
                 t = time.time()
                 source = FrameSource(split, width, height)
