@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-PREEMPTED = 143  # trainer.PREEMPTED_EXIT (not imported: this module starts no JAX)
+PREEMPTED = 143  # loops.PREEMPTED_EXIT (not imported: this module starts no JAX)
 TIME_KEYS = ("collect_s", "speaker_s", "seconds", "wall_s", "time_s")
 
 # Each variant: the train config and its overrides (the tiny sizes; no evaluation).

@@ -22,7 +22,7 @@ from phinav_jax.data.builder import build_dataset, format_stats
 from phinav_jax.data.presets import PRESETS, get_preset
 from phinav_jax.data.r2r_format import atomic_write_bytes, dumps_json
 from phinav_jax.evaluation import metrics
-from phinav_jax.training.trainer import NaNLoss
+from phinav_jax.training.loops import NaNLoss
 
 _DATA = flags.DEFINE_string("data_dir", "data/small",
                             "Dataset folder (built there if absent or an empty folder).")

@@ -26,7 +26,7 @@ from ml_collections import config_flags
 
 from experiments.cli import fail, input_errors
 from phinav_jax.training.run import load_run_config, train_and_evaluate
-from phinav_jax.training.trainer import NaNLoss
+from phinav_jax.training.loops import NaNLoss
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Config file (see experiments/configs).",
                                           lock_config=True)

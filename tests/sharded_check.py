@@ -106,9 +106,9 @@ def main(root: Path) -> dict:
     lap("init", t)
     state_s = sharded.replicate(jax.tree.map(jnp.array, state))
     idx = np.stack([np.arange(0, 8, 2), np.arange(1, 9, 2)])  # [K=2, 4] train episodes
-    keys = single._keys(3)
-    traj = single.collect(state.params, idx, 0.5, keys)
-    traj_s = sharded.collect(state_s.params, idx, 0.5, keys)
+    keys = single.keys(3)
+    traj = single.trajectories(state.params, idx, 0.5, keys)
+    traj_s = sharded.trajectories(state_s.params, idx, 0.5, keys)
     out["rollout_action_mismatch"] = int(sum(
         np.sum(a != b) for a, b in [(traj.action, traj_s.action), (traj.mask, traj_s.mask),
                                     (traj.expert_action, traj_s.expert_action)]))
@@ -125,9 +125,9 @@ def main(root: Path) -> dict:
     batch_s = sharded.device_batch(entries)
     out["batch_sharding"] = str(batch_s.pose.sharding.spec)
     assert len(batch_s.pose.sharding.device_set) == DEVICES
-    single.update, sharded.update = sgd_update(single), sgd_update(sharded)
-    new, m = single.update(jax.tree.map(jnp.array, state), single.device_batch(entries))
-    new_s, m_s = sharded.update(state_s, batch_s)
+    sgd, sgd_s = sgd_update(single), sgd_update(sharded)
+    new, m = sgd(jax.tree.map(jnp.array, state), single.device_batch(entries))
+    new_s, m_s = sgd_s(state_s, batch_s)
     lap("updates", t)
     out["params_sharding"] = str(jax.tree.leaves(new_s.params)[0].sharding.spec)
     assert all(x.sharding.is_fully_replicated for x in jax.tree.leaves(new_s.params))
@@ -139,13 +139,16 @@ def main(root: Path) -> dict:
     out["update_metrics_max_rel"] = max_rel(host(m_s), host(m))
     out["update_param_change"] = tree_rel(host(new.params), host(state.params))
 
-    # A whole (one-update) run on the mesh, checkpointed and restored.
+    # A whole (one-update) run on the mesh with the SGD update, checkpointed and restored.
+    sharded.files.close()
+    sharded = Trainer(sharded.cfg, policy_cfg, ENV_CONFIG, train, root / "sharded_run",
+                      rollout=sharded.rollout, update=sgd_s, **quiet)
     final = sharded.run()
-    restored, _, loop = sharded.restore()
-    out["run_restored_phase"] = loop["phase"]
+    restored, _, phase = sharded.restore()
+    out["run_restored_phase"] = phase
     out["run_restored_max_rel"] = max_rel(host(restored.params), host(final.params))
-    sharded.ckpt.close()
-    single.ckpt.close()
+    sharded.files.close()
+    single.files.close()
     lap("run", t)
     return out
 

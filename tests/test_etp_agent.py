@@ -32,8 +32,7 @@ from phinav_jax.evaluation import metrics
 from phinav_jax.policy import etp, topo_map
 from phinav_jax.sim import geodesic
 from phinav_jax.sim.env import FORWARD, STOP, TURN_LEFT, TURN_RIGHT, EnvConfig, NavEnv
-from phinav_jax.training import etp_trainer, run
-from phinav_jax.training.checkpoint import Checkpointer
+from phinav_jax.training import etp_trainer, loops, run
 from phinav_jax.training.etp_rollout import Decisions, ETPAgent, ETPAgentConfig, ETPBatch
 from phinav_jax.training.etp_trainer import hindsight_path, load_waypoints
 from phinav_jax.training.trainer import seed_slice
@@ -190,7 +189,7 @@ def test_walking_moves_by_env_steps_only(teacher_runs):
 
 
 def trainer_rollout(tr, params, idx: np.ndarray, ratio: float, u: int = 0, episodes=None):
-    """The trainer's own rollout call (as `ETPTrainer.collect`), with the final State."""
+    """The trainer's own rollout call (as `ETPTrainer.decisions`), with the final State."""
     t = tr.train
     keys = jnp.stack([jax.random.fold_in(jax.random.key(s), u) for s in tr.cfg.seeds])
     eps = t.episode_batch(idx) if episodes is None else episodes
@@ -472,9 +471,10 @@ def trained(kit):
     budget_log: list[str] = []
     killed = run.make_trainer(budget, kit.train, root / "resumed", log=budget_log.append)
     killed.run()  # the time budget stops it after update 1, checkpointed
-    budget_stop = (killed.stopped_by_time_budget, killed.ckpt.latest_step(), budget_log)
+    budget_stop = (killed.files.stopped_by_time_budget, killed.files.ckpt.latest_step(),
+                   budget_log)
     killed.cfg = dataclasses.replace(killed.cfg, time_budget_s=0.0)
-    killed.ckpt = Checkpointer(root / "resumed")
+    killed.files = loops.RunFiles(killed.cfg, root / "resumed", budget_log.append)
 
     def kill(it, epoch, u):
         if u == 1:
@@ -482,13 +482,14 @@ def trained(kit):
 
     with pytest.raises(Killed):  # resumes at update 2 and is killed before its checkpoint
         killed.run(progress=kill)
-    killed_at = killed.ckpt.latest_step()
-    killed.ckpt.close()
+    killed_at = killed.files.ckpt.latest_step()
+    killed.files.close()
     log: list[str] = []
     results = run.train_and_evaluate(config, root / "resumed", log=log.append)
     again = run.make_trainer(config, kit.train, root / "resumed", log=lambda s: None)
-    resumed, phase = again.restore()
-    again.ckpt.close()
+    resumed, buffers, phase = again.restore()
+    again.files.close()
+    assert buffers == []  # the ETP agent trains on each batch at once: no buffer
     return {"trainer": tr, "full": full, "resumed": host(resumed), "phase": phase,
             "killed_at": killed_at, "budget_stop": budget_stop, "log": log, "results": results,
             "sizes": sizes,
@@ -574,12 +575,12 @@ def test_phinav_batch_scores_tiaw_on_the_panoramas(kit, trained, tmp_path):
     assert config["phinav"]["scorer"] == "navclip"
     (tmp_path / "phinav").mkdir()
     tr = run.make_trainer(config, kit.train, tmp_path / "phinav", log=lambda s: None)
-    tr.ckpt.close()
+    tr.files.close()
     assert tr.rollout is trained["trainer"].rollout  # program B, shared
     idx = np.stack([PATHS[:B], PATHS[2:2 + B]])
-    dec, _ = tr.collect(tr.initial()[0].params, idx, 0.5, 0)
+    dec, _ = tr.decisions(tr.initial()[0].params, idx, 0.5, 0)
     totals: dict = {}
-    batch = host(tr.batch(dec, idx, 0, totals))
+    batch = host(tr.update_batch(dec, idx, 0, totals))
     written = read_jsonl(tmp_path / "phinav" / "hindsight.jsonl")
     assert len(written) == SEEDS * B  # one line per episode of each seed
     assert [w["episode_index"] for w in written] == idx.ravel().tolist()
@@ -652,11 +653,11 @@ def test_phinav_batch_with_the_learned_4_view_speaker(kit, trained, tmp_path):
     config = dict(kit.config, name=c.name, phinav=dict(phinav, speaker_dir=str(tmp_path / "pano")))
     (tmp_path / "run").mkdir()
     tr = run.make_trainer(config, kit.train, tmp_path / "run", log=lambda s: None)
-    tr.ckpt.close()
+    tr.files.close()
     idx = np.stack([PATHS[:B], PATHS[2:2 + B]])
-    dec, _ = tr.collect(tr.initial()[0].params, idx, 0.5, 0)
+    dec, _ = tr.decisions(tr.initial()[0].params, idx, 0.5, 0)
     totals: dict = {}
-    batch = host(tr.batch(dec, idx, 0, totals))
+    batch = host(tr.update_batch(dec, idx, 0, totals))
     written = read_jsonl(tmp_path / "run" / "hindsight.jsonl")
     assert len(written) == SEEDS * B
     assert totals["hindsight_pairs"] + totals["speaker_failures"] == SEEDS * B

@@ -1,5 +1,5 @@
 """The idle-fraction profile of Phi-Nav's collection: the trace parser
-(phinav_jax/evaluation/profile.py) on small synthetic traces, the order of `Trainer.collect` with
+(phinav_jax/evaluation/profile.py) on small synthetic traces, the order of `phinav.overlapped` with
 the host overlap on and off, and `experiments/profile_phinav.py` end to end on the tiny preset
 with the narrator (both orders give the same trajectories and buffers)."""
 
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from phinav_jax.evaluation import profile as pr
-from phinav_jax.training.trainer import Trainer, TrainerConfig
+from phinav_jax.training import phinav
 from tests.conftest import build_tiny
 
 
@@ -94,64 +94,40 @@ def test_find_and_load_a_gzipped_trace(tmp_path):
     assert pr.load_trace(pr.find_trace(tmp_path)) == CPU_TRACE
 
 
+def _overlapped_calls(overlap: bool, stage2: bool) -> list[str]:
+    calls = []
+
+    def dispatch(c):
+        calls.append(f"rollout {c}")
+        return c
+
+    def prepare(c, job):
+        assert job == c
+        calls.append(f"device part {c}")
+        return c
+
+    phinav.overlapped(3, dispatch, prepare, lambda c: calls.append(f"host part {c}"), overlap,
+                      stage2)
+    return calls
+
+
 @pytest.mark.parametrize("overlap, order", [
-    (True, ["rollout 0", "rollout 1", "stage2 0", "rollout 2", "stage2 1", "stage2 2"]),
-    (False, ["rollout 0", "stage2 0", "rollout 1", "stage2 1", "rollout 2", "stage2 2"]),
+    (True, ["rollout 0", "rollout 1", "device part 0", "host part 0", "rollout 2",
+            "device part 1", "host part 1", "device part 2", "host part 2"]),
+    (False, ["rollout 0", "device part 0", "host part 0", "rollout 1", "device part 1",
+             "host part 1", "rollout 2", "device part 2", "host part 2"]),
 ])
 def test_collect_dispatches_ahead_only_with_the_overlap(overlap, order):
-    calls = []
-
-    def rollout(params, episodes, tokens, beta, keys):
-        calls.append(f"rollout {episodes[0, 0] // 2}")
-        return {"x": episodes.astype(np.float32)}, None
-
-    fake = types.SimpleNamespace(
-        cfg=TrainerConfig(collect_batch=2, overlap_host=overlap), rollout=rollout,
-        train=types.SimpleNamespace(episode_batch=lambda i: i, instruction_tokens=np.zeros((6, 3))),
-        replicate=lambda tree: tree, on_mesh=lambda tree: tree)  # one device: no mesh
-    idx = np.arange(6)[None]  # [K=1, 6]: three chunks of two
-    out = Trainer.collect(fake, {}, idx, 1.0, jax.random.key(0)[None],
-                          lambda rows, traj: calls.append(f"stage2 {rows[0] // 2}"))
-    assert calls == order
-    np.testing.assert_array_equal(out["x"], idx)
+    assert _overlapped_calls(overlap, stage2=False) == order
 
 
-def test_with_phinav_the_next_rollout_is_dispatched_at_stage2s_host_phase():
+def test_with_phinav_the_next_rollout_is_dispatched_between_stage2s_parts():
     # Stage 2's own device work (frames, the learned speaker) must not queue behind the next
-    # rollout: that is dispatched where the stage calls its host_phase hook
-    calls = []
-    stage = types.SimpleNamespace(host_phase=None)
-
-    def rollout(params, episodes, tokens, beta, keys):
-        calls.append(f"rollout {episodes[0, 0] // 2}")
-        return {"x": episodes.astype(np.float32)}, None
-
-    def on_chunk(rows, traj):
-        c = rows[0] // 2
-        calls.append(f"device part {c}")
-        stage.host_phase()
-        stage.host_phase()  # a second call dispatches nothing more
-        calls.append(f"host part {c}")
-
-    for overlap, order in [
-        (True, ["rollout 0", "device part 0", "rollout 1", "host part 0", "device part 1",
-                "rollout 2", "host part 1", "device part 2", "host part 2"]),
-        (False, ["rollout 0", "device part 0", "host part 0", "rollout 1", "device part 1",
-                 "host part 1", "rollout 2", "device part 2", "host part 2"]),
-    ]:
-        calls.clear()
-        if not overlap:
-            stage.host_phase = lambda: None  # what a Stage 2 outside collect calls
-        fake = types.SimpleNamespace(
-            cfg=TrainerConfig(collect_batch=2, overlap_host=overlap), rollout=rollout,
-            hindsight=stage, replicate=lambda tree: tree, on_mesh=lambda tree: tree,
-            train=types.SimpleNamespace(episode_batch=lambda i: i,
-                                        instruction_tokens=np.zeros((6, 3))))
-        out = Trainer.collect(fake, {}, np.arange(6)[None], 1.0, jax.random.key(0)[None],
-                              on_chunk)
-        assert calls == order, overlap
-        np.testing.assert_array_equal(out["x"], np.arange(6)[None])
-        assert overlap is False or stage.host_phase is None  # unhooked after the collect
+    # rollout: that is dispatched after Stage 2's device part, before its host part
+    assert _overlapped_calls(True, stage2=True) == [
+        "rollout 0", "device part 0", "rollout 1", "host part 0", "device part 1", "rollout 2",
+        "host part 1", "device part 2", "host part 2"]
+    assert _overlapped_calls(False, stage2=True) == _overlapped_calls(False, stage2=False)
 
 
 @pytest.fixture(scope="module")

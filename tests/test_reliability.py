@@ -20,14 +20,14 @@ import pytest
 
 from experiments import fault_injection as fi
 from phinav_jax.training.checkpoint import CORRUPT_DIR, DIGEST_FILE, Checkpointer, WorkdirError
-from phinav_jax.training.trainer import (
+from phinav_jax.training.loops import (
     PREEMPTED_EXIT,
     Preempted,
-    RunLog,
-    TrainerConfig,
+    RunFiles,
     append_jsonl,
     trim_jsonl,
 )
+from phinav_jax.training.trainer import TrainerConfig
 from tests.conftest import build_tiny
 
 
@@ -120,11 +120,9 @@ def test_trim_jsonl_drops_records_past_the_phase_and_torn_lines(tmp_path):
     assert trim_jsonl(path, lambda r: 0, 3) == 0  # nothing past: the file is not rewritten
 
 
-def _runlog(tmp_path: Path, **cfg) -> tuple[RunLog, list[str]]:
-    r, logs = RunLog(), []
-    r.cfg, r.workdir, r.log = TrainerConfig(**cfg), tmp_path, logs.append
-    r.metrics_path = tmp_path / "metrics.jsonl"
-    return r, logs
+def _runlog(tmp_path: Path, **cfg) -> tuple[RunFiles, list[str]]:
+    logs = []
+    return RunFiles(TrainerConfig(**cfg), tmp_path, logs.append), logs
 
 
 def test_resume_logs_dagger_phases(tmp_path):
@@ -141,11 +139,11 @@ def test_resume_logs_dagger_phases(tmp_path):
     assert fi.read_records(tmp_path / "hindsight.jsonl") == hind  # both collections are <= 4
     r.resume_logs(0)  # a fresh start: a killed run's records before its first checkpoint
     assert fi.read_records(r.metrics_path) == [] and len(logs) == 3
+    r.close()
 
 
 def test_sigterm_stops_at_the_next_checkpoint(tmp_path):
     r, logs = _runlog(tmp_path, algorithm="scheduled_sampling")
-    r.ckpt = Checkpointer(tmp_path)
     before = signal.getsignal(signal.SIGTERM)
     with r.sigterm_stops():
         r.checkpointed(1)  # no signal yet: goes on

@@ -123,31 +123,32 @@ class Kit:
     def env(self):
         return self.shared.env
 
-    def trainer(self, name: str, log=None, **changes) -> Trainer:
-        """A Trainer in `root/name` that runs the shared compiled functions."""
+    def trainer(self, name: str, log=None, rollout=None, update=None, **changes) -> Trainer:
+        """A Trainer in `root/name` that runs the shared compiled functions (or `rollout`,
+        `update` wrapped around them)."""
         cfg = dataclasses.replace(BASE, **changes)
         assert all(getattr(cfg, f) == getattr(BASE, f) for f in COMPILED_FIELDS)
-        tr = Trainer(
+        return Trainer(
             cfg,
             self.policy_cfg,
             ENV_CONFIG,
             self.train,
             self.root / name,
             log=log or (lambda s: None),
+            rollout=rollout or self.seeded_rollout,
+            update=update or self.seeded_update,
         )
-        tr.rollout, tr.update = self.seeded_rollout, self.seeded_update
-        return tr
 
     def restore(self, name: str):
         """(TrainState of the one seed, its Buffer, loop) of the latest checkpoint in
         `root/name`."""
         tr = self.trainer(name)
         try:
-            state, buffers, loop = tr.restore()
+            state, buffers, phase = tr.restore()
         finally:
-            tr.ckpt.close()
+            tr.files.close()
         assert len(buffers) == 1
-        return seed_slice(state, 0), buffers[0], loop
+        return seed_slice(state, 0), buffers[0], phase
 
     def batch_of(self, traj, rows: np.ndarray):
         """A device Batch of EPISODES' trajectories `traj` (numpy), through a Buffer."""
@@ -164,7 +165,7 @@ def kit(tmp_path_factory):
         mp.setattr(cma, "init", init_once(cma.init))
         kit = make_kit(tmp_path_factory.mktemp("training"))
         yield kit
-        kit.shared.ckpt.close()
+        kit.shared.files.close()
 
 
 def make_kit(root: Path) -> Kit:
@@ -273,8 +274,8 @@ def dagger(kit):
 
     with pytest.raises(Killed):
         killed.run(progress=kill)
-    killed_at = killed.ckpt.latest_step()
-    killed.ckpt.close()
+    killed_at = killed.files.ckpt.latest_step()
+    killed.files.close()
     log, calls = [], []
     resumed = kit.trainer("killed", log=log.append)
     resumed_state = host(seed_slice(resumed.run(progress=lambda *a: calls.append(a)), 0))
@@ -476,8 +477,8 @@ def test_rollout_and_update_trace_once_including_after_a_resume(kit, dagger):
     """The module's whole use of the shared functions (test runs, DAgger runs, a resume) traced
     each once; new data and a restored state trace nothing new."""
     assert kit.rollout_traces.n == 1 and kit.update_traces.n == 1
-    state, buffer, loop = kit.restore("killed")
-    assert loop["phase"] == BASE.iterations * (BASE.epochs + 1)
+    state, buffer, phase = kit.restore("killed")
+    assert phase == BASE.iterations * (BASE.epochs + 1)
     idx = np.arange(6, 12)
     traj, _ = kit.rollout(
         state.params,
@@ -513,8 +514,8 @@ def test_a_killed_dagger_run_resumes_to_the_same_result(kit, dagger):
     for name in ("full", "killed"):
         workdir = kit.root / name
         assert (workdir / "metrics.jsonl").is_file() and (workdir / "checkpoints").is_dir()
-        state, buffer, loop = kit.restore(name)
-        assert loop["phase"] == BASE.iterations * per_it and int(state.step) == int(full.step)
+        state, buffer, phase = kit.restore(name)
+        assert phase == BASE.iterations * per_it and int(state.step) == int(full.step)
         buffers.append(buffer.state_dict())
     assert buffers[0]["size"] == BASE.iterations * BASE.update_size
     for k in buffers[0]:
@@ -528,14 +529,14 @@ def test_a_killed_dagger_run_resumes_to_the_same_result(kit, dagger):
 
 
 def test_scheduled_sampling_teacher_ratio_decays(kit):
-    tr = kit.trainer("scheduled", algorithm="scheduled_sampling", updates=4, decay_every=2)
-    betas, rollout = [], tr.rollout
+    betas = []
 
     def recording(params, episodes, tokens, beta, key):
         betas.append(beta)
-        return rollout(params, episodes, tokens, beta, key)
+        return kit.seeded_rollout(params, episodes, tokens, beta, key)
 
-    tr.rollout = recording
+    tr = kit.trainer("scheduled", rollout=recording, algorithm="scheduled_sampling", updates=4,
+                     decay_every=2)
     state = tr.run()
     assert int(state.step[0]) == 4
     expected = [0.75 ** (u // 2 + 1) for u in range(4)]  # 0.75, 0.75, 0.5625, 0.5625
@@ -549,14 +550,32 @@ def test_scheduled_sampling_stops_on_its_time_budget_then_resumes(kit):
     log: list[str] = []
     tr = kit.trainer("budget", log=log.append, algorithm="scheduled_sampling", updates=3,
                      decay_every=2, time_budget_s=1e-9)
-    assert int(tr.run().step[0]) == 1 and tr.stopped_by_time_budget  # spent after update 1
+    assert int(tr.run().step[0]) == 1 and tr.files.stopped_by_time_budget  # spent after update 1
     assert any("time_budget_s=1e-09 spent after update 1 of 3" in line for line in log)
-    assert kit.restore("budget")[2]["phase"] == 1  # checkpointed where it stopped
+    assert kit.restore("budget")[2] == 1  # checkpointed where it stopped
     again = kit.trainer("budget", algorithm="scheduled_sampling", updates=3, decay_every=2)
-    assert int(again.run().step[0]) == 3 and not again.stopped_by_time_budget
+    assert int(again.run().step[0]) == 3 and not again.files.stopped_by_time_budget
     assert [r["update"] for r in read_metrics(kit.root / "budget")] == [0, 1, 2]
     with pytest.raises(ValueError, match="time_budget_s=5.*'dagger'"):
         kit.trainer("budget_dagger", time_budget_s=5.0).run()
+
+
+def test_updates_per_epoch_draws_that_many_batches_from_successive_permutations(kit):
+    from phinav_jax.training.loops import epoch_batches
+
+    buf = Buffer.empty(7, 2, 3)
+    buf.size = 7
+    one_pass = epoch_batches(buf, 3, np.random.default_rng(0))
+    assert len(one_pass) == 3 and all(len(b) == 3 for b in one_pass)  # 7 topped up to 9
+    rows = epoch_batches(buf, 3, np.random.default_rng(0), updates_per_epoch=5)  # 15 of 7
+    assert len(rows) == 5 and all(len(b) == 3 for b in rows)
+    flat = np.concatenate(rows)
+    assert sorted(flat[:7]) == list(range(7)) and sorted(flat[7:14]) == list(range(7))
+    tr = kit.trainer("per_epoch", iterations=1, epochs=2, updates_per_epoch=3)
+    assert int(tr.run().step[0]) == 2 * 3  # not 2 * ceil(6 / 3)
+    assert [r["step"] for r in read_metrics(kit.root / "per_epoch") if "epoch" in r] == [3, 6]
+    with pytest.raises(ValueError, match="updates_per_epoch=2: .*'scheduled_sampling'"):
+        dataclasses.replace(BASE, algorithm="scheduled_sampling", updates_per_epoch=2)
 
 
 # 8. NAN LOSS
@@ -569,8 +588,9 @@ def test_scheduled_sampling_with_phinav_runs_the_three_stages_on_every_batch(kit
     tr = kit.trainer("scheduled_phinav", algorithm="scheduled_sampling", updates=2,
                      decay_every=1, phinav=phinav)
     calls = []
-    speaker = tr.hindsight.speaker
-    tr.hindsight.speaker = lambda reqs, rng: calls.append(len(reqs)) or speaker(reqs, rng)
+    speaker = tr.stage2.speaker
+    tr.stage2 = dataclasses.replace(
+        tr.stage2, speaker=lambda reqs, rng: calls.append(len(reqs)) or speaker(reqs, rng))
     state = seed_slice(tr.run(), 0)
     b = BASE.batch_size
     assert calls == [b, b] and int(state.step) == 2  # a speaker call per batch, then its update
@@ -590,24 +610,23 @@ def test_scheduled_sampling_with_phinav_runs_the_three_stages_on_every_batch(kit
 
 
 def test_a_nan_loss_stops_and_keeps_the_last_good_checkpoint(kit):
-    tr = kit.trainer("nan", iterations=1)
-    returned, update = [], tr.update
+    returned = []
 
     def poisoned(state, batch):
-        state, metrics = update(state, batch)
+        state, metrics = kit.seeded_update(state, batch)
         returned.append(host(seed_slice(state.params, 0)))
         if len(returned) == 3:  # iteration 0, epoch 1, batch 0
             metrics = dict(metrics, loss=jnp.float32(jnp.nan))
         return state, metrics
 
-    tr.update = poisoned
+    tr = kit.trainer("nan", update=poisoned, iterations=1)
     with pytest.raises(NaNLoss, match="iteration 0, epoch 1, batch 0"):
         tr.run()
-    tr.ckpt.close()
+    tr.files.close()
     assert not any(r.get("epoch") == 1 for r in read_metrics(kit.root / "nan"))
     again = kit.trainer("nan", iterations=1)
-    state, _, loop = again.restore()
-    assert loop["phase"] == 2 and int(state.step[0]) == 2  # epoch 0 done
+    state, _, phase = again.restore()
+    assert phase == 2 and int(state.step[0]) == 2  # epoch 0 done
     for a, b in zip(jax.tree.leaves(returned[1]), jax.tree.leaves(seed_slice(state.params, 0))):
         np.testing.assert_array_equal(a, b)
     assert int(again.run().step[0]) == 4  # and it trains on from there
@@ -769,7 +788,7 @@ def test_a_failing_speaker_costs_only_the_hindsight_pass(kit):
             raise RuntimeError("speaker crashed")
         return ["" for _ in requests]
 
-    tr.hindsight.speaker = flaky
+    tr.stage2 = dataclasses.replace(tr.stage2, speaker=flaky)
     tr.run()
     _, buffer, _ = kit.restore("phinav_fail")
     # lambda = 0 for every episode: no hindsight entry, the expert entries as without Phi-Nav
@@ -849,6 +868,8 @@ def test_one_phinav_iteration_with_each_speaker_backend(kit, rollouts_expert, tm
     the hindsight entries trained on. (The narrator's cycle is the tests above.)"""
     from phinav_jax.scoring import navclip
     from phinav_jax.speakers import learned, lvlm
+    from phinav_jax.speakers.base import SpeakerNeeds
+    from phinav_jax.training import phinav
     from phinav_jax.training.hindsight import PhiNavConfig
 
     vocab = kit.train.vocab
@@ -874,23 +895,30 @@ def test_one_phinav_iteration_with_each_speaker_backend(kit, rollouts_expert, tm
     tr = kit.trainer(name, iterations=1, epochs=1, phinav=phinav)
     seen = []
     if backend == "learned":  # its requests: the path's frames, not the example's (unread)
-        assert tr.hindsight.speaker.batch_size == 4  # phinav.speaker_batch: chunks of 4
-        speak = tr.hindsight.speaker.__call__
+        assert tr.stage2.speaker.batch_size == 4  # phinav.speaker_batch: chunks of 4
+        assert tr.stage2.speaker_needs == SpeakerNeeds(frames=True, frame_steps=True,
+                                                       on_device=True)
+        real = tr.stage2.speaker
 
-        def spy_learned(requests, rng):
-            seen.extend(requests)
-            return speak(requests, rng)
+        class SpyLearned:  # the learned speaker, its requests recorded
+            needs = tr.stage2.speaker_needs
+            frame_steps = staticmethod(real.frame_steps)
 
-        tr.hindsight.speaker = spy_learned
+            def __call__(self, requests, rng):
+                seen.extend(requests)
+                return real(requests, rng)
+
+        tr.stage2 = dataclasses.replace(tr.stage2, speaker=SpyLearned())
     if backend == "lvlm":  # what the LVLM is shown: the prompt and the parsed videos
-        original = tr.hindsight.speaker.prompt
+        assert tr.stage2.speaker_needs == SpeakerNeeds(frames=True, example_frames=True)
+        original = tr.stage2.speaker.prompt
 
         def spy(req):
             text, videos = original(req)
             seen.append((req, text, videos))
             return text, videos
 
-        tr.hindsight.speaker.prompt = spy
+        tr.stage2.speaker.prompt = spy
     tr.run()
     n = BASE.update_size
     written = [json.loads(x) for x in (kit.root / name / "hindsight.jsonl").read_text()
@@ -916,8 +944,8 @@ def test_one_phinav_iteration_with_each_speaker_backend(kit, rollouts_expert, tm
                    and r.frames.shape == (len(r.frame_steps), 16, 16, 3) for r in seen)
         assert all(r.example_frames is None for r in seen)
         traj, _ = rollouts_expert  # those steps' frames are the full render's at those steps
-        frames, steps = tr.hindsight.speaker_frames(traj, EPISODES)
-        full = tr.hindsight.frames(EPISODES, traj.pose)
+        frames, steps = phinav.path_frames(tr.stage2, traj, EPISODES)
+        full = phinav.render_frames(tr.stage2, EPISODES, traj.pose)
         assert len(steps) == len(EPISODES) and frames.shape[1] == max(map(len, steps))
         for i, s in enumerate(steps):
             np.testing.assert_array_equal(frames[i, :len(s)], full[i, s])
@@ -947,6 +975,9 @@ def test_a_workdir_of_another_config_is_refused_naming_only_the_real_differences
     save_config(tmp_path, {**config, "expert": {"fraction": 1.0, "subset_seed": 0}})
     with pytest.raises(ConfigMismatch, match=r"differs in: expert.fraction\)"):
         save_config(tmp_path, {**config, "expert": {"fraction": 0.5, "subset_seed": 0}})
+    save_config(tmp_path, {**config, "trainer": {"updates_per_epoch": 0}})  # added since
+    with pytest.raises(ConfigMismatch, match=r"differs in: trainer.updates_per_epoch\)"):
+        save_config(tmp_path, {**config, "trainer": {"updates_per_epoch": 4}})
 
 
 @pytest.mark.parametrize("override, words", [

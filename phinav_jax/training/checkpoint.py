@@ -69,7 +69,7 @@ RUNTIME_KEYS = frozenset({"trainer.time_budget_s", "trainer.progress_bar",
 ADDED_DEFAULTS = {"trainer.time_budget_s": 0.0, "phinav.speaker_workers": 0,
                   "phinav.landmark_workers": 0, "phinav.speaker_batch": 32,
                   "eval.every": 0, "eval.curve_split": "val_unseen", "expert.fraction": 1.0,
-                  "expert.subset_seed": 0}
+                  "expert.subset_seed": 0, "trainer.updates_per_epoch": 0}
 
 
 def save_config(workdir: str | Path, config: dict) -> None:

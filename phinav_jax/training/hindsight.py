@@ -1,13 +1,9 @@
-"""Stage 2 of the Phi-Nav cycle (paper Secs. 3.3-3.4) on the host, between the jitted stages: a
-hindsight speaker writes I_H for each executed trajectory (with one expert example (tau*, I*)
-from the train split in its context; for a speaker that reads pixels, both paths' frames are
-re-rendered on the device first), spaCy finds I_H's landmark nouns, and TIAW's lambda (Eqs. 2-5)
-comes from a jitted navclip program that re-renders and embeds the frames on the device, or from
-transformers' CLIP on the host (`hf_clip`). The pairs go into the buffer as hindsight entries,
-supervised by their own executed actions with weight lambda (Eq. 7).
-
-A speaker failure or an empty text gives lambda = 0 for that episode (counted); a non-finite
-lambda becomes 0 (counted); an I_H longer than the buffer's token width is truncated (counted).
+"""The parts of Stage 2 of the Phi-Nav cycle (paper Secs. 3.3-3.4) that training/phinav.py puts
+together: the cycle's config (`PhiNavConfig`), the scorers of lambda (`FixedLambda`, or TIAW of
+Eqs. 2-5 with a jitted navclip program that re-renders and embeds the frames on the device,
+`NavCLIPScorer`, or with transformers' CLIP on the host, `HFClipScorer`), the path renderer for
+speakers and scorers that read pixels, and the hindsight entries' targets (Eq. 6: the executed
+actions, STOP at the described path's end).
 """
 
 from __future__ import annotations
@@ -20,10 +16,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from phinav_jax.data.dataset import SplitData
-from phinav_jax.scoring.tiaw import LAMBDA_MODES, batched_tiaw
+from phinav_jax.scoring.tiaw import LAMBDA_MODES, TIAWScores, batched_tiaw
 from phinav_jax.sim.env import STOP, NavEnv
-from phinav_jax.speakers import SPEAKERS, make_speaker
-from phinav_jax.speakers.base import Request, SpeakStats, speak
+from phinav_jax.speakers import SPEAKERS
+from phinav_jax.speakers.base import FixedLambda, Pairs, Scored, Scorer, ScorerNeeds
 
 SCORERS = ("navclip", "hf_clip", "none")
 SPEAKER_MODES = ("in_context", "zero_shot", "template")
@@ -192,7 +188,7 @@ def make_path_renderer(env: NavEnv, chunk: int) -> Callable:
     return jax.jit(run)
 
 
-def _paths(traj) -> list[list[list[float]]]:
+def executed_paths(traj) -> list[list[list[float]]]:
     """Each row's executed path as rounded (x, y) positions (the path I_H describes), for
     hindsight.jsonl and the qualitative figure (`evaluation/figures.py`)."""
     n = np.maximum(np.asarray(traj.mask).sum(-1), 1)
@@ -200,178 +196,82 @@ def _paths(traj) -> list[list[list[float]]]:
             for p, k in zip(np.asarray(traj.pose), n)]
 
 
-def _round_up(n: int, step: int = 16) -> int:
+def round_up(n: int, step: int = 16) -> int:
     return max(step, -(-n // step) * step)
 
 
-class HindsightStage:
-    """`stage(traj, idx, rng) -> (tokens [n, L], weight [n], stats, texts)` for one seed's
-    rollouts `traj` of train episodes `idx` [n]; `self.last` then holds each pair's record."""
+def scenes_of(train: SplitData, episodes: np.ndarray):
+    """The train scenes of `episodes` [B] (leaves [B, ...])."""
+    return jax.tree.map(lambda x: x[train.scene_index[episodes]], train.scenes)
 
-    def __init__(self, cfg: PhiNavConfig, train: SplitData, env: NavEnv, max_tokens: int,
-                 log: Callable[[str], None] = print):
-        self.cfg, self.train, self.env, self.max_tokens = cfg, train, env, max_tokens
-        self.log = log
-        options = cfg.speaker_options(env.config.views)
-        if cfg.speaker == "learned":
-            options["vocab"] = train.vocab  # a speaker trained on another dataset is refused
-        self.speaker = make_speaker(cfg.speaker, cfg.mode, train.manifest.style, **options)
-        self.needs_frames = bool(getattr(self.speaker, "needs_frames", False))
-        # the example path's frames: a second render (and copy) of a whole chunk, for lvlm only
-        self.needs_example_frames = self.needs_frames and bool(
-            getattr(self.speaker, "needs_example_frames", False))
-        self.stats = SpeakStats()
-        self.scorer = self.hf_clip = None
-        if self.needs_frames or (cfg.scorer == "hf_clip" and cfg.lambda_mode != "fixed"):
-            self.render_paths = make_path_renderer(env, cfg.score_chunk)
-        if cfg.lambda_mode != "fixed":
-            from phinav_jax.scoring.landmarks import LandmarkExtractor
 
-            self.landmarks = LandmarkExtractor(workers=cfg.landmark_workers)
-            if cfg.scorer == "hf_clip":
-                from phinav_jax.scoring import hf_clip
+@dataclasses.dataclass(frozen=True)
+class NavCLIPScorer:
+    """TIAW (Eqs. 2-5) with a trained navclip: the frames re-rendered and embedded on the device
+    (`make_scorer`'s program), I_H and its landmarks embedded from their tokens."""
 
-                self.hf_clip = hf_clip.load(cfg.hf_clip_dir, device=cfg.hf_device)
-            else:
-                from phinav_jax.scoring import navclip
+    program: Callable  # make_scorer's jitted program
+    params: dict  # navclip's
+    train: SplitData
+    max_landmarks: int
+    landmark_tokens: int
+    needs: ScorerNeeds = ScorerNeeds(landmarks=True)
 
-                self.navclip_params, self.navclip_config = navclip.load(cfg.navclip_dir)
-                if self.navclip_config.vocab_size != len(train.vocab):
-                    raise ValueError(f"{cfg.navclip_dir}: navclip vocab_size "
-                                     f"{self.navclip_config.vocab_size} != the dataset's "
-                                     f"{len(train.vocab)}; train it on this dataset")
-                self.scorer = make_scorer(env, navclip, self.navclip_config, cfg.score_chunk)
-        # A speaker that reads only some steps of a path (the learned one's `frame_steps`) gets
-        # those steps' frames alone, unless a host scorer needs every frame.
-        self.frame_steps = (getattr(self.speaker, "frame_steps", None)
-                            if self.hf_clip is None else None)
-        self.houses = train.houses
-        self.last: list[dict] = []  # per pair of the latest call: text, lambda (and TIAW parts)
-        # Called (once per call) where this stage stops needing the JAX device for a while: after
-        # the frames for a speaker on the host (narrator, lvlm), after the generation for one
-        # on the device (learned). Trainer.collect dispatches the next rollout there.
-        self.host_phase: Callable[[], None] | None = None
-        self.speaker_on_device = bool(getattr(self.speaker, "runs_on_device", False))
+    def __call__(self, pairs: Pairs) -> Scored:
+        marks, mark_mask = encode_landmarks(self.train.vocab, pairs.landmarks,
+                                            self.max_landmarks, self.landmark_tokens)
+        scores = jax.tree.map(np.asarray, self.program(
+            self.params, scenes_of(self.train, pairs.episodes), pairs.pose, pairs.mask,
+            pairs.tokens, marks, mark_mask))
+        return _scored(scores, pairs.landmarks, mark_mask, self.max_landmarks, {})
 
-    def _release(self) -> None:
-        if self.host_phase is not None:
-            self.host_phase()
 
-    def scenes_of(self, episodes: np.ndarray):
-        """The train scenes of `episodes` [B] (leaves [B, ...])."""
-        return jax.tree.map(lambda x: x[self.train.scene_index[episodes]], self.train.scenes)
+@dataclasses.dataclass(frozen=True)
+class HFClipScorer:
+    """TIAW with transformers' CLIP on the host (`scoring.hf_clip`), on frames the device
+    re-rendered; texts past CLIP's length are cut (counted as `clip_truncated`)."""
 
-    def frames(self, episodes: np.ndarray, pose: np.ndarray) -> np.ndarray:
-        """Re-rendered frames [B, T, (4,) H, W, 3] u8 of poses [B, T, 3] in the episodes' scenes
-        (T padded to a multiple of 16, so that few shapes compile)."""
-        t = pose.shape[1]
-        padded = np.concatenate([pose, np.repeat(pose[:, -1:], _round_up(t) - t, 1)], 1)
-        return np.asarray(self.render_paths(self.scenes_of(episodes), padded))[:, :t]
+    clip: object  # hf_clip.HFClip
+    max_landmarks: int
+    needs: ScorerNeeds = ScorerNeeds(frames=True, landmarks=True)
 
-    def speaker_frames(self, traj, idx: np.ndarray
-                       ) -> tuple[np.ndarray | None, list[np.ndarray] | None]:
-        """The executed paths' frames for the speaker (and a host scorer): (frames [B, T, ...]
-        u8, None) of every valid step; or, for a speaker with `frame_steps`, (frames [B, K,
-        ...], steps) of only the steps [k_i <= K] it reads of each row, about half of them and
-        at most its `max_frames` (rendered and copied to the host that much less); (None,
-        None) where nothing reads pixels."""
-        if not (self.needs_frames or self.hf_clip is not None):
-            return None, None
-        n_valid = np.maximum(np.asarray(traj.mask).sum(-1), 1)  # [B]
-        if self.frame_steps is None:
-            return self.frames(idx, np.asarray(traj.pose)[:, :int(n_valid.max())]), None
-        steps = [np.asarray(self.frame_steps(int(n)), np.int64) for n in n_valid]
-        k = max(len(s) for s in steps)
-        index = np.stack([np.r_[s, np.repeat(s[-1:], k - len(s))] for s in steps])  # [B, K]
-        pose = np.take_along_axis(np.asarray(traj.pose), index[..., None], 1)  # [B, K, 3]
-        return self.frames(idx, pose), steps
+    def __call__(self, pairs: Pairs) -> Scored:
+        m, t = self.max_landmarks, pairs.frames.shape[1]
+        out = self.clip.score(pairs.frames, pairs.mask[:, :t], pairs.texts, pairs.landmarks, m)
+        mark_mask = np.array([[j < len(ws) for j in range(m)] for ws in pairs.landmarks])
+        scores = TIAWScores(*(np.asarray(out[k]) for k in ("lambda", "coarse", "fine", "tiaw")))
+        return _scored(scores, pairs.landmarks, mark_mask, m,
+                       {"clip_truncated": int(out["truncated"])})
 
-    def requests(self, traj, idx: np.ndarray, rng: np.random.Generator,
-                 frames: np.ndarray | None = None,
-                 steps: list[np.ndarray] | None = None) -> list[Request]:
-        """One Request per episode; `frames` and `steps` those of `speaker_frames`, needed where
-        the speaker reads pixels."""
-        from phinav_jax.scoring.navclip import path_poses
 
-        n_valid = np.maximum(traj.mask.sum(-1), 1)
-        examples = rng.integers(len(self.train), size=len(idx))
-        in_context = self.cfg.mode == "in_context"
-        ex_pose = [path_poses(self.train, int(x)) for x in examples]  # tau*: [m, 3] each
-        ex_frames = None
-        if self.needs_example_frames and in_context:
-            m = max(len(p) for p in ex_pose)
-            stacked = np.stack([np.concatenate([p, np.repeat(p[-1:], m - len(p), 0)])
-                                for p in ex_pose])
-            ex_frames = self.frames(examples, stacked)
-        out = []
-        for i, (e, n) in enumerate(zip(idx, n_valid)):
-            n = int(n)
-            ex = self.train.episodes[int(examples[i])]
-            out.append(Request(
-                house=self.houses[int(self.train.scene_index[e])], pose=traj.pose[i, :n],
-                actions=traj.action[i, :n], example=ex["instruction"]["instruction_text"],
-                example_pose=ex_pose[i],
-                frames=None if frames is None else frames[i, :n if steps is None
-                                                           else len(steps[i])],
-                example_frames=None if ex_frames is None else ex_frames[i, : len(ex_pose[i])],
-                frame_steps=None if steps is None else steps[i]))
-        return out
+def _scored(scores: TIAWScores, words, mark_mask: np.ndarray, m: int, stats: dict) -> Scored:
+    """A TIAW scorer's `Scored`: lambda = `batched_tiaw`'s lam; each pair's record the raw TIAW,
+    S_coarse, S_fine and landmarks; the batch's non-finite count and means."""
+    records = [{"tiaw": float(la), "coarse": float(c), "fine": float(f),
+                "landmarks": list(ws[:m])}
+               for la, c, f, ws in zip(scores.tiaw, scores.coarse, scores.fine, words)]
+    stats = {**stats, "lambda_nan": int((~np.isfinite(scores.tiaw)).sum()),
+             "coarse_mean": float(np.nanmean(scores.coarse)),
+             "fine_mean": float(np.nanmean(scores.fine)),
+             "landmarks_mean": float(mark_mask.sum(1).mean())}
+    return Scored(lam=np.asarray(scores.lam, np.float32), records=records, stats=stats)
 
-    def __call__(self, traj, idx: np.ndarray, rng: np.random.Generator):
-        cfg = self.cfg
-        # Rendered once, for the speaker and for a host scorer alike, up to the longest path.
-        t_max = int(max(traj.mask.sum(-1).max(), 1))
-        with phase("frames"):
-            frames, steps = self.speaker_frames(traj, idx)
-        if not self.speaker_on_device:
-            self._release()
-        with phase("speaker"):  # the example's frames, the requests and the generation
-            texts = speak(self.speaker, self.requests(traj, idx, rng, frames, steps), rng,
-                          self.stats, cfg.speaker_timeout_s or None)
-        if self.speaker_on_device:
-            self._release()
-        vocab = self.train.vocab
-        tokens = np.zeros((len(idx), self.max_tokens), np.int32)
-        truncated = 0
-        for i, t in enumerate(texts):
-            if t is not None:
-                ids, cut = vocab.encode(t, self.max_tokens, return_truncated=True)
-                tokens[i] = ids
-                truncated += cut > 0
-        ok = np.array([t is not None for t in texts])
-        stats = {"hindsight_pairs": int(ok.sum()), "speaker_failures": int((~ok).sum()),
-                 "hindsight_truncated": int(truncated)}
-        if cfg.lambda_mode == "fixed":
-            weight = np.where(ok, cfg.fixed_lambda, 0.0).astype(np.float32)
-            stats["lambda_mean"] = float(weight[ok].mean()) if ok.any() else 0.0
-            self.last = [{"text": t, "lambda": float(w), "path": p}
-                         for t, w, p in zip(texts, weight, _paths(traj))]
-            return tokens, weight, stats, texts
-        with phase("landmarks"):
-            words = self.landmarks.batch([t or "" for t in texts], cfg.lambda_mode)
-        m = cfg.max_landmarks
-        mask = traj.mask.copy()
-        mask[:, 0] = True  # at least one frame
-        with phase("scorer"):
-            if self.hf_clip is not None:  # frames rendered on the device, CLIP on the host
-                scored = self.hf_clip.score(frames, mask[:, :t_max],
-                                            [t or "" for t in texts], words, m)
-                lam, raw, coarse, fine = (scored[k] for k in ("lambda", "tiaw", "coarse", "fine"))
-                stats["clip_truncated"] = int(scored["truncated"])  # past CLIP's text length
-                mark_mask = np.array([[j < len(ws) for j in range(m)] for ws in words])
-            else:
-                marks, mark_mask = encode_landmarks(vocab, words, m, cfg.landmark_tokens)
-                lam, coarse, fine, raw = (np.asarray(x) for x in self.scorer(
-                    self.navclip_params, self.scenes_of(idx), traj.pose, mask, tokens, marks,
-                    mark_mask))
-        bad = ~np.isfinite(raw)
-        weight = np.where(ok, lam, 0.0).astype(np.float32)  # batched_tiaw: NaN -> 0, clip at 0
-        self.last = [{"text": t, "lambda": float(w), "tiaw": float(la), "coarse": float(c),
-                      "fine": float(f), "landmarks": list(ws[:m]), "path": p}
-                     for t, w, la, c, f, ws, p in zip(texts, weight, raw, coarse, fine, words,
-                                                      _paths(traj))]
-        stats.update(lambda_nan=int(bad.sum()),
-                     lambda_mean=float(weight[ok].mean()) if ok.any() else 0.0,
-                     coarse_mean=float(np.nanmean(coarse)), fine_mean=float(np.nanmean(fine)),
-                     landmarks_mean=float(mark_mask.sum(1).mean()))
-        return tokens, weight, stats, texts
+
+def make_lambda_scorer(cfg: PhiNavConfig, train: SplitData, env: NavEnv) -> Scorer:
+    """The run's scorer of lambda: `FixedLambda` (lambda_mode fixed), else TIAW with the
+    configured dual encoder (navclip, checked against the dataset's vocabulary, or hf_clip)."""
+    if cfg.lambda_mode == "fixed":
+        return FixedLambda(cfg.fixed_lambda)
+    if cfg.scorer == "hf_clip":
+        from phinav_jax.scoring import hf_clip
+
+        return HFClipScorer(hf_clip.load(cfg.hf_clip_dir, device=cfg.hf_device),
+                            cfg.max_landmarks)
+    from phinav_jax.scoring import navclip
+
+    params, config = navclip.load(cfg.navclip_dir)
+    if config.vocab_size != len(train.vocab):
+        raise ValueError(f"{cfg.navclip_dir}: navclip vocab_size {config.vocab_size} != the "
+                         f"dataset's {len(train.vocab)}; train it on this dataset")
+    return NavCLIPScorer(make_scorer(env, navclip, config, cfg.score_chunk), params, train,
+                         cfg.max_landmarks, cfg.landmark_tokens)

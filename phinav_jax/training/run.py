@@ -337,8 +337,8 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
 
     every = int(config["eval"].get("every", 0))
     if every > 0:
-        trainer.curve_every = every
-        trainer.curve = learning_curve(
+        trainer.files.curve_every = every
+        trainer.files.curve = learning_curve(
             evaluator(config["eval"].get("curve_split", "val_unseen")), workdir, log)
     t_loop = time.time()
     state = trainer.run()
@@ -355,14 +355,14 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     # setup_s: config, data and trainer; loop_s: trainer.run (init, collect, host, update,
     # checkpoint inside it); job_s: this function up to here.
     t_end = time.time()
-    timings = {**getattr(trainer, "timings", {}), "setup_s": t_loop - t0_job,
+    timings = {**trainer.timings, "setup_s": t_loop - t0_job,
                "loop_s": t_eval - t_loop, "eval_s": t_end - t_eval, "job_s": t_end - t0_job}
     record = {"train_wall_s": wall, "device": jax.devices()[0].device_kind,
               "mesh_devices": sharding.mesh_size(getattr(trainer, "mesh", None)),
               "platform": platform.platform(), "commit": provenance.commit(),
               **provenance.host(),
               "updates": int(state.step[0]), "seeds": tc.seeds,
-              "stopped_by_time_budget": trainer.stopped_by_time_budget,
+              "stopped_by_time_budget": trainer.files.stopped_by_time_budget,
               "timings": timings, "compile": compile_cache.totals()}
     write_report(workdir / "run.json", record, sort_keys=True)
     return results
