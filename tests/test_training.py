@@ -25,8 +25,9 @@ from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim.env import STOP, EnvConfig
 from phinav_jax.training import losses
 from phinav_jax.training.buffer import KIND_EXPERT, KIND_HINDSIGHT, Buffer
+from phinav_jax.training.loops import NaNLoss
 from phinav_jax.training.rollout import PolicyFns, make_greedy_eval, make_rollout
-from phinav_jax.training.trainer import NaNLoss, Trainer, TrainerConfig, seed_slice
+from phinav_jax.training.trainer import Trainer, TrainerConfig, seed_slice
 from phinav_jax.training.update import (
     Batch,
     LossConfig,

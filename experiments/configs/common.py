@@ -2,11 +2,29 @@
 
 `get_config("small")` (the default) is sized for the `small` dataset on a CPU; `"tiny"` for tests;
 `"r2r"` uses VLN-CE's own numbers (10 iterations of 5,000 episodes, 4 epochs, batch 5).
+
+The trainer's, Phi-Nav's and the mesh's settings and their defaults are those of the dataclasses
+that read them (`TrainerConfig`, `PhiNavConfig`, `MeshConfig`): taken from there, with only the
+sizes of a preset set here.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import ml_collections
+
+from phinav_jax.training.hindsight import PhiNavConfig
+from phinav_jax.training.sharding import MeshConfig
+from phinav_jax.training.trainer import TrainerConfig
+
+# TrainerConfig's fields set elsewhere in the config: the seeds at the top, phinav and mesh apart.
+NOT_TRAINER = ("seed", "num_seeds", "phinav", "mesh")
+
+
+def defaults(cls, skip: tuple[str, ...] = ()) -> dict:
+    """The fields of a config dataclass and their defaults, as a ConfigDict's dict."""
+    return {f.name: getattr(cls(), f.name) for f in dataclasses.fields(cls) if f.name not in skip}
 
 SIZES = {
     # data_dir, width, iterations, update_size, epochs, batch, rollout_steps, policy size
@@ -40,26 +58,13 @@ def base_config(size: str = "small") -> ml_collections.ConfigDict:
                                            caster="house"))
     c.policy = ml_collections.ConfigDict(dict(POLICY[policy], use_progress_monitor=False))
     c.trainer = ml_collections.ConfigDict(dict(
-        algorithm="dagger", lr=2.5e-4, batch_size=batch, rollout_steps=steps, collect_batch=32,
-        overlap_host=True,  # Stage 2 of chunk c on the host while the device rolls out c + 1
-        iterations=iterations, epochs=epochs, p=0.75, update_size=update_size,
-        updates=200, decay_every=50, ratio_base=0.75, sample_policy=True,
-        inflection_coef=3.2, progress_weight=0.0, render_chunk=16, log_every=10,
-        time_budget_s=0.0,  # scheduled sampling: stop (checkpointed, resumable) after this long
-        progress_bar=True))
+        defaults(TrainerConfig, NOT_TRAINER), batch_size=batch, rollout_steps=steps,
+        iterations=iterations, epochs=epochs, update_size=update_size))
     # The "-Aug" pairs (builder.build_augmentation): sampled with the train episodes when enabled.
     c.augment = ml_collections.ConfigDict(dict(enabled=False, paths_per_train_path=2.0, seed=1,
                                                styles=("terse", "directional", "precise")))
     # Phi-Nav's hindsight cycle (phinav_jax/training/hindsight.py: PhiNavConfig); off here.
-    c.phinav = ml_collections.ConfigDict(dict(
-        enabled=False, speaker="narrator", mode="in_context", scorer="navclip",
-        lambda_mode="tiaw_landmark", fixed_lambda=1.0, navclip_dir="runs/navclip",
-        max_landmarks=8, landmark_tokens=6, hallucination_rate=0.0, omission_rate=0.0,
-        speaker_timeout_s=0.0, speaker_workers=0, landmark_workers=0, speaker_batch=32,
-        score_chunk=16,
-        hf_clip_dir="", speaker_dir="runs/speaker",
-        lvlm_model="Qwen/Qwen2.5-VL-7B-Instruct", lvlm_max_new_tokens=160, hf_device="cpu",
-        stop_at_end=True))
+    c.phinav = ml_collections.ConfigDict(defaults(PhiNavConfig))
     # every > 0: the learning curve, SR on curve_split every `every` DAgger iterations or
     # scheduled-sampling updates, into the workdir's curve.jsonl (the sample-efficiency figure)
     c.eval = ml_collections.ConfigDict(dict(splits=("val_seen", "val_unseen"), batch_size=32,
@@ -70,5 +75,5 @@ def base_config(size: str = "small") -> ml_collections.ConfigDict:
     # Data parallelism (phinav_jax/training/sharding.py, docs/multi_gpu.md): devices 1 is one
     # device (no mesh), 0 all of them; trainer.collect_batch, trainer.batch_size and
     # eval.batch_size must be multiples of it. distributed: jax.distributed.initialize() first.
-    c.mesh = ml_collections.ConfigDict(dict(devices=1, axis="batch", distributed=False))
+    c.mesh = ml_collections.ConfigDict(defaults(MeshConfig))
     return c
