@@ -870,7 +870,7 @@ def test_one_phinav_iteration_with_each_speaker_backend(kit, rollouts_expert, tm
     from phinav_jax.scoring import navclip
     from phinav_jax.speakers import learned, lvlm
     from phinav_jax.speakers.base import SpeakerNeeds
-    from phinav_jax.training import phinav
+    from phinav_jax.training import phinav as cycle
     from phinav_jax.training.hindsight import PhiNavConfig
 
     vocab = kit.train.vocab
@@ -945,8 +945,8 @@ def test_one_phinav_iteration_with_each_speaker_backend(kit, rollouts_expert, tm
                    and r.frames.shape == (len(r.frame_steps), 16, 16, 3) for r in seen)
         assert all(r.example_frames is None for r in seen)
         traj, _ = rollouts_expert  # those steps' frames are the full render's at those steps
-        frames, steps = phinav.path_frames(tr.stage2, traj, EPISODES)
-        full = phinav.render_frames(tr.stage2, EPISODES, traj.pose)
+        frames, steps = cycle.path_frames(tr.stage2, traj, EPISODES)
+        full = cycle.render_frames(tr.stage2, EPISODES, traj.pose)
         assert len(steps) == len(EPISODES) and frames.shape[1] == max(map(len, steps))
         for i, s in enumerate(steps):
             np.testing.assert_array_equal(frames[i, :len(s)], full[i, s])

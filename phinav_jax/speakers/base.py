@@ -80,12 +80,12 @@ def speaker_needs(speaker: Speaker | Backend) -> SpeakerNeeds:
     if needs is not None:
         raise TypeError(f"speaker {type(speaker).__name__}: `needs` must be a SpeakerNeeds, got "
                         f"{type(needs).__name__}")
-    legacy = vars(type(speaker))  # class attributes only: a function's dict holds none
-    frames = bool(legacy.get("needs_frames", False))
+    cls = type(speaker)  # class attributes only (a plain function's class has none of them)
+    frames = bool(getattr(cls, "needs_frames", False))
     return SpeakerNeeds(frames=frames,
-                        example_frames=frames and bool(legacy.get("needs_example_frames", False)),
-                        frame_steps=callable(legacy.get("frame_steps")),
-                        on_device=bool(legacy.get("runs_on_device", False)))
+                        example_frames=frames and bool(getattr(cls, "needs_example_frames", False)),
+                        frame_steps=callable(getattr(cls, "frame_steps", None)),
+                        on_device=bool(getattr(cls, "runs_on_device", False)))
 
 
 @dataclasses.dataclass(frozen=True)
