@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-PREEMPTED = 143  # trainer.PREEMPTED_EXIT (not imported: this module starts no JAX)
+PREEMPTED = 143  # loops.PREEMPTED_EXIT (not imported: this module starts no JAX)
 # Wall-clock fields of metrics.jsonl (the trainers' `*_s` keys: collect_s, host_s, update_s, ...):
 # they differ between any two runs, so the record comparison leaves them out.
 TIME_KEYS = ("seconds",)

@@ -54,6 +54,7 @@ from phinav_jax.data.dataset import load_split
 from phinav_jax.data.r2r_format import write_report
 from phinav_jax.evaluation.profile import find_trace, idle_profile, load_events, track_summary
 from phinav_jax.sim.bench import OtherLoad
+from phinav_jax.speakers.base import FixedLambda
 from phinav_jax.training import run as run_lib
 from phinav_jax.training.buffer import Buffer
 from phinav_jax.training.hindsight import STAGE2_PHASES, PhiNavConfig
@@ -134,19 +135,27 @@ def collect_once(trainer, params, idx, keys, beta: float, overlap: bool,
     (collect_s, stage2_s) and, when traced, the trace's idle profile."""
     trainer.cfg = dataclasses.replace(trainer.cfg, overlap_host=overlap)
     buffers = fresh_buffers(trainer, idx.shape[1])
-    add = trainer.add_chunk(buffers, idx, {}, 0)
-    stage2 = []
+    stage2, totals = [], {}
 
-    def on_chunk(rows, traj):
+    # Trainer.collect's own hooks: a chunk's buffer entries and Stage 2's device part
+    # (`stage2_prepare`), then its host part (`stage2_finish`); both inside the HOST annotation.
+    def on_host(rows, traj):
         t0 = time.perf_counter()
         with jax.profiler.TraceAnnotation(HOST):
-            add(rows, traj)
+            out = rows, trainer.add_expert(buffers, idx, rows, traj, (0,))
+        stage2.append(time.perf_counter() - t0)
+        return out
+
+    def on_finish(job):
+        t0 = time.perf_counter()
+        with jax.profiler.TraceAnnotation(HOST):
+            trainer.add_hindsight(buffers, *job, (0,), totals)
         stage2.append(time.perf_counter() - t0)
 
     def run():
         t0 = time.perf_counter()
-        with jax.profiler.TraceAnnotation(WINDOW):
-            traj = trainer.collect(params, idx, beta, keys, on_chunk)  # numpy: all finished
+        with jax.profiler.TraceAnnotation(WINDOW):  # numpy: all finished
+            traj = trainer.trajectories(params, idx, beta, keys, on_host, on_finish)
         return traj, time.perf_counter() - t0
 
     if log_dir is None:
@@ -173,13 +182,13 @@ def landmark_parser(trainer, workers: int):
     and warmed here, outside any trace); None where Stage 2 parses nothing (a fixed lambda)."""
     from phinav_jax.scoring.landmarks import LandmarkExtractor
 
-    hind = trainer.hindsight
-    if hind is None or not hasattr(hind, "landmarks"):
+    s2 = trainer.stage2
+    if s2 is None or s2.landmarks is None:
         return None
-    if hind.landmarks.workers != workers:
-        hind.landmarks = LandmarkExtractor(workers=workers)
-    hind.landmarks.batch([f"walk to the chair number {i}" for i in range(4 * max(workers, 8))])
-    return hind.landmarks
+    if s2.landmarks.workers != workers:
+        trainer.stage2 = s2 = dataclasses.replace(s2, landmarks=LandmarkExtractor(workers=workers))
+    s2.landmarks.batch([f"walk to the chair number {i}" for i in range(4 * max(workers, 8))])
+    return s2.landmarks
 
 
 def format_phases(phases: dict) -> str:
@@ -213,7 +222,7 @@ def run(cfg: ProfileConfig, log=print) -> dict:
             n = cfg.collect_batch * cfg.chunks
             idx = np.stack([np.random.default_rng([seed, 0x9F]).choice(
                 len(train), n, replace=n > len(train)) for seed in trainer.cfg.seeds])
-            keys = trainer._keys(0)
+            keys = trainer.keys(0)
             t0 = time.perf_counter()
             collect_once(trainer, state.params, idx, keys, cfg.beta, True)  # compiles it all
             compile_s = time.perf_counter() - t0
@@ -236,9 +245,10 @@ def run(cfg: ProfileConfig, log=print) -> dict:
                     if not p["device_events"]:  # device tracks named otherwise than expected
                         raise RuntimeError(f"{runs[name]['source']}: no device compute event in "
                                            f"the window; its tracks: {runs[name]['trace_tracks']}")
-                    if p["host_spans"] != cfg.chunks:  # an incomplete trace undercounts
+                    # two spans a chunk (its device and host parts); fewer: a trace cut short
+                    if p["host_spans"] != 2 * cfg.chunks:
                         raise RuntimeError(f"{runs[name]['source']}: {p['host_spans']} {HOST} "
-                                           f"spans for {cfg.chunks} chunks: the trace is "
+                                           f"spans for {cfg.chunks} chunks (2 each): the trace is "
                                            "incomplete")
                     log(f"overlap {name}: wall {p['wall_s']:.2f} s, device busy "
                         f"{p['device_busy_s']:.2f} s, idle {p['idle_fraction']:.3f}, host Stage "
@@ -247,11 +257,10 @@ def run(cfg: ProfileConfig, log=print) -> dict:
                     if cfg.keep_trace:
                         shutil.copyfile(runs[name]["trace"],
                                         out_dir / f"perfetto_{trace_name}.json.gz")
-            hind = trainer.hindsight
-            scorer = ("navclip" if hind.scorer is not None else
+            scorer = ("navclip" if not isinstance(trainer.stage2.scorer, FixedLambda) else
                       f"none (fixed lambda {trainer.cfg.phinav.fixed_lambda})")
         finally:
-            trainer.ckpt.close()
+            trainer.files.close()
     identical = None
     if len(runs) >= 2:
         first, *rest = runs.values()

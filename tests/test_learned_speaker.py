@@ -261,7 +261,7 @@ def test_backend(tmp_path, params, config, vocab):
     with pytest.raises(ValueError, match="unknown speaker mode"):
         learned.learned_backend(out, mode="poetry")
     backend = learned.learned_backend(out, mode="in_context", batch_size=4, vocab=vocab)
-    assert backend.needs_frames is True
+    assert backend.needs.frames and backend.needs.on_device
     rng = np.random.default_rng(0)
 
     def request(n, example):

@@ -223,7 +223,7 @@ def test_tiny_checkpoint_loads(tiny_dir):
 def test_backend_generates_reproducibly(tiny_dir, house):
     cfg = lvlm.LVLMConfig(model=tiny_dir, max_new_tokens=8)
     backend = lvlm.lvlm_backend(cfg)
-    assert backend.needs_frames is True and backend.model is None  # loaded lazily
+    assert backend.needs.frames and backend.needs.example_frames and backend.model is None  # loaded lazily
     rng = np.random.default_rng(3)
     reqs = [_request(house, rng, n=6), _request(house, rng, n=3, example="Go left and wait.")]
     a = backend(reqs, np.random.default_rng(0))

@@ -197,20 +197,11 @@ def test_forest_plot_rows_and_bad_input(tmp_path):
 
 
 def test_arm_configs_build_with_their_overrides():
-    from phinav_jax.training.hindsight import PhiNavConfig
-
     p = pr.load_protocol()
-    has_rate = "describer_error_rate" in {f.name for f in dataclasses.fields(PhiNavConfig)}
     for name, arm in p.arms.items():
         if arm["kind"] != "policy":
             with pytest.raises(pr.ProtocolError, match="instruction source"):
                 pr.arm_config(p, name)
-            continue
-        if "phinav.describer_error_rate" in arm["overrides"] and not has_rate:
-            # PhiNavConfig gains the field where the describer is wired into the hindsight
-            # stage; until then its arms name the one key the config lacks.
-            with pytest.raises(pr.ProtocolError, match="'phinav.describer_error_rate' is not"):
-                pr.arm_config(p, name, "tiny")
             continue
         c = pr.arm_config(p, name, "tiny")
         for key, value in arm["overrides"].items():

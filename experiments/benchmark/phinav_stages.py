@@ -78,9 +78,10 @@ def _speaker_dir(cfg: BenchConfig, train, tmp: str) -> tuple[str, bool]:
 
 def _hindsight_stage(cfg: BenchConfig, train, env, speaker: str, speaker_dir: str,
                      score: bool = False):
-    """The trainer's Stage 2 (`training.hindsight.HindsightStage`) with one speaker; TIAW with
+    """The trainer's Stage 2 (`training.phinav.make_stage2`) with one speaker; TIAW with
     `cfg.navclip_dir` where `score` (else the fixed lambda 1)."""
-    from phinav_jax.training.hindsight import HindsightStage, PhiNavConfig
+    from phinav_jax.training import phinav
+    from phinav_jax.training.hindsight import PhiNavConfig
 
     pc = PhiNavConfig(enabled=True, speaker=speaker, speaker_dir=speaker_dir,
                       navclip_dir=cfg.navclip_dir, lvlm_model=cfg.lvlm_model or "unused",
@@ -88,17 +89,18 @@ def _hindsight_stage(cfg: BenchConfig, train, env, speaker: str, speaker_dir: st
                       landmark_workers=cfg.landmark_workers,
                       speaker_batch=cfg.speaker_batch,
                       **({} if score else {"scorer": "none", "lambda_mode": "fixed"}))
-    return HindsightStage(pc, train, env, train.instruction_tokens.shape[1], log=lambda s: None)
+    return phinav.make_stage2(pc, train, env, train.instruction_tokens.shape[1])
 
 
 def bench_speaker(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     """Instructions/s of each speaker backend of `cfg.speakers` (in context: each request with
     one expert example) on `batch` recorded trajectories of `cfg.data_dir`'s train split, through
-    the trainer's own Stage 2 (`HindsightStage.requests`, `speakers.base.speak`). A backend that
+    the trainer's own Stage 2 (`training.phinav.requests`, `speakers.base.speak`). A backend that
     reads pixels (learned, lvlm) gets both paths' frames re-rendered on the device first: that
     time (with the building of the requests) is reported apart from the generation's."""
     del pool
     from phinav_jax.speakers.base import SpeakStats, speak
+    from phinav_jax.training import phinav
 
     train, env = _split(cfg)
     rows = []
@@ -124,8 +126,8 @@ def bench_speaker(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                 def once(k: int):
                     rng = np.random.default_rng([cfg.seed, k])
                     t0 = time.perf_counter()
-                    frames, steps = stage.speaker_frames(traj, idx)
-                    requests = stage.requests(traj, idx, rng, frames, steps)
+                    frames, steps = phinav.path_frames(stage, traj, idx)
+                    requests = phinav.requests(stage, traj, idx, rng, frames, steps)
                     t1 = time.perf_counter()
                     texts = speak(stage.speaker, requests, rng, stats)
                     return t1 - t0, time.perf_counter() - t1, texts
@@ -146,7 +148,7 @@ def bench_speaker(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                         "end_to_end_per_s": total, "render_s": float(np.median(ctx)),
                         "generate_s": float(np.median(gen)), "failures": stats.failures,
                         "requests": stats.requests, "words_mean": float(np.mean(words or [0])),
-                        "frames": int(traj.pose.shape[1]), "renders": stage.needs_frames,
+                        "frames": int(traj.pose.shape[1]), "renders": stage.speaker_needs.frames,
                         "compile_s": compile_s, "times_s": gen, "render_times_s": ctx}
 
             rows += sweep(cfg, lambda b, label=label: {
@@ -191,25 +193,26 @@ def bench_tiaw(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     """Pairs/s of TIAW's scoring stage (Eqs. 2-5) on `batch` recorded trajectories of
     `cfg.data_dir` with their instructions as I_H: spaCy's landmark nouns (parsed afresh each
     run), navclip's embeddings of the frames, sentences and landmarks (`make_encoder`), then the
-    vmapped jnp `scoring.tiaw` (`tiaw_lambda`); the frames are re-rendered on the device first
-    (reported apart). A second row times the jitted `tiaw_lambda` alone on random embeddings."""
+    batched jnp TIAW (`scoring.tiaw.batched_tiaw`, jitted); the frames are re-rendered on the
+    device first (reported apart). A second row times the jitted `batched_tiaw` alone on random
+    embeddings."""
     del pool
     import jax.numpy as jnp
 
     from phinav_jax.scoring.landmarks import LandmarkExtractor
-    from phinav_jax.scoring.tiaw import tiaw_lambda
-    from phinav_jax.training.hindsight import _round_up, encode_landmarks, make_path_renderer
+    from phinav_jax.scoring.tiaw import batched_tiaw
+    from phinav_jax.training.hindsight import encode_landmarks, make_path_renderer, round_up
 
     train, env = _split(cfg)
     params, config, label = _navclip(cfg, len(train.vocab))
     extractor = LandmarkExtractor(workers=cfg.landmark_workers)
     renderer = make_path_renderer(env, 16)
     max_landmarks, landmark_tokens = 8, 6  # PhiNavConfig's defaults
-    lam_fn = tiaw_lambda("tiaw_landmark")
+    lam_fn = jax.jit(batched_tiaw)
 
     def measure(b: int) -> list[dict]:
         idx, traj = recorded_trajectories(train, b, cfg.train_steps, cfg.seed)
-        t = _round_up(traj.pose.shape[1])
+        t = round_up(traj.pose.shape[1])
         pose = np.concatenate([traj.pose, np.repeat(traj.pose[:, -1:], t - traj.pose.shape[1],
                                                     1)], 1)  # [b, T, 3]
         mask = np.zeros((b, t), bool)
@@ -330,7 +333,7 @@ def bench_phinav(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                 if speaker == "lvlm" and not cfg.lvlm_model:
                     continue
                 method = "baseline" if speaker is None else f"phinav/{speaker}"
-                trainer.hindsight = None if speaker is None else _hindsight_stage(
+                trainer.stage2 = None if speaker is None else _hindsight_stage(
                     cfg, train, trainer.env, speaker, speaker_dir, score=have_clip)
                 try:
                     row = _dagger_iterations(cfg, trainer, tc, b, itertools)
@@ -355,12 +358,14 @@ def bench_phinav(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                       f"{row['collect_share']:.0%}/{row['host_share']:.0%}/"
                       f"{row['update_share']:.0%}" + "".join(f"; {t}" for t in row["targets"]),
                       flush=True)
-            trainer.ckpt.close()
+            trainer.files.close()
     return rows
 
 
 def _dagger_iterations(cfg: BenchConfig, trainer, tc, b: int, itertools) -> dict:
     """One compiling then `cfg.iterations` timed DAgger iterations (see `bench_phinav`)."""
+    from phinav_jax.training import loops
+
     state, buffers, _ = trainer.initial()
     sums = dict.fromkeys(("env_steps", "episodes", "pairs", "action_pairs", "updates", "collect_s",
                           "host_s", "update_s"), 0.0)
@@ -369,26 +374,33 @@ def _dagger_iterations(cfg: BenchConfig, trainer, tc, b: int, itertools) -> dict
         idx = np.random.default_rng([cfg.seed, it]).choice(len(trainer.train), (1, 2 * b))
         totals: dict = {}
         host = [0.0]
-        add = trainer.add_chunk(buffers, idx, totals, it)
 
-        def on_chunk(rows, traj, add=add, host=host):
+        def on_host(rows, traj, it=it, idx=idx, totals=totals, host=host):
             t0 = time.perf_counter()
-            add(rows, traj)
+            out = rows, trainer.add_expert(buffers, idx, rows, traj, (it,))
+            host[0] += time.perf_counter() - t0
+            return out
+
+        def on_finish(job, it=it, totals=totals, host=host):
+            t0 = time.perf_counter()
+            trainer.add_hindsight(buffers, *job, (it,), totals)
             host[0] += time.perf_counter() - t0
 
+        # Trainer.collect's own Stages 1 and 2, with the host's share timed apart
         t0 = time.perf_counter()
-        traj = trainer.collect(state.params, idx, 0.5, trainer._keys(it), on_chunk)
+        traj = trainer.trajectories(state.params, idx, 0.5, trainer.keys(it), on_host, on_finish)
         t1 = time.perf_counter()
         order = buffers[0].batches(tc.batch_size, np.random.default_rng([cfg.seed, it, 1]))
         for rows in itertools.islice(itertools.cycle(list(order)), cfg.updates):
-            state, _ = trainer.train_step(state, [buffers[0].take(rows)], f"bench {it}")
+            state, _ = loops.train_step(trainer, state, trainer.batch(buffers[:1], [rows]),
+                                        f"bench {it}")
         jax.block_until_ready(state)
         t2 = time.perf_counter()
         if it == 0:  # compiles the rollout, the update and Stage 2's programs: not counted
             compile_s = t2 - t0
             continue
         steps, n = int(traj.mask.sum()), idx.size
-        kept = totals.get("hindsight_kept", 0) if trainer.hindsight is not None else 0
+        kept = totals.get("hindsight_kept", 0) if trainer.stage2 is not None else 0
         sums["env_steps"] += steps
         sums["episodes"] += n
         sums["pairs"] += n + kept

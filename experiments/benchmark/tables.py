@@ -96,7 +96,7 @@ def stage_notes(what: str, rows: list[dict], meta: dict) -> list[str]:
         return [f"instr/s = batch / seconds of `speakers.base.speak` on `batch` recorded "
                 f"trajectories (ground-truth paths of {meta['data_dir']}'s train split, up to "
                 f"{meta['train_steps']} steps) in context (one expert example each, through "
-                "`HindsightStage.requests`); `render+context s`: re-rendering both paths' "
+                "`training.phinav.requests`); `render+context s`: re-rendering both paths' "
                 "frames on the device (speakers that read pixels) and building the requests; "
                 "end to end = batch / (render+context + generate). `learned (untrained)`: a "
                 "freshly initialised speaker (no --speaker_dir), its jitted sampling of the "
@@ -107,8 +107,8 @@ def stage_notes(what: str, rows: list[dict], meta: dict) -> list[str]:
                 "instructions as I_H: spaCy's landmark nouns (parsed afresh each run, on the "
                 "host), navclip's embeddings of frames, sentence and up to 8 landmarks (one "
                 "jitted program, 64 trajectories at a time), and the vmapped jnp `tiaw` "
-                "(`tiaw_lambda`, jitted); the frames' re-rendering on the device is timed apart "
-                "(`render s`, not in the rate). `jnp tiaw only`: the jitted `tiaw_lambda` alone "
+                "(`batched_tiaw`, jitted); the frames' re-rendering on the device is timed apart "
+                "(`render s`, not in the rate). `jnp tiaw only`: the jitted `batched_tiaw` alone "
                 "on random embeddings of the same shapes. `(untrained)`: no --navclip_dir, a "
                 "freshly initialised navclip of the default architecture."]
     if what == "phinav":

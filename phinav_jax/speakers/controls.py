@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from phinav_jax.speakers.base import Request
+from phinav_jax.speakers.base import Request, SpeakerNeeds
 
 CONTROLS = ("own_instruction", "random_instruction")
 
@@ -26,7 +26,7 @@ CONTROLS = ("own_instruction", "random_instruction")
 class OwnInstruction:
     """C1: each request's own instruction."""
 
-    needs_frames = False
+    needs = SpeakerNeeds()
 
     def __call__(self, requests: Sequence[Request], rng: np.random.Generator) -> list[str]:
         out = []
@@ -41,7 +41,7 @@ class OwnInstruction:
 class RandomInstruction:
     """C2: each request's randomly drawn train instruction."""
 
-    needs_frames = False
+    needs = SpeakerNeeds()
 
     def __call__(self, requests: Sequence[Request], rng: np.random.Generator) -> list[str]:
         out = []

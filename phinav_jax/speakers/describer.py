@@ -36,7 +36,7 @@ import numpy as np
 from phinav_jax.data.path_facts import PathDescription, describe_path
 from phinav_jax.data.vocab import Vocab, tokenize
 from phinav_jax.scenes.catalogue import CATEGORIES, ROOM_TYPES
-from phinav_jax.speakers.base import Request
+from phinav_jax.speakers.base import Request, SpeakerNeeds
 
 MODES = ("in_context", "zero_shot")
 ERROR_KINDS = ("wrong_turn", "wrong_room", "skip_segment", "merge_segments", "wrong_stop",
@@ -426,7 +426,7 @@ class Describer:
     `rng`; `last` holds the `Described` of the latest call's requests (their errors), and
     `error_counts` the errors of every call so far by kind (`texts` the texts written)."""
 
-    needs_frames = False
+    needs = SpeakerNeeds()
 
     def __init__(self, config: DescriberConfig, vocab: Vocab):
         self.config, self.bank = config, PhraseBank(vocab)

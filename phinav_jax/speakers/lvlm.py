@@ -35,7 +35,7 @@ from collections.abc import Sequence
 import numpy as np
 from PIL import Image
 
-from phinav_jax.speakers.base import Request
+from phinav_jax.speakers.base import Request, SpeakerNeeds
 
 MODES = ("in_context", "zero_shot", "template")
 VIEWS = ("mono", "pano")
@@ -384,8 +384,8 @@ def load(model: str = LVLMConfig.model, device: str = "cpu", dtype: str = "float
 class LVLMBackend:
     """`speakers.base.Backend` of an LVLM; loads the model on first use."""
 
-    needs_frames = True
-    needs_example_frames = True  # in context, the expert example's video is in the prompt
+    # in context, the expert example's video is in the prompt too
+    needs = SpeakerNeeds(frames=True, example_frames=True)
 
     def __init__(self, config: LVLMConfig):
         self.config = config
@@ -472,7 +472,7 @@ class LVLMBackend:
 
 
 def lvlm_backend(config: LVLMConfig) -> LVLMBackend:
-    """The LVLM as a `speakers.base.Backend` (with `needs_frames = True`). A local checkpoint
+    """The LVLM as a `speakers.base.Backend` (it reads the paths' frames). A local checkpoint
     that is missing or of another architecture is refused here, before a run starts; the
     weights load on the first call."""
     check_checkpoint(config.model)

@@ -14,7 +14,7 @@ import numpy as np
 
 from phinav_jax.data.vocab import Vocab, tokenize
 from phinav_jax.buckets import padded_size
-from phinav_jax.speakers.base import Request
+from phinav_jax.speakers.base import Request, SpeakerNeeds
 from phinav_jax.speakers.learned.config import (MODES, SAMPLING, Params, SpeakerConfig,
                                                 SpeakerFileError, length_bucket)
 from phinav_jax.speakers.learned.data import (action_counts, encode_example, pad_steps,
@@ -32,8 +32,9 @@ class LearnedSpeaker:
     multiple of 8 encoder steps (capped at `max_frames`), so few programs are compiled.
     """
 
-    needs_frames = True
-    runs_on_device = True  # its generation is a JAX program: Stage 2 holds the device till done
+    # frames of the steps `frame_steps` names; its generation is a JAX program, so Stage 2 holds
+    # the device till it is done
+    needs = SpeakerNeeds(frames=True, frame_steps=True, on_device=True)
 
     def __init__(self, params: Params, config: SpeakerConfig, vocab: Vocab,
                  mode: str = "in_context", batch_size: int = 32, greedy: bool = False,
