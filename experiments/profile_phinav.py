@@ -53,8 +53,8 @@ from phinav_jax import provenance
 from phinav_jax.data.dataset import load_split
 from phinav_jax.data.r2r_format import write_report
 from phinav_jax.evaluation.profile import find_trace, idle_profile, load_events, track_summary
+from phinav_jax.scoring.base import FixedLambda
 from phinav_jax.sim.bench import OtherLoad
-from phinav_jax.speakers.base import FixedLambda
 from phinav_jax.training import run as run_lib
 from phinav_jax.training.buffer import Buffer
 from phinav_jax.training.hindsight import STAGE2_PHASES, PhiNavConfig

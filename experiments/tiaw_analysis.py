@@ -37,7 +37,7 @@ from phinav_jax.scoring import navclip
 from phinav_jax.scoring.landmarks import LandmarkExtractor
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.speakers.narrator import NarratorConfig, narrate_trajectory
-from phinav_jax.training.hindsight import encode_landmarks, make_path_embedder, make_text_scorer
+from phinav_jax.scoring.scorers import encode_landmarks, make_path_embedder, make_text_scorer
 
 _DATA = flags.DEFINE_string("data_dir", "data/small", "Dataset folder.")
 _CLIP = flags.DEFINE_string("navclip_dir", "runs/navclip", "A trained navclip.")

@@ -1,4 +1,4 @@
-"""Stage 2's protocols (speakers/base.py): a speaker's declared needs, the fixed-lambda scorer, and
+"""Stage 2's protocols (speakers/base.py, scoring/base.py): a speaker's declared needs, the fixed-lambda scorer, and
 Stage 2's stats over a collection (training/phinav.py)."""
 
 from __future__ import annotations
@@ -6,14 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from phinav_jax.speakers.base import (
-    FixedLambda,
-    Pairs,
-    Scorer,
-    ScorerNeeds,
-    SpeakerNeeds,
-    speaker_needs,
-)
+from phinav_jax.scoring.base import FixedLambda, Pairs, Scorer, ScorerNeeds
+from phinav_jax.speakers.base import SpeakerNeeds, speaker_needs
 from phinav_jax.training import phinav
 
 

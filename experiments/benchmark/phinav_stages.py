@@ -201,7 +201,9 @@ def bench_tiaw(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
 
     from phinav_jax.scoring.landmarks import LandmarkExtractor
     from phinav_jax.scoring.tiaw import batched_tiaw
-    from phinav_jax.training.hindsight import encode_landmarks, make_path_renderer, round_up
+    from phinav_jax.scoring.scorers import encode_landmarks
+    from phinav_jax.sim.frames import make_path_renderer
+    from phinav_jax.training.hindsight import round_up
 
     train, env = _split(cfg)
     params, config, label = _navclip(cfg, len(train.vocab))

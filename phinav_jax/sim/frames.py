@@ -4,6 +4,7 @@ chunk size), off the rollout: NavCLIP's training frames, the learned speaker's v
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import jax
 import numpy as np
@@ -41,3 +42,16 @@ def render_frames(env: NavEnv, scenes, scene_idx: np.ndarray, poses: np.ndarray,
     out["instance"] = out["instance"].astype(np.int16)
     return out
 
+
+def make_path_renderer(env: NavEnv, chunk: int) -> Callable:
+    """jit `(scenes [B], pose [B,T,3]) -> rgb [B,T,H,W,3] u8` (mono) or `[B,T,4,H,W,3]` (pano):
+    the frames of whole paths, for speakers and scorers that read pixels on the host."""
+
+    def run(scenes, pose):
+        def one(a):
+            scene, p = a
+            return jax.vmap(lambda q: env.render_pose(scene, q)["rgb"])(p)
+
+        return jax.lax.map(one, (scenes, pose), batch_size=chunk)
+
+    return jax.jit(run)

@@ -1,15 +1,13 @@
-"""The two protocols of Stage 2 (paper Secs. 3.3-3.4): a hindsight `Speaker` (a batch of executed
-trajectories, each with one expert example (tau*, I*) sampled from the training set, in; one
-instruction I_H each, out) and a `Scorer` (the pairs in; Eq. 7's weight lambda of each out).
+"""The hindsight `Speaker` protocol of Stage 2 (paper Sec. 3.3): a batch of executed trajectories,
+each with one expert example (tau*, I*) sampled from the training set, in; one instruction I_H
+each, out. Its scorer counterpart is scoring/base.py's `Scorer`.
 
-Each declares what it needs of Stage 2 as a frozen value (`SpeakerNeeds`, `ScorerNeeds`), so the
-stage renders pixels, parses landmarks or holds the device only for those that ask. A plain
-callable `speaker(requests, rng)` is a speaker that needs nothing (`speaker_needs`).
+A speaker declares what it needs of Stage 2 as a frozen value (`SpeakerNeeds`), so the stage
+renders pixels or holds the device only for those that ask. A plain callable
+`speaker(requests, rng)` is a speaker that needs nothing (`speaker_needs`).
 
 A speaker returns None (or raises) where it fails; `speak` turns failures, timeouts and empty
 texts into None and counts them, so that the trainer gives those episodes lambda = 0.
-`FixedLambda` is the scorer of a constant lambda (`phinav.lambda_mode = "fixed"`); the TIAW
-scorers (navclip on the device, transformers' CLIP on the host) are training/hindsight.py's.
 """
 
 from __future__ import annotations
@@ -79,58 +77,6 @@ def speaker_needs(speaker: Speaker | Backend) -> SpeakerNeeds:
         raise TypeError(f"speaker {type(speaker).__name__}: `needs` must be a SpeakerNeeds, got "
                         f"{type(needs).__name__}")
     return needs
-
-
-@dataclasses.dataclass(frozen=True)
-class ScorerNeeds:
-    """What a scorer needs of Stage 2 besides the texts, their tokens and the paths' poses."""
-
-    frames: bool = False  # every valid step's pixels on the host (`Pairs.frames`)
-    landmarks: bool = False  # I_H's landmark phrases (`Pairs.landmarks`, spaCy)
-
-
-@dataclasses.dataclass(frozen=True)
-class Pairs:
-    """B hindsight pairs (an executed path and its I_H) to score."""
-
-    episodes: np.ndarray  # [B] i32 train episode of each path (its scene)
-    pose: np.ndarray  # [B, T, 3] f32 the executed paths
-    mask: np.ndarray  # [B, T] bool valid steps (step 0 always)
-    texts: list[str]  # B I_H ("" where the speaker failed)
-    tokens: np.ndarray  # [B, L] i32 I_H in the run's vocabulary
-    landmarks: list[tuple[str, ...]] | None = None  # ScorerNeeds.landmarks: each I_H's phrases
-    frames: np.ndarray | None = None  # ScorerNeeds.frames: [B, T', (4,) H, W, 3] u8, T' <= T
-
-
-@dataclasses.dataclass(frozen=True)
-class Scored:
-    """A scorer's answer for B pairs."""
-
-    lam: np.ndarray  # [B] f32 Eq. 7's weight of each pair: finite and >= 0
-    records: list[dict]  # B dicts: what hindsight.jsonl records of each pair besides its lambda
-    stats: dict  # counts and means of the batch (Stage 2's stats)
-
-
-@runtime_checkable
-class Scorer(Protocol):
-    """`scorer(pairs) -> Scored`: lambda of each hindsight pair."""
-
-    needs: ScorerNeeds
-
-    def __call__(self, pairs: Pairs) -> Scored: ...
-
-
-@dataclasses.dataclass(frozen=True)
-class FixedLambda:
-    """The scorer of one constant lambda for every pair (`phinav.lambda_mode = "fixed"`)."""
-
-    value: float
-    needs: ScorerNeeds = ScorerNeeds()
-
-    def __call__(self, pairs: Pairs) -> Scored:
-        n = len(pairs.texts)
-        return Scored(lam=np.full(n, self.value, np.float32), records=[{} for _ in range(n)],
-                      stats={})
 
 
 @dataclasses.dataclass

@@ -35,13 +35,14 @@ import jax
 import numpy as np
 
 from phinav_jax.data.dataset import SplitData
+from phinav_jax.scoring.base import Pairs, Scorer
 from phinav_jax.scoring.landmarks import LandmarkExtractor
+from phinav_jax.scoring.scorers import scenes_of
 from phinav_jax.sim.env import NavEnv
+from phinav_jax.sim.frames import make_path_renderer
 from phinav_jax.speakers import make_speaker
 from phinav_jax.speakers.base import (
-    Pairs,
     Request,
-    Scorer,
     SpeakStats,
     Speaker,
     SpeakerNeeds,
@@ -51,11 +52,9 @@ from phinav_jax.speakers.base import (
 from phinav_jax.training.hindsight import (
     PhiNavConfig,
     executed_paths,
-    round_up,
     make_lambda_scorer,
-    make_path_renderer,
     phase,
-    scenes_of,
+    round_up,
 )
 from phinav_jax.training.rollout import Trajectory
 
