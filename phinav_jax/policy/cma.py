@@ -4,6 +4,11 @@ with its progress monitor (CMA-PM), in flax linen behind a pure functional API.
 Everything here is for ONE step of ONE episode (no batch axis): callers `jax.vmap` over episodes
 and `jax.lax.scan` over time. Unlike VLN-CE, the RGB and depth encoders are small CNNs trained
 from scratch rather than pretrained ResNets; their spatial maps are kept for attention.
+
+Precision: `CMAConfig.dtype = "bfloat16"` computes the convolutions, the dense layers and the GRUs
+in bfloat16 (flax's `dtype=`) with float32 parameters (`param_dtype`), the attention softmax, the
+recurrent states and the heads' outputs in float32; the instruction LSTM (once per episode) stays
+float32. The default "float32" is the float32 network.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ NUM_ACTIONS = 4  # STOP, FORWARD, TURN_LEFT, TURN_RIGHT, as in `phinav_jax.sim.e
 START_ACTION = NUM_ACTIONS  # the previous-action index at an episode's first step
 PAD = 0  # token id of padding (`phinav_jax.data.vocab.Vocab.PAD`)
 MAX_DEPTH = 10.0  # metres; depth is divided by this
+COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}  # `CMAConfig.dtype`
 
 Params = Any  # a pytree of arrays, `init`'s result
 
@@ -45,10 +51,20 @@ class CMAConfig:
     action_embed_dim: int = 32
     hidden_size: int = 512  # both GRUs; attention keys and queries are half of it
     use_progress_monitor: bool = False  # read by the trainer only; the head is always computed
+    dtype: str = "float32"  # compute dtype of convs, dense layers, GRUs: float32 | bfloat16
+
+    def __post_init__(self) -> None:
+        if self.dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"policy.dtype={self.dtype!r}: expected one of "
+                             f"{', '.join(COMPUTE_DTYPES)}")
 
     @property
     def instruction_dim(self) -> int:
         return 2 * self.instruction_hidden
+
+    @property
+    def compute_dtype(self) -> jnp.dtype:
+        return COMPUTE_DTYPES[self.dtype]
 
     @classmethod
     def tiny(cls, vocab_size: int = 50) -> CMAConfig:
@@ -112,11 +128,13 @@ class ConvEncoder(nn.Module):
     channels: tuple[int, ...]
     kernel_sizes: tuple[int, ...]
     strides: tuple[int, ...]
+    dtype: Any = jnp.float32  # compute dtype (parameters stay float32)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:  # [H, W, C] -> [h', w', channels[-1]]
         for c, k, s in zip(self.channels, self.kernel_sizes, self.strides):
-            x = nn.relu(nn.Conv(c, (k, k), (s, s), "SAME", kernel_init=_conv_kernel_init)(x))
+            x = nn.relu(nn.Conv(c, (k, k), (s, s), "SAME", kernel_init=_conv_kernel_init,
+                                dtype=self.dtype)(x))
         return x
 
 
@@ -132,10 +150,10 @@ def _attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = N
     Returns:
       [E] the attention-weighted values. With every key masked, the mean of `v`.
     """
-    logits = k @ q / math.sqrt(q.shape[-1])  # [N]
+    logits = (k @ q).astype(jnp.float32) / math.sqrt(q.shape[-1])  # [N]
     if mask is not None:
         logits = jnp.where(mask, logits, -1e9)
-    return jax.nn.softmax(logits) @ v
+    return jax.nn.softmax(logits).astype(v.dtype) @ v
 
 
 class CrossModalAttention(nn.Module):
@@ -144,6 +162,7 @@ class CrossModalAttention(nn.Module):
     hidden_size: int
     rgb_dim: int
     depth_dim: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(
@@ -155,13 +174,13 @@ class CrossModalAttention(nn.Module):
           Attended text [2 * instruction_hidden], RGB [rgb_dim] and depth [depth_dim].
         """
         d = self.hidden_size // 2
-        state_q = nn.Dense(d, name="state_q")(h1)  # [d]
-        text_k = nn.Dense(d, name="text_k")(text.features)  # [L, d]
+        state_q = nn.Dense(d, name="state_q", dtype=self.dtype)(h1)  # [d]
+        text_k = nn.Dense(d, name="text_k", dtype=self.dtype)(text.features)  # [L, d]
         attended_text = _attend(state_q, text_k, text.features, text.mask)  # [2 * hidden_lstm]
-        text_q = nn.Dense(d, name="text_q")(attended_text)  # [d]
-        rgb_kv = nn.Dense(d + self.rgb_dim, name="rgb_kv")(rgb_map)  # [N_rgb, d + rgb_dim]
+        text_q = nn.Dense(d, name="text_q", dtype=self.dtype)(attended_text)  # [d]
+        rgb_kv = nn.Dense(d + self.rgb_dim, name="rgb_kv", dtype=self.dtype)(rgb_map)  # [N_rgb, d + rgb_dim]
         attended_rgb = _attend(text_q, rgb_kv[:, :d], rgb_kv[:, d:])  # [rgb_dim]
-        depth_kv = nn.Dense(d + self.depth_dim, name="depth_kv")(depth_map)
+        depth_kv = nn.Dense(d + self.depth_dim, name="depth_kv", dtype=self.dtype)(depth_map)
         attended_depth = _attend(text_q, depth_kv[:, :d], depth_kv[:, d:])  # [depth_dim]
         return attended_text, attended_rgb, attended_depth
 
@@ -173,6 +192,7 @@ class CMA(nn.Module):
 
     def setup(self) -> None:
         c = self.config
+        dt = c.compute_dtype
         # N(0, 1) as torch's nn.Embedding (VLN-CE without GloVe); flax's default std of
         # 1/sqrt(embed_dim) leaves the text features too alike to learn from quickly.
         self.embedding = nn.Embed(
@@ -182,17 +202,17 @@ class CMA(nn.Module):
             nn.RNN(nn.OptimizedLSTMCell(c.instruction_hidden)),
             nn.RNN(nn.OptimizedLSTMCell(c.instruction_hidden), reverse=True, keep_order=True),
         )
-        self.rgb_cnn = ConvEncoder(c.rgb_channels, c.kernel_sizes, c.strides)
-        self.depth_cnn = ConvEncoder(c.depth_channels, c.kernel_sizes, c.strides)
-        self.rgb_linear = nn.Dense(c.rgb_dim)
-        self.depth_linear = nn.Dense(c.depth_dim)
+        self.rgb_cnn = ConvEncoder(c.rgb_channels, c.kernel_sizes, c.strides, dt)
+        self.depth_cnn = ConvEncoder(c.depth_channels, c.kernel_sizes, c.strides, dt)
+        self.rgb_linear = nn.Dense(c.rgb_dim, dtype=dt)
+        self.depth_linear = nn.Dense(c.depth_dim, dtype=dt)
         self.prev_action_embedding = nn.Embed(NUM_ACTIONS + 1, c.action_embed_dim)
-        self.gru1 = nn.GRUCell(c.hidden_size)
-        self.attention = CrossModalAttention(c.hidden_size, c.rgb_dim, c.depth_dim)
-        self.compress = nn.Dense(c.hidden_size)
-        self.gru2 = nn.GRUCell(c.hidden_size)
-        self.action_head = nn.Dense(NUM_ACTIONS)
-        self.progress_head = nn.Dense(1)
+        self.gru1 = nn.GRUCell(c.hidden_size, dtype=dt)
+        self.attention = CrossModalAttention(c.hidden_size, c.rgb_dim, c.depth_dim, dt)
+        self.compress = nn.Dense(c.hidden_size, dtype=dt)
+        self.gru2 = nn.GRUCell(c.hidden_size, dtype=dt)
+        self.action_head = nn.Dense(NUM_ACTIONS, dtype=dt)
+        self.progress_head = nn.Dense(1, dtype=dt)
 
     def encode_instruction(self, tokens: jax.Array) -> Instruction:  # tokens [L] int32
         mask = tokens != PAD  # [L]
@@ -224,6 +244,7 @@ class CMA(nn.Module):
         rgb_in = nn.relu(self.rgb_linear(rgb_cells.mean(axis=0)))  # [rgb_dim]
         depth_in = nn.relu(self.depth_linear(depth_cells.reshape(-1)))  # [depth_dim]
         h1, _ = self.gru1(carry.h1, jnp.concatenate([rgb_in, depth_in, prev_action]))
+        h1 = h1.astype(jnp.float32)  # the carry's dtype
 
         # CROSS-MODAL ATTENTION
         text, rgb_att, depth_att = self.attention(h1, instruction, rgb_cells, depth_cells)
@@ -231,8 +252,9 @@ class CMA(nn.Module):
         # GRU 2 AND HEADS
         x = jnp.concatenate([h1, text, rgb_att, depth_att, prev_action])
         h2, _ = self.gru2(carry.h2, nn.relu(self.compress(x)))
-        logits = self.action_head(h2)  # [NUM_ACTIONS]
-        progress = jnp.tanh(self.progress_head(h2))[0]  # []
+        h2 = h2.astype(jnp.float32)
+        logits = self.action_head(h2).astype(jnp.float32)  # [NUM_ACTIONS]
+        progress = jnp.tanh(self.progress_head(h2).astype(jnp.float32))[0]  # []
         return logits, carry.replace(h1=h1, h2=h2), {"progress": progress}
 
     def step(

@@ -3,13 +3,21 @@
 Frames are re-rendered on the device when a batch is drawn (VLN-CE's LMDB of features grows to
 terabytes; poses are 12 bytes a step). Each entry is one episode's trajectory with the
 instruction it is supervised on and a weight (1 for expert supervision; lambda for hindsight).
+
+`Buffer` is the host copy (what the collection writes and the checkpoint saves); `DeviceBuffer`
+mirrors it on the device, with a leading seed axis, for the update's epoch program
+(`update.make_epoch`), which reads its batches there. `DeviceMirror.sync` brings it up to date
+with the host buffers in fixed-size blocks of rows, so its write compiles once.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
+import jax
 import numpy as np
+from flax import struct
 
 KIND_EXPERT, KIND_HINDSIGHT = 0, 1
 
@@ -87,3 +95,75 @@ class Buffer:
         kw["size"] = int(kw["size"])
         kw["cursor"] = int(kw["cursor"])
         return cls(**kw)
+
+
+ENTRY_FIELDS = ("episode_index", "tokens", "pose", "action", "expert_action", "mask", "progress",
+                "weight", "kind")  # a Buffer's per-entry arrays, the fields of a DeviceBuffer
+
+
+@struct.dataclass
+class DeviceBuffer:
+    """Buffer entries on the device, the same dtypes as `Buffer`'s; every leaf has a leading
+    entry axis N of the buffer's capacity (and a seed axis S before it as the trainer holds it).
+    Which rows are valid is the host's business: the epoch program reads the rows it is told."""
+
+    episode_index: jax.Array  # [S?, N] i32
+    tokens: jax.Array  # [S?, N, L] i32
+    pose: jax.Array  # [S?, N, T, 3] f32
+    action: jax.Array  # [S?, N, T] i32
+    expert_action: jax.Array  # [S?, N, T] i32
+    mask: jax.Array  # [S?, N, T] bool
+    progress: jax.Array  # [S?, N, T] f32
+    weight: jax.Array  # [S?, N] f32
+    kind: jax.Array  # [S?, N] i8
+
+    @classmethod
+    def of(cls, buffers: list[Buffer]) -> "DeviceBuffer":
+        """All rows of the seeds' host `buffers` (one per seed, equal capacities), stacked
+        [S, N, ...] and put on the device in one transfer."""
+        return cls(**jax.device_put({k: np.stack([getattr(b, k) for b in buffers])
+                                     for k in ENTRY_FIELDS}))
+
+    def take(self, rows: jax.Array) -> "DeviceBuffer":
+        """Entries `rows` [B] of an unbatched buffer (leaves [N, ...]): leaves [B, ...]."""
+        return self.replace(**{k: getattr(self, k)[rows] for k in ENTRY_FIELDS})
+
+
+@functools.partial(jax.jit, donate_argnums=(0,))
+def _write_rows(buffer: DeviceBuffer, rows: dict, start: jax.Array) -> DeviceBuffer:
+    """`rows` (leaves [S, block, ...]) written into `buffer` from entry `start`."""
+    return buffer.replace(**{k: jax.lax.dynamic_update_slice_in_dim(
+        getattr(buffer, k), rows[k], start, axis=1) for k in ENTRY_FIELDS})
+
+
+@dataclasses.dataclass
+class DeviceMirror:
+    """A `DeviceBuffer` [S, N, ...] kept equal to the seeds' host buffers by `sync`, which sends
+    only what changed: a host buffer that has not wrapped (`cursor == size`) only grows, so the
+    rows added since the last sync travel, in blocks of `block` rows (the last block's start
+    moved back to fit, so every write has one shape and compiles once). A different list of
+    buffers (a restore), a shrunk buffer or a wrapped one is sent whole."""
+
+    block: int = 1024
+    device: DeviceBuffer | None = None
+    sources: list = dataclasses.field(default_factory=list)  # the host buffers last synced
+    rows: list = dataclasses.field(default_factory=list)  # their sizes then: rows held
+
+    def sync(self, buffers: list[Buffer]) -> DeviceBuffer:
+        """The device copy of `buffers` (the previous copy is donated)."""
+        same = len(buffers) == len(self.sources) and all(
+            b is s for b, s in zip(buffers, self.sources))
+        if (self.device is None or not same
+                or any(b.cursor != b.size or b.size < n for b, n in zip(buffers, self.rows))):
+            self.device = DeviceBuffer.of(buffers)
+        else:
+            lo, hi = min(self.rows), max(b.size for b in buffers)
+            capacity = buffers[0].capacity
+            block = min(self.block, capacity)
+            for start in range(lo - lo % block, hi, block):
+                start = min(start, capacity - block)
+                rows = {k: np.stack([getattr(b, k)[start: start + block] for b in buffers])
+                        for k in ENTRY_FIELDS}
+                self.device = _write_rows(self.device, jax.device_put(rows), np.int32(start))
+        self.sources, self.rows = list(buffers), [b.size for b in buffers]
+        return self.device

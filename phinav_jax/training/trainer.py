@@ -50,6 +50,7 @@ from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training import sharding
 from phinav_jax.training.buffer import KIND_HINDSIGHT, Buffer
 from phinav_jax.training.checkpoint import Checkpointer, write_error
+from phinav_jax.training.epochs import run_epoch
 from phinav_jax.training.hindsight import HindsightStage, PhiNavConfig, hindsight_targets
 from phinav_jax.training.rollout import PolicyFns, Trajectory, make_rollout
 from phinav_jax.training.update import Batch, LossConfig, init_train_state, make_update
@@ -148,6 +149,11 @@ class TrainerConfig:
     # run.json records the updates made and `stopped_by_time_budget`.
     time_budget_s: float = 0.0
     num_seeds: int = 1  # K seeds trained in one program (vmap over a leading seed axis)
+    # DAgger's epochs on the device (training/epochs.py): the buffer mirrored there, the epoch's
+    # updates `epoch_chunk` to a program call, metrics read once an epoch (off: one update per
+    # call, each batch assembled on the host; a mesh always runs that way)
+    device_epochs: bool = True
+    epoch_chunk: int = 64
     progress_bar: bool = True
     phinav: PhiNavConfig = PhiNavConfig()  # the hindsight cycle (off: the plain baseline)
     mesh: sharding.MeshConfig = sharding.MeshConfig()  # data parallelism (1 device: none)
@@ -620,21 +626,9 @@ class Trainer(RunLog):
                 orders = [list(buf.batches(cfg.batch_size,
                                            np.random.default_rng([seed, it, epoch])))
                           for seed, buf in zip(cfg.seeds, buffers)]
-                sums, count = {}, 0
                 spent = dict(self.timings)
-                t_take = 0.0
-                for b, rows in enumerate(zip(*orders)):
-                    t0 = time.perf_counter()
-                    entries = [buf.take(r) for buf, r in zip(buffers, rows)]
-                    t_take += time.perf_counter() - t0
-                    state, m = self.train_step(
-                        state, entries, f"iteration {it}, epoch {epoch}, batch {b}")
-                    for k, v in m.items():
-                        sums[k] = sums.get(k, 0.0) + v
-                    count += 1
-                    if progress:
-                        progress(it, epoch, b)
-                self.timings["host_s"] += t_take
+                state, sums, count = run_epoch(self, state, buffers, orders, (it, epoch),
+                                               progress, NaNLoss)
                 rec = self.summarise(sums, count)
                 rec.update(iteration=it, epoch=epoch, step=int(state.step[0]),
                            update_s=self.timings["update_s"] - spent.get("update_s", 0.0),
