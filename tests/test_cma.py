@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -329,3 +331,55 @@ def test_step_is_think_of_observe(params, step_fn, encode_fn):
     np.testing.assert_allclose(out1, out2, rtol=1e-5, atol=1e-6)
     for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_bfloat16_compute_keeps_float32_params_and_the_loss_curve(params):
+    """`dtype="bfloat16"`: the same float32 parameter tree, float32 logits and carry, and 30
+    Adam steps on 8 fixed examples give a loss curve within 0.05 of float32's at every step
+    (measured on CPU: at most 0.007 apart; both fall by more than 40%)."""
+    bf16 = dataclasses.replace(CONFIG, dtype="bfloat16")
+    assert jax.tree.structure(cma.init(bf16, jax.random.key(0), (SIZE, SIZE))) == \
+        jax.tree.structure(params)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(
+        cma.init(bf16, jax.random.key(0), (SIZE, SIZE))))
+    rng = np.random.default_rng(8)
+    n, steps = 8, 30
+    obs = jax.tree_util.tree_map(lambda x: x[np.arange(n) // 2],
+                                 random_obs(jax.random.key(13), batch=(n // 2,)))
+    texts = jnp.stack([random_tokens(rng, int(k)) for k in rng.integers(3, L + 1, size=4)])
+    tokens = texts[np.arange(n) % 4]
+    targets = jnp.array([0, 1, 2, 3, 1, 0, 3, 2], jnp.int32)
+    carries = jax.vmap(lambda _: cma.initial_carry(CONFIG))(jnp.arange(n))
+    optimizer = optax.adam(2e-3)
+
+    def curve(config):
+        def loss(p):
+            logits, carry = jax.vmap(cma.apply, in_axes=(None, None, 0, 0, 0))(
+                p, config, obs, tokens, carries)
+            assert logits.dtype == carry.h2.dtype == jnp.float32
+            return optax.softmax_cross_entropy_with_integer_labels(logits, targets).mean()
+
+        def update(state, _):
+            p, opt_state = state
+            value, grads = jax.value_and_grad(loss)(p)
+            updates, opt_state = optimizer.update(grads, opt_state, p)
+            return (optax.apply_updates(p, updates), opt_state), value
+
+        return jax.jit(lambda p: jax.lax.scan(update, (p, optimizer.init(p)), None,
+                                              length=steps)[1])(params)
+
+    one = jax.tree_util.tree_map(lambda x: x[0], obs)
+    program = str(jax.make_jaxpr(lambda p: cma.apply(p, bf16, one, tokens[0],
+                                                     cma.initial_carry(bf16)))(params))
+    assert "conv_general_dilated" in program and "bf16[" in program  # computes in bfloat16
+    f32, b16 = np.asarray(curve(CONFIG)), np.asarray(curve(bf16))
+    print("float32 ", np.round(f32, 3).tolist(), "\nbfloat16", np.round(b16, 3).tolist(),
+          "\nmax |diff|", np.abs(f32 - b16).max())
+    assert np.abs(f32 - b16).max() < 0.05, np.abs(f32 - b16).max()
+    assert f32[-1] < 0.6 * f32[0] and b16[-1] < 0.6 * b16[0]
+
+
+def test_an_unknown_dtype_is_refused():
+    with pytest.raises(ValueError, match="policy.dtype='float16': expected one of float32, "
+                                         "bfloat16"):
+        cma.CMAConfig.tiny(vocab_size=50).__class__(dtype="float16")

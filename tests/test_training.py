@@ -51,6 +51,9 @@ BASE = TrainerConfig(
     lr=3e-3,
     log_every=1,
     progress_bar=False,
+    # The per-update path: these tests share, count and poison `Trainer.update`; the device
+    # epochs are tests/test_epoch.py's (which checks they give this path's run).
+    device_epochs=False,
 )
 # Fields that change what the shared rollout/update compute; a trainer must keep them.
 COMPILED_FIELDS = (
