@@ -97,6 +97,7 @@ class Instruction:
 
     features: jax.Array  # [L, 2 * instruction_hidden] f32, zero at padding
     mask: jax.Array  # [L] bool, True at real tokens
+    keys: jax.Array  # [L, hidden_size // 2] the attention's text keys (compute dtype)
 
 
 @struct.dataclass
@@ -157,14 +158,28 @@ def _attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = N
 
 
 class CrossModalAttention(nn.Module):
-    """State -> text, then attended text -> RGB cells and -> depth cells (VLN-CE's `_attn`)."""
+    """State -> text, then attended text -> RGB cells and -> depth cells (VLN-CE's `_attn`).
+
+    The text's keys depend on the instruction only: `text_keys` computes them once per episode
+    (`CMA.encode_instruction`), not at every step (at L = 200 tokens they were a third of a
+    training update's matrix-product FLOPs, forward and backward)."""
 
     hidden_size: int
     rgb_dim: int
     depth_dim: int
     dtype: Any = jnp.float32
 
-    @nn.compact
+    def setup(self) -> None:
+        d = self.hidden_size // 2
+        self.state_q = nn.Dense(d, dtype=self.dtype)
+        self.text_k = nn.Dense(d, dtype=self.dtype)
+        self.text_q = nn.Dense(d, dtype=self.dtype)
+        self.rgb_kv = nn.Dense(d + self.rgb_dim, dtype=self.dtype)
+        self.depth_kv = nn.Dense(d + self.depth_dim, dtype=self.dtype)
+
+    def text_keys(self, features: jax.Array) -> jax.Array:  # [L, 2 * hid] -> [L, d]
+        return self.text_k(features)
+
     def __call__(
         self, h1: jax.Array, text: Instruction, rgb_map: jax.Array, depth_map: jax.Array
     ) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -174,13 +189,12 @@ class CrossModalAttention(nn.Module):
           Attended text [2 * instruction_hidden], RGB [rgb_dim] and depth [depth_dim].
         """
         d = self.hidden_size // 2
-        state_q = nn.Dense(d, name="state_q", dtype=self.dtype)(h1)  # [d]
-        text_k = nn.Dense(d, name="text_k", dtype=self.dtype)(text.features)  # [L, d]
-        attended_text = _attend(state_q, text_k, text.features, text.mask)  # [2 * hidden_lstm]
-        text_q = nn.Dense(d, name="text_q", dtype=self.dtype)(attended_text)  # [d]
-        rgb_kv = nn.Dense(d + self.rgb_dim, name="rgb_kv", dtype=self.dtype)(rgb_map)  # [N_rgb, d + rgb_dim]
+        state_q = self.state_q(h1)  # [d]
+        attended_text = _attend(state_q, text.keys, text.features, text.mask)  # [2 * hid]
+        text_q = self.text_q(attended_text)  # [d]
+        rgb_kv = self.rgb_kv(rgb_map)  # [N_rgb, d + rgb_dim]
         attended_rgb = _attend(text_q, rgb_kv[:, :d], rgb_kv[:, d:])  # [rgb_dim]
-        depth_kv = nn.Dense(d + self.depth_dim, name="depth_kv", dtype=self.dtype)(depth_map)
+        depth_kv = self.depth_kv(depth_map)  # [N_depth, d + depth_dim]
         attended_depth = _attend(text_q, depth_kv[:, :d], depth_kv[:, d:])  # [depth_dim]
         return attended_text, attended_rgb, attended_depth
 
@@ -221,7 +235,9 @@ class CMA(nn.Module):
         # real token, so trailing PAD changes nothing.
         length = jnp.sum(mask, dtype=jnp.int32)
         features = self.instruction_lstm(x[None], seq_lengths=length[None])[0]  # [L, 2 * hid]
-        return Instruction(features=features * mask[:, None], mask=mask)
+        features = features * mask[:, None]
+        return Instruction(features=features, mask=mask,
+                           keys=self.attention.text_keys(features))
 
     def observe(self, obs: dict[str, jax.Array]) -> Observation:
         """The CNN half of a step: it reads only the frame, so a caller may apply it to every
@@ -336,7 +352,8 @@ def encode_instruction(params: Params, config: CMAConfig, tokens: jax.Array) -> 
       tokens: [L] int32 token ids, real tokens first then PAD (0) to the end.
 
     Returns:
-      The per-token bidirectional-LSTM features and the mask of real tokens.
+      The per-token bidirectional-LSTM features, the mask of real tokens and the attention's
+      text keys.
     """
     return CMA(config).apply({"params": params}, tokens, method=CMA.encode_instruction)
 
