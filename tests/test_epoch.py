@@ -92,10 +92,11 @@ def test_the_epoch_program_is_the_per_update_sequence(setup):
 
     Not to the bit: the scan compiles the update in another context than the standalone
     program, and XLA reassociates some float32 sums differently. Measured on CPU (jax 0.10.2):
-    the losses and accuracies equal to the bit, grad_norm within 1.5e-8 (one float32 ulp), the
-    parameters and Adam moments within 1.2e-5, that on `attention/text_k/bias`, whose gradient
-    is float rounding alone (a key bias adds the same logit to every key, which the softmax
-    ignores) and which Adam scales up to steps of about lr; every other leaf within 3.5e-6. The
+    the losses and accuracies equal to the bit, grad_norm within one float32 ulp (1.5e-8), the
+    parameters and Adam moments within 9e-6 (1.2e-5 before the text keys moved out of the
+    step), that on `attention/text_k/bias`, whose gradient is float rounding alone (a key bias
+    adds the same logit to every key, which the softmax ignores) and which Adam scales up to
+    steps of about lr; every other leaf within 3.5e-6. The
     tolerances are a few times those: a wrong row, entry or weight, or a skipped update, moves
     the parameters by about lr = 3e-3 per step and the loss by 1e-2 or more."""
     _, train, env, policy_cfg = setup

@@ -8,11 +8,12 @@ Two counts of one jitted function at given arguments:
   update (a `lax.scan` over the T steps of the replay, a `lax.map` over the render's chunks, the
   epoch program's scan over updates) it undercounts by about the trip counts.
 - `matmul_flops`: the FLOPs of the matrix products and convolutions of the traced program (its
-  jaxpr, the gradient's products included), every `scan` body counted `length` times and a
-  `cond` by its costliest branch: 2 * prod(output) * prod(contracted sizes) for a
-  `dot_general`, 2 * prod(output) * prod(kernel window) * kernel input features for a
-  `conv_general_dilated`. Element-wise work (the ray casting, activations, Adam) is left out:
-  the tensor cores' peak applies to these products only.
+  jaxpr, the gradient's products included), every `scan` body counted `length` times, a `cond`
+  by its costliest branch and a `while_loop`'s body once (its trip count is not static):
+  2 * prod(output) * prod(contracted sizes) for a `dot_general`, 2 * prod(output) *
+  prod(kernel window) * kernel input features for a `conv_general_dilated` (SAME padding's
+  zero taps included). Element-wise work (the ray casting, activations, Adam) is left out: the
+  tensor cores' peak applies to these products only.
 
 `peak_fraction(flops, seconds, peak)`: achieved FLOP/s over a peak of `PEAKS` (NVIDIA H100 Tensor
 Core GPU datasheet, H100 SXM: FP32 67 TFLOP/s, TF32 Tensor Core 494.7 and BF16 Tensor Core
