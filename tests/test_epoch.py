@@ -192,7 +192,7 @@ def test_a_dagger_run_on_device_epochs_is_the_per_update_run(setup):
     gap = max(float(np.max(np.abs(np.asarray(a, np.float64) - b), initial=0.0))
               for a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(dev)))
     print(f"device vs per-update DAgger: params/opt max |diff| {gap:.3g}")
-    # Float rounding through 16 Adam steps (measured 8.5e-5 on CPU, on a key bias as in the
+    # Float rounding through 16 Adam steps (measured 1.5e-4 on CPU, on a key bias as in the
     # first test); test_training's two-seed run allows the same.
     assert gap <= 3e-4, gap
     assert [r.keys() for r in ref_m] == [r.keys() for r in dev_m]
