@@ -35,6 +35,7 @@ from tqdm.auto import tqdm
 from phinav_jax.data.r2r_format import atomic_write_bytes
 from phinav_jax.training.buffer import Buffer
 from phinav_jax.training.checkpoint import Checkpointer, write_error
+from phinav_jax.training.epochs import run_epoch
 from phinav_jax.training.phinav import stage3_update, stats_summary
 
 
@@ -323,14 +324,19 @@ def dagger_iteration(agent: Agent, state, buffers: list[Buffer], it: int, phase:
                   for seed, buf in zip(cfg.seeds, buffers)]
         sums, count = {}, 0
         spent = dict(timings)
-        for b, rows in enumerate(zip(*orders)):
-            state, m = train_step(agent, state, agent.batch(buffers, list(rows)),
-                                  f"iteration {it}, epoch {epoch}, batch {b}")
-            for k, v in m.items():
-                sums[k] = sums.get(k, 0.0) + v
-            count += 1
-            if progress:
-                progress(it, epoch, b)
+        if cfg.device_epochs and agent.mesh is None:
+            # the epoch's updates in one device program, metrics read once (training/epochs.py)
+            state, sums, count = run_epoch(agent, state, buffers, orders, (it, epoch), progress,
+                                           NaNLoss)
+        else:
+            for b, rows in enumerate(zip(*orders)):
+                state, m = train_step(agent, state, agent.batch(buffers, list(rows)),
+                                      f"iteration {it}, epoch {epoch}, batch {b}")
+                for k, v in m.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                count += 1
+                if progress:
+                    progress(it, epoch, b)
         rec = summarise(sums, count, cfg.num_seeds)
         rec.update(iteration=it, epoch=epoch, step=int(state.step[0]),
                    update_s=timings["update_s"] - spent.get("update_s", 0.0),

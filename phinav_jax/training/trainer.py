@@ -97,6 +97,13 @@ class TrainerConfig:
     # run.json records the updates made and `stopped_by_time_budget`.
     time_budget_s: float = 0.0
     num_seeds: int = 1  # K seeds trained in one program (vmap over a leading seed axis)
+    # DAgger's epochs on the device (training/epochs.py): the buffer mirrored there, the epoch's
+    # updates `epoch_chunk` to a program call, metrics read once an epoch. Off (the default until
+    # its GPU speed is measured; it agrees with the per-update path to float rounding, not to
+    # the bit, so turning it on moves every published number's last digits): one update per
+    # call, each batch assembled on the host; a mesh always runs that way.
+    device_epochs: bool = False
+    epoch_chunk: int = 64
     progress_bar: bool = True
     phinav: PhiNavConfig = PhiNavConfig()  # the hindsight cycle (off: the plain baseline)
     mesh: sharding.MeshConfig = sharding.MeshConfig()  # data parallelism (1 device: none)
