@@ -19,7 +19,7 @@ from phinav_jax import compile_cache
 from phinav_jax.evaluation import rollouts
 from phinav_jax.policy import cma
 from phinav_jax.training.run import train_and_evaluate
-from tests.conftest import build_tiny
+from tests.conftest import build_tiny, tiny_run
 
 # The job's own jitted programs (training/rollout.py, training/update.py, training/rollout.py's
 # greedy evaluation, policy/cma.py's init): each must compile once per run, whatever the number
@@ -28,12 +28,9 @@ JOB_PROGRAMS = ("jit(rollout)", "jit(update)", "jit(run)", "jit(_init)")
 
 
 def tiny_job(data: Path, iterations: int, epochs: int) -> dict:
-    c = get_config("tiny")
+    c = tiny_run(get_config("tiny"))
     c.data_dir = str(data)
     c.trainer.iterations, c.trainer.epochs = iterations, epochs
-    c.trainer.update_size, c.trainer.batch_size, c.trainer.rollout_steps = 4, 2, 12
-    c.trainer.collect_batch, c.trainer.progress_bar = 4, False
-    c.eval.batch_size = 4
     return c.to_dict()
 
 
@@ -53,6 +50,7 @@ def jobs(tmp_path_factory):
     return short, longer
 
 
+@pytest.mark.slow
 def test_job_programs_compile_once(jobs):
     short, longer = jobs
     for name in JOB_PROGRAMS:
@@ -65,9 +63,7 @@ def test_job_programs_compile_once(jobs):
         assert short.counts[name] == 1, (name, dict(short.counts))
 
 
-@pytest.mark.xfail(strict=False, reason="failed in the full run after the session's merges "
-                   "(2026-12-23), cause not yet found: a program of the 2 x 2 run compiles more "
-                   "often than in the 1 x 1 run (see the session note)")
+@pytest.mark.slow
 def test_more_iterations_compile_nothing_more(jobs):
     short, longer = jobs
     extra = longer.counts - short.counts  # programs the longer run compiled more often

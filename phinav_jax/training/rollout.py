@@ -98,6 +98,15 @@ def make_rollout(env: NavEnv, policy: PolicyFns, num_steps: int, greedy: bool = 
                    out_shardings=(per_episode, per_episode))
 
 
+@jax.jit
+def chunk_keys(keys: jax.Array, first: jax.Array) -> jax.Array:
+    """Each seed's key for the collect chunk whose first episode is at position `first` (i32 []):
+    fold_in(key, first) of every key of `keys` [K]. One jitted program, compiled once per shape:
+    the same fold vmapped eagerly was compiled again at every DAgger iteration, since its
+    batched program is rebuilt at each call and jax's in-memory caches then miss."""
+    return jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, first)
+
+
 def final_record(final: State) -> dict[str, jax.Array]:
     """The parts of a final state the metrics need (batched)."""
     return dict(path=final.path, path_len=final.path_len, stop_called=final.stop_called,

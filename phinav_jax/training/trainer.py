@@ -51,7 +51,7 @@ from phinav_jax.training import sharding
 from phinav_jax.training.buffer import KIND_HINDSIGHT, Buffer
 from phinav_jax.training.checkpoint import Checkpointer, write_error
 from phinav_jax.training.hindsight import HindsightStage, PhiNavConfig, hindsight_targets
-from phinav_jax.training.rollout import PolicyFns, Trajectory, make_rollout
+from phinav_jax.training.rollout import PolicyFns, Trajectory, chunk_keys, make_rollout
 from phinav_jax.training.update import Batch, LossConfig, init_train_state, make_update
 
 # Stage 2 stats that are counts (summed over chunks and seeds); the others are means.
@@ -184,11 +184,12 @@ class RunLog:
     _sigterm: bool = False
 
     def setup(self, cfg: TrainerConfig, env_cfg: EnvConfig, train: SplitData,
-              workdir: str | Path, log: Callable[[str], None]) -> None:
+              workdir: str | Path, log: Callable[[str], None], env=None) -> None:
         self.cfg, self.train, self.log = cfg, train, log
         self.workdir = Path(workdir)
-        m = train.manifest
-        self.env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
+        # `env`: another env of NavEnv's interface (tests/fake_env.py's, for the loop tests)
+        self.env = env if env is not None else NavEnv(
+            train.manifest.budget, env_cfg, agent_radius=train.manifest.agent_radius)
         self.optimizer = optax.adam(cfg.lr)
         self.ckpt = Checkpointer(self.workdir)
         self.hindsight = None
@@ -338,13 +339,14 @@ class Trainer(RunLog):
     """Holds the static parts of a run (env, policy, compiled functions) and runs its loop."""
 
     def __init__(self, cfg: TrainerConfig, policy_cfg: cma.CMAConfig, env_cfg: EnvConfig,
-                 train: SplitData, workdir: str | Path, log: Callable[[str], None] = print):
+                 train: SplitData, workdir: str | Path, log: Callable[[str], None] = print,
+                 env=None):
         if cfg.num_seeds < 1:
             raise ValueError(f"num_seeds must be >= 1, got {cfg.num_seeds}")
         self.mesh = sharding.make_mesh(cfg.mesh)
         sharding.check_divisible(self.mesh, **{"trainer.collect_batch": cfg.collect_batch,
                                                "trainer.batch_size": cfg.batch_size})
-        self.setup(cfg, env_cfg, train, workdir, log)
+        self.setup(cfg, env_cfg, train, workdir, log, env)
         self.policy_cfg, self.policy = policy_cfg, cma_policy(policy_cfg)
         # Both with a leading seed axis [K] (see the module docstring).
         self.rollout = make_rollout(self.env, self.policy, cfg.rollout_steps,
@@ -433,11 +435,10 @@ class Trainer(RunLog):
 
         def dispatch(pos, padded_pos):
             padded = idx[:, padded_pos]
-            chunk_keys = self.replicate(
-                jax.vmap(lambda k: jax.random.fold_in(k, int(pos[0])))(keys))
+            keys_c = self.replicate(chunk_keys(keys, np.int32(pos[0])))  # [K]
             episodes, tokens = self.on_mesh((self.train.episode_batch(padded),
                                              self.train.instruction_tokens[padded]))
-            traj, _ = self.rollout(params, episodes, tokens, beta, chunk_keys)
+            traj, _ = self.rollout(params, episodes, tokens, beta, keys_c)
             return pos, traj
 
         def finish(job):
