@@ -7,7 +7,7 @@ WORKDIR ?= runs/main
 # torch for the HF backends (lvlm, hf_clip) on the host: a CPU build. On a GPU host use TORCH=torch.
 TORCH ?= torch==2.13.0
 
-.PHONY: install main test test-faults wheels
+.PHONY: install main test test-fast test-slow test-faults wheels
 install: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml
@@ -22,10 +22,22 @@ main: install
 	@echo "make main: dataset $(DATA), run in $(abspath $(WORKDIR))"
 	$(BIN)/python -m experiments.main --data_dir=$(DATA) --workdir=$(WORKDIR)
 
+# The test tiers (docs/design.md, "Test tiers and their times"; tests/conftest.py gives the marks).
 # Two pytest workers, each file on one (its module fixtures built once): most of the suite's time
 # is single-threaded XLA compilation, so two workers use both cores.
+PYTEST = $(BIN)/python -m pytest -q -n 2 --dist loadfile
+
+# Everything but the slow and fault tiers (.ci/run: then test-slow).
 test: install
-	$(BIN)/python -m pytest -q -n 2 --dist loadfile --durations=25 -m "not faults" tests
+	$(PYTEST) --durations=25 -m "not slow and not faults" tests
+
+# A unit test of every module and the training loop's logic on a fake env: minutes.
+test-fast: install
+	$(PYTEST) --durations=10 -m "fast" tests
+
+# Subprocesses, notebooks, benchmarks, profiles, whole jobs, tests over ~20 s of their own.
+test-slow: install
+	$(PYTEST) --durations=25 -m "slow and not faults" tests
 
 # The fault-injection tier (docs/reliability.md): whole runs killed and resumed, minutes each.
 test-faults: install

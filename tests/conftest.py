@@ -94,6 +94,28 @@ def optimised_env() -> dict[str, str]:
                 PYTHONPATH=str(Path(__file__).resolve().parents[1]))
 
 
+# The one shape set of the suite's end-to-end CMA jobs (train_and_evaluate in-process or
+# `experiments.train` in a subprocess), as overrides of a config's "tiny" size: the same shapes
+# (and config) are the same rollout, update and evaluation programs, which the persistent
+# compilation cache (tests/__init__.py) then serves to every later test file and subprocess.
+# A test sets other values only where it tests them.
+TINY_RUN = {"trainer.update_size": 4, "trainer.batch_size": 2, "trainer.rollout_steps": 24,
+            "trainer.collect_batch": 4, "trainer.progress_bar": False, "eval.batch_size": 4}
+
+
+def tiny_run(config):
+    """`config` (an ml_collections ConfigDict of experiments/configs) with `TINY_RUN` set."""
+    for key, value in TINY_RUN.items():
+        section, name = key.split(".")
+        config[section][name] = value
+    return config
+
+
+def tiny_run_flags() -> list[str]:
+    """`TINY_RUN` as `experiments.train` flags."""
+    return [f"--config.{key}={value}" for key, value in TINY_RUN.items()]
+
+
 _TINY: dict[str, Path] = {}
 
 
@@ -152,6 +174,30 @@ if os.environ.get("PHINAV_COMPILE_LOG"):
     _log_dir.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_log_compiles", True)
     logging.getLogger("jax._src.dispatch").addHandler(_CompileLog(_log_dir / f"{os.getpid()}.tsv"))
+
+
+# The test tiers (docs/design.md, "Test tiers and their times"; the Makefile's targets):
+#   make test-fast   -m fast: the unit tests of every module and the loop logic on the fake env
+#   make test        -m "not slow and not faults"
+#   make test-slow   -m "slow and not faults": subprocesses, notebooks, benchmarks, profiles,
+#                    whole jobs and any test over ~20 s of its own
+# A test is `fast` unless it is `slow` or `faults` or needs one of these fixtures (each builds the
+# tiny dataset, compiles the MJX env or trains before its first test), or carries the `fast`
+# mark itself (tests/test_loops_fast.py: its fixtures run on the fake env).
+HEAVY_FIXTURES = frozenset({
+    "world", "caster_world", "kit", "tiny", "tiny_v1", "tiny_data", "tiny_split", "data",
+    "data_dir", "trained", "jobs", "two_runs", "teacher_runs", "profiled", "work", "dagger",
+    "learned", "rollouts", "rollouts_expert", "probe", "probed", "episode", "outputs"})
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m deselects by the marks
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.get_closest_marker("fast") is not None:
+            continue
+        if (item.get_closest_marker("slow") is None and item.get_closest_marker("faults") is None
+                and not HEAVY_FIXTURES.intersection(item.fixturenames)):
+            item.add_marker(pytest.mark.fast)
 
 
 def pytest_sessionfinish(session):

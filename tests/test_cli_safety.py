@@ -50,6 +50,7 @@ def _snapshot(folder: Path) -> dict[str, bytes]:
 # 1. DATA LOSS
 
 
+@pytest.mark.slow
 def test_main_refuses_a_folder_that_is_not_a_dataset(tmp_path):
     mine = tmp_path / "data"
     (mine / "small").mkdir(parents=True)
@@ -63,6 +64,7 @@ def test_main_refuses_a_folder_that_is_not_a_dataset(tmp_path):
     assert _snapshot(mine) == before and sorted(p.name for p in tmp_path.iterdir()) == ["data"]
 
 
+@pytest.mark.slow
 def test_build_dataset_onto_an_existing_folder_is_one_line(tmp_path):
     data = build_tiny(tmp_path / "tiny")
     before = _snapshot(data)
@@ -142,6 +144,7 @@ def test_the_benchmark_defaults_outside_the_tracked_docs():
 
 
 @pytest.mark.parametrize("flag, content", [("out", "# My notes\n"), ("json", "[1, 2]")])
+@pytest.mark.slow
 def test_the_benchmark_refuses_a_file_it_did_not_write(tmp_path, flag, content):
     theirs = tmp_path / f"theirs.{'md' if flag == 'out' else 'json'}"
     theirs.write_text(content)
@@ -157,6 +160,7 @@ def test_the_benchmark_refuses_a_file_it_did_not_write(tmp_path, flag, content):
 # 4. A FAILED START LEAVES NO CONFIG
 
 
+@pytest.mark.slow
 def test_a_failed_train_start_does_not_block_the_corrected_command(tmp_path):
     data = build_tiny(tmp_path / "tiny")
     work = tmp_path / "w"
@@ -175,6 +179,7 @@ def test_a_failed_train_start_does_not_block_the_corrected_command(tmp_path):
     assert not (work / "config.json").exists()
 
 
+@pytest.mark.slow
 def test_train_with_a_missing_config_file_is_one_line(tmp_path):
     proc = cli("experiments.train", f"--config={tmp_path / 'nope.py'}:tiny",
                f"--workdir={tmp_path / 'w'}")
@@ -188,6 +193,7 @@ def test_train_with_a_missing_config_file_is_one_line(tmp_path):
     assert not (tmp_path / "w").exists()
 
 
+@pytest.mark.slow
 def test_evaluate_of_a_folder_that_is_no_run_is_one_line(tmp_path):
     proc = cli("experiments.evaluate", f"--workdir={tmp_path}")
     assert proc.returncode == 1
@@ -246,6 +252,7 @@ def test_a_resumed_old_run_is_not_another_config(tmp_path, monkeypatch):
     save_config(work, stored)  # would raise ConfigMismatch on a difference
 
 
+@pytest.mark.slow
 def test_evaluate_finds_the_run_from_another_directory(tmp_path):
     """The error for a run without checkpoints names them, not a missing dataset: the
     relative data_dir of config.json was found from another directory."""

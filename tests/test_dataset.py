@@ -287,6 +287,7 @@ print(json.dumps({"stats": stats["splits"], "sr": float(agg["sr"]),
 
 
 @pytest.mark.slow
+@pytest.mark.slow
 def test_expert_on_small_val_unseen(tmp_path_factory):
     """The issue's bar: the expert from every val_unseen start of `small` reaches SR >= 99% with
     mean TL / geodesic distance <= 1.15. In a subprocess with XLA's default optimisation (see
@@ -464,6 +465,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=900)
 
 
+@pytest.mark.slow
 def test_convert_dataset(tiny, tmp_path):
     """Version 2 -> version 1 (with a train_aug) -> convert_dataset gives back the same bytes;
     the input is left as it was, an existing out_dir and a version 2 input are refused."""

@@ -20,7 +20,9 @@ import pytest
 from phinav_jax.data.dataset import load_split
 from phinav_jax.data.r2r_format import read_json_gz, write_json_gz
 from phinav_jax.data.vocab import Vocab, tokenize
-from tests.conftest import build_tiny
+from tests.conftest import build_tiny, tiny_run_flags
+
+pytestmark = pytest.mark.slow  # every test runs the scripts in subprocesses
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = "experiments/configs/cma_pm_dagger_aug.py:tiny"
@@ -51,9 +53,7 @@ def trained(tmp_path_factory):
     build_tiny(data)
     proc = run("experiments.train", f"--config={CONFIG}", f"--workdir={workdir}",
                f"--config.data_dir={data}", "--config.num_seeds=2",
-               "--config.trainer.iterations=1", "--config.trainer.epochs=1",
-               "--config.trainer.update_size=6", "--config.trainer.rollout_steps=30",
-               "--config.trainer.progress_bar=False", "--config.eval.batch_size=8",
+               *tiny_run_flags(), "--config.trainer.iterations=1", "--config.trainer.epochs=1",
                "--config.eval.every=1", "--config.expert.fraction=0.5")
     return workdir, proc, data
 

@@ -152,6 +152,7 @@ def test_failures_are_counted_not_fatal(tiny_data, monkeypatch):
     assert "  1/2" in rep["table"]
 
 
+@pytest.mark.slow
 def test_errors(tmp_path):
     with pytest.raises(ia.AlignmentError, match=r"unknown speaker\(s\) 'poet'"):
         ia.check_names(["narrator", "poet"], ["zero_shot"], None)

@@ -172,6 +172,7 @@ def profiled(tmp_path_factory):
     return root, profile_phinav.run(cfg, log=lambda s: None)
 
 
+@pytest.mark.slow
 def test_the_script_profiles_both_orders_and_writes_its_section(profiled):
     root, result = profiled
     rows = {r["overlap"]: r for r in result["rows"]}
@@ -197,6 +198,7 @@ def test_the_script_profiles_both_orders_and_writes_its_section(profiled):
     assert "Stage 2 parts s: frames / speaker / landmarks / scorer" in md
 
 
+@pytest.mark.slow
 def test_a_non_default_speaker_batch_gets_a_section_of_its_own(profiled):
     from experiments import profile_phinav
 
@@ -222,6 +224,7 @@ def test_a_variant_that_is_no_key_suffix_is_refused(tmp_path):
         profile_phinav.run(cfg)
 
 
+@pytest.mark.slow
 def test_both_orders_give_the_same_trajectories_and_buffers(profiled):
     _, result = profiled
     on = result["runs"]["on"]
@@ -236,6 +239,7 @@ def test_both_orders_give_the_same_trajectories_and_buffers(profiled):
             np.testing.assert_array_equal(v, buf_other.state_dict()[k], err_msg=f"{name}: {k}")
 
 
+@pytest.mark.slow
 def test_a_real_capture_reads_the_same_from_the_xplane_and_the_perfetto_json(tmp_path):
     f = jax.jit(lambda x: jax.numpy.tanh(x @ x).sum())
     x = jax.numpy.ones((64, 64))

@@ -137,6 +137,7 @@ def test_paper_plan_both_presets(tmp_path):
          "[new] assets/navclip", "[new] table1_etp/etp_ss_phinav/seed0"]
 
 
+@pytest.mark.slow
 def test_unknown_names():
     with pytest.raises(rp.SuiteError, match="unknown suite 'nope'; known: paper"):
         rp.build_suite("nope", rp.Setup("small"))
@@ -275,6 +276,7 @@ def test_config_hash_is_relative_to_the_checkout(monkeypatch):
     assert rp.Run("x", ("--data_dir=/other/data/r2r", "--seed=0")).config_hash() != here
 
 
+@pytest.mark.slow
 def test_runs_patterns(tmp_path):
     """--runs narrows the selected experiments to matching runs; their references still run
     first, and a pattern that matches nothing is an error naming it."""
@@ -638,6 +640,7 @@ def test_table6_plan_render_findings(tmp_path):
     assert "**not run**" in plain.findings({})[0]
 
 
+@pytest.mark.slow
 def test_collect_from_parts_run_at_several_commits(tmp_path, monkeypatch):
     """`collect` reads finished runs from several suite folders (parts run at other commits) into
     one RESULTS.md, running nothing: an experiment's own runs from the first folder that has

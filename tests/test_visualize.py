@@ -99,6 +99,7 @@ def test_write_video_falls_back_to_gif(tmp_path):
     assert sorted(os.listdir(tmp_path)) == [path.name]
 
 
+@pytest.mark.slow
 def test_unknown_episode_split_and_dir(data_dir, tmp_path):
     with pytest.raises(DatasetError, match=r"episode '99999'.*episode_id"):
         script.visualize_episode(str(data_dir), SPLIT, "99999", str(tmp_path))

@@ -1,0 +1,199 @@
+"""The training loop's logic on the trivial env of tests/fake_env.py (the fast tier): a DAgger run
+killed mid-epoch resumes to the same bits, a NaN loss stops at the last good checkpoint, the
+scheduled-sampling time budget stops and resumes to the uninterrupted run's bits, and K seeds
+vmapped in one program are K runs. The same `Trainer` code as on the MJX env
+(tests/test_training.py), with the env given through its `env` argument; one compiled rollout
+and update serve the module.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from phinav_jax.policy import cma
+from phinav_jax.sim.env import STOP
+from phinav_jax.training.trainer import NaNLoss, Trainer, TrainerConfig, seed_slice
+from tests.conftest import init_once
+from tests.fake_env import FakeEnv, FakeEnvConfig, make_split
+
+pytestmark = pytest.mark.fast
+
+ENV = FakeEnv(FakeEnvConfig(max_steps=24))
+SPLIT = make_split(n=8, vocab=20)
+BASE = TrainerConfig(iterations=2, epochs=2, update_size=4, batch_size=2, rollout_steps=24,
+                     collect_batch=4, sample_policy=True, lr=3e-3, log_every=1,
+                     progress_bar=False)
+
+
+class Killed(Exception):
+    """Raised from a `progress` callback to kill a run mid-epoch."""
+
+
+def host(tree):
+    """A numpy copy (an update donates the state it is given)."""
+    return jax.tree.map(lambda x: np.array(x, copy=True), tree)
+
+
+def read_metrics(workdir: Path) -> list[dict]:
+    return [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+
+
+def untimed(records: list[dict]) -> list[dict]:
+    return [{k: v for k, v in r.items() if not k.endswith("_s")} for r in records]
+
+
+def assert_same_bits(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@dataclasses.dataclass
+class Loops:
+    root: Path
+    policy_cfg: cma.CMAConfig
+    shared: Trainer  # never run: owns the compiled rollout and update of BASE's shapes
+
+    def trainer(self, name: str, log=None, **changes) -> Trainer:
+        tr = Trainer(dataclasses.replace(BASE, **changes), self.policy_cfg, None, SPLIT,
+                     self.root / name, log=log or (lambda s: None), env=ENV)
+        if tr.cfg.num_seeds == 1:  # the same shapes: the shared compiled programs
+            tr.rollout, tr.update = self.shared.rollout, self.shared.update
+        return tr
+
+    def restore(self, name: str):
+        tr = self.trainer(name)
+        try:
+            return tr.restore()
+        finally:
+            tr.ckpt.close()
+
+
+@pytest.fixture(scope="module")
+def loops(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cma, "init", init_once(cma.init))
+        root = tmp_path_factory.mktemp("loops")
+        policy_cfg = cma.CMAConfig.tiny(vocab_size=20)
+        shared = Trainer(BASE, policy_cfg, None, SPLIT, root / "shared", log=lambda s: None,
+                         env=ENV)
+        yield Loops(root, policy_cfg, shared)
+        shared.ckpt.close()
+
+
+def test_the_fake_experts_rollouts_reach_their_goals(loops):
+    """The env is a real task: with beta = 1 every episode ends with the expert's STOP within
+    `stop_distance` of its goal, inside the rollout's steps."""
+    tr = loops.trainer("expert")
+    state, _, _ = tr.initial()
+    tr.ckpt.close()
+    idx = np.arange(4)[None]
+    traj, final = tr.rollout(state.params, jax.tree.map(lambda x: x[None], SPLIT.episode_batch(
+        idx[0])), SPLIT.instruction_tokens[idx], 1.0, jnp.stack([jax.random.key(0)]))
+    final = seed_slice(final, 0)
+    assert bool(final.stop_called.all()), np.asarray(final.step)
+    gap = np.linalg.norm(np.asarray(final.data.qpos[:, :2]) - SPLIT.goal_position[:4, :2], axis=1)
+    assert (gap <= ENV.config.stop_distance).all(), gap
+    actions = np.asarray(traj.action[0])  # [4, T]
+    assert (actions == np.asarray(traj.expert_action[0])).all()
+    assert {STOP, 1}.issubset(set(actions.ravel().tolist()))
+
+
+@pytest.fixture(scope="module")
+def dagger(loops):
+    """An uninterrupted 2 x 2 DAgger run, and one killed in iteration 1's first epoch, then run
+    again on its workdir."""
+    full = host(loops.trainer("full").run())
+
+    def kill(it, epoch, batch):
+        if (it, epoch, batch) == (1, 0, 1):
+            raise Killed
+
+    with pytest.raises(Killed):
+        tr = loops.trainer("killed")
+        try:
+            tr.run(progress=kill)
+        finally:
+            tr.ckpt.close()
+    log: list[str] = []
+    resumed = host(loops.trainer("killed", log=log.append).run())
+    return {"full": full, "resumed": resumed, "log": log}
+
+
+def test_a_killed_dagger_run_resumes_to_the_same_bits(loops, dagger):
+    full, resumed = dagger["full"], dagger["resumed"]
+    assert any("resumed from" in line for line in dagger["log"])
+    assert int(full.step[0]) == int(resumed.step[0]) == 2 * (4 + 8) // BASE.batch_size
+    assert_same_bits(full.params, resumed.params)
+    assert_same_bits(full.opt_state, resumed.opt_state)
+    (_, buf_full, loop_full), (_, buf_killed, loop_killed) = (loops.restore(n)
+                                                               for n in ("full", "killed"))
+    assert loop_full == loop_killed == {"phase": BASE.iterations * (BASE.epochs + 1)}
+    assert buf_full[0].size == BASE.iterations * BASE.update_size
+    for k, v in buf_full[0].state_dict().items():
+        np.testing.assert_array_equal(v, buf_killed[0].state_dict()[k], err_msg=k)
+    assert untimed(read_metrics(loops.root / "full")) == untimed(
+        read_metrics(loops.root / "killed"))
+
+
+def test_a_nan_loss_stops_and_keeps_the_last_good_checkpoint(loops):
+    tr = loops.trainer("nan", iterations=1)
+    returned, update = [], tr.update
+
+    def poisoned(state, batch):
+        state, metrics = update(state, batch)
+        returned.append(host(state.params))
+        if len(returned) == 3:  # iteration 0, epoch 1, batch 0
+            metrics = dict(metrics, loss=jnp.full_like(metrics["loss"], jnp.nan))
+        return state, metrics
+
+    tr.update = poisoned
+    with pytest.raises(NaNLoss, match=r"iteration 0, epoch 1, batch 0 \(seed 0\)"):
+        tr.run()
+    tr.ckpt.close()
+    assert not any(r.get("epoch") == 1 for r in read_metrics(loops.root / "nan"))
+    again = loops.trainer("nan", iterations=1)
+    state, _, loop = again.restore()
+    assert loop["phase"] == 2 and int(state.step[0]) == 2  # epoch 0 done
+    assert_same_bits(returned[1], state.params)
+    assert int(again.run().step[0]) == 4  # and it trains on from there
+
+
+def test_the_time_budget_stops_then_resumes_to_the_uninterrupted_bits(loops):
+    ss = dict(algorithm="scheduled_sampling", updates=3, decay_every=2)
+    full = host(loops.trainer("budget_full", **ss).run())
+    log: list[str] = []
+    tr = loops.trainer("budget", log=log.append, time_budget_s=1e-9, **ss)
+    assert int(tr.run().step[0]) == 1 and tr.stopped_by_time_budget  # spent after update 1
+    assert any("time_budget_s=1e-09 spent after update 1 of 3" in line for line in log)
+    assert loops.restore("budget")[2]["phase"] == 1  # checkpointed where it stopped
+    again = loops.trainer("budget", **ss)
+    resumed = host(again.run())
+    assert int(resumed.step[0]) == 3 and not again.stopped_by_time_budget
+    assert_same_bits(full.params, resumed.params)
+    assert untimed(read_metrics(loops.root / "budget")) == untimed(
+        read_metrics(loops.root / "budget_full"))
+    with pytest.raises(ValueError, match="time_budget_s=5.*'dagger'"):
+        loops.trainer("budget_dagger", time_budget_s=5.0).run()
+
+
+def test_seeds_vmapped_in_one_program_are_independent_runs(loops, dagger):
+    """num_seeds=2: seed 0 of the run is the single-seed run of seed 0, seed 1 that of seed 1."""
+    two = host(loops.trainer("two_seeds", num_seeds=2).run())
+    assert two.step.tolist() == [12, 12]
+    alone = host(loops.trainer("seed_1", seed=1).run())
+    # Batching over seeds may change float rounding (see tests/test_training.py's twin test).
+    for k, single in enumerate([dagger["full"], alone]):
+        for a, b in zip(jax.tree.leaves(seed_slice(two.params, k)),
+                        jax.tree.leaves(seed_slice(single.params, 0)), strict=True):
+            np.testing.assert_allclose(a, b, rtol=0, atol=3e-4)
+    gaps = [float(np.abs(a[0] - a[1]).max()) for a in jax.tree.leaves(two.params)]
+    assert np.median(gaps) > 1e-2  # the two seeds are different runs
+    epochs = [r for r in read_metrics(loops.root / "two_seeds") if "epoch" in r]
+    assert epochs and all(r["loss_std"] > 0 for r in epochs)
