@@ -181,13 +181,26 @@ if os.environ.get("PHINAV_COMPILE_LOG"):
 #   make test        -m "not slow and not faults"
 #   make test-slow   -m "slow and not faults": subprocesses, notebooks, benchmarks, profiles,
 #                    whole jobs and any test over ~20 s of its own
-# A test is `fast` unless it is `slow` or `faults` or needs one of these fixtures (each builds the
-# tiny dataset, compiles the MJX env or trains before its first test), or carries the `fast`
-# mark itself (tests/test_loops_fast.py: its fixtures run on the fake env).
+# A test is `fast` unless it is `slow` or `faults`, needs one of these fixtures (each builds the
+# tiny dataset, compiles the MJX env or trains before its first test) or is in OUT_OF_FAST; or
+# where it carries the `fast` mark itself (tests/test_loops_fast.py: its fixtures run on the
+# fake env). tests/test_tiers.py checks that the tier still imports every module.
 HEAVY_FIXTURES = frozenset({
     "world", "caster_world", "kit", "tiny", "tiny_v1", "tiny_data", "tiny_split", "data",
     "data_dir", "trained", "jobs", "two_runs", "teacher_runs", "profiled", "work", "dagger",
-    "learned", "rollouts", "rollouts_expert", "probe", "probed", "episode", "outputs"})
+    "learned", "rollouts", "rollouts_expert", "probe", "probed", "episode", "outputs", "paths"})
+# Tests of 10-20 s of their own (measured): in `make test`, left out of the fast tier, which has
+# cheaper tests of the same modules.
+OUT_OF_FAST = frozenset({
+    "tests/test_env.py::test_vmap_over_different_houses",
+    "tests/test_annotator.py::test_grounded",
+    "tests/test_lvlm.py::test_backend_generates_reproducibly",
+    "tests/test_cma.py::test_step_is_think_of_observe",
+    "tests/test_house_caster.py::test_wall_mask_is_only_a_hint",
+    "tests/test_house_caster.py::test_parity_with_mj_multiray_and_fast",
+    "tests/test_learned_speaker.py::test_loss_decreases",
+    "tests/test_tiers.py::test_every_module_has_a_test_in_the_fast_tier",  # collects the suite
+})
 
 
 @pytest.hookimpl(tryfirst=True)  # before -m deselects by the marks
@@ -196,7 +209,8 @@ def pytest_collection_modifyitems(config, items):
         if item.get_closest_marker("fast") is not None:
             continue
         if (item.get_closest_marker("slow") is None and item.get_closest_marker("faults") is None
-                and not HEAVY_FIXTURES.intersection(item.fixturenames)):
+                and not HEAVY_FIXTURES.intersection(item.fixturenames)
+                and item.nodeid.split("[")[0] not in OUT_OF_FAST):
             item.add_marker(pytest.mark.fast)
 
 

@@ -1,7 +1,8 @@
 """A trivial stand-in for `phinav_jax.sim.env.NavEnv`, for the fast tier's loop tests.
 
-It has the interface the trainers use (`reset`, `step`, `expert_action`, `progress`,
-`render_pose`, `config.camera`, `config.max_steps`), on an empty plane: no MJX model, no ray
+It has the interface the trainers and `sim.expert` use (`reset`, `step`, `expert_action`,
+`progress`, `render_pose`, `config.camera`, `config.max_steps`; a state's pose `data.qpos`, its
+`path`, `geodesic_to_goal` and counters), on an empty plane: no MJX model, no ray
 casting, no geodesic grid. The agent's pose (x, y, yaw) moves by NavEnv's action model (FORWARD
 `forward_step` metres along the heading, turns of `turn_deg`, STOP ends the episode); the expert
 turns towards the goal, walks straight to it and stops within `stop_distance`; a frame is a few
@@ -64,7 +65,10 @@ class FakeState:
     step: jax.Array  # [] i32 actions taken
     done: jax.Array  # [] bool
     stop_called: jax.Array  # [] bool
-    start_distance: jax.Array  # [] f32 straight-line distance to the goal at the start
+    path: jax.Array  # [max_steps + 1, 3] f32 positions after each action (path[0] = start)
+    path_len: jax.Array  # [] i32 valid entries of `path`
+    geodesic_to_goal: jax.Array  # [max_steps + 1] f32 along `path` (straight lines: no walls)
+    collisions: jax.Array  # [] i32, always 0 on the empty plane
 
 
 class FakeEnv:
@@ -90,14 +94,23 @@ class FakeEnv:
     def _distance(self, state: FakeState) -> jax.Array:
         return jnp.linalg.norm(state.episode.goal_position[:2] - state.data.qpos[:2])
 
+    @staticmethod
+    def _position(qpos: jax.Array) -> jax.Array:
+        return jnp.stack([qpos[0], qpos[1], jnp.float32(0.0)])
+
     def reset(self, key: jax.Array, episode: FakeEpisode) -> FakeState:
         del key  # deterministic, as NavEnv's reset
+        t = self.config.max_steps
         qpos = jnp.concatenate([episode.start_position[:2],
                                 episode.start_yaw[None]]).astype(jnp.float32)
+        d0 = jnp.linalg.norm(episode.goal_position[:2] - qpos[:2])
         return FakeState(
             data=FakeData(qpos=qpos), obs=self.render_pose(episode.scene, qpos), episode=episode,
             step=jnp.int32(0), done=jnp.bool_(False), stop_called=jnp.bool_(False),
-            start_distance=jnp.linalg.norm(episode.goal_position[:2] - qpos[:2]))
+            path=jnp.zeros((t + 1, 3), jnp.float32).at[0].set(self._position(qpos)),
+            path_len=jnp.int32(1),
+            geodesic_to_goal=jnp.full((t + 1,), jnp.inf, jnp.float32).at[0].set(d0),
+            collisions=jnp.int32(0))
 
     def step(self, state: FakeState, action: jax.Array) -> FakeState:
         """One action; a finished episode is left as it is."""
@@ -111,11 +124,14 @@ class FakeEnv:
         fwd = jnp.where(action == FORWARD, cfg.forward_step, 0.0)
         qpos = jnp.stack([x + fwd * jnp.cos(yaw), y + fwd * jnp.sin(yaw),
                           new_yaw]).astype(jnp.float32)
-        n = state.step + 1
+        n, i = state.step + 1, state.path_len
         stop = action == STOP
-        new = state.replace(data=FakeData(qpos=qpos),
-                            obs=self.render_pose(state.episode.scene, qpos), step=n,
-                            stop_called=stop, done=stop | (n >= cfg.max_steps))
+        moved = state.replace(data=FakeData(qpos=qpos))
+        new = moved.replace(obs=self.render_pose(state.episode.scene, qpos), step=n,
+                            stop_called=stop, done=stop | (n >= cfg.max_steps),
+                            path=state.path.at[i].set(self._position(qpos)), path_len=i + 1,
+                            geodesic_to_goal=state.geodesic_to_goal.at[i].set(
+                                self._distance(moved)))
         return jax.tree.map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
 
     def expert_action(self, state: FakeState) -> jax.Array:
@@ -132,7 +148,7 @@ class FakeEnv:
                          act).astype(jnp.int32)
 
     def progress(self, state: FakeState) -> jax.Array:
-        d0 = jnp.maximum(state.start_distance, 1e-6)
+        d0 = jnp.maximum(state.geodesic_to_goal[0], 1e-6)
         return jnp.clip(1.0 - self._distance(state) / d0, 0.0, 1.0)
 
 

@@ -144,6 +144,7 @@ def test_personas(two_rooms):
         annotator.annotate(two_rooms, np.random.default_rng(0), style="long")
 
 
+@pytest.mark.slow
 def test_word_counts(synthetic):
     rng = np.random.default_rng(3)
     counts = {}
@@ -188,6 +189,7 @@ def test_grounded(two_rooms, synthetic):
                 _check_grounded(d, t)
 
 
+@pytest.mark.slow
 def test_imperfection_rates(synthetic):
     rng = np.random.default_rng(5)
     notes = {"turns": 0, "lr_slip": 0, "ordinals": 0, "ordinal_slip": 0}

@@ -237,6 +237,7 @@ def test_bad_gt_action(tiny, tmp_path):
         load_split(d, "train")
 
 
+@pytest.mark.slow
 def test_builder_leaves_nothing_half_written(tmp_path, monkeypatch):
     from phinav_jax.data import builder
 
@@ -306,6 +307,7 @@ def test_expert_on_small_val_unseen(tmp_path_factory):
     assert result["tl_ratio"] <= 1.15
 
 
+@pytest.mark.slow
 def test_rxr_style_is_fine_grained(tmp_path):
     stats = build_dataset(get_preset("tiny"), tmp_path / "rxr", style="rxr", seed=3,
                           log=lambda s: None)

@@ -231,7 +231,8 @@ def _errors(house, n_goals: int, n_starts: int, seed: int):
     return np.concatenate(new), np.concatenate(old), np.concatenate(far)
 
 
-@pytest.mark.parametrize("preset,seed", [("conftest", 7), ("tiny", 1), ("small", 0), ("r2r", 0)])
+@pytest.mark.parametrize("preset,seed", [("conftest", 7), ("tiny", 1), ("small", 0),
+                                         pytest.param("r2r", 0, marks=pytest.mark.slow)])
 def test_field_within_half_a_percent_of_the_exact_path_and_the_old_graph_is_not(preset, seed):
     new, old, _ = _errors(_house(preset, seed), n_goals=2, n_starts=40, seed=seed)
     assert len(new) >= 40

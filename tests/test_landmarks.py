@@ -47,6 +47,7 @@ def test_a_u_turn_holds_no_landmark(extractor):
     assert extractor.landmarks(text) == ("washroom", "hallway")
 
 
+@pytest.mark.slow
 def test_worker_processes_parse_as_this_one(extractor):
     from phinav_jax import processes
     from phinav_jax.scoring import landmarks as lm

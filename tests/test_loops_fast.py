@@ -19,6 +19,7 @@ import pytest
 
 from phinav_jax.policy import cma
 from phinav_jax.sim.env import STOP
+from phinav_jax.sim.expert import expert_rollout
 from phinav_jax.training.trainer import NaNLoss, Trainer, TrainerConfig, seed_slice
 from tests.conftest import init_once
 from tests.fake_env import FakeEnv, FakeEnvConfig, make_split
@@ -87,9 +88,32 @@ def loops(tmp_path_factory):
         shared.ckpt.close()
 
 
-def test_the_fake_experts_rollouts_reach_their_goals(loops):
-    """The env is a real task: with beta = 1 every episode ends with the expert's STOP within
-    `stop_distance` of its goal, inside the rollout's steps."""
+def test_the_expert_rollout_reaches_every_goal_and_chunks_alike():
+    """sim.expert on the fake env: every episode ends with the expert's STOP within
+    `stop_distance` of its goal, its path one longer than its actions; chunks of 3 (the last
+    padded) give what one chunk of 8 gives."""
+    n = len(SPLIT)
+    episodes = SPLIT.episode_batch(np.arange(n))
+    out, whole = expert_rollout(ENV, episodes, chunk=3), expert_rollout(ENV, episodes, chunk=n)
+    n_actions = (out["actions"] >= 0).sum(1)  # [N]
+    for k in ("actions", "path_len", "stop_called", "collisions"):
+        np.testing.assert_array_equal(out[k], whole[k], err_msg=k)
+    for k in ("positions", "yaws", "geodesic_to_goal"):  # [N, T + 1]: equal up to each end
+        for i, m in enumerate(n_actions + 1):
+            np.testing.assert_array_equal(out[k][i, :m], whole[k][i, :m], err_msg=k)
+    assert out["stop_called"].all() and not out["collisions"].any()
+    np.testing.assert_array_equal(out["path_len"], n_actions + 1)
+    assert (out["actions"][np.arange(n), n_actions - 1] == STOP).all()
+    last = out["positions"][np.arange(n), out["path_len"] - 1, :2]  # [N, 2]
+    gap = np.linalg.norm(last - SPLIT.goal_position[:, :2], axis=1)
+    assert (gap <= ENV.config.stop_distance).all(), gap
+    np.testing.assert_allclose(out["geodesic_to_goal"][np.arange(n), out["path_len"] - 1], gap,
+                               atol=1e-5)
+
+
+def test_the_trainers_rollout_with_beta_one_is_the_expert(loops):
+    """With beta = 1 the trainer's rollout executes the expert's actions, to its STOP within
+    `stop_distance` of each goal, inside the rollout's steps."""
     tr = loops.trainer("expert")
     state, _, _ = tr.initial()
     tr.ckpt.close()
