@@ -76,11 +76,7 @@ def work(tmp_path_factory) -> Path:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.xfail(
-        strict=False, reason="failed in the full run after the session's merges (2026-12-23), "
-        "cause not yet found (see the session note)"))
-    if n == "01_environment_tour.ipynb" else n for n in listed_notebooks()])
+@pytest.mark.parametrize("name", listed_notebooks())
 def test_notebook_runs(name, work):
     nb, _ = execute(name, work)
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
