@@ -101,9 +101,10 @@ def make_rollout(env: NavEnv, policy: PolicyFns, num_steps: int, greedy: bool = 
 @jax.jit
 def chunk_keys(keys: jax.Array, first: jax.Array) -> jax.Array:
     """Each seed's key for the collect chunk whose first episode is at position `first` (i32 []):
-    fold_in(key, first) of every key of `keys` [K]. One jitted program, compiled once per shape:
-    the same fold vmapped eagerly was compiled again at every DAgger iteration, since its
-    batched program is rebuilt at each call and jax's in-memory caches then miss."""
+    fold_in(key, first) of every key of `keys` [K]. One jitted program, looked up by its
+    function and shapes: the same fold vmapped eagerly is batched anew at every call, and its
+    program was compiled again at DAgger iteration 2 of tests/test_compile.py's 2 x 2 job in the
+    full test run (the same bits either way)."""
     return jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, first)
 
 
