@@ -47,7 +47,7 @@ from phinav_jax.training.phinav import (
     stage2_finish,
     stage2_prepare,
 )
-from phinav_jax.training.rollout import PolicyFns, Trajectory, make_rollout
+from phinav_jax.training.rollout import PolicyFns, Trajectory, chunk_keys, make_rollout
 from phinav_jax.training.update import Batch, LossConfig, init_train_state, make_update
 
 
@@ -144,17 +144,19 @@ class Trainer:
 
     `rollout` and `update`: the compiled functions to run (`make_rollout(seeds=True)`'s and
     `make_update(seeds=True)`'s of this env and policy; built here where None), e.g. one pair
-    shared by several trainers of the same shapes."""
+    shared by several trainers of the same shapes. `env`: the env to train in (None: the
+    dataset's NavEnv)."""
 
     def __init__(self, cfg: TrainerConfig, policy_cfg: cma.CMAConfig, env_cfg: EnvConfig,
                  train: SplitData, workdir: str | Path, log: Callable[[str], None] = print,
-                 rollout: Callable | None = None, update: Callable | None = None):
+                 rollout: Callable | None = None, update: Callable | None = None, env=None):
         self.mesh = sharding.make_mesh(cfg.mesh)
         sharding.check_divisible(self.mesh, **{"trainer.collect_batch": cfg.collect_batch,
                                                "trainer.batch_size": cfg.batch_size})
         self.cfg, self.train, self.log = cfg, train, log
-        m = train.manifest
-        self.env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
+        # `env`: another env of NavEnv's interface (tests/fake_env.py's), else the dataset's
+        self.env = env if env is not None else NavEnv(
+            train.manifest.budget, env_cfg, agent_radius=train.manifest.agent_radius)
         self.optimizer = optax.adam(cfg.lr)
         self.files = loops.RunFiles(cfg, workdir, log)
         self.stage2 = (make_stage2(cfg.phinav, train, self.env, train.instruction_tokens.shape[1])
@@ -249,11 +251,10 @@ class Trainer:
         def dispatch(c: int):
             pos, padded_pos = chunks[c]
             padded = idx[:, padded_pos]
-            chunk_keys = self.replicate(jax.vmap(lambda k: jax.random.fold_in(k, int(pos[0])))(
-                keys))
+            keys_c = self.replicate(chunk_keys(keys, np.int32(pos[0])))  # [K]
             episodes, tokens = self.on_mesh((self.train.episode_batch(padded),
                                              self.train.instruction_tokens[padded]))
-            return pos, stage1_rollout(self.rollout, params, episodes, tokens, beta, chunk_keys)
+            return pos, stage1_rollout(self.rollout, params, episodes, tokens, beta, keys_c)
 
         def prepare(c: int, job):
             rows, traj = job
