@@ -383,3 +383,20 @@ def test_an_unknown_dtype_is_refused():
     with pytest.raises(ValueError, match="policy.dtype='float16': expected one of float32, "
                                          "bfloat16"):
         cma.CMAConfig.tiny(vocab_size=50).__class__(dtype="float16")
+
+
+def test_text_keys_once_per_episode_is_the_same_function(params, step_fn, encode_fn):
+    """`text_keys_per_episode` moves the attention's text keys out of the step: the same
+    parameters, the same logits and carry to float rounding; off, the placeholder is empty."""
+    hoisted = dataclasses.replace(CONFIG, text_keys_per_episode=True)
+    tokens = random_tokens(np.random.default_rng(5), 9)
+    obs = random_obs(jax.random.key(5))
+    off, on = encode_fn(params, CONFIG, tokens), encode_fn(params, hoisted, tokens)
+    assert off.keys.shape == (L, 0) and on.keys.shape == (L, CONFIG.hidden_size // 2)
+    carry = cma.initial_carry(CONFIG)
+    logits_off, carry_off, _ = step_fn(params, CONFIG, obs, off, carry)
+    logits_on, carry_on, _ = step_fn(params, hoisted, obs, on, carry)
+    np.testing.assert_allclose(logits_on, logits_off, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(carry_on.h2, carry_off.h2, rtol=1e-5, atol=1e-6)
+    assert jax.tree.structure(cma.init(hoisted, jax.random.key(0), (SIZE, SIZE))) == \
+        jax.tree.structure(params)

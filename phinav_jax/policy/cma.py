@@ -52,6 +52,11 @@ class CMAConfig:
     hidden_size: int = 512  # both GRUs; attention keys and queries are half of it
     use_progress_monitor: bool = False  # read by the trainer only; the head is always computed
     dtype: str = "float32"  # compute dtype of convs, dense layers, GRUs: float32 | bfloat16
+    # The attention's text keys once per episode (`CMA.encode_instruction`) instead of at every
+    # step: the same function, a third fewer matrix-product FLOPs in a training update at
+    # L = 200, but float results that differ in the last bits (about 1e-9 after a tiny run's 12
+    # updates), so off by default: on, no earlier run's numbers reproduce to the bit.
+    text_keys_per_episode: bool = False
 
     def __post_init__(self) -> None:
         if self.dtype not in COMPUTE_DTYPES:
@@ -97,7 +102,9 @@ class Instruction:
 
     features: jax.Array  # [L, 2 * instruction_hidden] f32, zero at padding
     mask: jax.Array  # [L] bool, True at real tokens
-    keys: jax.Array  # [L, hidden_size // 2] the attention's text keys (compute dtype)
+    # [L, hidden_size // 2] the attention's text keys (compute dtype) where
+    # `CMAConfig.text_keys_per_episode`, else [L, 0]
+    keys: jax.Array
 
 
 @struct.dataclass
@@ -160,14 +167,15 @@ def _attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = N
 class CrossModalAttention(nn.Module):
     """State -> text, then attended text -> RGB cells and -> depth cells (VLN-CE's `_attn`).
 
-    The text's keys depend on the instruction only: `text_keys` computes them once per episode
-    (`CMA.encode_instruction`), not at every step (at L = 200 tokens they were a third of a
-    training update's matrix-product FLOPs, forward and backward)."""
+    The text's keys depend on the instruction only: with `keys_per_episode` `text_keys` computes
+    them once per episode (`CMA.encode_instruction`), not at every step (at L = 200 tokens they
+    are a third of a training update's matrix-product FLOPs, forward and backward)."""
 
     hidden_size: int
     rgb_dim: int
     depth_dim: int
     dtype: Any = jnp.float32
+    keys_per_episode: bool = False  # `text.keys` precomputed (else the keys at every step)
 
     def setup(self) -> None:
         d = self.hidden_size // 2
@@ -190,7 +198,8 @@ class CrossModalAttention(nn.Module):
         """
         d = self.hidden_size // 2
         state_q = self.state_q(h1)  # [d]
-        attended_text = _attend(state_q, text.keys, text.features, text.mask)  # [2 * hid]
+        text_k = text.keys if self.keys_per_episode else self.text_k(text.features)  # [L, d]
+        attended_text = _attend(state_q, text_k, text.features, text.mask)  # [2 * hid]
         text_q = self.text_q(attended_text)  # [d]
         rgb_kv = self.rgb_kv(rgb_map)  # [N_rgb, d + rgb_dim]
         attended_rgb = _attend(text_q, rgb_kv[:, :d], rgb_kv[:, d:])  # [rgb_dim]
@@ -222,7 +231,8 @@ class CMA(nn.Module):
         self.depth_linear = nn.Dense(c.depth_dim, dtype=dt)
         self.prev_action_embedding = nn.Embed(NUM_ACTIONS + 1, c.action_embed_dim)
         self.gru1 = nn.GRUCell(c.hidden_size, dtype=dt)
-        self.attention = CrossModalAttention(c.hidden_size, c.rgb_dim, c.depth_dim, dt)
+        self.attention = CrossModalAttention(c.hidden_size, c.rgb_dim, c.depth_dim, dt,
+                                             c.text_keys_per_episode)
         self.compress = nn.Dense(c.hidden_size, dtype=dt)
         self.gru2 = nn.GRUCell(c.hidden_size, dtype=dt)
         self.action_head = nn.Dense(NUM_ACTIONS, dtype=dt)
@@ -236,8 +246,10 @@ class CMA(nn.Module):
         length = jnp.sum(mask, dtype=jnp.int32)
         features = self.instruction_lstm(x[None], seq_lengths=length[None])[0]  # [L, 2 * hid]
         features = features * mask[:, None]
-        return Instruction(features=features, mask=mask,
-                           keys=self.attention.text_keys(features))
+        # the keys once here where `text_keys_per_episode`; else an empty [L, 0] placeholder
+        keys = (self.attention.text_keys(features) if self.config.text_keys_per_episode
+                else features[:, :0])
+        return Instruction(features=features, mask=mask, keys=keys)
 
     def observe(self, obs: dict[str, jax.Array]) -> Observation:
         """The CNN half of a step: it reads only the frame, so a caller may apply it to every
