@@ -303,7 +303,7 @@ def bench_phinav(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     """Env-steps/s of whole DAgger iterations with the real `Trainer` on `cfg.data_dir`: the
     rollout of two chunks of `batch` episodes (beta = 0.5; the host's Stage 2 of chunk 1 while
     chunk 2 rolls out), each chunk's buffer entries (and, with Phi-Nav, its speaker, spaCy and
-    TIAW: `Trainer.add_chunk`), then `cfg.updates` updates of the config's batch size from the
+    TIAW: `Trainer.add_expert`, `Trainer.add_hindsight`), then `cfg.updates` updates of the config's batch size from the
     buffer. One compiling iteration first, then `cfg.iterations` timed ones; for the baseline
     and Phi-Nav with each speaker of `cfg.speakers` (one Trainer, so one compile of the rollout
     and the update; the learned speaker freshly initialised where `cfg.speaker_dir` has none)."""

@@ -167,7 +167,7 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     navclip is trained; a pair whose lambda is 0 is not counted). The `small`-size CMA and
     config (`tiny` with `policy="tiny"`, for tests); beta = 0.5; `batch` episodes per chunk. Both
     methods put their pairs into the DAgger buffer, so the host work per chunk is the trainer's
-    own (`Trainer.add_chunk`)."""
+    own (`Trainer.add_expert`, `Trainer.add_hindsight`)."""
     del pool
     from experiments.configs.cma_dagger import get_config
     from phinav_jax.data.dataset import load_split
@@ -203,8 +203,12 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                 while True:
                     idx = np.random.default_rng([cfg.seed, rounds]).choice(len(train), (1, b))
                     totals: dict = {}
-                    traj = trainer.collect(state.params, idx, 0.5, trainer._keys(rounds),
-                                           trainer.add_chunk(buffers, idx, totals, rounds))
+                    traj = trainer.trajectories(  # Trainer.collect's Stages 1 and 2
+                        state.params, idx, 0.5, trainer.keys(rounds),
+                        lambda rows, t, r=rounds, idx=idx: (
+                            rows, trainer.add_expert(buffers, idx, rows, t, (r,))),
+                        lambda job, r=rounds, totals=totals: trainer.add_hindsight(
+                            buffers, *job, (r,), totals))
                     if rounds == 0:  # the first round compiles: not counted
                         compile_until = time.perf_counter()
                         rounds += 1
@@ -220,8 +224,8 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                     if time.perf_counter() - compile_until >= cfg.budget_s:
                         break
                 seconds = time.perf_counter() - compile_until
-                trainer.ckpt.close()
-            lam = totals.get("lambda_mean") if trainer.hindsight else None
+                trainer.files.close()
+            lam = totals.get("lambda_mean") if trainer.stage2 else None
             rows.append({"stage": "pairs", "views": cfg.views, "policy": method, "batch": b,
                          "resolution": cfg.resolution, "steps": tc.rollout_steps,
                          "status": "ok", "rate_median": n_pairs / seconds,

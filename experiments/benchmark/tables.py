@@ -124,7 +124,7 @@ def stage_notes(what: str, rows: list[dict], meta: dict) -> list[str]:
                 "executed steps per rollout of the timed iterations (each method's own policy "
                 "after the compiling iteration's updates: a policy that stops sooner executes "
                 "fewer steps, so APS follows its episodes' length); collect % = "
-                "collection wall less the host stage, host % = inside `Trainer.add_chunk`, "
+                "collection wall less the host stage, host % = inside `Trainer.add_expert` and `Trainer.add_hindsight`, "
                 "update % = the updates. Targets (issue 5, for the GPU): CMA-DAgger rollouts "
                 "plus updates >= 30,000 env-steps/s; Phi-Nav with the learned speaker APS >= "
                 "35,000 and TPS >= 500. `(untrained)`: a freshly initialised learned speaker."]
