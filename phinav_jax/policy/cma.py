@@ -27,7 +27,9 @@ NUM_ACTIONS = 4  # STOP, FORWARD, TURN_LEFT, TURN_RIGHT, as in `phinav_jax.sim.e
 START_ACTION = NUM_ACTIONS  # the previous-action index at an episode's first step
 PAD = 0  # token id of padding (`phinav_jax.data.vocab.Vocab.PAD`)
 MAX_DEPTH = 10.0  # metres; depth is divided by this
-COMPUTE_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}  # `CMAConfig.dtype`
+# `CMAConfig.dtype` -> flax's `dtype=`: None for float32 (flax's default, the inputs' and
+# parameters' dtype, so float64 under jax_enable_x64 stays float64, as the gradient checks need)
+COMPUTE_DTYPES = {"float32": None, "bfloat16": jnp.bfloat16}
 
 Params = Any  # a pytree of arrays, `init`'s result
 
@@ -68,7 +70,7 @@ class CMAConfig:
         return 2 * self.instruction_hidden
 
     @property
-    def compute_dtype(self) -> jnp.dtype:
+    def compute_dtype(self) -> jnp.dtype | None:
         return COMPUTE_DTYPES[self.dtype]
 
     @classmethod
@@ -136,7 +138,7 @@ class ConvEncoder(nn.Module):
     channels: tuple[int, ...]
     kernel_sizes: tuple[int, ...]
     strides: tuple[int, ...]
-    dtype: Any = jnp.float32  # compute dtype (parameters stay float32)
+    dtype: Any = None  # compute dtype (None: flax's default; parameters stay float32)
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:  # [H, W, C] -> [h', w', channels[-1]]
@@ -144,6 +146,11 @@ class ConvEncoder(nn.Module):
             x = nn.relu(nn.Conv(c, (k, k), (s, s), "SAME", kernel_init=_conv_kernel_init,
                                 dtype=self.dtype)(x))
         return x
+
+
+def _wide(x: jax.Array) -> jax.Array:
+    """`x` in float32 where it was computed in a narrower float (bfloat16); else as it is."""
+    return x.astype(jnp.float32) if jnp.finfo(x.dtype).bits < 32 else x
 
 
 def _attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = None) -> jax.Array:
@@ -158,7 +165,7 @@ def _attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = N
     Returns:
       [E] the attention-weighted values. With every key masked, the mean of `v`.
     """
-    logits = (k @ q).astype(jnp.float32) / math.sqrt(q.shape[-1])  # [N]
+    logits = _wide(k @ q) / math.sqrt(q.shape[-1])  # [N]
     if mask is not None:
         logits = jnp.where(mask, logits, -1e9)
     return jax.nn.softmax(logits).astype(v.dtype) @ v
@@ -174,7 +181,7 @@ class CrossModalAttention(nn.Module):
     hidden_size: int
     rgb_dim: int
     depth_dim: int
-    dtype: Any = jnp.float32
+    dtype: Any = None
     keys_per_episode: bool = False  # `text.keys` precomputed (else the keys at every step)
 
     def setup(self) -> None:
@@ -272,7 +279,7 @@ class CMA(nn.Module):
         rgb_in = nn.relu(self.rgb_linear(rgb_cells.mean(axis=0)))  # [rgb_dim]
         depth_in = nn.relu(self.depth_linear(depth_cells.reshape(-1)))  # [depth_dim]
         h1, _ = self.gru1(carry.h1, jnp.concatenate([rgb_in, depth_in, prev_action]))
-        h1 = h1.astype(jnp.float32)  # the carry's dtype
+        h1 = h1.astype(carry.h1.dtype)  # the carry's dtype
 
         # CROSS-MODAL ATTENTION
         text, rgb_att, depth_att = self.attention(h1, instruction, rgb_cells, depth_cells)
@@ -280,9 +287,9 @@ class CMA(nn.Module):
         # GRU 2 AND HEADS
         x = jnp.concatenate([h1, text, rgb_att, depth_att, prev_action])
         h2, _ = self.gru2(carry.h2, nn.relu(self.compress(x)))
-        h2 = h2.astype(jnp.float32)
-        logits = self.action_head(h2).astype(jnp.float32)  # [NUM_ACTIONS]
-        progress = jnp.tanh(self.progress_head(h2).astype(jnp.float32))[0]  # []
+        h2 = h2.astype(carry.h2.dtype)
+        logits = _wide(self.action_head(h2))  # [NUM_ACTIONS]
+        progress = jnp.tanh(_wide(self.progress_head(h2)))[0]  # []
         return logits, carry.replace(h1=h1, h2=h2), {"progress": progress}
 
     def step(
