@@ -303,7 +303,7 @@ def bench_phinav(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     """Env-steps/s of whole DAgger iterations with the real `Trainer` on `cfg.data_dir`: the
     rollout of two chunks of `batch` episodes (beta = 0.5; the host's Stage 2 of chunk 1 while
     chunk 2 rolls out), each chunk's buffer entries (and, with Phi-Nav, its speaker, spaCy and
-    TIAW: `Trainer.add_expert`, `Trainer.add_hindsight`), then `cfg.updates` updates of the config's batch size from the
+    TIAW: `Trainer.collect`), then `cfg.updates` updates of the config's batch size from the
     buffer. One compiling iteration first, then `cfg.iterations` timed ones; for the baseline
     and Phi-Nav with each speaker of `cfg.speakers` (one Trainer, so one compile of the rollout
     and the update; the learned speaker freshly initialised where `cfg.speaker_dir` has none)."""
@@ -375,23 +375,11 @@ def _dagger_iterations(cfg: BenchConfig, trainer, tc, b: int, itertools) -> dict
     for it in range(cfg.iterations + 1):
         idx = np.random.default_rng([cfg.seed, it]).choice(len(trainer.train), (1, 2 * b))
         totals: dict = {}
-        host = [0.0]
-
-        def on_host(rows, traj, it=it, idx=idx, totals=totals, host=host):
-            t0 = time.perf_counter()
-            out = rows, trainer.add_expert(buffers, idx, rows, traj, (it,))
-            host[0] += time.perf_counter() - t0
-            return out
-
-        def on_finish(job, it=it, totals=totals, host=host):
-            t0 = time.perf_counter()
-            trainer.add_hindsight(buffers, *job, (it,), totals)
-            host[0] += time.perf_counter() - t0
-
-        # Trainer.collect's own Stages 1 and 2, with the host's share timed apart
-        t0 = time.perf_counter()
-        traj = trainer.trajectories(state.params, idx, 0.5, trainer.keys(it), on_host, on_finish)
+        # Stages 1 and 2 as training runs them; the host's share is Trainer.timings' host_s
+        host0, t0 = trainer.timings["host_s"], time.perf_counter()
+        steps = trainer.collect(state.params, idx, 0.5, (it,), buffers, totals)["collected_steps"]
         t1 = time.perf_counter()
+        host = trainer.timings["host_s"] - host0
         order = buffers[0].batches(tc.batch_size, np.random.default_rng([cfg.seed, it, 1]))
         for rows in itertools.islice(itertools.cycle(list(order)), cfg.updates):
             state, _ = loops.train_step(trainer, state, trainer.batch(buffers[:1], [rows]),
@@ -401,15 +389,15 @@ def _dagger_iterations(cfg: BenchConfig, trainer, tc, b: int, itertools) -> dict
         if it == 0:  # compiles the rollout, the update and Stage 2's programs: not counted
             compile_s = t2 - t0
             continue
-        steps, n = int(traj.mask.sum()), idx.size
+        n = idx.size
         kept = totals.get("hindsight_kept", 0) if trainer.stage2 is not None else 0
         sums["env_steps"] += steps
         sums["episodes"] += n
         sums["pairs"] += n + kept
         sums["action_pairs"] += steps + steps * kept // n
         sums["updates"] += cfg.updates
-        sums["collect_s"] += t1 - t0 - host[0]
-        sums["host_s"] += host[0]
+        sums["collect_s"] += t1 - t0 - host
+        sums["host_s"] += host
         sums["update_s"] += t2 - t1
     wall = sums["collect_s"] + sums["host_s"] + sums["update_s"]
     return {"env_steps_per_s": sums["env_steps"] / wall,

@@ -167,7 +167,7 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
     navclip is trained; a pair whose lambda is 0 is not counted). The `small`-size CMA and
     config (`tiny` with `policy="tiny"`, for tests); beta = 0.5; `batch` episodes per chunk. Both
     methods put their pairs into the DAgger buffer, so the host work per chunk is the trainer's
-    own (`Trainer.add_expert`, `Trainer.add_hindsight`)."""
+    own (`Trainer.collect`)."""
     del pool
     from experiments.configs.cma_dagger import get_config
     from phinav_jax.data.dataset import load_split
@@ -203,17 +203,12 @@ def bench_pairs(cfg: BenchConfig, pool: bench.EpisodePool) -> list[dict]:
                 while True:
                     idx = np.random.default_rng([cfg.seed, rounds]).choice(len(train), (1, b))
                     totals: dict = {}
-                    traj = trainer.trajectories(  # Trainer.collect's Stages 1 and 2
-                        state.params, idx, 0.5, trainer.keys(rounds),
-                        lambda rows, t, r=rounds, idx=idx: (
-                            rows, trainer.add_expert(buffers, idx, rows, t, (r,))),
-                        lambda job, r=rounds, totals=totals: trainer.add_hindsight(
-                            buffers, *job, (r,), totals))
+                    steps = trainer.collect(state.params, idx, 0.5, (rounds,), buffers,
+                                            totals)["collected_steps"]
                     if rounds == 0:  # the first round compiles: not counted
                         compile_until = time.perf_counter()
                         rounds += 1
                         continue
-                    steps = int(traj.mask.sum())
                     ok = totals.get("hindsight_kept", 0)  # 0 for the baseline
                     n_traj += b
                     n_pairs += b + ok
