@@ -14,6 +14,7 @@ the arms train them with a fixed weight (phinav.lambda_mode = "fixed", fixed_lam
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 
 import numpy as np
@@ -23,34 +24,43 @@ from phinav_jax.speakers.base import Request, SpeakerNeeds
 CONTROLS = ("own_instruction", "random_instruction")
 
 
-class OwnInstruction:
+@dataclasses.dataclass(frozen=True)
+class CopiedInstruction:
+    """A control: each request's `field`, an instruction the request already carries, as its I_H
+    (`what` names it in the error of a request without it)."""
+
+    name: str  # its CONTROLS name
+    field: str  # the Request field copied
+    what: str
+    needs = SpeakerNeeds()  # a class attribute: a control reads no pixels
+
+    def __call__(self, requests: Sequence[Request], rng: np.random.Generator) -> list[str]:
+        out = []
+        for i, r in enumerate(requests):
+            text = getattr(r, self.field)
+            if text is None:
+                raise ValueError(f"request {i}: the {self.name} control needs {self.what} "
+                                 f"(Request.{self.field})")
+            out.append(text)
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class OwnInstruction(CopiedInstruction):
     """C1: each request's own instruction."""
 
-    needs = SpeakerNeeds()
-
-    def __call__(self, requests: Sequence[Request], rng: np.random.Generator) -> list[str]:
-        out = []
-        for i, r in enumerate(requests):
-            if r.instruction is None:
-                raise ValueError(f"request {i}: the own_instruction control needs the episode's "
-                                 "own instruction (Request.instruction)")
-            out.append(r.instruction)
-        return out
+    name: str = "own_instruction"
+    field: str = "instruction"
+    what: str = "the episode's own instruction"
 
 
-class RandomInstruction:
+@dataclasses.dataclass(frozen=True)
+class RandomInstruction(CopiedInstruction):
     """C2: each request's randomly drawn train instruction."""
 
-    needs = SpeakerNeeds()
-
-    def __call__(self, requests: Sequence[Request], rng: np.random.Generator) -> list[str]:
-        out = []
-        for i, r in enumerate(requests):
-            if r.example is None:
-                raise ValueError(f"request {i}: the random_instruction control needs the random "
-                                 "train instruction the hindsight stage draws (Request.example)")
-            out.append(r.example)
-        return out
+    name: str = "random_instruction"
+    field: str = "example"
+    what: str = "the random train instruction the hindsight stage draws"
 
 
 def control_backend(name: str, mode: str = "in_context"):
