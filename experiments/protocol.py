@@ -69,6 +69,7 @@ class Protocol:
     digest: str  # sha256 of the file's bytes, first 16 hex
     presets: tuple[str, ...]
     split: str
+    development_split: str  # where decisions are made (val_unseen); `split` is reported
     primary_metric: str
     secondary_metrics: tuple[str, ...]
     seeds: tuple[int, ...]
@@ -169,6 +170,7 @@ def load_protocol(path: str | os.PathLike = DEFAULT_PROTOCOL) -> Protocol:
     return Protocol(name=str(doc["name"]), path=str(path),
                     digest=hashlib.sha256(raw).hexdigest()[:16],
                     presets=tuple(doc["presets"]), split=str(doc["split"]),
+                    development_split=str(doc.get("development_split", "val_unseen")),
                     primary_metric=primary, secondary_metrics=secondary, seeds=tuple(seeds),
                     arms=arms, claims=tuple(claims), analysis=analysis)
 
@@ -292,6 +294,53 @@ def load_arm(name: str, run_dirs: Sequence[str | os.PathLike], split: str) -> st
     return stats.arm_from_records(name, records)
 
 
+def arm_spend(run_dirs: Sequence[str | os.PathLike]) -> dict:
+    """What an arm's runs spent, from their run.json, metrics.jsonl and config.json: gradient
+    updates, entries per update, env steps collected, hindsight pairs, training wall time, the
+    device, and the commits and code fingerprints they ran at (summed over the runs; a run
+    without run.json, not finished, is an error naming it)."""
+    out = {"updates": 0, "entries_per_update": set(), "env_steps": 0, "hindsight_pairs": 0,
+           "train_wall_s": 0.0, "devices": set(), "commits": set(), "code_versions": set()}
+    for d in run_dirs:
+        d = Path(d)
+        try:
+            run = json.loads((d / "run.json").read_text())
+            config = json.loads((d / "config.json").read_text())
+        except (OSError, ValueError) as e:
+            raise ProtocolError(f"{d}: no finished run there (run.json, config.json: {e}); "
+                                "finish it (rerun its command: it resumes)") from e
+        out["updates"] += int(run["updates"])
+        out["train_wall_s"] += float(run["train_wall_s"])
+        out["devices"].add(str(run.get("device", "unknown")))
+        out["commits"].add(str(run.get("commit", "unknown")))
+        out["code_versions"].add(str(run.get("code_version", "unknown")))
+        out["entries_per_update"].add(int(config["trainer"]["batch_size"]))
+        metrics_file = d / "metrics.jsonl"
+        for line in (metrics_file.read_text().splitlines() if metrics_file.is_file() else ()):
+            rec = json.loads(line)
+            out["env_steps"] += int(rec.get("collected_steps", 0))
+            out["hindsight_pairs"] += int(rec.get("hindsight_pairs", 0))
+    return {k: sorted(v) if isinstance(v, set) else v for k, v in out.items()}
+
+
+def check_spends(protocol: Protocol, spends: Mapping[str, dict], tolerance: float = 0.05) -> None:
+    """Refuses arms of one analysis that ran at different code fingerprints, and an arm whose
+    `match_compute` arm made more than `tolerance` more or fewer updates than it."""
+    versions = {v for s in spends.values() for v in s["code_versions"]}
+    if len(versions) > 1:
+        by = {n: s["code_versions"] for n, s in spends.items()}
+        raise ProtocolError(f"the arms ran at {len(versions)} code fingerprints ({by}); rerun "
+                            "them at one commit (experiments.run_arms)")
+    for name, spend in spends.items():
+        match = protocol.arms[name].get("match_compute")
+        if match and match in spends:
+            a, b = spend["updates"], spends[match]["updates"]
+            if abs(a - b) > tolerance * max(b, 1):
+                raise ProtocolError(f"arm {name!r} made {a} updates, its match_compute arm "
+                                    f"{match!r} {b}: more than {100 * tolerance:g}% apart; "
+                                    "the matched compute does not hold")
+
+
 def _missing_seeds(protocol: Protocol, arm: stats.Arm) -> str:
     missing = sorted(set(protocol.seeds) - set(arm.seeds))
     if not missing:
@@ -389,6 +438,12 @@ def format_analysis(result: dict) -> str:
         holm = f", Holm p = {r['p_holm']:.3g}" if r["p_holm"] is not None else ""
         lines.append(f"{r['verdict']}: {r['text']} ({r['metric']} {r['a']} - {r['b']} = "
                      f"{stats.format_comparison(stats.Comparison(**comp), scale)}{holm})")
+    for name, sp in sorted(result.get("spend", {}).items()):
+        lines.append(f"spent by {name}: {sp['updates']} updates of "
+                     f"{'/'.join(map(str, sp['entries_per_update']))} entries, "
+                     f"{sp['env_steps']} env steps, {sp['hindsight_pairs']} hindsight pairs, "
+                     f"{sp['train_wall_s']:.0f} s on {', '.join(sp['devices'])} at "
+                     f"{', '.join(sp['commits'])} (code {', '.join(sp['code_versions'])})")
     return "\n".join(lines)
 
 
@@ -464,6 +519,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--protocol", default=str(DEFAULT_PROTOCOL))
     ap.add_argument("--arm", action="append", default=[],
                     help="NAME=DIR[,DIR...]: the run folders of one arm (one per seed)")
+    ap.add_argument("--runs_root", default="", help="the root of experiments.run_arms: "
+                    "every arm with a run folder there that has the split's records")
     ap.add_argument("--split", default="", help="default: the protocol's split")
     ap.add_argument("--out", default="", help="write the analysis JSON here")
     ap.add_argument("--forest", default="", help="draw the forest plot PNG here")
@@ -493,13 +550,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(json.dumps({"preset": preset.name, "seeds": len(proto.seeds),
                               "effect": args.effect, "reps": args.reps} | res))
             return 0
-        if not args.arm:
+        specs = list(args.arm)
+        if args.runs_root:
+            split = args.split or proto.split
+            specs += [f"{n}={Path(args.runs_root) / n}" for n in proto.arms
+                      if stats.records_path(Path(args.runs_root) / n, split).is_file()]
+            if not specs:
+                raise ProtocolError(f"--runs_root: no arm under {args.runs_root} has records of "
+                                    f"{split}; run experiments.run_arms first")
+        if not specs:
             print(f"{proto.path}: {len(proto.arms)} arms, {len(proto.claims)} claims "
                   f"({sum(c.primary for c in proto.claims)} primary), {len(proto.seeds)} seeds, "
                   f"split {proto.split}, digest {proto.digest}: valid")
             return 0
-        arms = {}
-        for spec in args.arm:
+        arms, spends = {}, {}
+        for spec in specs:
             name, dirs = _parse_arm(spec)
             if name not in proto.arms:
                 raise ProtocolError(f"--arm: unknown arm {name!r}; the protocol declares "
@@ -509,7 +574,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                         (Path(d) / "config.json").is_file():
                     check_run(proto, name, d)
             arms[name] = load_arm(name, dirs, args.split or proto.split)
-        result = analyse(proto, arms)
+            if proto.arms[name].get("kind", "policy") == "policy":
+                spends[name] = arm_spend(dirs)
+        check_spends(proto, spends)
+        result = analyse(proto, arms) | {"spend": spends}
         print(format_analysis(result))
         if args.out:
             from phinav_jax.data.r2r_format import write_report

@@ -272,16 +272,19 @@ def summarise(sums: dict, count: int, num_seeds: int) -> dict:
 
 
 def epoch_batches(buf: Buffer, batch_size: int, rng: np.random.Generator,
-                  updates_per_epoch: int = 0) -> list[np.ndarray]:
+                  updates_per_epoch: int = 0, passes: int = 1) -> list[np.ndarray]:
     """One epoch's index arrays of `batch_size` into `buf`: one shuffled pass over the buffer
-    (`Buffer.batches`, `updates_per_epoch` 0), or `updates_per_epoch` batches drawn from
-    successive permutations of the buffer (a baseline matching another arm's gradient steps)."""
-    if updates_per_epoch <= 0:
+    (`Buffer.batches`); `passes` P > 1: P shuffled passes back to back, ceil(P * size / batch)
+    batches (a baseline then makes the gradient steps of an arm whose buffer holds P times the
+    entries, at the same entries per update: B1 against Phi-Nav); `updates_per_epoch` N > 0: N
+    batches drawn from successive permutations."""
+    if updates_per_epoch <= 0 and passes <= 1:
         return list(buf.batches(batch_size, rng))
-    need = updates_per_epoch * batch_size
+    need = (updates_per_epoch * batch_size if updates_per_epoch > 0 else
+            max(1, -(-passes * buf.size // batch_size)) * batch_size)
     order = np.concatenate([rng.permutation(buf.size)
                             for _ in range(-(-need // max(buf.size, 1)))])[:need]
-    return [order[b * batch_size:(b + 1) * batch_size] for b in range(updates_per_epoch)]
+    return [order[b * batch_size:(b + 1) * batch_size] for b in range(need // batch_size)]
 
 
 # --- DAgger ------------------------------------------------------------------------------
@@ -320,7 +323,7 @@ def dagger_iteration(agent: Agent, state, buffers: list[Buffer], it: int, phase:
         agent.save(phase, state, buffers)
     for epoch in range(phase - it * per_it - 1, cfg.epochs):
         orders = [epoch_batches(buf, cfg.batch_size, np.random.default_rng([seed, it, epoch]),
-                                cfg.updates_per_epoch)
+                                cfg.updates_per_epoch, cfg.epoch_passes)
                   for seed, buf in zip(cfg.seeds, buffers)]
         sums, count = {}, 0
         spent = dict(timings)

@@ -360,6 +360,7 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
     record = {"train_wall_s": wall, "device": jax.devices()[0].device_kind,
               "mesh_devices": sharding.mesh_size(getattr(trainer, "mesh", None)),
               "platform": platform.platform(), "commit": provenance.commit(),
+              "code_version": provenance.code_version(),
               **provenance.host(),
               "updates": int(state.step[0]), "seeds": tc.seeds,
               "stopped_by_time_budget": trainer.files.stopped_by_time_budget,

@@ -83,6 +83,10 @@ class TrainerConfig:
     # permutations of the buffer (a baseline then makes as many gradient steps as Phi-Nav,
     # whose buffer also holds the hindsight pairs)
     updates_per_epoch: int = 0
+    # DAgger: shuffled passes over the buffer per epoch (B1, the compute-matched baseline of
+    # issue 42: 2 makes the batches of Phi-Nav, whose buffer holds a hindsight entry beside each
+    # rollout's expert entry, at the same batch size)
+    epoch_passes: int = 1
     # Scheduled sampling (ETPNav: ratio 0.75^(k+1), k stepping every decay_every updates)
     updates: int = 200
     decay_every: int = 50
@@ -119,6 +123,11 @@ class TrainerConfig:
             raise ValueError(f"trainer.updates_per_epoch={self.updates_per_epoch}: a count "
                              ">= 0 of the DAgger loop's batches per epoch (set it to 0 for "
                              f"trainer.algorithm={self.algorithm!r})")
+        if self.epoch_passes < 1 or (self.epoch_passes > 1 and (
+                self.algorithm != "dagger" or self.updates_per_epoch)):
+            raise ValueError(f"trainer.epoch_passes={self.epoch_passes}: a count >= 1 of the "
+                             "DAgger loop's passes over the buffer per epoch, with "
+                             "trainer.updates_per_epoch 0 (set it to 1 otherwise)")
 
     @property
     def seeds(self) -> list[int]:
