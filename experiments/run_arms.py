@@ -173,7 +173,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="a config key for every arm that does not set it (repeatable)")
     ap.add_argument("--curve", default="", help="comma-separated arms that also record the "
-                    "learning curve on the development split (eval.every=1)")
+                    "learning curve on the development split (eval.every=1) where in --arms")
     ap.add_argument("--parallel", type=int, default=1, help="arms trained side by side")
     ap.add_argument("--mem_fraction", type=float, default=0.9,
                     help="the GPU memory the side-by-side arms share")
@@ -185,8 +185,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         proto = protocol_lib.load_protocol(args.protocol)
         names = [a for a in args.arms.split(",") if a]
         curve = {a for a in args.curve.split(",") if a}
-        for n in sorted(curve - set(names)):
-            raise protocol_lib.ProtocolError(f"--curve: {n!r} is not one of --arms")
+        for n in sorted(curve - set(proto.arms)):  # one of --arms or not: a later call's
+            raise protocol_lib.ProtocolError(f"--curve: unknown arm {n!r}; the protocol "
+                                             f"declares {', '.join(sorted(proto.arms))}")
         if args.parallel < 1:
             raise protocol_lib.ProtocolError(f"--parallel={args.parallel}: give 1 or more")
         common = _parse_set(args.set)

@@ -57,11 +57,12 @@
 #   faults  the fault-injection suite on the CPU cores (FAULT_WORKERS, FAULT_TRIALS, FAULTS_LIMIT)
 #   arms    arms of the pre-registered protocol (experiments.run_arms; issue 42) on data/small
 #           (carried, or built here) into runs/arms (kept while the machine stays warm: a later
-#           call resumes them), each arm's 10 seeds in one program: ARMS (comma-separated names),
-#           ARMS_PARALLEL (default: all side by side), ARMS_LIMIT (default 500 s, then SIGTERM:
-#           resumable), ARMS_CURVE (arms that also record the val_unseen curve), ARMS_SET (extra
-#           space-separated --set KEY=VALUE); first, unless carried, the small speaker and navclip
-#           (runs/speaker_small, runs/navclip_small; ARMS_ASSETS=0 skips them); brings back
+#           call resumes them), each arm's 10 seeds in one program, all side by side: ARMS
+#           (comma-separated names) beside the small speaker and navclip's training (unless
+#           carried; runs/speaker_small, runs/navclip_small; ARMS_ASSETS=0 skips them), then
+#           ARMS_AFTER (the arms that need them); all stopped ARMS_LIMIT s (default 480) after
+#           the start (SIGTERM: resumable); ARMS_CURVE (arms that also record the val_unseen
+#           curve), ARMS_SET (space-separated KEY=VALUE, --set of every arm); brings back
 #           runs/arms without checkpoints (arms.tar.xz) and the assets (small_assets.tar)
 # The persistent XLA compilation cache (phinav_jax/compile_cache.py) outlives the fresh machine:
 # every call brings it back as $OUT/xla_cache.tar.xz (one of the 8 files, at most 16 MiB: the
@@ -314,23 +315,35 @@ fi
 if has arms; then
   [[ -f data/small/dataset.json ]] || python -m experiments.build_dataset --preset=small \
     --out_dir=data/small 2>&1 | tail -2
-  if [[ ${ARMS_ASSETS:-1} != 0 ]]; then
-    [[ -f runs/speaker_small/config.json ]] || ( time timeout ${SPEAKER_LIMIT:-200} \
-      python -m experiments.train_speaker --data_dir=data/small --out=runs/speaker_small ) 2>&1 \
-      | grep --line-buffered -v "^I1\|^W1" | tail -n 30 | tee "$OUT"/small_speaker.log
-    [[ -f runs/navclip_small/config.json ]] || ( time timeout ${NAVCLIP_LIMIT:-200} \
-      python -m experiments.train_navclip --data_dir=data/small --out=runs/navclip_small ) 2>&1 \
-      | grep --line-buffered -v "^I1\|^W1" | tail -n 30 | tee "$OUT"/small_navclip.log
-    tar -cf "$OUT"/small_assets.tar $(ls -d runs/speaker_small runs/navclip_small 2>/dev/null)
-  fi
-  n_arms=$(tr ',' '\n' <<< "${ARMS:?name the arms}" | grep -c .)
+  export XLA_PYTHON_CLIENT_PREALLOCATE=false  # the arms and assets share the GPU as they go
+  t_arms=$SECONDS limit=${ARMS_LIMIT:-480}
   arm_set=(--set=trainer.progress_bar=False --set=phinav.speaker_dir=runs/speaker_small
            --set=phinav.navclip_dir=runs/navclip_small)
   for kv in ${ARMS_SET:-}; do arm_set+=("--set=$kv"); done
-  python -m experiments.run_arms --arms="$ARMS" --root=runs/arms --size=small \
-    --parallel=${ARMS_PARALLEL:-$n_arms} --limit_s=${ARMS_LIMIT:-500} --curve="${ARMS_CURVE:-}" \
-    "${arm_set[@]}" 2>&1 | tee "$OUT"/arms.log
-  for a in $(tr ',' ' ' <<< "$ARMS"); do tail -n 12 runs/arms/$a.log; done
+  arms() {  # names limit: experiments.run_arms, all side by side
+    python -m experiments.run_arms --arms="$1" --root=runs/arms --size=small \
+      --parallel=$(tr ',' '\n' <<< "$1" | grep -c .) --limit_s="$2" --curve="${ARMS_CURVE:-}" \
+      "${arm_set[@]}" 2>&1 | grep --line-buffered -v "^I1\|^W1"
+  }
+  [[ -n ${ARMS:-} ]] && { arms "$ARMS" "$limit" > "$OUT"/arms.log & }
+  if [[ ${ARMS_ASSETS:-1} != 0 ]]; then  # beside ARMS; ARMS_AFTER (which need them) after
+    asset_pids=()
+    [[ -f runs/speaker_small/config.json ]] || { ( time timeout ${SPEAKER_LIMIT:-200} \
+      python -m experiments.train_speaker --data_dir=data/small --out=runs/speaker_small ) 2>&1 \
+      | grep --line-buffered -v "^I1\|^W1" | tail -n 30 > "$OUT"/small_speaker.log & asset_pids+=($!); }
+    [[ -f runs/navclip_small/config.json ]] || { ( time timeout ${NAVCLIP_LIMIT:-200} \
+      python -m experiments.train_navclip --data_dir=data/small --out=runs/navclip_small ) 2>&1 \
+      | grep --line-buffered -v "^I1\|^W1" | tail -n 30 > "$OUT"/small_navclip.log & asset_pids+=($!); }
+    (( ${#asset_pids[@]} )) && wait "${asset_pids[@]}"
+    tail -n 4 "$OUT"/small_speaker.log "$OUT"/small_navclip.log 2>/dev/null
+    tar -cf "$OUT"/small_assets.tar $(ls -d runs/speaker_small runs/navclip_small 2>/dev/null)
+  fi
+  if [[ -n ${ARMS_AFTER:-} ]]; then
+    arms "$ARMS_AFTER" $(( limit - (SECONDS - t_arms) )) > "$OUT"/arms_after.log
+  fi
+  wait
+  cat "$OUT"/arms*.log
+  for a in $(tr ',' ' ' <<< "${ARMS:-},${ARMS_AFTER:-}"); do tail -n 12 runs/arms/$a.log; done
   tar -cf - --exclude=checkpoints -C runs arms | xz -T0 -3 > "$OUT"/arms.tar.xz
 fi
 if has tests; then

@@ -92,8 +92,8 @@ def test_bad_arm_inputs_are_one_line_errors(proto, tmp_path, capsys):
         run_arms.arm_overrides(gappy, "B0_cma_d", "small")
     assert run_arms.main(["--arms=B0_cma_d,nope", f"--root={tmp_path}", "--dry_run"]) == 2
     assert "unknown arm 'nope'" in capsys.readouterr().err
-    assert run_arms.main(["--arms=B0_cma_d", "--curve=C1_cma_d", f"--root={tmp_path}"]) == 2
-    assert "--curve: 'C1_cma_d' is not one of --arms" in capsys.readouterr().err
+    assert run_arms.main(["--arms=B0_cma_d", "--curve=C9", f"--root={tmp_path}"]) == 2
+    assert "--curve: unknown arm 'C9'" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # nothing written on bad input
 
 
