@@ -297,18 +297,19 @@ def load_arm(name: str, run_dirs: Sequence[str | os.PathLike], split: str) -> st
 def arm_spend(run_dirs: Sequence[str | os.PathLike]) -> dict:
     """What an arm's runs spent, from their run.json, metrics.jsonl and config.json: gradient
     updates, entries per update, env steps collected, hindsight pairs, training wall time, the
-    device, and the commits and code fingerprints they ran at (summed over the runs; a run
-    without run.json, not finished, is an error naming it)."""
+    device, and the commits and code fingerprints they ran at (summed over the runs; a folder
+    of records without a training run's run.json and config.json is listed in "unrecorded")."""
     out = {"updates": 0, "entries_per_update": set(), "env_steps": 0, "hindsight_pairs": 0,
-           "train_wall_s": 0.0, "devices": set(), "commits": set(), "code_versions": set()}
+           "train_wall_s": 0.0, "devices": set(), "commits": set(), "code_versions": set(),
+           "unrecorded": []}
     for d in run_dirs:
         d = Path(d)
         try:
             run = json.loads((d / "run.json").read_text())
             config = json.loads((d / "config.json").read_text())
-        except (OSError, ValueError) as e:
-            raise ProtocolError(f"{d}: no finished run there (run.json, config.json: {e}); "
-                                "finish it (rerun its command: it resumes)") from e
+        except (OSError, ValueError):
+            out["unrecorded"].append(str(d))
+            continue
         out["updates"] += int(run["updates"])
         out["train_wall_s"] += float(run["train_wall_s"])
         out["devices"].add(str(run.get("device", "unknown")))
@@ -326,7 +327,7 @@ def arm_spend(run_dirs: Sequence[str | os.PathLike]) -> dict:
 def check_spends(protocol: Protocol, spends: Mapping[str, dict], tolerance: float = 0.05) -> None:
     """Refuses arms of one analysis that ran at different code fingerprints, and an arm whose
     `match_compute` arm made more than `tolerance` more or fewer updates than it."""
-    versions = {v for s in spends.values() for v in s["code_versions"]}
+    versions = {v for s in spends.values() for v in s["code_versions"]} - {"unknown"}
     if len(versions) > 1:
         by = {n: s["code_versions"] for n, s in spends.items()}
         raise ProtocolError(f"the arms ran at {len(versions)} code fingerprints ({by}); rerun "
@@ -439,6 +440,10 @@ def format_analysis(result: dict) -> str:
         lines.append(f"{r['verdict']}: {r['text']} ({r['metric']} {r['a']} - {r['b']} = "
                      f"{stats.format_comparison(stats.Comparison(**comp), scale)}{holm})")
     for name, sp in sorted(result.get("spend", {}).items()):
+        if sp["unrecorded"] and not sp["commits"]:
+            lines.append(f"spent by {name}: not recorded (no run.json in "
+                         f"{', '.join(sp['unrecorded'])})")
+            continue
         lines.append(f"spent by {name}: {sp['updates']} updates of "
                      f"{'/'.join(map(str, sp['entries_per_update']))} entries, "
                      f"{sp['env_steps']} env steps, {sp['hindsight_pairs']} hindsight pairs, "

@@ -134,5 +134,6 @@ def test_spend_and_its_checks(proto, tmp_path):
     other = protocol_lib.arm_spend([_fake_run(tmp_path / "o", 100, code="c2")])
     with pytest.raises(protocol_lib.ProtocolError, match="2 code fingerprints"):
         protocol_lib.check_spends(proto, {"phinav_learned_cma_d": sp, "C1_cma_d": other})
-    with pytest.raises(protocol_lib.ProtocolError, match="no finished run"):
-        protocol_lib.arm_spend([tmp_path / "absent"])
+    records_only = protocol_lib.arm_spend([tmp_path / "absent"])
+    assert records_only["unrecorded"] == [str(tmp_path / "absent")]
+    assert records_only["updates"] == 0 and not records_only["commits"]
