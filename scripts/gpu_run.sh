@@ -55,6 +55,10 @@
 #   tests   the env/render/metric tests
 #   compile cold compiles of one job under compile settings side by side (COMPILE_VARIANTS)
 #   faults  the fault-injection suite on the CPU cores (FAULT_WORKERS, FAULT_TRIALS, FAULTS_LIMIT)
+#   epoch   scripts/bench_epoch.py on data/small (built here if not carried): the per-update
+#           program against the epoch program, float32 against bfloat16, at EPOCH_BATCHES
+#           (default 32,256) x 200 steps with one seed, then EPOCH_SEEDS (default 10) seeds at
+#           batch 32 (bench_epoch_1seed.json, bench_epoch_seeds.json)
 #   arms    arms of the pre-registered protocol (experiments.run_arms; issue 42) on data/small
 #           (carried, or built here) into runs/arms (kept while the machine stays warm: a later
 #           call resumes them), each arm's 10 seeds in one program, all side by side: ARMS
@@ -345,6 +349,17 @@ if has arms; then
   cat "$OUT"/arms*.log
   for a in $(tr ',' ' ' <<< "${ARMS:-},${ARMS_AFTER:-}"); do tail -n 12 runs/arms/$a.log; done
   tar -cf - --exclude=checkpoints -C runs arms | xz -T0 -3 > "$OUT"/arms.tar.xz
+fi
+if has epoch; then
+  [[ -f data/small/dataset.json ]] || python -m experiments.build_dataset --preset=small \
+    --out_dir=data/small 2>&1 | tail -2
+  ( timeout ${EPOCH_LIMIT:-300} python scripts/bench_epoch.py --data_dir=data/small \
+      --batch=${EPOCH_BATCHES:-32,256} --steps=200 --dtypes=float32,bfloat16 --seeds=1 --chunk=16 \
+      --repeats=3 --json="$OUT"/bench_epoch_1seed.json
+    timeout ${EPOCH_LIMIT:-300} python scripts/bench_epoch.py --data_dir=data/small --batch=32 \
+      --steps=200 --dtypes=float32,bfloat16 --seeds=${EPOCH_SEEDS:-10} --chunk=16 --repeats=3 \
+      --json="$OUT"/bench_epoch_seeds.json ) 2>&1 | grep --line-buffered -v "^I1\|^W1" \
+    | tee "$OUT"/bench_epoch.log
 fi
 if has tests; then
   python -m pytest -q -p no:cacheprovider tests/test_render.py tests/test_env.py tests/test_metrics.py 2>&1 | tail -5 | tee "$OUT"/gpu_tests.log
