@@ -332,10 +332,10 @@ if has arms; then
   [[ -n ${ARMS:-} ]] && { arms "$ARMS" "$limit" > "$OUT"/arms.log & }
   if [[ ${ARMS_ASSETS:-1} != 0 ]]; then  # beside ARMS; ARMS_AFTER (which need them) after
     asset_pids=()
-    [[ -f runs/speaker_small/config.json ]] || { ( time timeout ${SPEAKER_LIMIT:-200} \
+    [[ -f runs/speaker_small/speaker_config.json ]] || { ( time timeout ${SPEAKER_LIMIT:-200} \
       python -m experiments.train_speaker --data_dir=data/small --out=runs/speaker_small ) 2>&1 \
       | grep --line-buffered -v "^I1\|^W1" | tail -n 30 > "$OUT"/small_speaker.log & asset_pids+=($!); }
-    [[ -f runs/navclip_small/config.json ]] || { ( time timeout ${NAVCLIP_LIMIT:-200} \
+    [[ -f runs/navclip_small/navclip_config.json ]] || { ( time timeout ${NAVCLIP_LIMIT:-200} \
       python -m experiments.train_navclip --data_dir=data/small --out=runs/navclip_small ) 2>&1 \
       | grep --line-buffered -v "^I1\|^W1" | tail -n 30 > "$OUT"/small_navclip.log & asset_pids+=($!); }
     (( ${#asset_pids[@]} )) && wait "${asset_pids[@]}"
