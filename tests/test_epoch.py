@@ -185,7 +185,7 @@ def test_a_dagger_run_on_device_epochs_is_the_per_update_run(setup):
         metrics = [{k: v for k, v in r.items() if not k.endswith("_s")}
                    for r in map(json.loads, (root / f"dagger_{on}" / "metrics.jsonl")
                                 .read_text().splitlines())]
-        runs[on] = state, metrics, calls, getattr(tr, "epoch_runner", None)
+        runs[on] = state, metrics, calls, vars(tr).get("epoch_runner")  # built if it ran
     (ref, ref_m, ref_calls, none), (dev, dev_m, dev_calls, runner) = runs[False], runs[True]
     assert none is None and runner is not None  # the device path ran on the device
     assert ref_calls == dev_calls and len(ref_calls) == 2 * 3 + 2 * 5  # 5, then 10 entries

@@ -72,9 +72,9 @@ class DeviceEpochs:
 
 def run_epoch(trainer, state, buffers: list[Buffer], orders: list[list[np.ndarray]],
               at: tuple[int, int], progress: Callable | None, nan_error: type[Exception]):
-    """Epoch `at` = (iteration, epoch) of `trainer` (a `trainer.Trainer` without a mesh) on the
-    device over the seeds' batch `orders` (one list of row arrays per seed): (state, metric sums
-    {name: [S]}, updates).
+    """Epoch `at` = (iteration, epoch) of `trainer` (a `trainer.Trainer` without a mesh, its
+    `epoch_runner` a `DeviceEpochs`) on the device over the seeds' batch `orders` (one list of
+    row arrays per seed): (state, metric sums {name: [S]}, updates).
 
     `progress(iteration, epoch, batch)` is called for each update in turn once the epoch has
     run; a non-finite loss raises `nan_error` naming the first update that had one, before any
@@ -82,10 +82,7 @@ def run_epoch(trainer, state, buffers: list[Buffer], orders: list[list[np.ndarra
     cfg = trainer.cfg
     it, epoch = at
     sums, count = {}, 0
-    runner = getattr(trainer, "epoch_runner", None)  # built at the first epoch, then kept
-    if runner is None:
-        runner = trainer.epoch_runner = DeviceEpochs(trainer, cfg.epoch_chunk)
-    state, metrics, host_s, device_s = runner.run(state, buffers, orders)
+    state, metrics, host_s, device_s = trainer.epoch_runner.run(state, buffers, orders)
     trainer.timings["host_s"] += host_s
     trainer.timings["update_s"] += device_s
     bad = np.flatnonzero(~np.isfinite(metrics["loss"]).all(axis=1)) if "loss" in metrics else []

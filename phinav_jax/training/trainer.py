@@ -21,6 +21,7 @@ hindsight speaker writes I_H for its own rows of every chunk (`sharding.process_
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -37,6 +38,7 @@ from phinav_jax.sim.batch import padded_chunks
 from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training import loops, sharding
 from phinav_jax.training.buffer import KIND_HINDSIGHT, Buffer
+from phinav_jax.training.epochs import DeviceEpochs
 from phinav_jax.training.hindsight import PhiNavConfig, hindsight_targets
 from phinav_jax.training.phinav import (
     add_stats,
@@ -228,6 +230,12 @@ class Trainer:
         if self.mesh is None:
             return tree
         return sharding.put(tree, sharding.batch_sharding(self.mesh, 1))
+
+    @functools.cached_property
+    def epoch_runner(self) -> DeviceEpochs:
+        """The device epochs' program, buffer mirror and scene table (`trainer.device_epochs`),
+        built at the first epoch that needs them and kept for the rest of the run."""
+        return DeviceEpochs(self, self.cfg.epoch_chunk)
 
     def save(self, phase: int, state, buffers: list[Buffer]) -> None:
         t0 = time.perf_counter()
