@@ -66,7 +66,7 @@ def host_batch(train, bufs: list[Buffer], rows: np.ndarray) -> Batch:
     return jax.device_put(Batch(
         episodes=train.episode_batch(s["episode_index"]), tokens=s["tokens"], pose=s["pose"],
         action=s["action"], expert_action=s["expert_action"], mask=s["mask"],
-        progress=s["progress"], weight=s["weight"], kind=s["kind"]))
+        progress=s["progress"], lam=s["lam"], kind=s["kind"]))
 
 
 def timed(fn, repeats: int) -> float:

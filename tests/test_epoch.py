@@ -52,7 +52,7 @@ def setup(tmp_path_factory):
 
 def synthetic_buffer(train, rng: np.random.Generator, capacity: int = ENTRIES) -> Buffer:
     """ENTRIES entries of random poses near random episodes' starts, random actions and masks,
-    every third of kind hindsight with a weight in (0, 1)."""
+    every third of kind hindsight with a `lam` in (0, 1)."""
     buf = Buffer.empty(capacity, STEPS, train.instruction_tokens.shape[1])
     ep = rng.integers(0, len(train), ENTRIES).astype(np.int32)
     start = train.start_position[ep][:, None, :2]  # [N, 1, 2]
@@ -69,7 +69,7 @@ def synthetic_buffer(train, rng: np.random.Generator, capacity: int = ENTRIES) -
     buf.add(ep[~hind], train.instruction_tokens[ep[~hind]],
             jax.tree.map(lambda x: x[~hind], traj))
     buf.add(ep[hind], train.instruction_tokens[ep[hind]], jax.tree.map(lambda x: x[hind], traj),
-            weight=rng.uniform(0.2, 1.0, hind.sum()).astype(np.float32), kind=KIND_HINDSIGHT)
+            lam=rng.uniform(0.2, 1.0, hind.sum()).astype(np.float32), kind=KIND_HINDSIGHT)
     return buf
 
 
@@ -78,7 +78,7 @@ def host_batch(train, buf: Buffer, rows: np.ndarray) -> Batch:
     return jax.device_put(Batch(
         episodes=train.episode_batch(e["episode_index"]), tokens=e["tokens"], pose=e["pose"],
         action=e["action"], expert_action=e["expert_action"], mask=e["mask"],
-        progress=e["progress"], weight=e["weight"], kind=e["kind"]))
+        progress=e["progress"], lam=e["lam"], kind=e["kind"]))
 
 
 def fresh_state(policy_cfg, optimizer, seed: int = 0):
@@ -97,7 +97,7 @@ def test_the_epoch_program_is_the_per_update_sequence(setup):
     step), that on `attention/text_k/bias`, whose gradient is float rounding alone (a key bias
     adds the same logit to every key, which the softmax ignores) and which Adam scales up to
     steps of about lr; every other leaf within 3.5e-6. The
-    tolerances are a few times those: a wrong row, entry or weight, or a skipped update, moves
+    tolerances are a few times those: a wrong row, entry or lam, or a skipped update, moves
     the parameters by about lr = 3e-3 per step and the loss by 1e-2 or more."""
     _, train, env, policy_cfg = setup
     policy, optimizer = cma_policy(policy_cfg), optax.adam(3e-3)
@@ -151,7 +151,7 @@ def test_the_mirror_sends_what_grew_and_equals_the_host_buffers(setup):
                 e = s.take(rng.integers(0, s.size, n))
                 b.add(e["episode_index"], e["tokens"], Trajectory(
                     pose=e["pose"], action=e["action"], expert_action=e["expert_action"],
-                    mask=e["mask"], progress=e["progress"]), weight=e["weight"])
+                    mask=e["mask"], progress=e["progress"]), lam=e["lam"])
 
     check()
     for n in (5, 7, 1):

@@ -373,12 +373,12 @@ def test_hindsight_path_on_hand_decisions():
 # 7. ETP_LOSS (THROUGH THE TRAINER'S JITTED UPDATE)
 
 
-def make_batch(kit, decs, idx, tokens, target, weight, hindsight) -> ETPBatch:
+def make_batch(kit, decs, idx, tokens, target, lam, hindsight) -> ETPBatch:
     """An update batch [SEEDS, B, ...] of numpy Decisions [SEEDS, B, ...] of episodes idx."""
     return jax.device_put(ETPBatch(
         episodes=kit.train.episode_batch(idx), tokens=np.asarray(tokens, np.int32),
         decisions=decs, target=np.asarray(target, np.int32),
-        weight=np.asarray(weight, np.float32), hindsight=np.asarray(hindsight, bool)))
+        lam=np.asarray(lam, np.float32), hindsight=np.asarray(hindsight, bool)))
 
 
 @pytest.fixture(scope="module")
@@ -394,19 +394,19 @@ def losses(kit, trained):
     tokens = kit.train.instruction_tokens[idx]
 
     def update(**changes):
-        fields = dict(tokens=tokens, target=decs.action, weight=np.ones((SEEDS, B)),
+        fields = dict(tokens=tokens, target=decs.action, lam=np.ones((SEEDS, B)),
                       hindsight=np.zeros((SEEDS, B), bool)) | changes
         batch = make_batch(kit, decs, idx, **fields)
         state, m = tr.update(tr.initial()[0], batch)
         return host(m), host(state.params)
 
     # the same decisions supervised: entries 0, 1 by the teacher (expert), 2 by the executed
-    # choice (hindsight, lambda 0.5, another instruction), 3 padding (weight 0)
+    # choice (hindsight, lambda 0.5, another instruction), 3 padding (lam 0)
     other = np.roll(tokens, 1, axis=1)
     mixed_target = np.stack([decs.teacher[:, 0], decs.teacher[:, 1], decs.action[:, 2],
                              decs.teacher[:, 3]], 1)
     mixed = dict(tokens=np.concatenate([tokens[:, :2], other[:, 2:3], tokens[:, 3:]], 1),
-                 target=mixed_target, weight=np.tile([1.0, 1.0, 0.5, 0.0], (SEEDS, 1)),
+                 target=mixed_target, lam=np.tile([1.0, 1.0, 0.5, 0.0], (SEEDS, 1)),
                  hindsight=np.tile([False, False, True, False], (SEEDS, 1)))
     rng = np.random.default_rng(0)
     junk = np.array(mixed["tokens"], copy=True)
@@ -448,10 +448,10 @@ def test_etp_loss_is_eq7_weighted_and_ignores_weight_zero_entries(losses):
     # hindsight_loss = l_2
     np.testing.assert_allclose(m["loss"], (2 * m["expert_loss"] + 0.5 * m["hindsight_loss"]) / B,
                                rtol=1e-5)
-    junk, _ = losses["mixed_junk"]  # entry 3 (weight 0): other tokens and targets
+    junk, _ = losses["mixed_junk"]  # entry 3 (lam 0): other tokens and targets
     for key in ("loss", "expert_loss", "hindsight_loss", "grad_norm"):
         np.testing.assert_allclose(junk[key], m[key], rtol=1e-6, err_msg=key)
-    moved, _ = losses["mixed_other_hindsight"]  # entry 2 (weight 0.5) under other tokens
+    moved, _ = losses["mixed_other_hindsight"]  # entry 2 (lam 0.5) under other tokens
     assert (np.abs(moved["hindsight_loss"] - m["hindsight_loss"]) > 1e-6).all()
     np.testing.assert_allclose(moved["expert_loss"], m["expert_loss"], rtol=1e-6)
 
@@ -597,8 +597,8 @@ def test_phinav_batch_scores_tiaw_on_the_panoramas(kit, trained, tmp_path):
     np.testing.assert_array_equal(batch.target[:, :B], dec.teacher)
     np.testing.assert_array_equal(batch.target[:, B:], dec.action)
     assert (dec.teacher != dec.action)[dec.mask].any()
-    np.testing.assert_allclose(batch.weight[:, :B], 1.0)
-    np.testing.assert_allclose(batch.weight[:, B:].ravel(), [w["lambda"] for w in written],
+    np.testing.assert_allclose(batch.lam[:, :B], 1.0)
+    np.testing.assert_allclose(batch.lam[:, B:].ravel(), [w["lambda"] for w in written],
                                rtol=1e-6)
     width = batch.tokens.shape[-1]
     np.testing.assert_array_equal(batch.tokens[:, B:].reshape(-1, width),
@@ -661,8 +661,7 @@ def test_phinav_batch_with_the_learned_4_view_speaker(kit, trained, tmp_path):
     written = read_jsonl(tmp_path / "run" / "hindsight.jsonl")
     assert len(written) == SEEDS * B
     assert totals["hindsight_pairs"] + totals["speaker_failures"] == SEEDS * B
-    weight = batch.weight[:, B:].ravel()
-    for w, lam in zip(written, weight):
+    for w, lam in zip(written, batch.lam[:, B:].ravel()):
         assert isinstance(w["text"], str)
         if w["text"].strip():
             assert lam == pytest.approx(w["lambda"], rel=1e-6) and 0.0 <= lam <= 1.0

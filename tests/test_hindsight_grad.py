@@ -61,8 +61,8 @@ def float64():
         yield
 
 
-def weights(expert: float, hindsight: float) -> np.ndarray:
-    """batch.weight [B]: `expert` on the expert entries, `hindsight` (lambda) on the others."""
+def lams(expert: float, hindsight: float) -> np.ndarray:
+    """batch.lam [B]: `expert` on the expert entries, `hindsight` (lambda) on the others."""
     return np.where(KIND == KIND_HINDSIGHT, hindsight, expert)
 
 
@@ -83,7 +83,7 @@ class Problem:
             return (float(loss), jax.tree.map(np.asarray, metrics)), np.asarray(grad)
 
     def loss(self, flat, w) -> float:
-        return self(flat, weight=w)[0][0]
+        return self(flat, lam=w)[0][0]
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +99,7 @@ def problem() -> Problem:
     tokens = rng.integers(1, VOCAB, (B, L)) * (np.arange(L) < np.array([7, 5, 6, 4])[:, None])
     batch = {"tokens": tokens.astype(np.int32), "action": rng.integers(0, 4, (B, T), np.int32),
              "expert_action": rng.integers(0, 4, (B, T), np.int32), "mask": mask,
-             "progress": rng.uniform(0, 1, (B, T)), "weight": weights(1.0, LAM), "kind": KIND}
+             "progress": rng.uniform(0, 1, (B, T)), "lam": lams(1.0, LAM), "kind": KIND}
     with float64():
         flat, unravel = ravel_pytree(jax.tree.map(_to64, params))
         obs = {"rgb": rng.integers(0, 256, (B, T, *OBS_SHAPE, 3), np.uint8),
@@ -142,8 +142,8 @@ def central_difference(problem: Problem, w: np.ndarray, d: np.ndarray) -> float:
 
 @pytest.mark.parametrize("term", list(TERMS))
 def test_gradient_matches_central_differences(problem, term):
-    w = weights(*TERMS[term])
-    (loss, _), grad = problem(weight=w)
+    w = lams(*TERMS[term])
+    (loss, _), grad = problem(lam=w)
     assert np.isfinite(loss) and loss > 0 and grad.dtype == np.float64
     norm = np.linalg.norm(grad)
     assert norm > 1e-3
@@ -154,16 +154,16 @@ def test_gradient_matches_central_differences(problem, term):
 
 def test_total_is_linear_in_lambda(problem):
     """d/dparams (L_e + lam L_h) = grad L_e + lam grad L_h, and the loss is the batch mean of
-    weight * per-entry loss, i.e. (n_e * expert_loss + lam * n_h * hindsight_loss) / B in terms
+    lam * per-entry loss, i.e. (n_e * expert_loss + lam * n_h * hindsight_loss) / B in terms
     of the per-kind means that batch_loss reports."""
-    (le, me), ge = problem(weight=weights(1.0, 0.0))
-    (lh, mh), gh = problem(weight=weights(0.0, 1.0))
-    (lt, mt), gt = problem(weight=weights(1.0, LAM))
+    (le, me), ge = problem(lam=lams(1.0, 0.0))
+    (lh, mh), gh = problem(lam=lams(0.0, 1.0))
+    (lt, mt), gt = problem(lam=lams(1.0, LAM))
     np.testing.assert_allclose(lt, le + LAM * lh, rtol=1e-13)
     np.testing.assert_allclose(gt, ge + LAM * gh, rtol=1e-10, atol=1e-14 * np.abs(gt).max())
     assert np.linalg.norm(gh - ge) > 0.1 * np.linalg.norm(ge)  # two different terms
     n_e, n_h = int(np.sum(KIND == KIND_EXPERT)), int(np.sum(KIND == KIND_HINDSIGHT))
-    for m in (me, mh, mt):  # the per-kind metrics do not depend on the weights
+    for m in (me, mh, mt):  # the per-kind metrics do not depend on lam
         np.testing.assert_allclose(m["expert_loss"], mt["expert_loss"], rtol=1e-13)
         np.testing.assert_allclose(m["hindsight_loss"], mt["hindsight_loss"], rtol=1e-13)
     np.testing.assert_allclose(
@@ -173,8 +173,8 @@ def test_total_is_linear_in_lambda(problem):
 def test_lambda_zero_gives_exactly_the_expert_gradient(problem):
     """With lambda = 0 the hindsight entries contribute nothing, bit for bit: whatever their
     frames, instruction and actions, and the same as masking them out of the batch."""
-    w0 = weights(1.0, 0.0)
-    (l0, _), g0 = problem(weight=w0)
+    w0 = lams(1.0, 0.0)
+    (l0, _), g0 = problem(lam=w0)
     rng = np.random.default_rng(2)
     hind = KIND == KIND_HINDSIGHT
     obs = {k: v.copy() for k, v in problem.obs.items()}
@@ -183,11 +183,11 @@ def test_lambda_zero_gives_exactly_the_expert_gradient(problem):
     changed = {k: problem.batch[k].copy() for k in ("tokens", "action", "expert_action")}
     for k, hi in (("tokens", VOCAB), ("action", 4), ("expert_action", 4)):
         changed[k][hind] = rng.integers(1 if k == "tokens" else 0, hi, changed[k][hind].shape)
-    (l1, _), g1 = problem(obs=obs, weight=w0, **changed)
+    (l1, _), g1 = problem(obs=obs, lam=w0, **changed)
     assert l1 == l0
     np.testing.assert_array_equal(g1, g0)
     # No hindsight entries at all: the same rows as expert entries with no valid step.
-    (l2, _), g2 = problem(weight=weights(1.0, 1.0), kind=np.full(B, KIND_EXPERT, np.int8),
+    (l2, _), g2 = problem(lam=lams(1.0, 1.0), kind=np.full(B, KIND_EXPERT, np.int8),
                           mask=problem.batch["mask"] & ~hind[:, None])
     assert l2 == l0
     np.testing.assert_array_equal(g2, g0)
@@ -197,11 +197,11 @@ def test_hindsight_term_is_supervised_by_the_executed_actions(problem):
     """Eq. 6: the hindsight gradient ignores the oracle's actions on hindsight entries and
     follows their executed ones."""
     hind = KIND == KIND_HINDSIGHT
-    wh = weights(0.0, 1.0)
-    _, gh = problem(weight=wh)
+    wh = lams(0.0, 1.0)
+    _, gh = problem(lam=wh)
     other = problem.batch["expert_action"].copy()
     other[hind] = (other[hind] + 1) % 4
-    np.testing.assert_array_equal(problem(weight=wh, expert_action=other)[1], gh)
+    np.testing.assert_array_equal(problem(lam=wh, expert_action=other)[1], gh)
     executed = problem.batch["action"].copy()
     executed[hind] = (executed[hind] + 1) % 4
-    assert np.linalg.norm(problem(weight=wh, action=executed)[1] - gh) > 1e-3
+    assert np.linalg.norm(problem(lam=wh, action=executed)[1] - gh) > 1e-3

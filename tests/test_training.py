@@ -413,14 +413,14 @@ def test_expert_and_hindsight_losses_match_numpy():
 
 def test_batch_loss_supervises_each_kind_with_its_own_targets(kit):
     """Eq. 7: expert entries on the oracle's actions, hindsight entries on their executed
-    actions with weight lambda; the loss is the mean of weight * per-entry loss."""
+    actions with lam = lambda; the loss is the mean of lam * per-entry loss."""
     rng = np.random.default_rng(1)
     b, t = 4, 6
     logits = rng.normal(size=(b, t, 4)).astype(np.float32)
     expert, executed = rng.integers(0, 4, size=(2, b, t))
     mask = np.arange(t) < np.array([6, 5, 6, 3])[:, None]
     kind = np.array([KIND_EXPERT, KIND_HINDSIGHT, KIND_EXPERT, KIND_HINDSIGHT], np.int8)
-    weight = np.array([1.0, 0.5, 1.0, 0.5], np.float32)
+    lam = np.array([1.0, 0.5, 1.0, 0.5], np.float32)
     # A policy whose logits are the observation: the loss sees exactly `logits`.
     policy = PolicyFns(
         encode=lambda p, tok: None,
@@ -435,13 +435,13 @@ def test_batch_loss_supervises_each_kind_with_its_own_targets(kit):
         expert_action=jnp.asarray(expert),
         mask=jnp.asarray(mask),
         progress=jnp.zeros((b, t)),
-        weight=jnp.asarray(weight),
+        lam=jnp.asarray(lam),
         kind=jnp.asarray(kind),
     )
     loss, metrics = batch_loss(policy, LossConfig(), None, {"logits": jnp.asarray(logits)}, batch)
     target = np.where(kind[:, None] == KIND_HINDSIGHT, executed, expert)
     per = numpy_loss(logits, target, mask)
-    np.testing.assert_allclose(loss, np.mean(weight * per), rtol=1e-5)
+    np.testing.assert_allclose(loss, np.mean(lam * per), rtol=1e-5)
     np.testing.assert_allclose(metrics["expert_loss"], per[[0, 2]].mean(), rtol=1e-5)
     np.testing.assert_allclose(metrics["hindsight_loss"], per[[1, 3]].mean(), rtol=1e-5)
     hits = (logits.argmax(-1) == target)[mask]
@@ -602,12 +602,12 @@ def test_scheduled_sampling_with_phinav_runs_the_three_stages_on_every_batch(kit
     entries = buffer.take(np.arange(buffer.size))
     assert buffer.size == 2 * b
     assert entries["kind"].tolist() == [KIND_EXPERT] * b + [KIND_HINDSIGHT] * b
-    np.testing.assert_array_equal(entries["weight"], [1.0] * b + [0.5] * b)
+    np.testing.assert_array_equal(entries["lam"], [1.0] * b + [0.5] * b)
     batch = tr.whole_batch(buffer)  # the fixed width; with a lambda = 0 pair it is topped up
-    assert len(batch["weight"]) == 2 * b
+    assert len(batch["lam"]) == 2 * b
     buffer.size -= 1
     topped = tr.whole_batch(buffer)
-    assert len(topped["weight"]) == 2 * b and topped["weight"][-1] == 0.0
+    assert len(topped["lam"]) == 2 * b and topped["lam"][-1] == 0.0
     records = [r for r in read_metrics(kit.root / "scheduled_phinav") if "teacher_ratio" in r]
     assert records and all(r["hindsight_pairs"] == b for r in records)
     assert all(r["hindsight_loss"] > 0 for r in records)
@@ -743,7 +743,7 @@ def test_phinav_adds_a_hindsight_pair_per_rollout(kit):
     assert buffer.size == 2 * n and int(state.step) == 2 * n // BASE.batch_size
     expert, hind = buffer.take(np.arange(n)), buffer.take(np.arange(n, 2 * n))
     assert (expert["kind"] == KIND_EXPERT).all() and (hind["kind"] == KIND_HINDSIGHT).all()
-    np.testing.assert_array_equal(hind["weight"], np.full(n, 0.5, np.float32))
+    np.testing.assert_array_equal(hind["lam"], np.full(n, 0.5, np.float32))
     for name in ("episode_index", "pose", "mask"):  # the same executed paths
         np.testing.assert_array_equal(hind[name], expert[name])
     # their executed actions, with STOP at the last visited step: where I_H's path ends
@@ -803,7 +803,7 @@ def test_a_failing_speaker_costs_only_the_hindsight_pass(kit):
 
 
 def test_phinav_tiaw_lambda_is_eqs_2_to_5_on_the_executed_frames(kit, tmp_path):
-    """With navclip and tiaw_landmark, each hindsight entry's weight is TIAW of the re-rendered
+    """With navclip and tiaw_landmark, each hindsight entry's lam is TIAW of the re-rendered
     frames of its executed path, its I_H and I_H's spaCy landmarks (clipped at 0)."""
     from phinav_jax.scoring import navclip
     from phinav_jax.scoring.landmarks import LandmarkExtractor
@@ -850,13 +850,13 @@ def test_phinav_tiaw_lambda_is_eqs_2_to_5_on_the_executed_frames(kit, tmp_path):
                         len(marks))
         np.testing.assert_allclose(written[i]["tiaw"], float(lam), atol=1e-4)
         np.testing.assert_allclose(written[i]["lambda"], max(float(lam), 0.0), atol=1e-4)
-    # lambda > 0: a hindsight entry with that weight and I_H's tokens; lambda = 0: none
+    # lambda > 0: a hindsight entry with that lam and I_H's tokens; lambda = 0: none
     kept = [i for i in range(n) if written[i]["lambda"] > 0]
     assert buffer.size == n + len(kept) and 0 < len(kept)
     assert len({written[i]["lambda"] for i in range(n)}) > 1
     hind = buffer.take(np.arange(n, buffer.size))
     assert (hind["kind"] == KIND_HINDSIGHT).all()
-    np.testing.assert_allclose(hind["weight"], [written[i]["lambda"] for i in kept], rtol=1e-6)
+    np.testing.assert_allclose(hind["lam"], [written[i]["lambda"] for i in kept], rtol=1e-6)
     np.testing.assert_array_equal(hind["episode_index"], expert["episode_index"][kept])
     np.testing.assert_array_equal(hind["pose"], expert["pose"][kept])
     assert hind["tokens"].tolist() == [vocab.encode(written[i]["text"], width) for i in kept]
@@ -934,7 +934,7 @@ def test_one_phinav_iteration_with_each_speaker_backend(kit, rollouts_expert, tm
     assert buffer.size == n + len(kept)
     hind = buffer.take(np.arange(n, buffer.size))
     assert (hind["kind"] == KIND_HINDSIGHT).all()
-    np.testing.assert_allclose(hind["weight"], [w["lambda"] for w in kept], rtol=1e-6)
+    np.testing.assert_allclose(hind["lam"], [w["lambda"] for w in kept], rtol=1e-6)
     assert [vocab.decode(t) for t in hind["tokens"]] == [
         vocab.decode(vocab.encode(w["text"], hind["tokens"].shape[1])) for w in kept]
     collect = next(r for r in read_metrics(kit.root / name) if "beta" in r)

@@ -1,6 +1,7 @@
 """Fast unit tests of modules whose other tests need the tiny dataset or the MJX env:
-`buckets.padded_size`, `sim.frames.make_path_renderer` (on tests/fake_env.py's env) and the
-describer's style and phrase bank (speakers/describer.py) on a hand-made vocabulary."""
+`buckets.padded_size`, `sim.frames.make_path_renderer` (on tests/fake_env.py's env), the
+describer's style and phrase bank (speakers/describer.py) on a hand-made vocabulary, and the
+buffer's checkpoint keys (training/buffer.py: a checkpoint of before `weight` became `lam`)."""
 
 from __future__ import annotations
 
@@ -15,6 +16,8 @@ from phinav_jax.buckets import padded_size
 from phinav_jax.data.vocab import Vocab
 from phinav_jax.sim.frames import make_path_renderer
 from phinav_jax.speakers.describer import PHRASES, DescriberConfig, PhraseBank, example_style
+from phinav_jax.training.buffer import KIND_EXPERT, KIND_HINDSIGHT, Buffer
+from phinav_jax.training.checkpoint import Checkpointer
 from tests.fake_env import FakeEnv, FakeEnvConfig, FakeScene
 
 
@@ -64,3 +67,35 @@ def test_the_phrase_bank_uses_only_the_vocabulary_words():
 def test_describer_config_refuses_bad_values(kwargs, match):
     with pytest.raises(ValueError, match=match):
         DescriberConfig(**kwargs)
+
+
+def test_a_checkpoint_with_the_buffers_old_key_weight_resumes(tmp_path):
+    """A buffer as runs from before the rename `weight` -> `lam` saved it (these keys, by hand)
+    restores as the trainers restore it (`restore_latest` of a tree like an empty buffer's
+    `state_dict`), its `weight` read into `lam`; a save of it writes the same keys again."""
+    rng = np.random.default_rng(0)
+    old = {"episode_index": np.array([4, 1, 0], np.int32),
+           "tokens": rng.integers(1, 9, (3, 5)).astype(np.int32),
+           "pose": rng.uniform(-1, 1, (3, 4, 3)).astype(np.float32),
+           "action": rng.integers(0, 4, (3, 4)).astype(np.int32),
+           "expert_action": rng.integers(0, 4, (3, 4)).astype(np.int32),
+           "mask": np.arange(4) < np.array([[4], [2], [0]]),
+           "progress": rng.uniform(0, 1, (3, 4)).astype(np.float32),
+           "weight": np.array([1.0, 0.25, 0.0], np.float32),
+           "kind": np.array([KIND_EXPERT, KIND_HINDSIGHT, KIND_EXPERT], np.int8),
+           "size": np.asarray(2), "cursor": np.asarray(2)}
+    ckpt = Checkpointer(tmp_path)
+    ckpt.save(3, {"buffers": [old]})
+    warnings = []
+    step, tree = ckpt.restore_latest({"buffers": [Buffer.empty(3, 4, 5).state_dict()]},
+                                     warnings.append)
+    ckpt.close()
+    assert step == 3 and not warnings  # not set aside as corrupt
+    buf = Buffer.from_state_dict(tree["buffers"][0])
+    np.testing.assert_array_equal(buf.lam, old["weight"])
+    assert buf.size == 2 and buf.cursor == 2
+    again = buf.state_dict()
+    assert set(again) == set(old)
+    for k, v in old.items():
+        np.testing.assert_array_equal(again[k], v, err_msg=k)
+    assert buf.take(np.array([1]))["lam"].tolist() == [0.25]

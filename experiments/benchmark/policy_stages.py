@@ -134,7 +134,7 @@ def _bench_train(cfg, pool, mesh, put_batch, put_rep) -> list[dict]:
         batch = put_batch(Batch(
             episodes=eps, tokens=tokens, pose=traj.pose, action=traj.action,
             expert_action=traj.expert_action, mask=np.ones(traj.mask.shape, bool),
-            progress=traj.progress, weight=np.ones(b, np.float32), kind=np.zeros(b, np.int8)))
+            progress=traj.progress, lam=np.ones(b, np.float32), kind=np.zeros(b, np.int8)))
         state = put_rep(init_train_state(jax.tree.map(jax.numpy.array, params), optimizer))
         t0 = time.perf_counter()
         fn = update.lower(state, batch).compile()

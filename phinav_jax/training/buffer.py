@@ -2,7 +2,9 @@
 
 Frames are re-rendered on the device when a batch is drawn (VLN-CE's LMDB of features grows to
 terabytes; poses are 12 bytes a step). Each entry is one episode's trajectory with the
-instruction it is supervised on and a weight (1 for expert supervision; lambda for hindsight).
+instruction it is supervised on and its factor `lam` in Eq. 7's sum (1 for expert supervision;
+lambda for hindsight). A checkpoint stores `lam` under its earlier name `weight` (`ON_DISK`), so
+the checkpoints of earlier runs resume.
 
 `Buffer` is the host copy (what the collection writes and the checkpoint saves); `DeviceBuffer`
 mirrors it on the device, with a leading seed axis, for the update's epoch program
@@ -20,6 +22,9 @@ import numpy as np
 from flax import struct
 
 KIND_EXPERT, KIND_HINDSIGHT = 0, 1
+# A field's key in `Buffer.state_dict` where it is not the field's name: the checkpoints of runs
+# from before `weight` was renamed `lam` hold it under `weight`, and restore by these keys.
+ON_DISK = {"lam": "weight"}
 
 
 @dataclasses.dataclass
@@ -33,7 +38,7 @@ class Buffer:
     expert_action: np.ndarray  # [N, T] i32
     mask: np.ndarray  # [N, T] bool
     progress: np.ndarray  # [N, T] f32
-    weight: np.ndarray  # [N] f32
+    lam: np.ndarray  # [N] f32 Eq. 7's factor: 1 (expert), lambda (hindsight), 0 (padding)
     kind: np.ndarray  # [N] i8 KIND_EXPERT | KIND_HINDSIGHT
     size: int = 0
     cursor: int = 0
@@ -48,7 +53,7 @@ class Buffer:
             expert_action=np.zeros((capacity, steps), np.int32),
             mask=np.zeros((capacity, steps), bool),
             progress=np.zeros((capacity, steps), np.float32),
-            weight=np.zeros(capacity, np.float32),
+            lam=np.zeros(capacity, np.float32),
             kind=np.zeros(capacity, np.int8),
         )
 
@@ -56,16 +61,16 @@ class Buffer:
     def capacity(self) -> int:
         return len(self.episode_index)
 
-    def add(self, episode_index, tokens, traj, weight=None, kind: int = KIND_EXPERT) -> None:
+    def add(self, episode_index, tokens, traj, lam=None, kind: int = KIND_EXPERT) -> None:
         """Appends a batch: `traj` has numpy `pose` [B, T, 3], `action`, `expert_action`, `mask`,
-        `progress` [B, T]; `tokens` [B, L]; `weight` [B] (default 1)."""
+        `progress` [B, T]; `tokens` [B, L]; `lam` [B] (default 1)."""
         n = len(episode_index)
         idx = (self.cursor + np.arange(n)) % self.capacity
         self.episode_index[idx] = episode_index
         self.tokens[idx] = tokens
         for name in ("pose", "action", "expert_action", "mask", "progress"):
             getattr(self, name)[idx] = np.asarray(getattr(traj, name))
-        self.weight[idx] = 1.0 if weight is None else weight
+        self.lam[idx] = 1.0 if lam is None else lam
         self.kind[idx] = kind
         self.cursor = int((self.cursor + n) % self.capacity)
         self.size = int(min(self.size + n, self.capacity))
@@ -84,21 +89,23 @@ class Buffer:
                 if f.name not in ("size", "cursor")}
 
     def state_dict(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        """The checkpoint's arrays, each field under its on-disk key (`ON_DISK`)."""
+        d = {ON_DISK.get(f.name, f.name): getattr(self, f.name) for f in dataclasses.fields(self)}
         d["size"] = np.asarray(self.size)
         d["cursor"] = np.asarray(self.cursor)
         return d
 
     @classmethod
     def from_state_dict(cls, d: dict) -> "Buffer":
-        kw = {f.name: np.asarray(d[f.name]) for f in dataclasses.fields(cls)}
+        """The Buffer of a `state_dict` (as a checkpoint restores it)."""
+        kw = {f.name: np.asarray(d[ON_DISK.get(f.name, f.name)]) for f in dataclasses.fields(cls)}
         kw["size"] = int(kw["size"])
         kw["cursor"] = int(kw["cursor"])
         return cls(**kw)
 
 
 ENTRY_FIELDS = ("episode_index", "tokens", "pose", "action", "expert_action", "mask", "progress",
-                "weight", "kind")  # a Buffer's per-entry arrays, the fields of a DeviceBuffer
+                "lam", "kind")  # a Buffer's per-entry arrays, the fields of a DeviceBuffer
 
 
 @struct.dataclass
@@ -114,7 +121,7 @@ class DeviceBuffer:
     expert_action: jax.Array  # [S?, N, T] i32
     mask: jax.Array  # [S?, N, T] bool
     progress: jax.Array  # [S?, N, T] f32
-    weight: jax.Array  # [S?, N] f32
+    lam: jax.Array  # [S?, N] f32
     kind: jax.Array  # [S?, N] i8
 
     @classmethod

@@ -98,7 +98,7 @@ class ETPBatch:
     tokens: jax.Array  # [B, L] i32 (I*, or I_H for hindsight entries)
     decisions: Decisions  # leaves [B, D, ...]
     target: jax.Array  # [B, D] i32 the supervised choice
-    weight: jax.Array  # [B] f32 (1 for expert entries, lambda for hindsight ones, 0 padding)
+    lam: jax.Array  # [B] f32 Eq. 7's factor: 1 (expert entries), lambda (hindsight), 0 (padding)
     hindsight: jax.Array  # [B] bool
 
 
@@ -285,7 +285,7 @@ class ETPAgent:
 
 
 def etp_loss(agent: ETPAgent, params, batch: ETPBatch):
-    """(L, metrics): Eq. 7 over decisions, the mean over entries of weight * per-entry CE (the
+    """(L, metrics): Eq. 7 over decisions, the mean over entries of lam * per-entry CE (the
     CE averaged over the entry's real decisions); expert entries supervised by the teacher,
     hindsight entries by their executed choices under I_H."""
     logits = jax.vmap(agent.decision_logits, in_axes=(None, 0, 0, 0))(
@@ -294,9 +294,9 @@ def etp_loss(agent: ETPAgent, params, batch: ETPBatch):
     logp = jax.nn.log_softmax(logits, -1)
     ce = -jnp.take_along_axis(logp, batch.target[..., None], -1)[..., 0]  # [B, D]
     per = jnp.sum(ce * mask, -1) / jnp.maximum(mask.sum(-1), 1.0)  # [B]
-    n = batch.weight.shape[0]
-    loss = jnp.sum(batch.weight * per) / n
-    real = batch.weight > 0
+    n = batch.lam.shape[0]
+    loss = jnp.sum(batch.lam * per) / n
+    real = batch.lam > 0
     exp_m, hind_m = real & ~batch.hindsight, real & batch.hindsight
     valid = mask * real[:, None]
     acc = jnp.sum((jnp.argmax(logits, -1) == batch.target) * valid) / jnp.maximum(valid.sum(), 1)

@@ -152,20 +152,20 @@ class ETPTrainer:
 
     def update_batch(self, dec: Decisions, idx: np.ndarray, u: int, totals: dict) -> ETPBatch:
         """The update batch [K, W, ...] of every seed: W = B expert entries, plus B hindsight
-        entries (weight lambda, 0 where Stage 2 failed) with Phi-Nav (Stage 2 on the
+        entries (`lam` lambda, 0 where Stage 2 failed) with Phi-Nav (Stage 2 on the
         panoramic paths of `hindsight_path`, its stats into `totals`)."""
         parts = []
         for k, seed in enumerate(self.cfg.seeds):
             one, ep = seed_slice(dec, k), idx[k]
             tokens = [self.train.instruction_tokens[ep]]
-            targets, weights = [one.teacher], [np.ones(len(ep), np.float32)]
+            targets, lams = [one.teacher], [np.ones(len(ep), np.float32)]
             hind = [np.zeros(len(ep), bool)]
             if self.stage2 is not None:
                 rng = np.random.default_rng([seed, u, 0x4D])
                 h = stage2_hindsight(self.stage2, hindsight_path(one), ep, rng)
                 tokens.append(h.tokens)
                 targets.append(one.action)
-                weights.append(h.lam)
+                lams.append(h.lam)
                 hind.append(np.ones(len(ep), bool))
                 self.files.write_hindsight("hindsight.jsonl", seed, [u], ep, h.records)
                 add_stats(totals, {**h.stats, "hindsight_kept": int((h.lam > 0).sum())},
@@ -174,12 +174,12 @@ class ETPTrainer:
             dec_rep = jax.tree.map(lambda x: np.concatenate([x] * reps), one)
             parts.append(dict(episodes=np.concatenate([ep] * reps), tokens=np.concatenate(tokens),
                               decisions=dec_rep, target=np.concatenate(targets),
-                              weight=np.concatenate(weights), hindsight=np.concatenate(hind)))
+                              lam=np.concatenate(lams), hindsight=np.concatenate(hind)))
         stacked = jax.tree.map(lambda *xs: np.stack(xs), *parts)
         return jax.device_put(ETPBatch(
             episodes=self.train.episode_batch(stacked["episodes"]), tokens=stacked["tokens"],
             decisions=stacked["decisions"], target=stacked["target"].astype(np.int32),
-            weight=stacked["weight"], hindsight=stacked["hindsight"]))
+            lam=stacked["lam"], hindsight=stacked["hindsight"]))
 
     def collect_batch(self, params, idx: np.ndarray, ratio: float, u: int, buffers,
                       totals: dict) -> tuple[ETPBatch, dict]:

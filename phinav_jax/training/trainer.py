@@ -331,7 +331,7 @@ class Trainer:
             if keep.any():
                 hind = hindsight_targets(one, self.cfg.phinav.stop_at_end)
                 buf.add(ep[keep], tokens[keep], jax.tree.map(lambda x: x[keep], hind),
-                        weight=lam[keep], kind=KIND_HINDSIGHT)
+                        lam=lam[keep], kind=KIND_HINDSIGHT)
             self.files.write_hindsight(log_name, seed, list(step), ep[own], h.records)
             add_stats(totals, {**h.stats, "hindsight_kept": int(keep[own].sum())}, len(own))
             totals.setdefault("example_text", next((r["text"] for r in h.records if r["text"]),
@@ -348,7 +348,7 @@ class Trainer:
         return put(Batch(
             episodes=self.train.episode_batch(e["episode_index"]), tokens=e["tokens"],
             pose=e["pose"], action=e["action"], expert_action=e["expert_action"], mask=e["mask"],
-            progress=e["progress"], weight=e["weight"], kind=e["kind"]))
+            progress=e["progress"], lam=e["lam"], kind=e["kind"]))
 
     def batch(self, buffers: list[Buffer], rows: list[np.ndarray]) -> Batch:
         """DAgger's batch: each seed's buffer `rows`, on the device."""
@@ -360,11 +360,11 @@ class Trainer:
     def whole_batch(self, buf: Buffer) -> dict:
         """A scheduled-sampling update's batch: all of `buf` (this batch's expert entries and,
         with Phi-Nav, the hindsight entries of lambda > 0), topped up to a fixed width with
-        weight-0 copies so that every update has one compiled shape."""
+        lam-0 copies so that every update has one compiled shape."""
         width = self.cfg.batch_size * (1 if self.stage2 is None else 2)
         entries = buf.take(np.arange(width) % buf.size)
-        entries["weight"] = np.where(np.arange(width) < buf.size, entries["weight"],
-                                     0.0).astype(np.float32)
+        entries["lam"] = np.where(np.arange(width) < buf.size, entries["lam"],
+                                  0.0).astype(np.float32)
         return entries
 
     def collect_batch(self, params, idx: np.ndarray, ratio: float, u: int,

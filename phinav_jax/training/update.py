@@ -1,8 +1,8 @@
 """The training state and one jitted update: re-render a buffer batch, replay the policy with
 teacher forcing, and step Adam on L = L_expert + lambda * L_hindsight (paper Eqs. 1, 6, 7).
 
-A buffer entry of kind expert is supervised by the oracle's actions (weight 1); one of kind
-hindsight by its own executed actions under the hindsight instruction (weight lambda).
+A buffer entry of kind expert is supervised by the oracle's actions (`lam` 1); one of kind
+hindsight by its own executed actions under the hindsight instruction (`lam` lambda).
 
 Two programs run that update. `make_update` takes one batch assembled on the host. `make_epoch`
 runs C updates in one `lax.scan` on the device: it reads each batch from the device-resident
@@ -45,7 +45,7 @@ class Batch:
     expert_action: jax.Array  # [B, T] i32
     mask: jax.Array  # [B, T] bool
     progress: jax.Array  # [B, T] f32
-    weight: jax.Array  # [B] f32 (1, or lambda for hindsight entries)
+    lam: jax.Array  # [B] f32 Eq. 7's factor (1, or lambda for hindsight entries)
     kind: jax.Array  # [B] i8
 
 
@@ -108,13 +108,13 @@ def replay(policy: PolicyFns, params, obs, tokens, actions):
 
 def batch_loss(policy: PolicyFns, cfg: LossConfig, params, obs, batch: Batch):
     """(scalar loss, metrics) of one batch: Eq. 7 (`losses.phinav_loss`) over its entries, each
-    entry's factor `batch.weight` (1 for an expert entry, lambda for a hindsight pair), plus the
+    entry's factor `batch.lam` (1 for an expert entry, lambda for a hindsight pair), plus the
     progress monitor's loss where `cfg.progress_weight` > 0."""
     logits, progress = jax.vmap(replay, in_axes=(None, None, 0, 0, 0))(
         policy, params, obs, batch.tokens, batch.action)
     hindsight = batch.kind == KIND_HINDSIGHT
     loss, expert_l, hind_l = losses.phinav_loss(logits, batch.expert_action, batch.action,
-                                                batch.mask, hindsight, batch.weight,
+                                                batch.mask, hindsight, batch.lam,
                                                 cfg.inflection_coef)
     prog = losses.progress_loss(progress, batch.progress, batch.mask & ~hindsight[:, None])
     if cfg.progress_weight > 0:
@@ -183,7 +183,7 @@ def make_epoch(env: NavEnv, policy: PolicyFns, optimizer: optax.GradientTransfor
         e = buffer.take(rows)  # leaves [B, ...]
         batch = Batch(episodes=None, tokens=e.tokens, pose=e.pose, action=e.action,
                       expert_action=e.expert_action, mask=e.mask, progress=e.progress,
-                      weight=e.weight, kind=e.kind)
+                      lam=e.lam, kind=e.kind)
         return apply_update(env, policy, optimizer, cfg, state, table.of(e.episode_index), batch)
 
     step = jax.vmap(one, in_axes=(0, 0, None, 0)) if seeds else one
