@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import atexit
 import dataclasses
+import fcntl
 import logging
 import os
 import re
@@ -116,23 +117,50 @@ def tiny_run_flags() -> list[str]:
     return [f"--config.{key}={value}" for key, value in TINY_RUN.items()]
 
 
-_TINY: dict[str, Path] = {}
+# Where the built datasets are kept for the whole run: made by the first pytest process
+# (pytest_configure; with xdist, the controller, before it starts the workers, which inherit the
+# variable) and removed by it at the end, so that the workers share each build.
+DATA_CACHE_ENV = "PHINAV_TEST_DATA_CACHE"
 
 
-def build_tiny(dest: Path) -> Path:
-    """The `tiny` preset's dataset (seed 0) at `dest`: built once per test process, then copied
-    (a build is about 5-10 s of expert rollouts even with its compile cached; a dozen files use
-    one). Each caller gets its own copy, which it may write into (train_aug, edits)."""
-    if "root" not in _TINY:
-        from phinav_jax.data.builder import build_dataset
-        from phinav_jax.data.presets import get_preset
+def build_tiny(dest: Path, seed: int = 0, preset: str = "tiny") -> Path:
+    """Dataset preset `preset` built with `seed` at `dest`: built once per test run (a build is
+    about 5-10 s of expert rollouts even with its compile cached, and a dozen files use one),
+    by the first process that asks under a file lock, then copied. Each caller gets its own
+    copy, which it may write into (train_aug, edits)."""
+    cache = Path(os.environ.get(DATA_CACHE_ENV) or _own_data_cache())
+    built = cache / f"{preset}_seed{seed}"
+    with open(cache / f"{built.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # the other worker waits for the build, then copies
+        if not built.is_dir():
+            from phinav_jax.data.builder import build_dataset
+            from phinav_jax.data.presets import get_preset
 
-        root = Path(tempfile.mkdtemp(prefix="phinav_tiny_")) / "tiny"
-        atexit.register(shutil.rmtree, root.parent, True)
-        build_dataset(get_preset("tiny"), root, seed=0, log=lambda s: None)
-        _TINY["root"] = root
-    shutil.copytree(_TINY["root"], dest)
+            partial = cache / f"{built.name}.partial"
+            shutil.rmtree(partial, ignore_errors=True)
+            build_dataset(get_preset(preset), partial, seed=seed, log=lambda s: None)
+            partial.rename(built)
+    shutil.copytree(built, dest)
     return Path(dest)
+
+
+def _own_data_cache() -> str:
+    """A data cache of this process alone (a run whose pytest_configure made none)."""
+    os.environ[DATA_CACHE_ENV] = tempfile.mkdtemp(prefix="phinav_data_")
+    atexit.register(shutil.rmtree, os.environ[DATA_CACHE_ENV], True)
+    return os.environ[DATA_CACHE_ENV]
+
+
+def pytest_configure(config):
+    if not os.environ.get(DATA_CACHE_ENV):
+        config._phinav_data_cache = _own_data_cache()
+
+
+def pytest_unconfigure(config):
+    made = getattr(config, "_phinav_data_cache", None)
+    if made:
+        shutil.rmtree(made, ignore_errors=True)
+        os.environ.pop(DATA_CACHE_ENV, None)
 
 
 # How much the persistent compilation cache (tests/__init__.py) saved in the pytest processes
@@ -203,6 +231,16 @@ OUT_OF_FAST = frozenset({
 })
 
 
+# The files of the most time in `make test`, costliest first (a fresh clone's run, 2026-12-23,
+# docs/design.md): the collection puts them first and the Makefile's `--no-loadscope-reorder`
+# keeps that order, so that the two xdist workers start on the longest files and the short ones
+# fill in at the end (xdist's own order, by the number of tests in a file, left the costliest
+# file, test_training.py, to start last). The other files follow in their usual order.
+COSTLIEST_FIRST = ("tests/test_training.py", "tests/test_etp_agent.py", "tests/test_dataset.py",
+                   "tests/test_env.py", "tests/test_epoch.py", "tests/test_loops_fast.py",
+                   "tests/test_waypoints.py", "tests/test_navclip.py", "tests/test_render.py")
+
+
 @pytest.hookimpl(tryfirst=True)  # before -m deselects by the marks
 def pytest_collection_modifyitems(config, items):
     for item in items:
@@ -212,6 +250,8 @@ def pytest_collection_modifyitems(config, items):
                 and not HEAVY_FIXTURES.intersection(item.fixturenames)
                 and item.nodeid.split("[")[0] not in OUT_OF_FAST):
             item.add_marker(pytest.mark.fast)
+    rank = {name: i for i, name in enumerate(COSTLIEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable
 
 
 def pytest_sessionfinish(session):

@@ -30,7 +30,7 @@ from phinav_jax.data.r2r_format import (
 )
 from phinav_jax.evaluation import rollouts
 from phinav_jax.sim.env import EnvConfig, NavEnv
-from tests.conftest import optimised_env
+from tests.conftest import build_tiny, optimised_env
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -40,11 +40,12 @@ def _digest(root: Path) -> dict[str, str]:
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+SEED = 0  # the seed of the suite's shared build (conftest.build_tiny), which `tiny` copies
+
+
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("data") / "tiny"
-    build_dataset(get_preset("tiny"), out, seed=3, log=lambda s: None)
-    return out
+    return build_tiny(tmp_path_factory.mktemp("data") / "tiny", seed=SEED)
 
 
 def test_schema(tiny):
@@ -98,12 +99,13 @@ def test_schema(tiny):
         mujoco.MjModel.from_xml_path(str(tiny / sid))  # standalone MJCF
 
 
+@pytest.mark.slow  # two builds: 53-107 s of its own in a fresh clone's `make test`
 def test_same_seed_same_bytes(tiny, tmp_path):
     again = tmp_path / "again"
-    build_dataset(get_preset("tiny"), again, seed=3, log=lambda s: None)
+    build_dataset(get_preset("tiny"), again, seed=SEED, log=lambda s: None)
     assert _digest(tiny) == _digest(again)
     other = tmp_path / "other"
-    build_dataset(get_preset("tiny"), other, seed=4, log=lambda s: None)
+    build_dataset(get_preset("tiny"), other, seed=SEED + 1, log=lambda s: None)
     assert _digest(other)["train/train.json.gz"] != _digest(tiny)["train/train.json.gz"]
 
 
@@ -261,7 +263,7 @@ def test_builder_leaves_nothing_half_written(tmp_path, monkeypatch):
 
 def test_manifest(tiny):
     m = read_manifest(tiny)
-    assert m.preset == "tiny" and m.seed == 3 and m.camera.hfov_deg == 90.0
+    assert m.preset == "tiny" and m.seed == SEED and m.camera.hfov_deg == 90.0
     assert m.camera.camera_height == 1.25
     assert m.stats["intrinsics"]["fx"] == pytest.approx(32.0)  # 64 px over a 90 degree HFOV
     assert m.stats["splits"]["train"]["episodes"] == get_preset("tiny").episodes["train"]
@@ -362,7 +364,7 @@ def test_split_test_adds_houses_and_leaves_the_other_splits_byte_identical(tiny,
     assert stats["splits"]["test"]["scenes"] == preset.test_scenes
     monkeypatch.setattr(builder, "SPLITS", ("train", "val_seen", "val_unseen"))
     before = tmp_path / "three"
-    build_dataset(preset, before, seed=3, log=lambda s: None)
+    build_dataset(preset, before, seed=SEED, log=lambda s: None)
     old, new = _digest(before), _digest(tiny)
     assert not any("test" in k for k in old)
     kept = {k: v for k, v in new.items() if "test" not in k and k != "dataset.json"}

@@ -559,6 +559,9 @@ def test_the_trainers_rollout_and_update_compile_once(trained):
 # 9. PHI-NAV STAGE 2 ON PANORAMIC FRAMES (NARRATOR, NAVCLIP TIAW)
 
 
+# The two Phi-Nav tests are `slow` (make test-slow): 76 s and 36 s of their own in a fresh
+# clone's `make test` (the navclip scorer and the speakers compile on the panoramas).
+@pytest.mark.slow
 def test_phinav_batch_scores_tiaw_on_the_panoramas(kit, trained, tmp_path):
     from phinav_jax.scoring import navclip
     from phinav_jax.scoring.landmarks import LandmarkExtractor
@@ -628,6 +631,7 @@ def test_phinav_batch_scores_tiaw_on_the_panoramas(kit, trained, tmp_path):
         np.testing.assert_allclose(written[b]["tiaw"], float(lam), atol=1e-4)
 
 
+@pytest.mark.slow
 def test_phinav_batch_with_the_learned_4_view_speaker(kit, trained, tmp_path):
     """Table 6's learned row: the learned speaker trained on the 4-view frames describes the
     executed decisions' panoramas (untrained here: its text may be empty, costing that episode its

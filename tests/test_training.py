@@ -639,6 +639,7 @@ def test_a_nan_loss_stops_and_keeps_the_last_good_checkpoint(kit):
 # 9. GREEDY EVALUATION
 
 
+@pytest.mark.slow  # 28 s of its own in a fresh clone's `make test` (the evaluation compiles)
 def test_greedy_evaluation_on_val_unseen(kit, learned):
     params = jax.tree.map(jnp.asarray, learned[1])
     evaluate = make_greedy_eval(kit.env, kit.shared.policy)
@@ -674,6 +675,9 @@ def test_greedy_evaluation_on_val_unseen(kit, learned):
 # 10. SEEDS IN ONE PROGRAM
 
 
+# `slow`: 74 s of its own (a two-seed trainer compiles its programs again); make test runs the
+# same loop's seed axis on the fake env (tests/test_loops_fast.py).
+@pytest.mark.slow
 def test_two_seeds_in_one_program_are_two_independent_runs(kit, dagger):
     """num_seeds=2 vmaps the rollout and the update over a seed axis: seed 0 of that run is the
     uninterrupted BASE run (seed 0), seed 1 is a BASE run with seed=1."""
@@ -864,7 +868,8 @@ def test_phinav_tiaw_lambda_is_eqs_2_to_5_on_the_executed_frames(kit, tmp_path):
     assert collect["lambda_nan"] == 0 and collect["landmarks_mean"] > 0
 
 
-@pytest.mark.parametrize("backend", ["learned", "lvlm"])
+# The learned backend is `slow`: 28-32 s of its own (its encoder and decoder compile).
+@pytest.mark.parametrize("backend", [pytest.param("learned", marks=pytest.mark.slow), "lvlm"])
 def test_one_phinav_iteration_with_each_speaker_backend(kit, rollouts_expert, tmp_path, backend):
     """The whole cycle on tiny with a real backend: Stage 1 rollouts, the executed paths'
     frames re-rendered for the speaker (and the sampled expert example's for its context), text
