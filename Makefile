@@ -25,7 +25,8 @@ main: install
 # The test tiers (docs/design.md, "Test tiers and their times"; tests/conftest.py gives the marks).
 # Two pytest workers, each file on one (its module fixtures built once): most of the suite's time
 # is single-threaded XLA compilation, so two workers use both cores. The files are handed out in
-# the collection's order (tests/conftest.py's COSTLIEST_FIRST), not xdist's by test count.
+# the collection's order (tests/conftest.py's COSTLIEST_FIRST), not xdist's by test count
+# (`--no-loadscope-reorder`: pytest-xdist 3.8).
 PYTEST = $(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
 
 # Everything but the slow and fault tiers (.ci/run: then test-slow).

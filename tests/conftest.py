@@ -220,7 +220,6 @@ HEAVY_FIXTURES = frozenset({
 # Tests of 10-20 s of their own (measured): in `make test`, left out of the fast tier, which has
 # cheaper tests of the same modules.
 OUT_OF_FAST = frozenset({
-    "tests/test_env.py::test_vmap_over_different_houses",
     "tests/test_annotator.py::test_grounded",
     "tests/test_lvlm.py::test_backend_generates_reproducibly",
     "tests/test_cma.py::test_step_is_think_of_observe",

@@ -167,6 +167,7 @@ def test_bad_action_is_an_error(world):
     np.testing.assert_array_equal(st2.data.qpos, st.data.qpos)
 
 
+@pytest.mark.slow  # 30-34 s of its own in a fresh clone's `make test` (two houses' programs)
 def test_vmap_over_different_houses():
     """One program steps a batch of episodes in two different houses."""
     from phinav_jax.scenes.generator import generate_house

@@ -86,6 +86,7 @@ def fresh_state(policy_cfg, optimizer, seed: int = 0):
     return init_train_state(params, optimizer)
 
 
+@pytest.mark.slow  # 38-39 s of its own in a fresh clone's `make test` (both update programs)
 def test_the_epoch_program_is_the_per_update_sequence(setup):
     """Five updates (one padding update after them) of the C = 6 program against five calls of
     `make_update` on the host-assembled batches of the same rows, from the same state.

@@ -382,6 +382,7 @@ def test_sentence_sigmoid_loss_on_a_hand_example_and_in_the_training_loss(kit):
         navclip.TrainConfig(sigmoid_weight=-1.0)
 
 
+@pytest.mark.slow  # 27 s of its own in a fresh clone's `make test` (three scorer programs)
 def test_frames_once_then_texts_scores_as_the_trainers_scorer(kit):
     # experiments/tiaw_analysis.py embeds the paths' frames once and scores each source's texts
     # against them: the same (lambda, coarse, fine) as the trainer's fused `make_scorer`.
