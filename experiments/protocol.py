@@ -6,6 +6,7 @@ Holm-Bonferroni over the primary claims.
   python -m experiments.protocol --protocol=experiments/protocols/phinav_claims.json  # validate
   python -m experiments.protocol --arm=B1_cma_d=runs/b1/seed0,runs/b1/seed1 \\
       --arm=phinav_learned_cma_d=runs/p/seed0,runs/p/seed1 --out=analysis.json --forest=f.png
+  python -m experiments.protocol --runs_root=runs/arms --out=a.json  # experiments.run_arms' arms
   python -m experiments.protocol --calibrate=small --effect=0.02 --reps=300  # the rules' rates
 
 Each policy arm names its training config (experiments/configs/*.py) and the overrides that make
