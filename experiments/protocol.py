@@ -213,6 +213,18 @@ def _check_arm(where: str, name: str, arm: dict, arms: Mapping[str, dict]) -> No
                             "arm")
 
 
+def config_node(config, key: str):
+    """(the ConfigDict holding dotted `key`, its last part), or (None, that part) where the
+    config has no such key."""
+    *parents, leaf = key.split(".")
+    node = config
+    for k in parents:
+        node = node.get(k) if hasattr(node, "get") else None
+    if node is None or not hasattr(node, "keys") or leaf not in node.keys():
+        return None, leaf
+    return node, leaf
+
+
 def arm_config(protocol: Protocol, name: str, size: str = "small"):
     """The training config of policy arm `name`: its config file's `get_config(size)` with the
     arm's overrides set (an override of a key the config lacks is an error naming it)."""
@@ -228,11 +240,8 @@ def arm_config(protocol: Protocol, name: str, size: str = "small"):
     spec.loader.exec_module(module)
     config = module.get_config(size)
     for key, value in arm["overrides"].items():
-        *parents, leaf = key.split(".")
-        node = config
-        for k in parents:
-            node = node.get(k) if hasattr(node, "get") else None
-        if node is None or not hasattr(node, "keys") or leaf not in node.keys():
+        node, leaf = config_node(config, key)
+        if node is None:
             raise ProtocolError(f"arm {name!r}: override {key!r} is not a key of "
                                 f"{arm['config']}'s config")
         node[leaf] = value

@@ -42,16 +42,15 @@ def _flag_value(value) -> str:
     return str(value)
 
 
-def matched_overrides(protocol: protocol_lib.Protocol, name: str, size: str) -> dict:
+def matched_overrides(protocol: protocol_lib.Protocol, name: str, config) -> dict:
     """The overrides that give arm `name` the compute of the arm its `match_compute` names: that
     arm adds a hindsight entry beside every rollout's expert entry, so under DAgger (epochs over
     the whole buffer) two passes over the buffer per epoch make its gradient steps, and under
     scheduled sampling (one batch per update) twice the batch makes its entries per update; the
-    batch size is unchanged in DAgger, the updates in scheduled sampling."""
-    arm = protocol.arms[name]
-    if not arm.get("match_compute"):
+    batch size is unchanged in DAgger, the updates in scheduled sampling. `config`: the arm's
+    (`protocol.arm_config`)."""
+    if not protocol.arms[name].get("match_compute"):
         return {}
-    config = protocol_lib.arm_config(protocol, name, size)
     if config.trainer.algorithm == "dagger":
         return {"trainer.epoch_passes": 2}
     return {"trainer.batch_size": 2 * int(config.trainer.batch_size)}
@@ -74,12 +73,9 @@ def arm_overrides(protocol: protocol_lib.Protocol, name: str, size: str,
             f"{protocol.path}: seeds {seeds} are not consecutive; one program trains seeds "
             "seed..seed+K-1, so name consecutive seeds")
     out = dict(protocol.arms[name]["overrides"])
-    out.update(matched_overrides(protocol, name, size))
+    out.update(matched_overrides(protocol, name, config))
     for key, value in dict(common).items():
-        node = config
-        for k in key.split(".")[:-1]:
-            node = node.get(k) if hasattr(node, "get") else None
-        if node is None or not hasattr(node, "keys") or key.split(".")[-1] not in node.keys():
+        if protocol_lib.config_node(config, key)[0] is None:
             raise protocol_lib.ProtocolError(f"--set {key}={value}: {key!r} is not a key of "
                                              f"arm {name!r}'s config")
         out.setdefault(key, value)
@@ -130,7 +126,7 @@ def run(argvs: Mapping[str, list[str]], root: Path, parallel: int, limit_s: floa
     if parallel > 1:  # share the GPU: each process takes its part of the memory up front
         env.setdefault("XLA_PYTHON_CLIENT_MEM_FRACTION", f"{mem_fraction / parallel:.3f}")
     commit, code = provenance.commit(), provenance.code_version()
-    pending, running, status = list(argvs), {}, {}
+    pending, running, status, stopped = list(argvs), {}, {}, set()
     t0 = time.time()
     while pending or running:
         late = limit_s and time.time() - t0 > limit_s
@@ -142,9 +138,10 @@ def run(argvs: Mapping[str, list[str]], root: Path, parallel: int, limit_s: floa
             for name in pending:
                 status[name] = None
             pending = []
-            for proc, _ in running.values():
-                if proc.poll() is None:
+            for name, (proc, _) in running.items():
+                if name not in stopped and proc.poll() is None:  # once: it is checkpointing
                     os.killpg(proc.pid, signal.SIGTERM)
+                    stopped.add(name)
         for name, (proc, started) in list(running.items()):
             rc = proc.poll()
             if rc is None:
