@@ -90,9 +90,6 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--resolution", type=int, default=64)
     ap.add_argument("--policy", default="full", choices=["full", "tiny"])
-    ap.add_argument("--text_keys", default="step", choices=["step", "episode"],
-                    help="the attention's text keys at every step (the default) or once per "
-                         "episode (CMAConfig.text_keys_per_episode)")
     ap.add_argument("--flops_only", action="store_true",
                     help="print each update's matrix-product FLOPs (traced, not compiled or run)")
     ap.add_argument("--json", default="")
@@ -109,8 +106,7 @@ def main() -> None:
     print(f"device {device.device_kind}; jax {jax.__version__}", flush=True)
     rows_out = []
     for dtype in args.dtypes.split(","):
-        policy_cfg = dataclasses.replace(base, dtype=dtype,
-                                         text_keys_per_episode=args.text_keys == "episode")
+        policy_cfg = dataclasses.replace(base, dtype=dtype)
         policy = cma_policy(policy_cfg)
         for seeds in map(int, args.seeds.split(",")):
             for b in map(int, args.batch.split(",")):
@@ -136,7 +132,7 @@ def main() -> None:
                 batch0 = host_batch(train, bufs, order[0])
                 flops = cost.matmul_flops(update, holder["state"], batch0) / seeds
                 if args.flops_only:
-                    row.update(text_keys=args.text_keys, matmul_flops_per_update_per_seed=flops,
+                    row.update(matmul_flops_per_update_per_seed=flops,
                                matmul_flops_per_frame=flops / (b * args.steps))
                     print(json.dumps(row), flush=True)
                     rows_out.append(row)

@@ -385,18 +385,60 @@ def test_an_unknown_dtype_is_refused():
         cma.CMAConfig.tiny(vocab_size=50).__class__(dtype="float16")
 
 
-def test_text_keys_once_per_episode_is_the_same_function(params, step_fn, encode_fn):
-    """`text_keys_per_episode` moves the attention's text keys out of the step: the same
-    parameters, the same logits and carry to float rounding; off, the placeholder is empty."""
-    hoisted = dataclasses.replace(CONFIG, text_keys_per_episode=True)
+def reference_step(params, obs, tokens, carry):
+    """VLN-CE's CMA step computed the plain way, everything inside the step: the text keys
+    and the cells' keys and values from the step's own frame and instruction, written from the
+    parameter tree with flax's layers (the module hoists them out of the step)."""
+    import flax.linen as nn
+
+    def dense(name, x, sub=None):
+        p = params[name] if sub is None else params[name][sub]
+        return nn.Dense(p["kernel"].shape[-1]).apply({"params": p}, x)
+
+    def gru(name, h, x):
+        return nn.GRUCell(CONFIG.hidden_size).apply({"params": params[name]}, h, x)[0]
+
+    def attend(q, k, v, mask=None):
+        logits = k @ q / np.sqrt(q.shape[-1])
+        logits = logits if mask is None else jnp.where(mask, logits, -1e9)
+        return jax.nn.softmax(logits) @ v
+
+    text = cma.encode_instruction(params, CONFIG, tokens)  # the LSTM's features and mask
+    conv = lambda name, x, ch: cma.ConvEncoder(ch, CONFIG.kernel_sizes, CONFIG.strides).apply(
+        {"params": params[name]}, x)
+    rgb = conv("rgb_cnn", obs["rgb"].astype(jnp.float32) / 255.0, CONFIG.rgb_channels)
+    depth = conv("depth_cnn", jnp.clip(obs["depth"] / cma.MAX_DEPTH, 0, 1)[..., None],
+                 CONFIG.depth_channels)
+    rgb, depth = rgb.reshape(-1, rgb.shape[-1]), depth.reshape(-1, depth.shape[-1])
+    prev = params["prev_action_embedding"]["embedding"][carry.prev_action]
+    h1 = gru("gru1", carry.h1, jnp.concatenate([
+        nn.relu(dense("rgb_linear", rgb.mean(0))), nn.relu(dense("depth_linear", depth.reshape(-1))),
+        prev]))
+    d = CONFIG.hidden_size // 2
+    att_text = attend(dense("attention", h1, "state_q"),
+                      dense("attention", text.features, "text_k"), text.features, text.mask)
+    q = dense("attention", att_text, "text_q")
+    rkv, dkv = dense("attention", rgb, "rgb_kv"), dense("attention", depth, "depth_kv")
+    att_rgb, att_depth = attend(q, rkv[:, :d], rkv[:, d:]), attend(q, dkv[:, :d], dkv[:, d:])
+    x = jnp.concatenate([h1, att_text, att_rgb, att_depth, prev])
+    h2 = gru("gru2", carry.h2, nn.relu(dense("compress", x)))
+    return dense("action_head", h2), h1, h2
+
+
+def test_the_hoisted_step_is_vln_ce_s_step(params, step_fn, encode_fn):
+    """The text keys (once per episode) and the cells' keys, values and GRU 1 inputs (once per
+    frame, in `observe`) are hoisted out of the recurrent step: over three steps of one episode
+    the logits and both GRU states equal a step that computes all of them itself."""
     tokens = random_tokens(np.random.default_rng(5), 9)
-    obs = random_obs(jax.random.key(5))
-    off, on = encode_fn(params, CONFIG, tokens), encode_fn(params, hoisted, tokens)
-    assert off.keys.shape == (L, 0) and on.keys.shape == (L, CONFIG.hidden_size // 2)
-    carry = cma.initial_carry(CONFIG)
-    logits_off, carry_off, _ = step_fn(params, CONFIG, obs, off, carry)
-    logits_on, carry_on, _ = step_fn(params, hoisted, obs, on, carry)
-    np.testing.assert_allclose(logits_on, logits_off, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(carry_on.h2, carry_off.h2, rtol=1e-5, atol=1e-6)
-    assert jax.tree.structure(cma.init(hoisted, jax.random.key(0), (SIZE, SIZE))) == \
-        jax.tree.structure(params)
+    instruction = encode_fn(params, CONFIG, tokens)
+    assert instruction.keys.shape == (L, CONFIG.hidden_size // 2)
+    carry = ref = cma.initial_carry(CONFIG)
+    for t in range(3):
+        obs = random_obs(jax.random.key(10 + t))
+        logits, carry, _ = step_fn(params, CONFIG, obs, instruction, carry)
+        ref_logits, h1, h2 = jax.jit(reference_step)(params, obs, tokens, ref)
+        np.testing.assert_allclose(logits, ref_logits, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(carry.h1, h1, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(carry.h2, h2, rtol=1e-5, atol=1e-6)
+        carry = carry.replace(prev_action=jnp.int32(t % 4))
+        ref = cma.Carry(h1=h1, h2=h2, prev_action=jnp.int32(t % 4))

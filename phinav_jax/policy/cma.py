@@ -54,11 +54,6 @@ class CMAConfig:
     hidden_size: int = 512  # both GRUs; attention keys and queries are half of it
     use_progress_monitor: bool = False  # read by the trainer only; the head is always computed
     dtype: str = "float32"  # compute dtype of convs, dense layers, GRUs: float32 | bfloat16
-    # The attention's text keys once per episode (`CMA.encode_instruction`) instead of at every
-    # step: the same function, a third fewer matrix-product FLOPs in a training update at
-    # L = 200, but float results that differ in the last bits (about 1e-9 after a tiny run's 12
-    # updates), so off by default: on, no earlier run's numbers reproduce to the bit.
-    text_keys_per_episode: bool = False
 
     def __post_init__(self) -> None:
         if self.dtype not in COMPUTE_DTYPES:
@@ -104,17 +99,20 @@ class Instruction:
 
     features: jax.Array  # [L, 2 * instruction_hidden] f32, zero at padding
     mask: jax.Array  # [L] bool, True at real tokens
-    # [L, hidden_size // 2] the attention's text keys (compute dtype) where
-    # `CMAConfig.text_keys_per_episode`, else [L, 0]
-    keys: jax.Array
+    keys: jax.Array  # [L, hidden_size // 2] the attention's text keys (compute dtype)
 
 
 @struct.dataclass
 class Observation:
-    """A frame's CNN features (`observe`), the input of the recurrent half of a step (`think`)."""
+    """Everything of a step that reads the frame only (`observe`): the input of the recurrent
+    half of a step (`think`). d = hidden_size // 2; arrays in the compute dtype."""
 
-    rgb_cells: jax.Array  # [N_rgb, C_rgb] f32, the RGB map's cells
-    depth_cells: jax.Array  # [N_depth, C_depth] f32, the depth map's cells
+    rgb_in: jax.Array  # [rgb_dim] GRU 1's RGB input (the RGB map's mean cell, projected)
+    depth_in: jax.Array  # [depth_dim] GRU 1's depth input (the flat depth map, projected)
+    rgb_keys: jax.Array  # [N_rgb, d] the RGB cells' attention keys
+    rgb_values: jax.Array  # [N_rgb, rgb_dim] and values
+    depth_keys: jax.Array  # [N_depth, d] the depth cells' attention keys
+    depth_values: jax.Array  # [N_depth, depth_dim] and values
 
 
 # MODULES
@@ -174,15 +172,16 @@ def _attend(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array | None = N
 class CrossModalAttention(nn.Module):
     """State -> text, then attended text -> RGB cells and -> depth cells (VLN-CE's `_attn`).
 
-    The text's keys depend on the instruction only: with `keys_per_episode` `text_keys` computes
-    them once per episode (`CMA.encode_instruction`), not at every step (at L = 200 tokens they
-    are a third of a training update's matrix-product FLOPs, forward and backward)."""
+    Only the queries depend on the recurrent state: the text's keys are computed once per
+    episode (`text_keys`, from `CMA.encode_instruction`) and the cells' keys and values once
+    per frame (`cell_keys_values`, from `CMA.observe`), so a training replay computes them for
+    all B x T frames in one batched call outside its recurrent scan (at L = 200 tokens the text
+    keys alone were a third of an update's matrix-product FLOPs when computed at every step)."""
 
     hidden_size: int
     rgb_dim: int
     depth_dim: int
     dtype: Any = None
-    keys_per_episode: bool = False  # `text.keys` precomputed (else the keys at every step)
 
     def setup(self) -> None:
         d = self.hidden_size // 2
@@ -195,23 +194,27 @@ class CrossModalAttention(nn.Module):
     def text_keys(self, features: jax.Array) -> jax.Array:  # [L, 2 * hid] -> [L, d]
         return self.text_k(features)
 
+    def cell_keys_values(self, rgb_map: jax.Array, depth_map: jax.Array):
+        """Keys [N, d] and values [N, rgb_dim | depth_dim] of the flat RGB cells `rgb_map`
+        [N_rgb, C_rgb] and depth cells `depth_map` [N_depth, C_depth]: (rk, rv, dk, dv)."""
+        d = self.hidden_size // 2
+        rgb_kv = self.rgb_kv(rgb_map)  # [N_rgb, d + rgb_dim]
+        depth_kv = self.depth_kv(depth_map)  # [N_depth, d + depth_dim]
+        return rgb_kv[:, :d], rgb_kv[:, d:], depth_kv[:, :d], depth_kv[:, d:]
+
     def __call__(
-        self, h1: jax.Array, text: Instruction, rgb_map: jax.Array, depth_map: jax.Array
+        self, h1: jax.Array, text: Instruction, frame: Observation
     ) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """Attend; `rgb_map` [N_rgb, C_rgb] and `depth_map` [N_depth, C_depth] are flat cells.
+        """Attend from GRU 1's state `h1` [hidden_size].
 
         Returns:
           Attended text [2 * instruction_hidden], RGB [rgb_dim] and depth [depth_dim].
         """
-        d = self.hidden_size // 2
         state_q = self.state_q(h1)  # [d]
-        text_k = text.keys if self.keys_per_episode else self.text_k(text.features)  # [L, d]
-        attended_text = _attend(state_q, text_k, text.features, text.mask)  # [2 * hid]
+        attended_text = _attend(state_q, text.keys, text.features, text.mask)  # [2 * hid]
         text_q = self.text_q(attended_text)  # [d]
-        rgb_kv = self.rgb_kv(rgb_map)  # [N_rgb, d + rgb_dim]
-        attended_rgb = _attend(text_q, rgb_kv[:, :d], rgb_kv[:, d:])  # [rgb_dim]
-        depth_kv = self.depth_kv(depth_map)  # [N_depth, d + depth_dim]
-        attended_depth = _attend(text_q, depth_kv[:, :d], depth_kv[:, d:])  # [depth_dim]
+        attended_rgb = _attend(text_q, frame.rgb_keys, frame.rgb_values)  # [rgb_dim]
+        attended_depth = _attend(text_q, frame.depth_keys, frame.depth_values)  # [depth_dim]
         return attended_text, attended_rgb, attended_depth
 
 
@@ -238,8 +241,7 @@ class CMA(nn.Module):
         self.depth_linear = nn.Dense(c.depth_dim, dtype=dt)
         self.prev_action_embedding = nn.Embed(NUM_ACTIONS + 1, c.action_embed_dim)
         self.gru1 = nn.GRUCell(c.hidden_size, dtype=dt)
-        self.attention = CrossModalAttention(c.hidden_size, c.rgb_dim, c.depth_dim, dt,
-                                             c.text_keys_per_episode)
+        self.attention = CrossModalAttention(c.hidden_size, c.rgb_dim, c.depth_dim, dt)
         self.compress = nn.Dense(c.hidden_size, dtype=dt)
         self.gru2 = nn.GRUCell(c.hidden_size, dtype=dt)
         self.action_head = nn.Dense(NUM_ACTIONS, dtype=dt)
@@ -253,36 +255,38 @@ class CMA(nn.Module):
         length = jnp.sum(mask, dtype=jnp.int32)
         features = self.instruction_lstm(x[None], seq_lengths=length[None])[0]  # [L, 2 * hid]
         features = features * mask[:, None]
-        # the keys once here where `text_keys_per_episode`; else an empty [L, 0] placeholder
-        keys = (self.attention.text_keys(features) if self.config.text_keys_per_episode
-                else features[:, :0])
-        return Instruction(features=features, mask=mask, keys=keys)
+        return Instruction(features=features, mask=mask,
+                           keys=self.attention.text_keys(features))
 
     def observe(self, obs: dict[str, jax.Array]) -> Observation:
-        """The CNN half of a step: it reads only the frame, so a caller may apply it to every
-        frame of an episode at once, outside the recurrent scan."""
+        """The half of a step that reads only the frame (the CNNs, GRU 1's visual inputs, the
+        cells' attention keys and values), so a caller may apply it to every frame of an
+        episode at once, outside the recurrent scan."""
         rgb = obs["rgb"].astype(jnp.float32) / 255.0  # [H, W, 3]
         depth = jnp.clip(obs["depth"] / MAX_DEPTH, 0.0, 1.0)[..., None]  # [H, W, 1]
         rgb_map = self.rgb_cnn(rgb)  # [h', w', C_rgb]
         depth_map = self.depth_cnn(depth)  # [h', w', C_depth]
-        return Observation(rgb_cells=rgb_map.reshape(-1, rgb_map.shape[-1]),
-                           depth_cells=depth_map.reshape(-1, depth_map.shape[-1]))
+        rgb_cells = rgb_map.reshape(-1, rgb_map.shape[-1])  # [N_rgb, C_rgb]
+        depth_cells = depth_map.reshape(-1, depth_map.shape[-1])  # [N_depth, C_depth]
+        rk, rv, dk, dv = self.attention.cell_keys_values(rgb_cells, depth_cells)
+        return Observation(
+            rgb_in=nn.relu(self.rgb_linear(rgb_cells.mean(axis=0))),  # [rgb_dim]
+            depth_in=nn.relu(self.depth_linear(depth_cells.reshape(-1))),  # [depth_dim]
+            rgb_keys=rk, rgb_values=rv, depth_keys=dk, depth_values=dv)
 
     def think(
         self, features: Observation, instruction: Instruction, carry: Carry
     ) -> tuple[jax.Array, Carry, dict[str, jax.Array]]:
         """The recurrent half of a step, on `observe`'s features."""
-        rgb_cells, depth_cells = features.rgb_cells, features.depth_cells  # [N, C_rgb], [N, C_d]
         prev_action = self.prev_action_embedding(carry.prev_action)  # [action_embed_dim]
 
         # STATE ENCODER (GRU 1)
-        rgb_in = nn.relu(self.rgb_linear(rgb_cells.mean(axis=0)))  # [rgb_dim]
-        depth_in = nn.relu(self.depth_linear(depth_cells.reshape(-1)))  # [depth_dim]
-        h1, _ = self.gru1(carry.h1, jnp.concatenate([rgb_in, depth_in, prev_action]))
+        gru1_in = jnp.concatenate([features.rgb_in, features.depth_in, prev_action])
+        h1, _ = self.gru1(carry.h1, gru1_in)
         h1 = h1.astype(carry.h1.dtype)  # the carry's dtype
 
         # CROSS-MODAL ATTENTION
-        text, rgb_att, depth_att = self.attention(h1, instruction, rgb_cells, depth_cells)
+        text, rgb_att, depth_att = self.attention(h1, instruction, features)
 
         # GRU 2 AND HEADS
         x = jnp.concatenate([h1, text, rgb_att, depth_att, prev_action])
@@ -414,7 +418,7 @@ def observe(params: Params, config: CMAConfig, obs: dict[str, jax.Array]) -> Obs
       obs: {"rgb": [H, W, 3] uint8, "depth": [H, W] f32 metres}; other keys are ignored.
 
     Returns:
-      The RGB and depth maps' cells, [N, C] each.
+      GRU 1's RGB and depth inputs and the cells' attention keys and values (`Observation`).
     """
     return CMA(config).apply({"params": params}, obs, method=CMA.observe)
 
