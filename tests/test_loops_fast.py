@@ -222,3 +222,59 @@ def test_seeds_vmapped_in_one_program_are_independent_runs(loops, dagger):
     assert np.median(gaps) > 1e-2  # the two seeds are different runs
     epochs = [r for r in read_metrics(loops.root / "two_seeds") if "epoch" in r]
     assert epochs and all(r["loss_std"] > 0 for r in epochs)
+
+
+def test_kept_frames_train_to_the_same_bits_and_resume(loops, dagger):
+    """`trainer.keep_frames`: each entry's frames rendered once into the cache, the updates
+    reading them there, give the re-rendering run's bits; a run killed mid-epoch renders its
+    restored buffer again and resumes to them too. The cache holds what the update renders."""
+    from phinav_jax.training.update import render_poses
+
+    kept = host(loops.trainer("frames", keep_frames=True).run())
+    assert_same_bits(dagger["full"].params, kept.params)
+    assert_same_bits(dagger["full"].opt_state, kept.opt_state)
+
+    def kill(it, epoch, batch):
+        if (it, epoch, batch) == (1, 0, 1):
+            raise Killed
+
+    tr = loops.trainer("frames_killed", keep_frames=True)
+    with pytest.raises(Killed):
+        try:
+            tr.run(progress=kill)
+        finally:
+            tr.files.close()
+    cache = tr.frames
+    buf = cache.sources[0]
+    rows = np.arange(buf.size)
+    want = render_poses(ENV, SPLIT.episode_batch(buf.episode_index[rows]).scene,
+                        jnp.asarray(buf.pose[rows]), 16)
+    for key in ("rgb", "depth"):
+        np.testing.assert_array_equal(cache.frames[0][key][rows], np.asarray(want[key]))
+    resumed = loops.trainer("frames_killed", keep_frames=True)
+    out = host(resumed.run())
+    assert resumed.frames.rows == [BASE.iterations * BASE.update_size]
+    assert_same_bits(dagger["full"].params, out.params)
+    # the updates do read the cache: blank frames there train other parameters
+    blank = loops.trainer("frames_blank", keep_frames=True)
+    take = blank.frames.take
+    blank.frames.take = lambda rows: jax.tree.map(np.zeros_like, take(rows))
+    other = host(blank.run())
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(other.params),
+                                                        jax.tree.leaves(kept.params)))
+
+
+@pytest.mark.parametrize("changes", [dict(algorithm="scheduled_sampling"),
+                                     dict(device_epochs=True)])
+def test_kept_frames_refuse_what_they_cannot_serve(changes):
+    with pytest.raises(ValueError, match=r"^trainer.keep_frames=True: .*set it False"):
+        dataclasses.replace(BASE, keep_frames=True, **changes)
+
+
+def test_a_frame_cache_over_half_the_memory_is_refused():
+    from phinav_jax.training.frame_cache import check_fits
+
+    check_fits(2**20)
+    with pytest.raises(ValueError, match=r"^trainer.keep_frames=True: the frame cache needs "
+                                         r".* GiB, over half"):
+        check_fits(2**62)

@@ -49,6 +49,7 @@ from phinav_jax.training.phinav import (
     stage2_finish,
     stage2_prepare,
 )
+from phinav_jax.training.frame_cache import FrameCache, cache_bytes, check_fits
 from phinav_jax.training.rollout import PolicyFns, Trajectory, chunk_keys, make_rollout
 from phinav_jax.training.update import Batch, LossConfig, init_train_state, make_update
 
@@ -110,6 +111,10 @@ class TrainerConfig:
     # call, each batch assembled on the host; a mesh always runs that way.
     device_epochs: bool = False
     epoch_chunk: int = 64
+    # DAgger: every buffer entry's frames rendered once, when it enters the buffer, and read
+    # by the updates instead of re-rendered (training/frame_cache.py: host memory of capacity x
+    # rollout_steps frames a seed; the same bits as re-rendering). For CPU runs of small buffers.
+    keep_frames: bool = False
     progress_bar: bool = True
     phinav: PhiNavConfig = PhiNavConfig()  # the hindsight cycle (off: the plain baseline)
     mesh: sharding.MeshConfig = sharding.MeshConfig()  # data parallelism (1 device: none)
@@ -130,6 +135,11 @@ class TrainerConfig:
             raise ValueError(f"trainer.epoch_passes={self.epoch_passes}: a count >= 1 of the "
                              "DAgger loop's passes over the buffer per epoch, with "
                              "trainer.updates_per_epoch 0 (set it to 1 otherwise)")
+
+        if self.keep_frames and (self.algorithm != "dagger" or self.device_epochs):
+            raise ValueError("trainer.keep_frames=True: a cache of DAgger's buffer for the "
+                             "per-update path; set it False with trainer.algorithm="
+                             f"{self.algorithm!r} or trainer.device_epochs=True")
 
     @property
     def seeds(self) -> list[int]:
@@ -183,8 +193,17 @@ class Trainer:
                                             seeds=True, mesh=self.mesh)
         # Wall seconds of this run's stages (each with its first call's compile): init,
         # collect (rollouts), host (Stage 2 and buffer adds, batch assembly), update,
-        # checkpoint; also written per phase into metrics.jsonl (`*_s` keys).
+        # checkpoint, frames (the frame cache's renders); also written per phase into
+        # metrics.jsonl (`*_s` keys).
         self.timings: Counter = Counter()
+        self.frames = None
+        if cfg.keep_frames:
+            cam, capacity = self.env.config.camera, self.capacity
+            check_fits(cache_bytes(capacity, cfg.rollout_steps, {
+                "rgb": ((cam.height, cam.width, 3), np.uint8),
+                "depth": ((cam.height, cam.width), np.float32)}, cfg.num_seeds))
+            self.frames = FrameCache(self.env, lambda ep: train.episode_batch(ep).scene,
+                                     cfg.render_chunk, max(cfg.batch_size, cfg.collect_batch))
 
     # --- state --------------------------------------------------------------------------
 
@@ -198,14 +217,18 @@ class Trainer:
         state = self.replicate(jax.vmap(lambda p: init_train_state(p, self.optimizer))(params))
         jax.block_until_ready(state)
         self.timings["init_s"] += time.perf_counter() - t0
-        capacity = (self.cfg.iterations * self.cfg.update_size if self.cfg.algorithm == "dagger"
-                    else self.cfg.batch_size)
-        if self.stage2 is not None:
-            capacity *= 2  # one hindsight pair beside every expert-supervised entry
         tokens = self.train.instruction_tokens.shape[1]
-        buffers = [Buffer.empty(capacity, self.cfg.rollout_steps, tokens)
+        buffers = [Buffer.empty(self.capacity, self.cfg.rollout_steps, tokens)
                    for _ in self.cfg.seeds]
         return state, buffers, 0
+
+    @property
+    def capacity(self) -> int:
+        """Entries of a seed's buffer: all of DAgger's, or one scheduled-sampling batch; twice
+        that with Phi-Nav (one hindsight pair beside every expert-supervised entry)."""
+        n = (self.cfg.iterations * self.cfg.update_size if self.cfg.algorithm == "dagger"
+             else self.cfg.batch_size)
+        return n * (2 if self.stage2 is not None else 1)
 
     def restore(self):
         """(TrainState [K, ...], the seeds' Buffers, phase) of the latest checkpoint (of a fresh
@@ -356,21 +379,30 @@ class Trainer:
 
     # --- Stage 3 ------------------------------------------------------------------------
 
-    def device_batch(self, entries: list[dict]) -> Batch:
-        """A Batch [K, B, ...] of one buffer draw per seed (`Buffer.take` dicts), put on the
-        device in one explicit transfer (the update then moves nothing implicitly: tested under
-        `jax.transfer_guard("disallow")`); with a mesh, its B axis split over the devices."""
+    def device_batch(self, entries: list[dict], obs: dict | None = None) -> Batch:
+        """A Batch [K, B, ...] of one buffer draw per seed (`Buffer.take` dicts) and, where
+        given, their frames `obs` [K, B, T, ...], put on the device in one explicit transfer
+        (the update then moves nothing implicitly: tested under `jax.transfer_guard
+        ("disallow")`); with a mesh, its B axis split over the devices."""
         e = {k: np.stack([d[k] for d in entries]) for k in entries[0]}
         put = jax.device_put if self.mesh is None else self.on_mesh
         return put(Batch(
             episodes=self.train.episode_batch(e["episode_index"]), tokens=e["tokens"],
             pose=e["pose"], action=e["action"], expert_action=e["expert_action"], mask=e["mask"],
-            progress=e["progress"], lam=e["lam"], kind=e["kind"]))
+            progress=e["progress"], lam=e["lam"], kind=e["kind"], obs=obs))
 
     def batch(self, buffers: list[Buffer], rows: list[np.ndarray]) -> Batch:
-        """DAgger's batch: each seed's buffer `rows`, on the device."""
+        """DAgger's batch: each seed's buffer `rows`, on the device (with their cached frames
+        under `trainer.keep_frames`)."""
+        obs = None
+        if self.frames is not None:
+            t0 = time.perf_counter()
+            self.frames.sync(buffers)
+            self.timings["frames_s"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        batch = self.device_batch([buf.take(r) for buf, r in zip(buffers, rows)])
+        if self.frames is not None:
+            obs = self.frames.take(rows)
+        batch = self.device_batch([buf.take(r) for buf, r in zip(buffers, rows)], obs)
         self.timings["host_s"] += time.perf_counter() - t0
         return batch
 

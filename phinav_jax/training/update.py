@@ -47,6 +47,9 @@ class Batch:
     progress: jax.Array  # [B, T] f32
     lam: jax.Array  # [B] f32 Eq. 7's factor (1, or lambda for hindsight entries)
     kind: jax.Array  # [B] i8
+    # the frames of `pose` where the trainer keeps them (`frame_cache`: rgb [B, T, H, W, 3] u8,
+    # depth [B, T, H, W] f32); None: the update renders them
+    obs: dict | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,8 +135,11 @@ def batch_loss(policy: PolicyFns, cfg: LossConfig, params, obs, batch: Batch):
 def apply_update(env: NavEnv, policy: PolicyFns, optimizer: optax.GradientTransformation,
                  cfg: LossConfig, state: TrainState, scene: Scene, batch: Batch):
     """One update of one seed: render `batch`'s poses in `scene` (leaves [B, ...]; the batch's
-    own `episodes` are not read), the loss's gradient, one optimizer step. (state, metrics)."""
-    obs = jax.lax.stop_gradient(render_poses(env, scene, batch.pose, cfg.render_chunk))
+    own `episodes` are not read) unless the batch holds their frames, the loss's gradient, one
+    optimizer step. (state, metrics)."""
+    obs = batch.obs if batch.obs is not None else render_poses(env, scene, batch.pose,
+                                                               cfg.render_chunk)
+    obs = jax.lax.stop_gradient(obs)
     grads, metrics = jax.grad(lambda p: batch_loss(policy, cfg, p, obs, batch),
                               has_aux=True)(state.params)
     updates, opt_state = optimizer.update(grads, state.opt_state, state.params)

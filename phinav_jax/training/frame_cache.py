@@ -1,0 +1,90 @@
+"""DAgger's frame cache (`trainer.keep_frames`): every buffer entry's frames rendered once, when
+the entry enters the buffer, and read back by each update instead of re-rendered.
+
+Without it an update re-renders all B x T poses of its batch (update.render_poses), so an entry
+is rendered once per epoch that draws it: `epochs` times in each later DAgger iteration. On a
+CPU the render is about a third of an update of the `small` config (docs/benchmarks.md), and
+the buffer of that config fits in host memory (900 entries x 100 steps of 32x32 RGB-D: 0.6 GB a
+seed); on a GPU the render is cheap beside the update and an r2r buffer's frames would take
+hundreds of GB, so the cache is off by default and the buffer keeps poses only.
+
+The cache is a function of the buffer (the same render, `update.render_poses`, at the same
+poses), so it is not checkpointed: a resumed run renders its restored buffer's entries again.
+The frames are those the update would render, to the bit (tests/test_loops_fast.py compares
+whole runs with the cache on and off).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import os
+
+import jax
+import numpy as np
+
+from phinav_jax.training.buffer import Buffer
+from phinav_jax.training.update import render_poses
+
+KEYS = ("rgb", "depth")  # what the policy reads of a frame (`cma.observe`)
+
+
+def cache_bytes(capacity: int, steps: int, frame: dict[str, tuple[tuple, np.dtype]],
+                seeds: int) -> int:
+    """Bytes of a cache of `seeds` buffers of `capacity` entries x `steps` frames, a frame's
+    arrays of the (shape, dtype)s `frame`."""
+    per = sum(int(np.prod(s)) * np.dtype(d).itemsize for s, d in frame.values())
+    return capacity * steps * per * seeds
+
+
+def check_fits(need: int, what: str = "trainer.keep_frames") -> None:
+    """Refuses a cache over half this machine's memory (one line naming the setting)."""
+    total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if need > total // 2:
+        raise ValueError(f"{what}=True: the frame cache needs {need / 2**30:.1f} GiB, over half "
+                         f"of this machine's {total / 2**30:.1f} GiB; set {what}=False (the "
+                         "update then re-renders its batches) or train fewer seeds or entries")
+
+
+@dataclasses.dataclass
+class FrameCache:
+    """Host arrays [N, T, ...] of each seed's buffer entries' frames (`KEYS`), kept up to date
+    with the buffers by `sync`: rows added since the last sync are rendered in blocks of
+    `block` entries (the last block padded, so the render compiles once). A different list of
+    buffers (a restore) or a buffer that wrapped or shrank is rendered whole."""
+
+    env: object  # the trainer's env (`render_pose`)
+    scenes_of: object  # episode indices [B] -> their scenes (leaves [B, ...])
+    chunk: int  # time steps rendered at once (`LossConfig.render_chunk`)
+    block: int  # entries rendered per call
+    frames: list = dataclasses.field(default_factory=list)  # per seed {key: [N, T, ...]}
+    sources: list = dataclasses.field(default_factory=list)  # the buffers last synced
+    rows: list = dataclasses.field(default_factory=list)  # their sizes then: rows rendered
+
+    @functools.cached_property
+    def render(self):
+        """jit (scenes [b], pose [b, T, 3]) -> {key: [b, T, ...]}: the update's own render."""
+        return jax.jit(lambda scene, pose: {k: v for k, v in render_poses(
+            self.env, scene, pose, self.chunk).items() if k in KEYS})
+
+    def sync(self, buffers: list[Buffer]) -> None:
+        """Renders the entries of `buffers` (one per seed) that are not cached yet."""
+        same = len(buffers) == len(self.sources) and all(
+            b is s for b, s in zip(buffers, self.sources))
+        if not same or any(b.cursor != b.size or b.size < n for b, n in zip(buffers, self.rows)):
+            self.frames, self.rows = [None] * len(buffers), [0] * len(buffers)
+        for k, buf in enumerate(buffers):
+            for lo in range(self.rows[k], buf.size, self.block):
+                rows = np.arange(lo, min(lo + self.block, buf.size))
+                padded = np.concatenate([rows, np.repeat(rows[:1], self.block - len(rows))])
+                out = self.render(self.scenes_of(buf.episode_index[padded]), buf.pose[padded])
+                if self.frames[k] is None:  # zeros: pages are taken only as they are written
+                    self.frames[k] = {key: np.zeros((buf.capacity, *v.shape[1:]), v.dtype)
+                                      for key, v in out.items()}
+                for key, v in out.items():
+                    self.frames[k][key][rows] = np.asarray(v)[: len(rows)]
+        self.sources, self.rows = list(buffers), [b.size for b in buffers]
+
+    def take(self, rows: list[np.ndarray]) -> dict[str, np.ndarray]:
+        """The frames [K, B, T, ...] of each seed's buffer `rows` [B] (after `sync`)."""
+        return {key: np.stack([f[key][r] for f, r in zip(self.frames, rows)]) for key in KEYS}
