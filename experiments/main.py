@@ -68,6 +68,9 @@ def train_rows(data_dir: str, workdir: str, split_name: str, seed: int) -> dict[
     config.data_dir = data_dir
     config.seed = seed
     config.eval.splits = (split_name,)
+    # each entry rendered once, not at every update: less training time on a CPU, the numbers
+    # as re-rendering's to float rounding (docs/benchmarks.md, "make main's training on the CPU")
+    config.trainer.keep_frames = True
     results = train_and_evaluate(config.to_dict(), workdir)
     return {"CMA-DAgger (trained)": results[split_name]["aggregate"]}
 

@@ -226,8 +226,9 @@ def test_seeds_vmapped_in_one_program_are_independent_runs(loops, dagger):
 
 def test_kept_frames_train_to_the_same_bits_and_resume(loops, dagger):
     """`trainer.keep_frames`: each entry's frames rendered once into the cache, the updates
-    reading them there, give the re-rendering run's bits; a run killed mid-epoch renders its
-    restored buffer again and resumes to them too. The cache holds what the update renders."""
+    reading them there, give the re-rendering run's bits on this env (on the MJX env the two
+    update programs round differently); a run killed mid-epoch renders its restored buffer
+    again and resumes to them too. The cache holds what the update renders."""
     from phinav_jax.training.update import render_poses
 
     kept = host(loops.trainer("frames", keep_frames=True).run())

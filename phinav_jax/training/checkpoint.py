@@ -71,7 +71,7 @@ ADDED_DEFAULTS = {"trainer.time_budget_s": 0.0, "phinav.speaker_workers": 0,
                   "eval.every": 0, "eval.curve_split": "val_unseen", "expert.fraction": 1.0,
                   "expert.subset_seed": 0, "trainer.updates_per_epoch": 0,
                   "trainer.device_epochs": False, "trainer.epoch_chunk": 64,
-                  "trainer.epoch_passes": 1}
+                  "trainer.epoch_passes": 1, "trainer.keep_frames": False}
 
 
 def save_config(workdir: str | Path, config: dict) -> None:

@@ -10,8 +10,11 @@ hundreds of GB, so the cache is off by default and the buffer keeps poses only.
 
 The cache is a function of the buffer (the same render, `update.render_poses`, at the same
 poses), so it is not checkpointed: a resumed run renders its restored buffer's entries again.
-The frames are those the update would render, to the bit (tests/test_loops_fast.py compares
-whole runs with the cache on and off).
+On the fake env of tests/test_loops_fast.py whole runs with the cache on and off end at the same
+bits. On the MJX env the update compiled with its render inside (off) and the one reading
+frames (on) round differently in the last bits, so a run's numbers move as for any
+float-rounding change: a `small` CMA-DAgger run printed the same losses to four decimals
+through DAgger iteration 2, then its collections drifted apart (docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -113,7 +113,8 @@ class TrainerConfig:
     epoch_chunk: int = 64
     # DAgger: every buffer entry's frames rendered once, when it enters the buffer, and read
     # by the updates instead of re-rendered (training/frame_cache.py: host memory of capacity x
-    # rollout_steps frames a seed; the same bits as re-rendering). For CPU runs of small buffers.
+    # rollout_steps frames a seed; re-rendering's frames, float rounding apart). For CPU runs of
+    # small buffers.
     keep_frames: bool = False
     progress_bar: bool = True
     phinav: PhiNavConfig = PhiNavConfig()  # the hindsight cycle (off: the plain baseline)
