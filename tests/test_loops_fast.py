@@ -279,3 +279,46 @@ def test_a_frame_cache_over_half_the_memory_is_refused():
     with pytest.raises(ValueError, match=r"^trainer.keep_frames=True: the frame cache needs "
                                          r".* GiB, over half"):
         check_fits(2**62)
+
+
+def test_the_frame_cache_renders_only_new_entries():
+    """`FrameCache.sync` renders the rows added since its last sync (a buffer filled to its
+    capacity included), nothing when none were, and the whole buffer after a wrap or for
+    another list of buffers (a restore)."""
+    from phinav_jax.training.buffer import Buffer
+    from phinav_jax.training.frame_cache import FrameCache
+    from phinav_jax.training.rollout import Trajectory
+
+    rng = np.random.default_rng(0)
+    cache = FrameCache(ENV, lambda ep: SPLIT.episode_batch(ep).scene, chunk=4, block=2)
+    rendered = []
+    render = cache.render
+    cache.render = lambda scene, pose: rendered.append(len(pose)) or render(scene, pose)
+
+    def add(buf, n):
+        ep = rng.integers(0, len(SPLIT), n)
+        buf.add(ep, SPLIT.instruction_tokens[ep], Trajectory(
+            pose=rng.normal(size=(n, 5, 3)).astype(np.float32), action=np.zeros((n, 5), np.int32),
+            expert_action=np.zeros((n, 5), np.int32), mask=np.ones((n, 5), bool),
+            progress=np.zeros((n, 5), np.float32)))
+
+    def renders(buf):
+        rendered.clear()
+        cache.sync([buf])
+        return len(rendered)  # calls of 2 entries each
+
+    buf = Buffer.empty(6, 5, SPLIT.instruction_tokens.shape[1])
+    add(buf, 3)
+    assert renders(buf) == 2  # rows 0-2 (the second call padded)
+    add(buf, 3)
+    assert (buf.size, buf.cursor) == (6, 0) and renders(buf) == 2  # rows 3-5 only
+    assert renders(buf) == 0
+    add(buf, 2)  # wraps: rows 0 and 1 overwritten
+    assert renders(buf) == 3
+    assert renders(buf) == 0
+    restored = Buffer.from_state_dict(buf.state_dict())
+    assert renders(restored) == 3
+    want = ENV.render_pose(SPLIT.episode_batch(restored.episode_index[0]).scene,
+                           jnp.asarray(restored.pose[0, 2]))  # entry 0, step 2
+    np.testing.assert_array_equal(cache.take([np.array([0])])["depth"][0, 0, 2],
+                                  np.asarray(want["depth"]))

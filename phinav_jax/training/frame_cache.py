@@ -53,8 +53,10 @@ def check_fits(need: int, what: str = "trainer.keep_frames") -> None:
 class FrameCache:
     """Host arrays [N, T, ...] of each seed's buffer entries' frames (`KEYS`), kept up to date
     with the buffers by `sync`: rows added since the last sync are rendered in blocks of
-    `block` entries (the last block padded, so the render compiles once). A different list of
-    buffers (a restore) or a buffer that wrapped or shrank is rendered whole."""
+    `block` entries (the last block padded, so the render compiles once). A buffer that only
+    grew (its cursor at its size, modulo its capacity, at both syncs) has its new rows rendered;
+    an unchanged one nothing; a different list of buffers (a restore) or one that wrapped
+    (entries overwritten) or shrank is rendered whole."""
 
     env: object  # the trainer's env (`render_pose`)
     scenes_of: object  # episode indices [B] -> their scenes (leaves [B, ...])
@@ -63,6 +65,7 @@ class FrameCache:
     frames: list = dataclasses.field(default_factory=list)  # per seed {key: [N, T, ...]}
     sources: list = dataclasses.field(default_factory=list)  # the buffers last synced
     rows: list = dataclasses.field(default_factory=list)  # their sizes then: rows rendered
+    cursors: list = dataclasses.field(default_factory=list)  # and their cursors
 
     @functools.cached_property
     def render(self):
@@ -74,10 +77,16 @@ class FrameCache:
         """Renders the entries of `buffers` (one per seed) that are not cached yet."""
         same = len(buffers) == len(self.sources) and all(
             b is s for b, s in zip(buffers, self.sources))
-        if not same or any(b.cursor != b.size or b.size < n for b, n in zip(buffers, self.rows)):
-            self.frames, self.rows = [None] * len(buffers), [0] * len(buffers)
+        if not same:
+            self.frames, self.rows, self.cursors = ([None] * len(buffers), [0] * len(buffers),
+                                                    [0] * len(buffers))
         for k, buf in enumerate(buffers):
-            for lo in range(self.rows[k], buf.size, self.block):
+            if (buf.size, buf.cursor) == (self.rows[k], self.cursors[k]):
+                continue  # nothing added (DAgger's buffer holds all its entries: no wrap)
+            grew = (buf.size >= self.rows[k] and buf.cursor == buf.size % buf.capacity
+                    and self.cursors[k] == self.rows[k] % buf.capacity)
+            start = self.rows[k] if grew else 0
+            for lo in range(start, buf.size, self.block):
                 rows = np.arange(lo, min(lo + self.block, buf.size))
                 padded = np.concatenate([rows, np.repeat(rows[:1], self.block - len(rows))])
                 out = self.render(self.scenes_of(buf.episode_index[padded]), buf.pose[padded])
@@ -86,7 +95,8 @@ class FrameCache:
                                       for key, v in out.items()}
                 for key, v in out.items():
                     self.frames[k][key][rows] = np.asarray(v)[: len(rows)]
-        self.sources, self.rows = list(buffers), [b.size for b in buffers]
+        self.sources = list(buffers)
+        self.rows, self.cursors = [b.size for b in buffers], [b.cursor for b in buffers]
 
     def take(self, rows: list[np.ndarray]) -> dict[str, np.ndarray]:
         """The frames [K, B, T, ...] of each seed's buffer `rows` [B] (after `sync`)."""
