@@ -39,6 +39,7 @@ from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training import loops, sharding
 from phinav_jax.training.buffer import KIND_HINDSIGHT, Buffer
 from phinav_jax.training.epochs import DeviceEpochs
+from phinav_jax.training.frame_cache import FrameCache, cache_bytes, check_fits
 from phinav_jax.training.hindsight import PhiNavConfig, hindsight_targets
 from phinav_jax.training.phinav import (
     add_stats,
@@ -49,7 +50,6 @@ from phinav_jax.training.phinav import (
     stage2_finish,
     stage2_prepare,
 )
-from phinav_jax.training.frame_cache import FrameCache, cache_bytes, check_fits
 from phinav_jax.training.rollout import PolicyFns, Trajectory, chunk_keys, make_rollout
 from phinav_jax.training.update import Batch, LossConfig, init_train_state, make_update
 
@@ -136,7 +136,6 @@ class TrainerConfig:
             raise ValueError(f"trainer.epoch_passes={self.epoch_passes}: a count >= 1 of the "
                              "DAgger loop's passes over the buffer per epoch, with "
                              "trainer.updates_per_epoch 0 (set it to 1 otherwise)")
-
         if self.keep_frames and (self.algorithm != "dagger" or self.device_epochs):
             raise ValueError("trainer.keep_frames=True: a cache of DAgger's buffer for the "
                              "per-update path; set it False with trainer.algorithm="
@@ -194,8 +193,8 @@ class Trainer:
                                             seeds=True, mesh=self.mesh)
         # Wall seconds of this run's stages (each with its first call's compile): init,
         # collect (rollouts), host (Stage 2 and buffer adds, batch assembly), update,
-        # checkpoint, frames (the frame cache's renders); also written per phase into
-        # metrics.jsonl (`*_s` keys).
+        # checkpoint, also written per phase into metrics.jsonl (`*_s` keys); and frames (the
+        # frame cache's renders, run.json only).
         self.timings: Counter = Counter()
         self.frames = None
         if cfg.keep_frames:
@@ -395,14 +394,12 @@ class Trainer:
     def batch(self, buffers: list[Buffer], rows: list[np.ndarray]) -> Batch:
         """DAgger's batch: each seed's buffer `rows`, on the device (with their cached frames
         under `trainer.keep_frames`)."""
-        obs = None
         if self.frames is not None:
             t0 = time.perf_counter()
             self.frames.sync(buffers)
             self.timings["frames_s"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        if self.frames is not None:
-            obs = self.frames.take(rows)
+        obs = self.frames.take(rows) if self.frames is not None else None
         batch = self.device_batch([buf.take(r) for buf, r in zip(buffers, rows)], obs)
         self.timings["host_s"] += time.perf_counter() - t0
         return batch
