@@ -404,16 +404,18 @@ def reference_step(params, obs, tokens, carry):
         return jax.nn.softmax(logits) @ v
 
     text = cma.encode_instruction(params, CONFIG, tokens)  # the LSTM's features and mask
-    conv = lambda name, x, ch: cma.ConvEncoder(ch, CONFIG.kernel_sizes, CONFIG.strides).apply(
-        {"params": params[name]}, x)
+    def conv(name, x, channels):
+        return cma.ConvEncoder(channels, CONFIG.kernel_sizes, CONFIG.strides).apply(
+            {"params": params[name]}, x)
+
     rgb = conv("rgb_cnn", obs["rgb"].astype(jnp.float32) / 255.0, CONFIG.rgb_channels)
     depth = conv("depth_cnn", jnp.clip(obs["depth"] / cma.MAX_DEPTH, 0, 1)[..., None],
                  CONFIG.depth_channels)
     rgb, depth = rgb.reshape(-1, rgb.shape[-1]), depth.reshape(-1, depth.shape[-1])
     prev = params["prev_action_embedding"]["embedding"][carry.prev_action]
-    h1 = gru("gru1", carry.h1, jnp.concatenate([
-        nn.relu(dense("rgb_linear", rgb.mean(0))), nn.relu(dense("depth_linear", depth.reshape(-1))),
-        prev]))
+    h1 = gru("gru1", carry.h1, jnp.concatenate([nn.relu(dense("rgb_linear", rgb.mean(0))),
+                                                 nn.relu(dense("depth_linear", depth.reshape(-1))),
+                                                 prev]))
     d = CONFIG.hidden_size // 2
     att_text = attend(dense("attention", h1, "state_q"),
                       dense("attention", text.features, "text_k"), text.features, text.mask)
@@ -425,7 +427,7 @@ def reference_step(params, obs, tokens, carry):
     return dense("action_head", h2), h1, h2
 
 
-def test_the_hoisted_step_is_vln_ce_s_step(params, step_fn, encode_fn):
+def test_the_hoisted_step_equals_the_step_computed_in_place(params, step_fn, encode_fn):
     """The text keys (once per episode) and the cells' keys, values and GRU 1 inputs (once per
     frame, in `observe`) are hoisted out of the recurrent step: over three steps of one episode
     the logits and both GRU states equal a step that computes all of them itself."""
