@@ -131,14 +131,19 @@ def test_the_epoch_program_is_the_per_update_sequence(setup):
     assert all(float(v[5]) == 0.0 for v in metrics.values())  # the padding update's zeros
 
 
-def test_the_mirror_sends_what_grew_and_equals_the_host_buffers(setup):
+def test_the_mirror_sends_what_grew_and_equals_the_host_buffers(setup, monkeypatch):
     """Two seeds' buffers grown in steps (the mirror's block of 4 rows smaller than a step), then
-    replaced (a restore) and wrapped: the device copy equals the host arrays every time."""
+    replaced (a restore), filled to their capacity (new rows only, not sent whole) and wrapped:
+    the device copy equals the host arrays every time."""
     _, train, _, _ = setup
     rng = np.random.default_rng(2)
     src = [synthetic_buffer(train, rng) for _ in range(2)]
     bufs = [Buffer.empty(24, STEPS, train.instruction_tokens.shape[1]) for _ in range(2)]
     mirror = DeviceMirror(block=4)
+    whole = []
+    of = DeviceBuffer.of
+    monkeypatch.setattr(DeviceBuffer, "of", classmethod(
+        lambda cls, b: whole.append(1) or of(b)))
 
     def check():
         device = jax.device_get(mirror.sync(bufs))
@@ -162,9 +167,16 @@ def test_the_mirror_sends_what_grew_and_equals_the_host_buffers(setup):
     check()
     bufs = [Buffer.from_state_dict(b.state_dict()) for b in bufs]  # new objects: sent whole
     check()
+    assert len(whole) == 2
+    grow(11, k_only=0)
+    grow(8, k_only=1)  # both full: cursor 0, not a wrap
+    assert [(b.size, b.cursor) for b in bufs] == [(24, 0), (24, 0)]
+    check()
+    assert len(whole) == 2
     grow(12)  # wraps: sent whole
     assert bufs[0].cursor != bufs[0].size
     check()
+    assert len(whole) == 3
 
 
 @pytest.mark.slow

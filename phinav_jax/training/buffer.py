@@ -84,6 +84,16 @@ class Buffer:
         for b in range(n):
             yield order[b * batch_size : (b + 1) * batch_size]
 
+    def grown_from(self, size: int, cursor: int) -> int | None:
+        """The first row added since this buffer stood at (`size`, `cursor`) where it has only
+        grown since (rows [that, self.size) are new: none where it is unchanged), or None where
+        entries may have been overwritten or it shrank (a copy must read it whole). A buffer
+        that has never wrapped has its cursor at its size modulo its capacity (0 when full)."""
+        if (self.size, self.cursor) == (size, cursor):
+            return self.size
+        fresh = self.cursor == self.size % self.capacity and cursor == size % self.capacity
+        return size if fresh and self.size >= size else None
+
     def take(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         return {f.name: getattr(self, f.name)[idx] for f in dataclasses.fields(self)
                 if f.name not in ("size", "cursor")}
@@ -146,25 +156,26 @@ def _write_rows(buffer: DeviceBuffer, rows: dict, start: jax.Array) -> DeviceBuf
 @dataclasses.dataclass
 class DeviceMirror:
     """A `DeviceBuffer` [S, N, ...] kept equal to the seeds' host buffers by `sync`, which sends
-    only what changed: a host buffer that has not wrapped (`cursor == size`) only grows, so the
-    rows added since the last sync travel, in blocks of `block` rows (the last block's start
-    moved back to fit, so every write has one shape and compiles once). A different list of
-    buffers (a restore), a shrunk buffer or a wrapped one is sent whole."""
+    only what changed: the rows added since the last sync to a buffer that only grew
+    (`Buffer.grown_from`) travel, in blocks of `block` rows (the last block's start moved back
+    to fit, so every write has one shape and compiles once). A different list of buffers (a
+    restore), a shrunk buffer or a wrapped one is sent whole."""
 
     block: int = 1024
     device: DeviceBuffer | None = None
     sources: list = dataclasses.field(default_factory=list)  # the host buffers last synced
     rows: list = dataclasses.field(default_factory=list)  # their sizes then: rows held
+    cursors: list = dataclasses.field(default_factory=list)  # and their cursors
 
     def sync(self, buffers: list[Buffer]) -> DeviceBuffer:
         """The device copy of `buffers` (the previous copy is donated)."""
         same = len(buffers) == len(self.sources) and all(
             b is s for b, s in zip(buffers, self.sources))
-        if (self.device is None or not same
-                or any(b.cursor != b.size or b.size < n for b, n in zip(buffers, self.rows))):
+        starts = [b.grown_from(n, c) for b, n, c in zip(buffers, self.rows, self.cursors)]
+        if self.device is None or not same or None in starts:
             self.device = DeviceBuffer.of(buffers)
         else:
-            lo, hi = min(self.rows), max(b.size for b in buffers)
+            lo, hi = min(starts), max(b.size for b in buffers)
             capacity = buffers[0].capacity
             block = min(self.block, capacity)
             for start in range(lo - lo % block, hi, block):
@@ -172,5 +183,6 @@ class DeviceMirror:
                 rows = {k: np.stack([getattr(b, k)[start: start + block] for b in buffers])
                         for k in ENTRY_FIELDS}
                 self.device = _write_rows(self.device, jax.device_put(rows), np.int32(start))
-        self.sources, self.rows = list(buffers), [b.size for b in buffers]
+        self.sources = list(buffers)
+        self.rows, self.cursors = [b.size for b in buffers], [b.cursor for b in buffers]
         return self.device

@@ -54,9 +54,9 @@ class FrameCache:
     """Host arrays [N, T, ...] of each seed's buffer entries' frames (`KEYS`), kept up to date
     with the buffers by `sync`: rows added since the last sync are rendered in blocks of
     `block` entries (the last block padded, so the render compiles once). A buffer that only
-    grew (its cursor at its size, modulo its capacity, at both syncs) has its new rows rendered;
-    an unchanged one nothing; a different list of buffers (a restore) or one that wrapped
-    (entries overwritten) or shrank is rendered whole."""
+    grew has its new rows rendered (`Buffer.grown_from`), an unchanged one nothing; a different
+    list of buffers (a restore) or one that wrapped (entries overwritten) or shrank is rendered
+    whole."""
 
     env: object  # the trainer's env (`render_pose`)
     scenes_of: object  # episode indices [B] -> their scenes (leaves [B, ...])
@@ -81,12 +81,8 @@ class FrameCache:
             self.frames, self.rows, self.cursors = ([None] * len(buffers), [0] * len(buffers),
                                                     [0] * len(buffers))
         for k, buf in enumerate(buffers):
-            if (buf.size, buf.cursor) == (self.rows[k], self.cursors[k]):
-                continue  # nothing added (DAgger's buffer holds all its entries: no wrap)
-            grew = (buf.size >= self.rows[k] and buf.cursor == buf.size % buf.capacity
-                    and self.cursors[k] == self.rows[k] % buf.capacity)
-            start = self.rows[k] if grew else 0
-            for lo in range(start, buf.size, self.block):
+            start = buf.grown_from(self.rows[k], self.cursors[k])
+            for lo in range(0 if start is None else start, buf.size, self.block):
                 rows = np.arange(lo, min(lo + self.block, buf.size))
                 padded = np.concatenate([rows, np.repeat(rows[:1], self.block - len(rows))])
                 out = self.render(self.scenes_of(buf.episode_index[padded]), buf.pose[padded])
