@@ -32,14 +32,6 @@ from phinav_jax.training.update import render_poses
 KEYS = ("rgb", "depth")  # what the policy reads of a frame (`cma.observe`)
 
 
-def cache_bytes(capacity: int, steps: int, frame: dict[str, tuple[tuple, np.dtype]],
-                seeds: int) -> int:
-    """Bytes of a cache of `seeds` buffers of `capacity` entries x `steps` frames, a frame's
-    arrays of the (shape, dtype)s `frame`."""
-    per = sum(int(np.prod(s)) * np.dtype(d).itemsize for s, d in frame.values())
-    return capacity * steps * per * seeds
-
-
 def check_fits(need: int, what: str = "trainer.keep_frames") -> None:
     """Refuses a cache over half this machine's memory (one line naming the setting)."""
     total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
@@ -72,6 +64,12 @@ class FrameCache:
         """jit (scenes [b], pose [b, T, 3]) -> {key: [b, T, ...]}: the update's own render."""
         return jax.jit(lambda scene, pose: {k: v for k, v in render_poses(
             self.env, scene, pose, self.chunk).items() if k in KEYS})
+
+    def frame_bytes(self) -> int:
+        """Bytes of one cached frame (`KEYS`), from the render's output shapes (traced only)."""
+        out = jax.eval_shape(self.render, self.scenes_of(np.zeros(1, np.int32)),
+                             np.zeros((1, 1, 3), np.float32))
+        return sum(v.size * v.dtype.itemsize for v in out.values())
 
     def sync(self, buffers: list[Buffer]) -> None:
         """Renders the entries of `buffers` (one per seed) that are not cached yet."""

@@ -39,7 +39,7 @@ from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training import loops, sharding
 from phinav_jax.training.buffer import KIND_HINDSIGHT, Buffer
 from phinav_jax.training.epochs import DeviceEpochs
-from phinav_jax.training.frame_cache import FrameCache, cache_bytes, check_fits
+from phinav_jax.training.frame_cache import FrameCache, check_fits
 from phinav_jax.training.hindsight import PhiNavConfig, hindsight_targets
 from phinav_jax.training.phinav import (
     add_stats,
@@ -198,12 +198,10 @@ class Trainer:
         self.timings: Counter = Counter()
         self.frames = None
         if cfg.keep_frames:
-            cam, capacity = self.env.config.camera, self.capacity
-            check_fits(cache_bytes(capacity, cfg.rollout_steps, {
-                "rgb": ((cam.height, cam.width, 3), np.uint8),
-                "depth": ((cam.height, cam.width), np.float32)}, cfg.num_seeds))
             self.frames = FrameCache(self.env, lambda ep: train.episode_batch(ep).scene,
                                      cfg.render_chunk, max(cfg.batch_size, cfg.collect_batch))
+            check_fits(self.frames.frame_bytes() * self.capacity * cfg.rollout_steps
+                       * cfg.num_seeds)
 
     # --- state --------------------------------------------------------------------------
 
