@@ -1,7 +1,8 @@
 """The 4-device parity checks of tests/test_sharding.py, in their own process (the device count is
 fixed when jax is imported): on 4 forced CPU devices, a Trainer with `mesh.devices=4` against one
 on a single device, on the tiny dataset and the tiny CMA policy: the same trajectories from
-`collect`, the same update of the same global batch, and a checkpointed one-update run.
+`collect`, the seeds' greedy evaluation in one program, the same update of the same global
+batch, and a checkpointed one-update run.
 
   XLA_FLAGS=--xla_force_host_platform_device_count=4 python tests/sharded_check.py WORKDIR
 
@@ -28,6 +29,7 @@ from phinav_jax.policy import cma
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim.env import EnvConfig
 from phinav_jax.training.buffer import Buffer
+from phinav_jax.training.rollout import make_greedy_eval
 from phinav_jax.training.sharding import MeshConfig
 from phinav_jax.training.trainer import Trainer, TrainerConfig, seed_slice
 from phinav_jax.training.update import LossConfig, make_update
@@ -116,6 +118,19 @@ def main(root: Path) -> dict:
     out["rollout_visited_steps"] = int(traj.mask.sum())
     lap("rollouts", t)
 
+    # The seeds' greedy evaluation in one program: on the mesh (episodes split 4 ways) as on one
+    # device.
+    eps, toks = train.episode_batch(idx[0]), train.instruction_tokens[idx[0]]
+    ev = make_greedy_eval(single.env, single.policy, seeds=True)
+    ev_s = make_greedy_eval(sharded.env, sharded.policy, sharded.mesh, seeds=True)
+    fin, fin_s = ev(state.params, eps, toks, keys[0]), ev_s(state_s.params, eps, toks, keys[0])
+    out["eval_sharding"] = str(fin_s.path.sharding.spec)
+    out["eval_path_len_mismatch"] = int(np.sum(np.asarray(fin.path_len)
+                                               != np.asarray(fin_s.path_len)))
+    out["eval_path_max_abs"] = float(np.max(np.abs(np.asarray(fin.path)
+                                                   - np.asarray(fin_s.path))))
+    lap("evaluation", t)
+
     # STAGE 3: the same global batch through both updates (the sharded batch split 4 ways).
     entries = []
     for k in range(BASE.num_seeds):
@@ -157,6 +172,8 @@ def check(out: dict) -> list[str]:
     bad = []
     if out["rollout_action_mismatch"] or out["rollout_pose_max_abs"] > 1e-5:
         bad.append("sharded rollout differs")
+    if out["eval_path_len_mismatch"] or out["eval_path_max_abs"] > 1e-5:
+        bad.append("sharded evaluation of the seeds differs")
     for k, tol in (("update_params_max_rel", RTOL), ("update_metrics_max_rel", RTOL),
                    ("update_change_rel", 1e-4)):
         if not out[k] <= tol:

@@ -87,4 +87,5 @@ def test_four_devices_match_one(tmp_path):
     assert out["mesh"].endswith("('batch', 4)])")
     assert out["batch_sharding"] == "P(None, 'batch')" and out["params_sharding"] == "P()"
     assert out["rollout_action_mismatch"] == 0 and out["rollout_visited_steps"] > 0
+    assert out["eval_sharding"] == "P(None, 'batch')" and out["eval_path_len_mismatch"] == 0
     assert out["update_params_max_rel"] <= 1e-5

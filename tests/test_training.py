@@ -19,7 +19,7 @@ import pytest
 
 from phinav_jax.data.dataset import SplitData, load_split
 from phinav_jax.data.r2r_format import per_action_locations
-from phinav_jax.evaluation.rollouts import episode_records, evaluate_policy
+from phinav_jax.evaluation.rollouts import episode_records, evaluate_policy, evaluate_seeds
 from phinav_jax.policy import cma
 from phinav_jax.scenes.mjcf import CameraConfig
 from phinav_jax.sim.env import STOP, EnvConfig
@@ -670,6 +670,25 @@ def test_greedy_evaluation_on_val_unseen(kit, learned):
     )
     for i, n in enumerate(np.asarray(final.path_len)):
         np.testing.assert_allclose(run["path"][i, :n], np.asarray(final.path)[i, :n], atol=1e-6)
+
+
+@pytest.mark.slow  # 40 s of its own: two evaluation programs compile
+def test_the_seeds_of_a_run_evaluated_in_one_program_walk_as_each_alone(kit, learned):
+    """`make_greedy_eval(seeds=True)` (run.make_evaluator's for num_seeds > 1) evaluates K
+    policies on the same episodes in one program: each seed's rollout is its own evaluation."""
+    one = jax.tree.map(jnp.asarray, learned[1])
+    policies = [one, jax.tree.map(lambda x: 0.5 * x, one)]  # two different policies
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *policies)
+    together = evaluate_seeds(kit.val, make_greedy_eval(kit.env, kit.shared.policy, seeds=True),
+                              stacked, num_seeds=2, batch_size=4)
+    alone = make_greedy_eval(kit.env, kit.shared.policy)
+    for params, (agg, per, run) in zip(policies, together):
+        agg1, per1, run1 = evaluate_policy(kit.env, kit.val, alone, params, batch_size=4)
+        np.testing.assert_array_equal(run["path_len"], run1["path_len"])
+        np.testing.assert_allclose(run["path"], run1["path"], atol=1e-5)
+        np.testing.assert_array_equal(per["sr"], per1["sr"])
+        assert agg == pytest.approx(agg1, abs=1e-5)
+    assert not np.array_equal(together[0][2]["path"], together[1][2]["path"])  # two policies
 
 
 # 10. SEEDS IN ONE PROGRAM

@@ -134,12 +134,22 @@ def bucket_tokens(tokens: np.ndarray, bucket: int = TOKEN_BUCKET) -> np.ndarray:
     return np.pad(tokens, ((0, 0), (0, width - tokens.shape[1])))
 
 
-def evaluate_policy(env: NavEnv, split: SplitData, eval_fn, params, batch_size: int = 32,
-                    seed: int = 0, token_bucket: int | None = None):
-    """Greedy evaluation of a learned policy (`training.rollout.make_greedy_eval`) on a split:
-    (aggregate metrics, per-episode metrics, raw rollout). With `token_bucket` the instructions
-    are padded to a multiple of that many tokens (for a policy that skips trailing PAD, as CMA
-    does; see the module docstring)."""
+def greedy_runs(split: SplitData, eval_fn, params, batch_size: int = 32, seed: int = 0,
+                token_bucket: int | None = None, num_seeds: int | None = None) -> list[dict]:
+    """The raw greedy rollouts of a learned policy on every episode of `split`, one dict of
+    per-episode numpy arrays per seed.
+
+    Args:
+      split: the episodes, in chunks of `batch_size` (the last one padded).
+      eval_fn: `training.rollout.make_greedy_eval`'s (params, episodes, tokens, key) -> final
+        State; with `num_seeds`, the same vmapped over the leading seed axis of `params` only.
+      params: one policy's, or with `num_seeds` K policies' stacked [K, ...].
+      seed: the evaluation key (chunk c's is fold_in(key(seed), its first episode), the same
+        for every seed).
+      token_bucket: instructions padded to a multiple of that many tokens (for a policy that
+        skips trailing PAD, as CMA does; see the module docstring).
+      num_seeds: K when `eval_fn` evaluates K policies at once, None for one.
+    """
     outs = []
     tokens = split.instruction_tokens  # [N, L] i32
     if token_bucket:
@@ -151,10 +161,32 @@ def evaluate_policy(env: NavEnv, split: SplitData, eval_fn, params, batch_size: 
                    geodesic_to_goal=final.geodesic_to_goal, collisions=final.collisions)
         if "forced_stop" in final.info:  # the ETP agent's STOP at its decision limit
             res["forced_stop"] = final.info["forced_stop"]
-        outs.append({k: np.asarray(v)[: len(idx)] for k, v in res.items()})
-    run = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+        res = {k: np.asarray(v) for k, v in res.items()}  # [K, b, ...] or [b, ...]
+        outs.append({k: v[:, : len(idx)] if num_seeds else v[None, : len(idx)]
+                     for k, v in res.items()})
+    return [{k: np.concatenate([o[k][s] for o in outs]) for k in outs[0]}
+            for s in range(num_seeds or 1)]
+
+
+def evaluate_policy(env: NavEnv, split: SplitData, eval_fn, params, batch_size: int = 32,
+                    seed: int = 0, token_bucket: int | None = None):
+    """Greedy evaluation of a learned policy (`training.rollout.make_greedy_eval`) on a split:
+    (aggregate metrics, per-episode metrics, raw rollout); see `greedy_runs`."""
+    run, = greedy_runs(split, eval_fn, params, batch_size, seed, token_bucket)
     per = split_metrics(split, run)
     return metrics.aggregate(per), per, run
+
+
+def evaluate_seeds(split: SplitData, eval_fn, params, num_seeds: int, batch_size: int = 32,
+                   seed: int = 0, token_bucket: int | None = None) -> list[tuple]:
+    """`evaluate_policy` of K policies `params` [K, ...] in one program per chunk (`eval_fn`
+    vmapped over the seed axis of the parameters, `greedy_runs`): per seed (aggregate,
+    per-episode metrics, raw rollout)."""
+    out = []
+    for run in greedy_runs(split, eval_fn, params, batch_size, seed, token_bucket, num_seeds):
+        per = split_metrics(split, run)
+        out.append((metrics.aggregate(per), per, run))
+    return out
 
 
 def episode_records(split: SplitData, run: dict, per: dict) -> list[dict]:

@@ -114,10 +114,13 @@ def final_record(final: State) -> dict[str, jax.Array]:
                 geodesic_to_goal=final.geodesic_to_goal)
 
 
-def make_greedy_eval(env: NavEnv, policy: PolicyFns, mesh: Mesh | None = None):
+def make_greedy_eval(env: NavEnv, policy: PolicyFns, mesh: Mesh | None = None,
+                     seeds: bool = False):
     """A jitted `evaluate(params, episodes, tokens, key) -> final State` (batched): the policy's
     argmax actions until every episode has stopped or reached the env's step limit (with a
-    `mesh`, the episodes split over its devices)."""
+    `mesh`, the episodes split over its devices). With `seeds=True` the parameters have a
+    leading seed axis S (params [S, ...], the rest shared) and the final State [S, B, ...]: the
+    K policies of one vmapped run on the same episodes in one program."""
 
     def run(params, episodes: Episode, tokens: jax.Array, key: jax.Array):
         b = tokens.shape[0]
@@ -139,8 +142,9 @@ def make_greedy_eval(env: NavEnv, policy: PolicyFns, mesh: Mesh | None = None):
         final, _, _ = jax.lax.while_loop(cond, body, (state, carry, jnp.int32(0)))
         return final
 
+    fn = jax.vmap(run, in_axes=(0, None, None, None)) if seeds else run
     if mesh is None:
-        return jax.jit(run)
-    rep, per_episode = sharding.replicated(mesh), sharding.batch_sharding(mesh, 0)
-    return jax.jit(run, in_shardings=(rep, per_episode, per_episode, rep),
-                   out_shardings=per_episode)
+        return jax.jit(fn)
+    rep = sharding.replicated(mesh)
+    shared, per_episode = sharding.batch_sharding(mesh, 0), sharding.batch_sharding(mesh, int(seeds))
+    return jax.jit(fn, in_shardings=(rep, shared, shared, rep), out_shardings=per_episode)

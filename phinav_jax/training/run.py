@@ -388,10 +388,11 @@ def learning_curve(evaluate, workdir: Path, log=print):
 
 @functools.lru_cache(maxsize=16)
 def greedy_program(budget: GeomBudget, env_cfg: EnvConfig, agent_radius: float,
-                   policy_cfg: cma.CMAConfig, mesh_cfg: sharding.MeshConfig = sharding.MeshConfig()
-                   ) -> tuple[NavEnv, Callable]:
-    """(env, jitted greedy evaluation) of the CMA policy, one per (env, policy, mesh): the splits
-    of a dataset (one manifest: the same budget and grid) and a run's learning curve share it.
+                   policy_cfg: cma.CMAConfig, mesh_cfg: sharding.MeshConfig = sharding.MeshConfig(),
+                   seeds: bool = False) -> tuple[NavEnv, Callable]:
+    """(env, jitted greedy evaluation) of the CMA policy, one per (env, policy, mesh, seeds): the
+    splits of a dataset (one manifest: the same budget and grid) and a run's learning curve
+    share it.
 
     Args:
       budget: the dataset manifest's geom budget.
@@ -399,41 +400,50 @@ def greedy_program(budget: GeomBudget, env_cfg: EnvConfig, agent_radius: float,
       agent_radius: the manifest's agent radius.
       policy_cfg: the CMA sizes.
       mesh_cfg: the data-parallel mesh (`training.sharding`).
+      seeds: the parameters of a vmapped run's seeds evaluated together ([K, ...]).
 
     Returns:
       The env and `make_greedy_eval`'s function.
     """
     env = NavEnv(budget, env_cfg, agent_radius=agent_radius)
-    return env, make_greedy_eval(env, cma_policy(policy_cfg), sharding.make_mesh(mesh_cfg))
+    return env, make_greedy_eval(env, cma_policy(policy_cfg), sharding.make_mesh(mesh_cfg),
+                                 seeds=seeds)
 
 
 def make_evaluator(config: dict, split_name: str, split: SplitData | None = None):
     """`evaluate(params [K, ...]) -> [(aggregate, per-episode, raw rollout)] per seed`: the
-    greedy evaluation on one split, its env and compiled rollout built once. `split`: the
+    greedy evaluation on one split, its env and compiled rollout built once; the K seeds of a
+    vmapped run are evaluated together, one program per chunk of episodes. `split`: the
     episodes to use (e.g. `encode_for_run`'s of another dataset) instead of the config's."""
     split = split if split is not None else load_split(config["data_dir"], split_name)
     pc, env_cfg, tc = _configs(config, len(split.vocab), split.instruction_tokens.shape[1])
     m = split.manifest
+    seeds = tc.num_seeds > 1
     if is_etp(config):  # the decision loop walks between nodes with the env's actions
         env = NavEnv(m.budget, env_cfg, agent_radius=m.agent_radius)
         agent_cfg, waypoint_dir = agent_config(config)
         eval_fn = etp_greedy_eval(ETPAgent(env, pc, agent_cfg,
                                            *load_waypoints(agent_cfg, waypoint_dir)))
+        if seeds:
+            eval_fn = jax.jit(jax.vmap(eval_fn, in_axes=(0, None, None, None)))
     else:
         sharding.check_divisible(sharding.make_mesh(tc.mesh),
                                  **{"eval.batch_size": config["eval"]["batch_size"]})
         # One program for all the splits (and the learning curve) of this dataset.
-        env, eval_fn = greedy_program(m.budget, env_cfg, m.agent_radius, pc, tc.mesh)
+        env, eval_fn = greedy_program(m.budget, env_cfg, m.agent_radius, pc, tc.mesh, seeds)
 
     # CMA skips trailing PAD: its splits share one program at 32-token buckets; the ETP
     # agent's learned positions are sized by the split's own length.
     bucket = None if is_etp(config) else rollouts.TOKEN_BUCKET
 
     def evaluate(params):
-        return [rollouts.evaluate_policy(env, split, eval_fn, seed_slice(params, k),
+        if seeds:
+            return rollouts.evaluate_seeds(split, eval_fn, params, tc.num_seeds,
+                                           batch_size=config["eval"]["batch_size"],
+                                           token_bucket=bucket)
+        return [rollouts.evaluate_policy(env, split, eval_fn, seed_slice(params, 0),
                                          batch_size=config["eval"]["batch_size"],
-                                         token_bucket=bucket)
-                for k in range(tc.num_seeds)]
+                                         token_bucket=bucket)]
 
     evaluate.split, evaluate.seeds = split, tc.seeds
     return evaluate
