@@ -144,6 +144,11 @@ def load_protocol(path: str | os.PathLike = DEFAULT_PROTOCOL) -> Protocol:
                             "expected 'holm'")
     if not (isinstance(analysis["resamples"], int) and analysis["resamples"] >= 100):
         raise ProtocolError(f"{where}: analysis.resamples must be an integer >= 100")
+    for key in ("match_fewer", "match_more"):  # optional: 0.05 when absent (check_spends)
+        if key in analysis and not (isinstance(analysis[key], (int, float))
+                                    and 0 <= analysis[key] < 1):
+            raise ProtocolError(f"{where}: analysis.{key} must be a share in [0, 1), got "
+                                f"{analysis[key]!r}")
     claims, ids = [], set()
     for i, c in enumerate(_need(doc, "claims", where, list)):
         cw = f"{where}: claims[{i}]"
@@ -334,22 +339,27 @@ def arm_spend(run_dirs: Sequence[str | os.PathLike]) -> dict:
     return {k: sorted(v) if isinstance(v, set) else v for k, v in out.items()}
 
 
-def check_spends(protocol: Protocol, spends: Mapping[str, dict], tolerance: float = 0.05) -> None:
+def check_spends(protocol: Protocol, spends: Mapping[str, dict]) -> None:
     """Refuses arms of one analysis that ran at different code fingerprints, and an arm whose
-    `match_compute` arm made more than `tolerance` more or fewer updates than it."""
+    updates are not matched to those of the arm its `match_compute` names: fewer by more than
+    the protocol's `analysis.match_fewer` or more by more than `analysis.match_more` (shares
+    of the named arm's updates; 0.05 each when the protocol names none)."""
     versions = {v for s in spends.values() for v in s["code_versions"]} - {"unknown"}
     if len(versions) > 1:
         by = {n: s["code_versions"] for n, s in spends.items()}
         raise ProtocolError(f"the arms ran at {len(versions)} code fingerprints ({by}); rerun "
                             "them at one commit (experiments.run_arms)")
+    fewer = float(protocol.analysis.get("match_fewer", 0.05))
+    more = float(protocol.analysis.get("match_more", 0.05))
     for name, spend in spends.items():
         match = protocol.arms[name].get("match_compute")
         if match and match in spends:
             a, b = spend["updates"], spends[match]["updates"]
-            if abs(a - b) > tolerance * max(b, 1):
-                raise ProtocolError(f"arm {name!r} made {a} updates, its match_compute arm "
-                                    f"{match!r} {b}: more than {100 * tolerance:g}% apart; "
-                                    "the matched compute does not hold")
+            if a < b * (1 - fewer) or a > b * (1 + more):
+                raise ProtocolError(
+                    f"arm {name!r} made {a} updates, its match_compute arm {match!r} {b}: "
+                    f"outside {100 * fewer:g}% fewer to {100 * more:g}% more; the matched "
+                    "compute does not hold")
 
 
 def _missing_seeds(protocol: Protocol, arm: stats.Arm) -> str:

@@ -82,6 +82,7 @@ def _edit(tmp_path, change):
     (lambda d: d.pop("seeds"), "missing field 'seeds'"),
     (lambda d: d["claims"].append(d["claims"][0]), "appears twice"),
     (lambda d: d["analysis"].update(correction="bonferroni"), "unknown 'bonferroni'"),
+    (lambda d: d["analysis"].update(match_more=10), r"analysis.match_more must be a share"),
 ])
 def test_bad_protocols_are_refused_in_one_line(tmp_path, change, message):
     with pytest.raises(pr.ProtocolError, match=message) as e:

@@ -131,6 +131,15 @@ def test_spend_and_its_checks(proto, tmp_path):
     short = protocol_lib.arm_spend([_fake_run(tmp_path / "b1s", 60)])
     with pytest.raises(protocol_lib.ProtocolError, match="made 60 updates, .* 100"):
         protocol_lib.check_spends(proto, {"phinav_learned_cma_d": sp, "B1_cma_d": short})
+    # B1 may make up to the protocol's match_more (10%) more updates than the arm it matches
+    # (Phi-Nav drops its lambda = 0 pairs), never more than match_fewer (5%) fewer
+    assert (proto.analysis["match_fewer"], proto.analysis["match_more"]) == (0.05, 0.1)
+    more = protocol_lib.arm_spend([_fake_run(tmp_path / "b1m", 109)])
+    protocol_lib.check_spends(proto, {"phinav_learned_cma_d": sp, "B1_cma_d": more})
+    for n in (94, 111):
+        far = protocol_lib.arm_spend([_fake_run(tmp_path / f"b1_{n}", n)])
+        with pytest.raises(protocol_lib.ProtocolError, match=f"made {n} updates"):
+            protocol_lib.check_spends(proto, {"phinav_learned_cma_d": sp, "B1_cma_d": far})
     other = protocol_lib.arm_spend([_fake_run(tmp_path / "o", 100, code="c2")])
     with pytest.raises(protocol_lib.ProtocolError, match="2 code fingerprints"):
         protocol_lib.check_spends(proto, {"phinav_learned_cma_d": sp, "C1_cma_d": other})
