@@ -67,7 +67,8 @@ class Loops:
         same = cfg.num_seeds == 1  # the same shapes: the shared compiled programs
         return Trainer(cfg, self.policy_cfg, None, SPLIT, self.root / name,
                        log=log or (lambda s: None), env=ENV,
-                       rollout=self.shared.rollout if same else None,
+                       # keep_frames: a rollout that hands over its frames
+                       rollout=self.shared.rollout if same and not cfg.keep_frames else None,
                        update=update or (self.shared.update if same else None))
 
     def restore(self, name: str):
@@ -225,13 +226,22 @@ def test_seeds_vmapped_in_one_program_are_independent_runs(loops, dagger):
 
 
 def test_kept_frames_train_to_the_same_bits_and_resume(loops, dagger):
-    """`trainer.keep_frames`: each entry's frames rendered once into the cache, the updates
-    reading them there, give the re-rendering run's bits on this env (on the MJX env the two
-    update programs round differently); a run killed mid-epoch renders its restored buffer
-    again and resumes to them too. The cache holds what the update renders."""
+    """`trainer.keep_frames`: each entry's frames kept in the cache from the rollout that
+    visited it, the updates reading them there, give the re-rendering run's bits on this env
+    (on the MJX env the two update programs round differently); a run killed mid-epoch renders
+    its restored buffer again and resumes to them too. The cache holds what the update
+    renders."""
     from phinav_jax.training.update import render_poses
 
-    kept = host(loops.trainer("frames", keep_frames=True).run())
+    def count_renders(tr):
+        calls, render = [], tr.frames.render
+        tr.frames.render = lambda *a: calls.append(len(a[1])) or render(*a)
+        return calls
+
+    tr = loops.trainer("frames", keep_frames=True)
+    renders = count_renders(tr)
+    kept = host(tr.run())
+    assert renders == []  # every entry's frames came with its rollout
     assert_same_bits(dagger["full"].params, kept.params)
     assert_same_bits(dagger["full"].opt_state, kept.opt_state)
 
@@ -253,8 +263,10 @@ def test_kept_frames_train_to_the_same_bits_and_resume(loops, dagger):
     for key in ("rgb", "depth"):
         np.testing.assert_array_equal(cache.frames[0][key][rows], np.asarray(want[key]))
     resumed = loops.trainer("frames_killed", keep_frames=True)
+    renders = count_renders(resumed)
     out = host(resumed.run())
     assert resumed.frames.rows == [BASE.iterations * BASE.update_size]
+    assert renders  # the restored buffer's rows, which no rollout of this process handed over
     assert_same_bits(dagger["full"].params, out.params)
     # the updates do read the cache: blank frames there train other parameters
     blank = loops.trainer("frames_blank", keep_frames=True)
@@ -284,7 +296,7 @@ def test_a_frame_cache_over_half_the_memory_is_refused():
 def test_the_frame_cache_renders_only_new_entries():
     """`FrameCache.sync` renders the rows added since its last sync (a buffer filled to its
     capacity included), nothing when none were, and the whole buffer after a wrap or for
-    another list of buffers (a restore)."""
+    another list of buffers (a restore), but for the rows whose frames `added` stored."""
     from phinav_jax.training.buffer import Buffer
     from phinav_jax.training.frame_cache import FrameCache
     from phinav_jax.training.rollout import Trajectory
@@ -322,3 +334,18 @@ def test_the_frame_cache_renders_only_new_entries():
                            jnp.asarray(restored.pose[0, 2]))  # entry 0, step 2
     np.testing.assert_array_equal(cache.take([np.array([0])])["depth"][0, 0, 2],
                                   np.asarray(want["depth"]))
+    # rows whose frames the rollout handed over (`added`) are not rendered; the others are
+    frames = {k: np.full((2, 5, *v.shape[2:]), 7, v.dtype) for k, v in cache.frames[0].items()}
+    buf = Buffer.empty(6, 5, SPLIT.instruction_tokens.shape[1])
+    add(buf, 2)
+    cache.added([buf], 0, frames)
+    assert renders(buf) == 0 and (cache.take([np.array([0, 1])])["depth"] == 7).all()
+    add(buf, 2)  # not handed over: rendered
+    assert renders(buf) == 1 and not (cache.take([np.array([2, 3])])["depth"] == 7).any()
+    add(buf, 2)
+    cache.added([buf], 0, frames)
+    assert renders(buf) == 0 and (cache.take([np.array([4, 5])])["depth"] == 7).all()
+    add(buf, 2)  # wraps onto rows 0 and 1: handed over; the rest is rendered again
+    cache.added([buf], 0, frames)
+    assert renders(buf) == 2 and (cache.take([np.array([0, 1])])["depth"] == 7).all()
+    assert not (cache.take([np.array([4, 5])])["depth"] == 7).any()

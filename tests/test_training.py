@@ -787,6 +787,31 @@ def test_phinav_adds_a_hindsight_pair_per_rollout(kit):
     assert epoch["hindsight_loss"] > 0 and epoch["expert_loss"] > 0
 
 
+@pytest.mark.slow  # 30 s of its own: a rollout that keeps its frames compiles
+def test_phinav_hindsight_entries_get_their_paths_frames_from_the_rollout(kit):
+    """Under `trainer.keep_frames` the frame cache takes every entry's frames from the rollout
+    (none rendered), and a hindsight pair's frames are its executed path's."""
+    from phinav_jax.training.hindsight import PhiNavConfig
+
+    phinav = PhiNavConfig(enabled=True, scorer="none", lambda_mode="fixed", fixed_lambda=0.5)
+    cfg = dataclasses.replace(BASE, iterations=1, epochs=1, phinav=phinav, keep_frames=True)
+    tr = Trainer(cfg, kit.policy_cfg, ENV_CONFIG, kit.train, kit.root / "phinav_frames",
+                 log=lambda s: None, update=kit.seeded_update)
+    calls, render = [], tr.frames.render
+    tr.frames.render = lambda *a: calls.append(1) or render(*a)
+    tr.run()
+    n = BASE.update_size
+    assert calls == [] and tr.frames.rows == [2 * n]
+    frames = tr.frames.frames[0]
+    for key in ("rgb", "depth"):
+        np.testing.assert_array_equal(frames[key][n: 2 * n], frames[key][:n])
+    buf = tr.frames.sources[0]
+    want = render(tr.frames.scenes_of(buf.episode_index[:2]), buf.pose[:2])  # the update's
+    mask = buf.mask[:2]
+    np.testing.assert_allclose(frames["depth"][:2][mask], np.asarray(want["depth"])[mask],
+                               atol=1e-5)
+
+
 def test_hindsight_targets_stop_where_the_described_path_ends():
     from phinav_jax.training.hindsight import hindsight_targets
     from phinav_jax.training.rollout import Trajectory

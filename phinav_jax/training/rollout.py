@@ -51,10 +51,12 @@ class Trajectory:
     expert_action: jax.Array  # [T] i32 oracle action at that state
     mask: jax.Array  # [T] bool: the state was visited (episode not yet done)
     progress: jax.Array  # [T] f32 progress-monitor target at that state
+    frames: dict | None = None  # {key: [T, ...]} the frames seen there (`frame_keys`), or None
 
 
 def make_rollout(env: NavEnv, policy: PolicyFns, num_steps: int, greedy: bool = False,
-                 seeds: bool = False, mesh: Mesh | None = None):
+                 seeds: bool = False, mesh: Mesh | None = None,
+                 frame_keys: tuple[str, ...] = ()):
     """A jitted `rollout(params, episodes, tokens, beta, key) -> (Trajectory, final State)`.
 
     Args of the returned function: episodes (batched `Episode`, B), tokens [B, L] i32, beta []
@@ -62,7 +64,9 @@ def make_rollout(env: NavEnv, policy: PolicyFns, num_steps: int, greedy: bool = 
     With `seeds=True` every argument but beta has a leading seed axis S (params [S, ...],
     episodes [S, B, ...], tokens [S, B, L], key [S]): K independent runs in one program.
     With a `mesh` (training/sharding.py) the episode axis B of the inputs and outputs is split
-    over its devices and the parameters are replicated.
+    over its devices and the parameters are replicated. With `frame_keys` the trajectory keeps
+    those observations of every visited state (`Trajectory.frames`: DAgger's frame cache,
+    training/frame_cache.py), else only what re-renders them.
     """
 
     def one(params, ep: Episode, tokens: jax.Array, beta: jax.Array, key: jax.Array):
@@ -78,7 +82,8 @@ def make_rollout(env: NavEnv, policy: PolicyFns, num_steps: int, greedy: bool = 
             own = jnp.argmax(logits) if greedy else jax.random.categorical(k_sample, logits)
             action = jnp.where(jax.random.uniform(k_mix) < beta, expert, own).astype(jnp.int32)
             rec = Trajectory(pose=st.data.qpos, action=action, expert_action=expert,
-                             mask=~st.done, progress=env.progress(st))
+                             mask=~st.done, progress=env.progress(st),
+                             frames={k: st.obs[k] for k in frame_keys} if frame_keys else None)
             return (env.step(st, action), pc.replace(prev_action=action)), rec
 
         keys = jax.random.split(k_steps, num_steps)

@@ -39,6 +39,7 @@ from phinav_jax.sim.env import EnvConfig, NavEnv
 from phinav_jax.training import loops, sharding
 from phinav_jax.training.buffer import KIND_HINDSIGHT, Buffer
 from phinav_jax.training.epochs import DeviceEpochs
+from phinav_jax.training.frame_cache import KEYS as FRAME_KEYS
 from phinav_jax.training.frame_cache import FrameCache, check_fits
 from phinav_jax.training.hindsight import PhiNavConfig, hindsight_targets
 from phinav_jax.training.phinav import (
@@ -184,9 +185,11 @@ class Trainer:
                        if cfg.phinav.enabled else None)
         self.policy_cfg, self.policy = policy_cfg, cma_policy(policy_cfg)
         # Both with a leading seed axis [K] (see the module docstring).
+        # Under keep_frames the rollout hands the cache the frames it rendered anyway.
         self.rollout = rollout or make_rollout(self.env, self.policy, cfg.rollout_steps,
                                                greedy=not cfg.sample_policy, seeds=True,
-                                               mesh=self.mesh)
+                                               mesh=self.mesh,
+                                               frame_keys=FRAME_KEYS if cfg.keep_frames else ())
         self.update = update or make_update(self.env, self.policy, self.optimizer,
                                             LossConfig(cfg.inflection_coef, cfg.progress_weight,
                                                        cfg.render_chunk),
@@ -337,6 +340,8 @@ class Trainer:
         for k, (seed, buf) in enumerate(zip(self.cfg.seeds, buffers)):
             one, ep = seed_slice(traj, k), idx[k, rows]
             buf.add(ep, self.train.instruction_tokens[ep], one)
+            if self.frames is not None and one.frames is not None:
+                self.frames.added(buffers, k, one.frames)
             if self.stage2 is None:
                 continue
             # With several processes each one's speaker handles its own rows of the chunk.
@@ -356,7 +361,7 @@ class Trainer:
         (the stats, texts and hindsight.p<i>.jsonl are the host's own rows)."""
         count = jax.process_count()
         log_name = "hindsight.jsonl" if count == 1 else f"hindsight.p{jax.process_index()}.jsonl"
-        for seed, buf, one, ep, own, rng, p in pending:
+        for k, (seed, buf, one, ep, own, rng, p) in enumerate(pending):  # k: the seed's place
             h = (stage2_finish(self.stage2, p, rng) if p is not None
                  else no_hindsight(self.train.instruction_tokens.shape[1]))
             tokens, lam = h.tokens, h.lam
@@ -367,9 +372,11 @@ class Trainer:
             # hindsight pass: no entry, so it neither dilutes the batches nor costs updates.
             keep = lam > 0
             if keep.any():
-                hind = hindsight_targets(one, self.cfg.phinav.stop_at_end)
-                buf.add(ep[keep], tokens[keep], jax.tree.map(lambda x: x[keep], hind),
-                        lam=lam[keep], kind=KIND_HINDSIGHT)
+                hind = jax.tree.map(lambda x: x[keep],
+                                    hindsight_targets(one, self.cfg.phinav.stop_at_end))
+                buf.add(ep[keep], tokens[keep], hind, lam=lam[keep], kind=KIND_HINDSIGHT)
+                if self.frames is not None and hind.frames is not None:
+                    self.frames.added(buffers, k, hind.frames)
             self.files.write_hindsight(log_name, seed, list(step), ep[own], h.records)
             add_stats(totals, {**h.stats, "hindsight_kept": int(keep[own].sum())}, len(own))
             totals.setdefault("example_text", next((r["text"] for r in h.records if r["text"]),
