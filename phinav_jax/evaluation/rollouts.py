@@ -5,10 +5,11 @@ rollout is one jitted `lax.scan` over `max_steps`, vmapped over a batch of episo
 padded so the program compiles once per batch size.
 
 A learned policy's greedy evaluation is one program for every split of a dataset:
-`training.run.greedy_program` hands out the same jitted function for the same env, policy and
-mesh, and `evaluate_policy(..., token_bucket=TOKEN_BUCKET)` pads the instructions to a multiple of that
-many tokens (trailing PAD, which CMA's encoder skips), so splits whose longest instructions
-differ share it.
+`training.run.greedy_program` hands out the same jitted function for the same env, policy,
+mesh and seed count, and `greedy_runs(..., token_bucket=TOKEN_BUCKET)` pads the instructions to
+a multiple of that many tokens (trailing PAD, which CMA's encoder skips), so splits whose
+longest instructions differ share it. The seeds of a vmapped run are evaluated together
+(`evaluate_seeds`), one program per chunk of episodes.
 """
 
 from __future__ import annotations

@@ -150,6 +150,6 @@ def make_greedy_eval(env: NavEnv, policy: PolicyFns, mesh: Mesh | None = None,
     fn = jax.vmap(run, in_axes=(0, None, None, None)) if seeds else run
     if mesh is None:
         return jax.jit(fn)
-    rep = sharding.replicated(mesh)
-    shared, per_episode = sharding.batch_sharding(mesh, 0), sharding.batch_sharding(mesh, int(seeds))
-    return jax.jit(fn, in_shardings=(rep, shared, shared, rep), out_shardings=per_episode)
+    rep, shared = sharding.replicated(mesh), sharding.batch_sharding(mesh, 0)
+    out = sharding.batch_sharding(mesh, int(seeds))  # [S?, B, ...] split along B
+    return jax.jit(fn, in_shardings=(rep, shared, shared, rep), out_shardings=out)
