@@ -672,7 +672,7 @@ def test_greedy_evaluation_on_val_unseen(kit, learned):
         np.testing.assert_allclose(run["path"][i, :n], np.asarray(final.path)[i, :n], atol=1e-6)
 
 
-@pytest.mark.slow  # 40 s of its own: two evaluation programs compile
+@pytest.mark.slow  # 20 s of its own in .ci/run: two evaluation programs compile
 def test_the_seeds_of_a_run_evaluated_in_one_program_walk_as_each_alone(kit, learned):
     """`make_greedy_eval(seeds=True)` (run.make_evaluator's for num_seeds > 1) evaluates K
     policies on the same episodes in one program: each seed's rollout is its own evaluation."""
@@ -787,7 +787,7 @@ def test_phinav_adds_a_hindsight_pair_per_rollout(kit):
     assert epoch["hindsight_loss"] > 0 and epoch["expert_loss"] > 0
 
 
-@pytest.mark.slow  # 30 s of its own: a rollout that keeps its frames compiles
+@pytest.mark.slow  # 24 s of its own in .ci/run: a rollout that keeps its frames compiles
 def test_phinav_hindsight_entries_get_their_paths_frames_from_the_rollout(kit):
     """Under `trainer.keep_frames` the frame cache takes every entry's frames from the rollout
     (none rendered), and a hindsight pair's frames are its executed path's."""
