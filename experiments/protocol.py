@@ -311,12 +311,15 @@ def load_arm(name: str, run_dirs: Sequence[str | os.PathLike], split: str) -> st
 
 def arm_spend(run_dirs: Sequence[str | os.PathLike]) -> dict:
     """What an arm's runs spent, from their run.json, metrics.jsonl and config.json: gradient
-    updates, entries per update, env steps collected, hindsight pairs, training wall time, the
-    device, and the commits and code fingerprints they ran at (summed over the runs; a folder
-    of records without a training run's run.json and config.json is listed in "unrecorded")."""
-    out = {"updates": 0, "entries_per_update": set(), "env_steps": 0, "hindsight_pairs": 0,
-           "train_wall_s": 0.0, "devices": set(), "commits": set(), "code_versions": set(),
-           "unrecorded": []}
+    updates a seed (`updates`: the mean over the seeds of all its runs, each seed's in
+    `seed_updates`; a run.json from before `seed_updates` gives its seed 0's count for each of
+    its seeds), entries per update, and summed over the runs the env steps collected, hindsight
+    pairs and training wall time; the devices, and the commits and code fingerprints they ran
+    at (a folder of records without a training run's run.json and config.json is listed in
+    "unrecorded")."""
+    out = {"updates": 0, "seed_updates": [], "entries_per_update": set(), "env_steps": 0,
+           "hindsight_pairs": 0, "train_wall_s": 0.0, "devices": set(), "commits": set(),
+           "code_versions": set(), "unrecorded": []}
     for d in run_dirs:
         d = Path(d)
         try:
@@ -325,7 +328,8 @@ def arm_spend(run_dirs: Sequence[str | os.PathLike]) -> dict:
         except (OSError, ValueError):
             out["unrecorded"].append(str(d))
             continue
-        out["updates"] += int(run["updates"])
+        out["seed_updates"] += [int(n) for n in run.get(
+            "seed_updates", [run["updates"]] * len(run.get("seeds", [0])))]
         out["train_wall_s"] += float(run["train_wall_s"])
         out["devices"].add(str(run.get("device", "unknown")))
         out["commits"].add(str(run.get("commit", "unknown")))
@@ -336,6 +340,8 @@ def arm_spend(run_dirs: Sequence[str | os.PathLike]) -> dict:
             rec = json.loads(line)
             out["env_steps"] += int(rec.get("collected_steps", 0))
             out["hindsight_pairs"] += int(rec.get("hindsight_pairs", 0))
+    if out["seed_updates"]:
+        out["updates"] = round(float(np.mean(out["seed_updates"])))
     return {k: sorted(v) if isinstance(v, set) else v for k, v in out.items()}
 
 
@@ -464,7 +470,7 @@ def format_analysis(result: dict) -> str:
             lines.append(f"spent by {name}: not recorded (no run.json in "
                          f"{', '.join(sp['unrecorded'])})")
             continue
-        lines.append(f"spent by {name}: {sp['updates']} updates of "
+        lines.append(f"spent by {name}: {sp['updates']} updates a seed of "
                      f"{'/'.join(map(str, sp['entries_per_update']))} entries, "
                      f"{sp['env_steps']} env steps, {sp['hindsight_pairs']} hindsight pairs, "
                      f"{sp['train_wall_s']:.0f} s on {', '.join(sp['devices'])} at "

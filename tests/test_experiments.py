@@ -80,6 +80,8 @@ def test_train_writes_checkpoints_metrics_and_evaluations(trained):
         assert f"{split} (2 seeds)" in proc.stdout and "cma_pm_dagger_aug std" in proc.stdout
     run_info = json.loads((workdir / "run.json").read_text())
     assert run_info["seeds"] == [0, 1] and run_info["updates"] > 0
+    assert len(run_info["seed_updates"]) == 2  # each seed's; `updates` is seed 0's
+    assert run_info["seed_updates"][0] == run_info["updates"]
     vocab = Vocab.from_json(json.loads((workdir / "vocab.json").read_text()))
     assert vocab == load_split(data, "train").vocab  # the words the model's ids mean
     assert run_info["host_cpu"] and run_info["cpu_count"] >= 1

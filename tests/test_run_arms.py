@@ -110,11 +110,15 @@ def test_run_records_each_launch_and_stops_at_the_limit(tmp_path):
     assert "done" in (tmp_path / "a.log").read_text()
 
 
-def _fake_run(d, updates, code="c1", batch=8, steps=(100, 120), pairs=(8, 8)):
+def _fake_run(d, updates, code="c1", batch=8, steps=(100, 120), pairs=(8, 8), seeds=None):
+    """A run folder's records; `seeds`: its seeds' updates (run.json's seed_updates), else a
+    one-seed run.json from before seed_updates."""
     d.mkdir(parents=True)
-    (d / "run.json").write_text(json.dumps({"updates": updates, "train_wall_s": 10.0,
-                                            "device": "H100", "commit": "abc",
-                                            "code_version": code}))
+    run = {"updates": updates, "train_wall_s": 10.0, "device": "H100", "commit": "abc",
+           "code_version": code}
+    if seeds is not None:
+        run.update(seeds=list(range(len(seeds))), seed_updates=list(seeds))
+    (d / "run.json").write_text(json.dumps(run))
     (d / "config.json").write_text(json.dumps({"trainer": {"batch_size": batch}}))
     (d / "metrics.jsonl").write_text("\n".join(
         json.dumps({"iteration": i, "collected_steps": s, "hindsight_pairs": p})
@@ -143,6 +147,12 @@ def test_spend_and_its_checks(proto, tmp_path):
     other = protocol_lib.arm_spend([_fake_run(tmp_path / "o", 100, code="c2")])
     with pytest.raises(protocol_lib.ProtocolError, match="2 code fingerprints"):
         protocol_lib.check_spends(proto, {"phinav_learned_cma_d": sp, "C1_cma_d": other})
+    # updates a seed: the mean over every seed of the arm's runs, however they were split
+    ten = protocol_lib.arm_spend([_fake_run(tmp_path / "ten", 100, seeds=[100, 96] * 5)])
+    split = protocol_lib.arm_spend([_fake_run(tmp_path / f"one{k}", n, seeds=[n])
+                                    for k, n in enumerate([100, 96] * 5)])
+    assert ten["updates"] == split["updates"] == 98 and len(split["seed_updates"]) == 10
+    assert split["env_steps"] == 10 * ten["env_steps"]  # the steps of ten programs
     records_only = protocol_lib.arm_spend([tmp_path / "absent"])
     assert records_only["unrecorded"] == [str(tmp_path / "absent")]
     assert records_only["updates"] == 0 and not records_only["commits"]

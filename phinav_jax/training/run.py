@@ -363,6 +363,7 @@ def train_and_evaluate(config: dict, workdir: str | Path, log=print) -> dict:
               "code_version": provenance.code_version(),
               **provenance.host(),
               "updates": int(state.step[0]), "seeds": tc.seeds,
+              "seed_updates": [int(n) for n in np.asarray(state.step)],  # per seed
               "stopped_by_time_budget": trainer.files.stopped_by_time_budget,
               "timings": timings, "compile": compile_cache.totals()}
     write_report(workdir / "run.json", record, sort_keys=True)
