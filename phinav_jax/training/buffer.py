@@ -114,6 +114,12 @@ class Buffer:
         return cls(**kw)
 
 
+def same_buffers(buffers: list[Buffer], sources: list[Buffer]) -> bool:
+    """Whether `buffers` are the very objects `sources` (a copy's record of what it follows): a
+    restore builds new ones, which a copy must read whole."""
+    return len(buffers) == len(sources) and all(b is s for b, s in zip(buffers, sources))
+
+
 ENTRY_FIELDS = ("episode_index", "tokens", "pose", "action", "expert_action", "mask", "progress",
                 "lam", "kind")  # a Buffer's per-entry arrays, the fields of a DeviceBuffer
 
@@ -169,8 +175,7 @@ class DeviceMirror:
 
     def sync(self, buffers: list[Buffer]) -> DeviceBuffer:
         """The device copy of `buffers` (the previous copy is donated)."""
-        same = len(buffers) == len(self.sources) and all(
-            b is s for b, s in zip(buffers, self.sources))
+        same = same_buffers(buffers, self.sources)
         starts = [b.grown_from(n, c) for b, n, c in zip(buffers, self.rows, self.cursors)]
         if self.device is None or not same or None in starts:
             self.device = DeviceBuffer.of(buffers)

@@ -28,7 +28,7 @@ import os
 import jax
 import numpy as np
 
-from phinav_jax.training.buffer import Buffer
+from phinav_jax.training.buffer import Buffer, same_buffers
 from phinav_jax.training.update import render_poses
 
 KEYS = ("rgb", "depth")  # what the policy reads of a frame (`cma.observe`)
@@ -77,8 +77,7 @@ class FrameCache:
 
     def _follow(self, buffers: list[Buffer]) -> None:
         """Starts over (nothing cached) where `buffers` are not the buffers it follows."""
-        if len(buffers) == len(self.sources) and all(
-                b is s for b, s in zip(buffers, self.sources)):
+        if same_buffers(buffers, self.sources):
             return
         n = len(buffers)
         self.frames, self.rows, self.cursors = [None] * n, [0] * n, [0] * n
